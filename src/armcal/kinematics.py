@@ -1,0 +1,196 @@
+"""Differentiable Denavit–Hartenberg forward kinematics (float64, batched, autograd-ready).
+
+A kinematic table is a ``(n_joints, 5)`` tensor whose columns are :data:`DH_COLUMNS`:
+``a`` (mm), ``alpha`` (rad), ``d`` (mm), ``theta`` (rad, joint zero offset) and ``beta``
+(rad, Hayati's rotation about y for nearly parallel consecutive axes; 0 for plain DH).
+The joint variable enters as ``θ_i = q_i + theta_i``.
+
+Conventions (distinct names, never mixed):
+
+* ``"standard"``: ``T_i = Rz(θ_i)·Tz(d_i)·Tx(a_i)·Rx(α_i)·Ry(β_i)``
+* ``"modified"`` (Craig): ``T_i = Rx(α_i)·Tx(a_i)·Ry(β_i)·Rz(θ_i)·Tz(d_i)``
+
+The full chain measured by a tracker is
+``T_meas_target = T_meas_base · T_base_flange(q) · T_flange_target``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+__all__ = [
+    "DH_COLUMNS",
+    "CONVENTIONS",
+    "dh_transform",
+    "forward_kinematics",
+    "forward_kinematics_naive",
+]
+
+DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
+CONVENTIONS = ("standard", "modified")
+
+
+def _check_convention(convention: str) -> None:
+    if convention not in CONVENTIONS:
+        raise ValueError(f"unknown DH convention {convention!r}: expected one of {', '.join(CONVENTIONS)}")
+
+
+def _ry(beta: torch.Tensor) -> torch.Tensor:
+    c, s = torch.cos(beta), torch.sin(beta)
+    one, zero = torch.ones_like(beta), torch.zeros_like(beta)
+    return torch.stack(
+        [
+            torch.stack([c, zero, s, zero], -1),
+            torch.stack([zero, one, zero, zero], -1),
+            torch.stack([-s, zero, c, zero], -1),
+            torch.stack([zero, zero, zero, one], -1),
+        ],
+        -2,
+    )
+
+
+def dh_transform(theta, d, a, alpha, beta=None, convention: str = "standard") -> torch.Tensor:
+    """Homogeneous transform of one DH link (all arguments broadcast; lengths mm, angles rad).
+
+    Args:
+        theta: total joint angle ``q + theta_offset`` (rad).
+        d, a: offsets (mm).
+        alpha: twist (rad).
+        beta: Hayati rotation about y (rad), or None for plain DH.
+        convention: ``"standard"`` or ``"modified"`` (see module docstring).
+    Returns:
+        (..., 4, 4) transform from link frame i-1 to link frame i.
+    """
+    _check_convention(convention)
+    theta, d, a, alpha = torch.broadcast_tensors(*(torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x for x in (theta, d, a, alpha)))
+    ct, st = torch.cos(theta), torch.sin(theta)
+    ca, sa = torch.cos(alpha), torch.sin(alpha)
+    zero, one = torch.zeros_like(theta), torch.ones_like(theta)
+    if convention == "standard":
+        rows = [
+            [ct, -st * ca, st * sa, a * ct],
+            [st, ct * ca, -ct * sa, a * st],
+            [zero, sa, ca, d],
+            [zero, zero, zero, one],
+        ]
+        T = torch.stack([torch.stack(r, -1) for r in rows], -2)
+        if beta is not None:
+            T = T @ _ry(torch.as_tensor(beta, dtype=T.dtype).expand_as(theta))
+        return T
+    # modified: Rx(α)·Tx(a)·Ry(β)·Rz(θ)·Tz(d)
+    if beta is None:
+        rows = [
+            [ct, -st, zero, a],
+            [st * ca, ct * ca, -sa, -sa * d],
+            [st * sa, ct * sa, ca, ca * d],
+            [zero, zero, zero, one],
+        ]
+        return torch.stack([torch.stack(r, -1) for r in rows], -2)
+    rx_tx = torch.stack(
+        [
+            torch.stack([one, zero, zero, a], -1),
+            torch.stack([zero, ca, -sa, zero], -1),
+            torch.stack([zero, sa, ca, zero], -1),
+            torch.stack([zero, zero, zero, one], -1),
+        ],
+        -2,
+    )
+    rz_tz = torch.stack(
+        [
+            torch.stack([ct, -st, zero, zero], -1),
+            torch.stack([st, ct, zero, zero], -1),
+            torch.stack([zero, zero, one, d], -1),
+            torch.stack([zero, zero, zero, one], -1),
+        ],
+        -2,
+    )
+    return rx_tx @ _ry(torch.as_tensor(beta, dtype=rx_tx.dtype).expand_as(theta)) @ rz_tz
+
+
+def forward_kinematics(
+    q: torch.Tensor,
+    dh: torch.Tensor,
+    convention: str = "standard",
+    base: torch.Tensor | None = None,
+    tool: torch.Tensor | None = None,
+    return_links: bool = False,
+):
+    """Pose of the tool (or flange) for joint angles ``q``, batched and differentiable.
+
+    Args:
+        q: (..., n) joint angles in **rad**.
+        dh: (n, 5) kinematic table, columns :data:`DH_COLUMNS` (mm / rad).
+        convention: ``"standard"`` or ``"modified"``.
+        base: optional (..., 4, 4) ``T_meas_base`` (mm); identity when None.
+        tool: optional (..., 4, 4) ``T_flange_target`` (mm); identity when None.
+        return_links: also return the (..., n, 4, 4) cumulative link frames (base frame).
+    Returns:
+        (..., 4, 4) ``T_meas_target`` in mm (and the link frames if asked for).
+    """
+    _check_convention(convention)
+    q = torch.as_tensor(q) if not isinstance(q, torch.Tensor) else q
+    if q.shape[-1] != dh.shape[0]:
+        raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {dh.shape[0]} joints")
+    dtype = torch.promote_types(q.dtype, dh.dtype)
+    q, dh = q.to(dtype), dh.to(dtype)
+    links = dh_transform(q + dh[:, 3], dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], convention)  # (..., n, 4, 4)
+    T = links[..., 0, :, :]
+    frames = [T]
+    for i in range(1, dh.shape[0]):
+        T = T @ links[..., i, :, :]
+        frames.append(T)
+    if tool is not None:
+        T = T @ tool.to(T.dtype)
+    if base is not None:
+        b = base.to(T.dtype)
+        T = b @ T
+        if return_links:
+            frames = [b @ F for F in frames]
+    if return_links:
+        return T, torch.stack(frames, dim=-3)
+    return T
+
+
+def _np_rot(axis: int, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    R = np.eye(4)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def _np_trans(axis: int, dist: float) -> np.ndarray:
+    T = np.eye(4)
+    T[axis, 3] = dist
+    return T
+
+
+def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None) -> np.ndarray:
+    """Reference twin of :func:`forward_kinematics`: one pose at a time, elementary matrices, numpy.
+
+    Args:
+        q: (N, n) or (n,) joint angles (rad).
+        dh: (n, 5) table as in :data:`DH_COLUMNS`.
+    Returns:
+        (N, 4, 4) or (4, 4) poses (mm).
+    """
+    _check_convention(convention)
+    q = np.asarray(q, dtype=np.float64)
+    dh = np.asarray(dh, dtype=np.float64)
+    single = q.ndim == 1
+    qs = q[None] if single else q
+    out = []
+    for row in qs:
+        T = np.eye(4) if base is None else np.asarray(base, dtype=np.float64).copy()
+        for qi, (a, alpha, d, theta, beta) in zip(row, dh):
+            if convention == "standard":
+                L = _np_rot(2, qi + theta) @ _np_trans(2, d) @ _np_trans(0, a) @ _np_rot(0, alpha) @ _np_rot(1, beta)
+            else:
+                L = _np_rot(0, alpha) @ _np_trans(0, a) @ _np_rot(1, beta) @ _np_rot(2, qi + theta) @ _np_trans(2, d)
+            T = T @ L
+        if tool is not None:
+            T = T @ np.asarray(tool, dtype=np.float64)
+        out.append(T)
+    res = np.stack(out)
+    return res[0] if single else res

@@ -1,0 +1,107 @@
+"""The in-memory measurement campaign: one pose a row, internal units (rad, mm).
+
+:class:`Measurements` is what every calibrator consumes and what the virtual robot produces.
+Reading, validating and writing files lives in :mod:`armcal.data`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["Measurements", "DEFAULT_SESSION", "DEFAULT_TARGET"]
+
+DEFAULT_SESSION = "default"
+DEFAULT_TARGET = "default"
+
+
+@dataclass
+class Measurements:
+    """A measurement campaign.
+
+    Attributes:
+        q: (N, 6) float64 joint angles in **rad**.
+        position: (N, 3) float64 measured target position in **mm**, measurement (tracker) frame.
+        rotation: (N, 3, 3) float64 measured target orientation ``R_meas`` (tracker frame), or
+            None for a position-only campaign.
+        session: (N,) str, the tracker placement of each row (one base frame each).
+        target: (N,) str, the measured target of each row (one tool frame each).
+        extra: the other columns of the input file, kept untouched (index 0..N-1).
+        source: where the rows came from (a path or a description).
+    """
+
+    q: np.ndarray
+    position: np.ndarray
+    rotation: np.ndarray | None = None
+    session: np.ndarray | None = None
+    target: np.ndarray | None = None
+    extra: pd.DataFrame | None = None
+    source: str = "<memory>"
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.q = np.ascontiguousarray(self.q, dtype=np.float64)
+        self.position = np.ascontiguousarray(self.position, dtype=np.float64)
+        n = len(self.q)
+        if self.rotation is not None:
+            self.rotation = np.ascontiguousarray(self.rotation, dtype=np.float64)
+        if self.session is None:
+            self.session = np.full(n, DEFAULT_SESSION, dtype=object)
+        else:
+            self.session = np.asarray(self.session).astype(str).astype(object)
+        if self.target is None:
+            self.target = np.full(n, DEFAULT_TARGET, dtype=object)
+        else:
+            self.target = np.asarray(self.target).astype(str).astype(object)
+
+    def __len__(self) -> int:
+        return len(self.q)
+
+    @property
+    def n(self) -> int:
+        return len(self.q)
+
+    @property
+    def has_orientation(self) -> bool:
+        return self.rotation is not None
+
+    @property
+    def sessions(self) -> list[str]:
+        """Distinct session names in order of first appearance."""
+        return list(dict.fromkeys(self.session.tolist()))
+
+    @property
+    def targets(self) -> list[str]:
+        """Distinct target names in order of first appearance."""
+        return list(dict.fromkeys(self.target.tolist()))
+
+    def subset(self, index) -> "Measurements":
+        """Rows ``index`` (an integer array or a boolean mask) as a new campaign."""
+        idx = np.asarray(index)
+        if idx.dtype == bool:
+            idx = np.flatnonzero(idx)
+        return replace(
+            self,
+            q=self.q[idx],
+            position=self.position[idx],
+            rotation=None if self.rotation is None else self.rotation[idx],
+            session=self.session[idx],
+            target=self.target[idx],
+            extra=None if self.extra is None else self.extra.iloc[idx].reset_index(drop=True),
+            meta=dict(self.meta),
+        )
+
+    def position_only(self) -> "Measurements":
+        """The same rows without orientation."""
+        return replace(self, rotation=None, meta=dict(self.meta))
+
+    def split(self, fractions=(0.7, 0.15, 0.15), seed: int = 0) -> list["Measurements"]:
+        """Seeded random split into parts of the given fractions (they must sum to 1)."""
+        fr = np.asarray(fractions, dtype=float)
+        if np.any(fr < 0) or abs(fr.sum() - 1.0) > 1e-9:
+            raise ValueError(f"split fractions must be non-negative and sum to 1, found {tuple(fractions)}")
+        perm = np.random.default_rng(seed).permutation(self.n)
+        cuts = np.round(np.cumsum(fr)[:-1] * self.n).astype(int)
+        return [self.subset(np.sort(p)) for p in np.split(perm, cuts)]

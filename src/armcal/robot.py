@@ -1,0 +1,261 @@
+"""Robot descriptions: the DH table of an arm, its joint limits and nominal tool and base frames.
+
+A robot file is TOML with lengths in **mm** and angles in **degrees**::
+
+    name = "ur5e"
+    convention = "standard"        # or "modified" (Craig)
+    [[joint]]                      # one per joint, base to flange
+    a = 0.0
+    alpha = 90.0
+    d = 162.5
+    theta = 0.0                    # joint zero offset: θ_i = q_i + theta
+    min = -360.0
+    max = 360.0
+    # beta = 0.0                   # optional Hayati rotation about y
+    [tool]                         # optional nominal flange → target
+    xyz = [0.0, 0.0, 109.0]
+    rpy = [0.0, 0.0, 0.0]          # fixed-axis roll, pitch, yaw (deg)
+    [base]                         # optional nominal measurement frame → robot base
+
+:class:`Robot` converts to the internal units (mm, rad) on request: :meth:`Robot.dh_table`.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .errors import RobotFileError
+from .kinematics import CONVENTIONS, DH_COLUMNS, forward_kinematics
+from .rotations import matrix_to_rpy, pose_from_xyz_rpy
+
+__all__ = ["Joint", "Frame", "Robot", "load_robot", "builtin_robots", "robot_to_toml", "save_robot"]
+
+_JOINT_KEYS = {"a", "alpha", "d", "theta", "beta", "min", "max"}
+
+
+@dataclass(frozen=True)
+class Joint:
+    """One DH row in file units: lengths mm, angles and limits in degrees."""
+
+    a: float
+    alpha: float
+    d: float
+    theta: float = 0.0
+    beta: float = 0.0
+    min: float = -360.0
+    max: float = 360.0
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A rigid frame in file units: translation ``xyz`` (mm), fixed-axis ``rpy`` (deg)."""
+
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def matrix(self) -> np.ndarray:
+        """(4, 4) float64 pose, mm."""
+        return pose_from_xyz_rpy(torch.tensor(self.xyz, dtype=torch.float64), torch.tensor(np.radians(self.rpy), dtype=torch.float64)).numpy()
+
+    @classmethod
+    def from_matrix(cls, T) -> "Frame":
+        T = torch.as_tensor(np.asarray(T, dtype=np.float64))
+        rpy = np.degrees(matrix_to_rpy(T[:3, :3]).numpy())
+        return cls(tuple(float(v) for v in T[:3, 3].numpy()), tuple(float(v) for v in rpy))
+
+    def is_identity(self) -> bool:
+        return all(v == 0.0 for v in self.xyz + self.rpy)
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A serial arm: DH table (file units), convention, nominal tool and base frames."""
+
+    name: str
+    joints: tuple[Joint, ...]
+    convention: str = "standard"
+    tool: Frame = field(default_factory=Frame)
+    base: Frame = field(default_factory=Frame)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joints)
+
+    def dh_table(self, dtype=torch.float64) -> torch.Tensor:
+        """(n, 5) kinematic table in internal units, columns :data:`DH_COLUMNS` (mm / rad)."""
+        rows = [[j.a, math.radians(j.alpha), j.d, math.radians(j.theta), math.radians(j.beta)] for j in self.joints]
+        return torch.tensor(rows, dtype=dtype)
+
+    def with_dh_table(self, dh) -> "Robot":
+        """Copy with the kinematic table replaced by ``dh`` (n, 5) in internal units (mm / rad)."""
+        dh = np.asarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
+        joints = tuple(
+            replace(j, a=float(r[0]), alpha=math.degrees(r[1]), d=float(r[2]), theta=math.degrees(r[3]), beta=math.degrees(r[4]))
+            for j, r in zip(self.joints, dh)
+        )
+        return replace(self, joints=joints)
+
+    def limits(self) -> np.ndarray:
+        """(n, 2) joint limits in **rad**."""
+        return np.radians([[j.min, j.max] for j in self.joints])
+
+    def tool_matrix(self) -> np.ndarray:
+        return self.tool.matrix()
+
+    def base_matrix(self) -> np.ndarray:
+        return self.base.matrix()
+
+    def fk(self, q, base=True, tool=True) -> torch.Tensor:
+        """Nominal ``T_meas_target`` (mm) for joint angles ``q`` (..., n) in **rad**."""
+        q = torch.as_tensor(np.asarray(q, dtype=np.float64)) if not isinstance(q, torch.Tensor) else q
+        return forward_kinematics(
+            q,
+            self.dh_table(),
+            self.convention,
+            base=torch.as_tensor(self.base_matrix()) if base else None,
+            tool=torch.as_tensor(self.tool_matrix()) if tool else None,
+        )
+
+    def parallel_links(self, tol_deg: float = 5.0) -> list[int]:
+        """Indices i (0-based) of links whose twist α is within ``tol_deg`` of 0° or 180°:
+        the axes they join are (nearly) parallel and plain DH is ill-conditioned there."""
+        out = []
+        for i, j in enumerate(self.joints[:-1]):
+            r = abs(((j.alpha + 90.0) % 180.0) - 90.0)
+            if r < tol_deg:
+                out.append(i)
+        return out
+
+
+def builtin_robots() -> list[str]:
+    """Names of the robots shipped with armcal."""
+    return sorted(p.name[:-5] for p in resources.files("armcal").joinpath("robots").iterdir() if p.name.endswith(".toml"))
+
+
+def _frame_from(table, where: str) -> Frame:
+    if table is None:
+        return Frame()
+    if not isinstance(table, dict):
+        raise RobotFileError(f"{where}: expected a table with xyz and rpy, found {type(table).__name__}")
+    unknown = set(table) - {"xyz", "rpy"}
+    if unknown:
+        raise RobotFileError(f"{where}: unknown key(s) {', '.join(sorted(unknown))}; expected xyz (mm) and rpy (deg)")
+    vals = []
+    for key in ("xyz", "rpy"):
+        v = table.get(key, [0.0, 0.0, 0.0])
+        if not isinstance(v, list) or len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+            raise RobotFileError(f"{where}.{key}: expected three finite numbers, found {v!r}")
+        vals.append(tuple(float(x) for x in v))
+    return Frame(*vals)
+
+
+def parse_robot(text: str, source: str = "<robot>") -> Robot:
+    """Robot from the text of a robot file; raises :class:`RobotFileError` with the reason."""
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise RobotFileError(f"{source}: not valid TOML ({exc})") from None
+    unknown = set(doc) - {"name", "convention", "joint", "tool", "base"}
+    if unknown:
+        raise RobotFileError(f"{source}: unknown key(s) {', '.join(sorted(unknown))}; expected name, convention, [[joint]], [tool], [base]")
+    convention = doc.get("convention", "standard")
+    if convention not in CONVENTIONS:
+        raise RobotFileError(f"{source}: convention must be one of {', '.join(CONVENTIONS)}, found {convention!r}")
+    rows = doc.get("joint")
+    if not isinstance(rows, list) or len(rows) != 6:
+        n = len(rows) if isinstance(rows, list) else 0
+        raise RobotFileError(f"{source}: expected six [[joint]] tables (base to flange), found {n}")
+    joints = []
+    for i, row in enumerate(rows, start=1):
+        bad = set(row) - _JOINT_KEYS
+        if bad:
+            raise RobotFileError(f"{source}: joint {i}: unknown key(s) {', '.join(sorted(bad))}; expected {', '.join(sorted(_JOINT_KEYS))}")
+        for key in ("a", "alpha", "d"):
+            if key not in row:
+                raise RobotFileError(f"{source}: joint {i}: missing '{key}' (a and d in mm, alpha in deg)")
+        vals = {}
+        for key, v in row.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise RobotFileError(f"{source}: joint {i}: '{key}' must be a finite number, found {v!r}")
+            vals[key] = float(v)
+        j = Joint(**vals)
+        if j.min >= j.max:
+            raise RobotFileError(f"{source}: joint {i}: min ({j.min}) must be below max ({j.max}) (degrees)")
+        joints.append(j)
+    name = doc.get("name", Path(source).stem)
+    if not isinstance(name, str) or not name:
+        raise RobotFileError(f"{source}: name must be a non-empty string")
+    return Robot(
+        name=name,
+        joints=tuple(joints),
+        convention=convention,
+        tool=_frame_from(doc.get("tool"), f"{source}: [tool]"),
+        base=_frame_from(doc.get("base"), f"{source}: [base]"),
+    )
+
+
+def load_robot(spec: str | Path | Robot) -> Robot:
+    """A robot from a built-in name, a robot file, or a model directory (its ``robot.toml``)."""
+    if isinstance(spec, Robot):
+        return spec
+    s = str(spec)
+    if s in builtin_robots():
+        text = resources.files("armcal").joinpath("robots", f"{s}.toml").read_text()
+        return parse_robot(text, s)
+    path = Path(s)
+    if path.is_dir():
+        path = path / "robot.toml"
+    if not path.is_file():
+        raise RobotFileError(f"robot {s!r} is neither a built-in robot ({', '.join(builtin_robots())}) nor a robot file or model directory")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise RobotFileError(f"{path}: cannot read the robot file ({exc})") from None
+    return parse_robot(text, str(path))
+
+
+def _fmt(x: float) -> str:
+    r = repr(float(x))
+    return "0.0" if r == "-0.0" else r
+
+
+def robot_to_toml(robot: Robot, header: str | None = None) -> str:
+    """The robot file text of ``robot`` (round-trips through :func:`parse_robot` exactly)."""
+    lines = []
+    if header:
+        lines += [f"# {ln}" for ln in header.splitlines()]
+    lines += [f'name = "{robot.name}"', f'convention = "{robot.convention}"']
+    for j in robot.joints:
+        lines += ["", "[[joint]]", f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
+        if j.beta != 0.0:
+            lines.append(f"beta = {_fmt(j.beta)}")
+        lines += [f"min = {_fmt(j.min)}", f"max = {_fmt(j.max)}"]
+    for key in ("tool", "base"):
+        fr: Frame = getattr(robot, key)
+        if not fr.is_identity():
+            lines += ["", f"[{key}]", "xyz = [" + ", ".join(_fmt(v) for v in fr.xyz) + "]", "rpy = [" + ", ".join(_fmt(v) for v in fr.rpy) + "]"]
+    return "\n".join(lines) + "\n"
+
+
+def save_robot(robot: Robot, path: str | Path, header: str | None = None) -> None:
+    Path(path).write_text(robot_to_toml(robot, header))
+
+
+def robot_table(robot: Robot) -> str:
+    """Human-readable DH table (mm / deg) for ``armcal robots show``."""
+    out = [f"{robot.name}  ({robot.convention} DH; lengths mm, angles deg)"]
+    out.append(f"{'joint':>5} {'a':>11} {'alpha':>10} {'d':>11} {'theta':>10} {'beta':>9} {'min':>8} {'max':>8}")
+    for i, j in enumerate(robot.joints, start=1):
+        out.append(f"{i:>5} {j.a:>11.4f} {j.alpha:>10.4f} {j.d:>11.4f} {j.theta:>10.4f} {j.beta:>9.4f} {j.min:>8.1f} {j.max:>8.1f}")
+    for key in ("tool", "base"):
+        fr = getattr(robot, key)
+        out.append(f"{key:>5}: xyz = [{', '.join(f'{v:.4f}' for v in fr.xyz)}] mm, rpy = [{', '.join(f'{v:.4f}' for v in fr.rpy)}] deg")
+    return "\n".join(out)
+
