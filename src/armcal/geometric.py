@@ -1,0 +1,113 @@
+"""The geometric (skeleton) model: identified kinematics plus a base frame per tracker session and a
+tool frame per measured target.
+
+``T_meas_target = bases[session] · T_base_flange(q) · tools[target]`` (mm). This is the physical
+prior of the hybrid calibrator and the whole model of the ``nominal`` / ``frames`` / ``lm`` methods.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+import torch
+
+from .errors import ArmcalError
+from .kinematics import forward_kinematics
+from .robot import Frame, Robot
+
+__all__ = ["GeometricModel"]
+
+
+def _resolve(labels, known: dict, kind: str, n: int) -> np.ndarray:
+    """Map row labels to known frame names; one known frame serves any label."""
+    names = list(known)
+    if labels is None:
+        return np.full(n, names[0], dtype=object)
+    labels = np.asarray(labels).astype(str).astype(object)
+    missing = sorted(set(labels.tolist()) - set(names))
+    if missing:
+        if len(names) == 1:
+            return np.full(n, names[0], dtype=object)
+        raise ArmcalError(
+            f"{kind} {', '.join(missing)} not in the model (it has {', '.join(names)}); "
+            + ("use --refit-base to register a new tracker placement" if kind == "session" else "calibrate with that target")
+        )
+    return labels
+
+
+@dataclass
+class GeometricModel:
+    """Kinematics (a :class:`Robot`, possibly with Hayati betas) and frames.
+
+    Attributes:
+        robot: the kinematic table and convention; its own ``tool``/``base`` fields are ignored here.
+        bases: session name → (4, 4) ``T_meas_base`` (mm).
+        tools: target name → (4, 4) ``T_flange_target`` (mm).
+    """
+
+    robot: Robot
+    bases: dict = field(default_factory=dict)
+    tools: dict = field(default_factory=dict)
+
+    @classmethod
+    def nominal(cls, robot: Robot, sessions=("default",), targets=("default",)) -> "GeometricModel":
+        """The robot file as it stands: its base and tool for every session and target."""
+        return cls(robot, {s: robot.base_matrix() for s in sessions}, {t: robot.tool_matrix() for t in targets})
+
+    def copy(self) -> "GeometricModel":
+        return replace(self, bases={k: np.array(v) for k, v in self.bases.items()}, tools={k: np.array(v) for k, v in self.tools.items()})
+
+    def resolve_sessions(self, session, n: int) -> np.ndarray:
+        return _resolve(session, self.bases, "session", n)
+
+    def resolve_targets(self, target, n: int) -> np.ndarray:
+        return _resolve(target, self.tools, "target", n)
+
+    def _stack(self, frames: dict, labels: np.ndarray) -> torch.Tensor:
+        names = list(frames)
+        stack = torch.as_tensor(np.stack([frames[k] for k in names]))
+        index = torch.as_tensor(np.array([names.index(x) for x in labels], dtype=np.int64))
+        return stack[index]
+
+    def base_target(self, q, target=None) -> torch.Tensor:
+        """(N, 4, 4) ``T_base_target`` (mm) for joints q (N, 6) rad, float64."""
+        q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+        tools = self._stack(self.tools, self.resolve_targets(target, len(q)))
+        return forward_kinematics(q, self.robot.dh_table(), self.robot.convention, tool=tools)
+
+    def base_matrices(self, session, n: int) -> torch.Tensor:
+        """(N, 4, 4) ``T_meas_base`` of each row."""
+        return self._stack(self.bases, self.resolve_sessions(session, n))
+
+    def pose(self, q, session=None, target=None) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted target pose in the measurement frame: (P (N, 3) mm, R (N, 3, 3))."""
+        T = self.base_matrices(session, len(q)) @ self.base_target(q, target)
+        return T[:, :3, 3].numpy(), T[:, :3, :3].numpy()
+
+    def identified_robot(self, session=None, target=None) -> Robot:
+        """The robot file of this model: kinematics plus the first (or named) base and tool."""
+        s = session or next(iter(self.bases))
+        t = target or next(iter(self.tools))
+        return replace(self.robot, base=Frame.from_matrix(self.bases[s]), tool=Frame.from_matrix(self.tools[t]))
+
+    def to_dict(self) -> dict:
+        return {
+            "bases": {k: np.asarray(v).tolist() for k, v in self.bases.items()},
+            "tools": {k: np.asarray(v).tolist() for k, v in self.tools.items()},
+        }
+
+    @classmethod
+    def from_dict(cls, robot: Robot, d: dict) -> "GeometricModel":
+        def frames(x):
+            out = {}
+            for k, v in x.items():
+                a = np.asarray(v, dtype=np.float64)
+                if a.shape != (4, 4) or not np.all(np.isfinite(a)):
+                    raise ValueError(f"frame {k!r} is not a finite 4x4 matrix")
+                out[str(k)] = a
+            if not out:
+                raise ValueError("no frames")
+            return out
+
+        return cls(robot, frames(d["bases"]), frames(d["tools"]))
