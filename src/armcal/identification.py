@@ -29,6 +29,7 @@ from __future__ import annotations
 import enum
 import math
 import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
@@ -428,7 +429,7 @@ def _select(J: np.ndarray, candidates: list[int], names: list[str], tol: float) 
         if share < tol:
             if chosen:
                 Jc = J[:, chosen] / norms[chosen]
-                coef = np.linalg.lstsq(Jc, c, rcond=None)[0]
+                coef = np.linalg.solve(Jc.T @ Jc + 1e-12 * np.eye(len(chosen)), Jc.T @ c)
                 top = np.argsort(-np.abs(coef))[:2]
                 reasons[j] = "cannot be told apart from " + " and ".join(names[chosen[k]] for k in top if abs(coef[k]) > 1e-3)
             else:
@@ -526,6 +527,25 @@ def _candidate_count(meas: Measurements, n_params: int, method: str) -> None:
     check_enough_poses(meas, n_params, f"the '{method}' identification")
 
 
+@contextmanager
+def _one_thread():
+    """LM works on many small tensors: one thread is faster than two and immune to a busy CPU."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
+        threadpool_limits = None
+    try:
+        if threadpool_limits is None:
+            yield
+        else:
+            with threadpool_limits(1):
+                yield
+    finally:
+        torch.set_num_threads(n)
+
+
 def identify(
     meas: Measurements,
     start: Robot | GeometricModel,
@@ -545,6 +565,11 @@ def identify(
         :class:`IdentificationResult` with the model, parameter table (value, std), identifiability
         report and convergence history.
     """
+    with _one_thread():
+        return _identify(meas, start, method, options)
+
+
+def _identify(meas, start, method, options) -> IdentificationResult:
     opts = options if isinstance(options, IdentificationOptions) else IdentificationOptions.from_dict(options)
     if method not in ("nominal", "frames", "lm", "base"):
         raise ArmcalError(f"unknown identification method {method!r}: expected nominal, frames, lm or base")

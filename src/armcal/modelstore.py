@@ -1,0 +1,98 @@
+"""The MODEL_DIR format: everything ``evaluate``, ``predict`` and ``compensate`` need, in safe files.
+
+A model directory holds:
+
+* ``robot.toml`` — the identified kinematics in the robot-file schema and the input's convention
+  (its ``[base]``/``[tool]`` are the first session's and target's frames);
+* ``model.json`` — format name and version, armcal version, method, all base and tool frames
+  (4×4, mm), the identification report (parameters with standard deviations, what was fixed and
+  why, condition number), orientation weight, training configuration and history, network
+  architecture and scalers' shapes, which branches were kept, and SHA-256 sums of the other files;
+* ``networks.npz`` — the residual networks' weights and scalers (hybrid / coupled / dnn only),
+  plain arrays loaded with ``allow_pickle=False``.
+
+Nothing is pickled. A model written by another format version, or by another major.minor
+armcal release, or whose files fail their checksums, is refused with one clear line.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from ._io import atomic_dir
+from .errors import ModelFileError, RobotFileError
+from .robot import parse_robot, robot_to_toml
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir"]
+
+FORMAT = "armcal-model"
+FORMAT_VERSION = 1
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _major_minor(v: str) -> tuple:
+    parts = str(v).split(".")
+    return tuple(parts[:2])
+
+
+def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a model directory atomically (an existing one is replaced only on success)."""
+    path = Path(path)
+    with atomic_dir(path) as tmp:
+        (tmp / "robot.toml").write_text(robot_to_toml(robot, header=f"identified by armcal {__version__} ({meta.get('method')}); lengths mm, angles deg"))
+        files = {"robot.toml": _sha256(tmp / "robot.toml")}
+        if arrays is not None:
+            np.savez(tmp / "networks.npz", **{k: np.asarray(v) for k, v in arrays.items()})
+            files["networks.npz"] = _sha256(tmp / "networks.npz")
+        doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "armcal_version": __version__, "files": files, **meta}
+        (tmp / "model.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
+    return path
+
+
+def read_model_dir(path) -> tuple:
+    """(robot, meta, arrays or None) of a model directory; ModelFileError if unusable."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ModelFileError(f"{path}: no model directory here; write one with 'armcal calibrate DATA --out {path}'")
+    mj = path / "model.json"
+    if not mj.is_file():
+        raise ModelFileError(f"{path}: model.json is missing; this is not an armcal model directory (recalibrate)")
+    try:
+        meta = json.loads(mj.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ModelFileError(f"{mj}: damaged model file ({exc.__class__.__name__}: {exc}); recalibrate to rewrite it") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ModelFileError(f"{mj}: not an armcal model file (format {meta.get('format') if isinstance(meta, dict) else '?'}); recalibrate")
+    fv, av = meta.get("format_version"), str(meta.get("armcal_version"))
+    if fv != FORMAT_VERSION or _major_minor(av) != _major_minor(__version__):
+        raise ModelFileError(
+            f"{path}: written by armcal {av} (model format {fv}); this is armcal {__version__} (format {FORMAT_VERSION}): "
+            f"recalibrate with this version, or load it with armcal {av}"
+        )
+    files = meta.get("files", {})
+    for name, digest in files.items():
+        f = path / name
+        if not f.is_file():
+            raise ModelFileError(f"{path}: {name} is missing from the model directory; recalibrate")
+        if _sha256(f) != digest:
+            raise ModelFileError(f"{path}: {name} is damaged or was edited (checksum mismatch); recalibrate, or restore the file")
+    try:
+        robot = parse_robot((path / "robot.toml").read_text(), str(path / "robot.toml"))
+    except RobotFileError as exc:
+        raise ModelFileError(str(exc)) from None
+    arrays = None
+    if "networks.npz" in files:
+        try:
+            with np.load(path / "networks.npz", allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as exc:  # zipfile / ValueError variants
+            raise ModelFileError(f"{path}/networks.npz: damaged weights file ({exc}); recalibrate") from None
+    return robot, meta, arrays
