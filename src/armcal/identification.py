@@ -152,7 +152,9 @@ class IdentificationResult:
         ]
         if self.outliers:
             lines.append(f"outliers rejected: {len(self.outliers)} poses (rows {', '.join(str(i + 1) for i in self.outliers[:20])}{' …' if len(self.outliers) > 20 else ''})")
-        fixed = [p for p in self.parameters if p.status == "fixed" and p.reason]
+        fixed = [p for p in self.parameters if p.status == "fixed" and p.reason and not p.reason.startswith("not fitted")]
+        if self.method in ("frames", "base"):
+            lines.append("kinematics held at the robot file's values" + (" (and the tools)" if self.method == "base" else ""))
         if fixed:
             lines.append("not identifiable from these data (held fixed):")
             lines += [f"  {p.name}: {p.reason}" for p in fixed]
@@ -304,6 +306,10 @@ class _Problem:
                         dP[:, j] = B[:, :3, k]
                     else:
                         rot(j, B[:, :3, k - 3], B[:, :3, 3])
+                    if len(self.sessions) > 1:
+                        own = (s == self.sessions.index(par.key)).to(torch.float64)[:, None]
+                        dP[:, j] *= own
+                        dW[:, j] *= own
                     continue
                 if par.group == "tool":
                     k = par.col
@@ -311,6 +317,10 @@ class _Problem:
                         dP[:, j] = F[:, :3, k]
                     else:
                         dW[:, j] = Tp[:, :3, k - 3]
+                    if len(self.targets) > 1:
+                        own = (t == self.targets.index(par.key)).to(torch.float64)[:, None]
+                        dP[:, j] *= own
+                        dW[:, j] *= own
                     continue
                 i, c = par.key, par.col
                 Pv, Cu = prev[:, i], L[:, i]

@@ -1,0 +1,59 @@
+"""Small shared fixtures for the tests: synthetic campaigns with a known truth."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from armcal.measurements import Measurements
+from armcal.robot import load_robot
+from armcal.rotations import pose_from_xyz_rpy
+
+
+def paper_truth_dh(robot):
+    """Section 3.4 of the paper: lengths +0.5 %, angles +1.0°."""
+    dh = robot.dh_table().numpy().copy()
+    dh[:, [0, 2]] *= 1.005
+    dh[:, [1, 3]] += math.radians(1.0)
+    return dh
+
+
+def tracker_campaign(robot_name="staubli_tx2_90l", n=300, seed=0, noise_mm=0.0, noise_deg=0.0, orientation=True, dh=None, sessions=1):
+    """A campaign of a perturbed arm seen from a tracker far from the base, with an unknown tool."""
+    robot = load_robot(robot_name)
+    rng = np.random.default_rng(seed)
+    true_dh = paper_truth_dh(robot) if dh is None else dh
+    true = robot.with_dh_table(true_dh)
+    lim = robot.limits()
+    lim = np.clip(lim, -math.radians(170), math.radians(170))
+    q = rng.uniform(lim[:, 0], lim[:, 1], size=(n, 6))
+    bases = [
+        pose_from_xyz_rpy([2500.0 - 700 * k, -800.0 + 1500 * k, -300.0], [math.radians(2), math.radians(-1), math.radians(130 - 70 * k)]).numpy()
+        for k in range(sessions)
+    ]
+    tool = pose_from_xyz_rpy([3.0, -4.0, 120.0], [0.3, -0.2, 1.0]).numpy()
+    session = np.array([f"s{k % sessions + 1}" for k in range(n)], dtype=object) if sessions > 1 else None
+    F = true.fk(q, base=False, tool=False).numpy()
+    B = np.stack([bases[k % sessions] for k in range(n)])
+    T = B @ F @ tool
+    P = T[:, :3, 3] + rng.normal(0.0, noise_mm, size=(n, 3))
+    R = T[:, :3, :3]
+    if noise_deg:
+        from armcal.rotations import so3_exp
+        import torch
+
+        R = so3_exp(torch.as_tensor(rng.normal(0.0, math.radians(noise_deg), size=(n, 3)))).numpy() @ R
+    meas = Measurements(q=q, position=P, rotation=R if orientation else None, session=session)
+    return robot, true, meas, {"bases": bases, "tool": tool}
+
+
+def find_series_c() -> Path | None:
+    """The real UR10 data beside the checkout (shared/ is a sibling of the repo in CI and here)."""
+    here = Path(__file__).resolve().parent
+    for up in [here, *here.parents]:
+        cand = up / "shared" / "data" / "ipa-robot-accuracy" / "Series_C" / "measurements_random_poses.csv"
+        if cand.is_file():
+            return cand
+    return None

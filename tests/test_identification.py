@@ -1,0 +1,130 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from armcal.errors import ArmcalError, DataError
+from armcal.geometric import GeometricModel
+from armcal.identification import IdentificationOptions, _layout, _Problem, identify, initial_frames
+from armcal.metrics import error_report
+from armcal.robot import load_robot
+
+from helpers import tracker_campaign
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+@pytest.mark.parametrize("orientation", [True, False])
+@pytest.mark.parametrize("sessions", [1, 2])
+def test_analytic_jacobian_matches_autograd_and_finite_differences(convention, orientation, sessions):
+    from dataclasses import replace
+
+    robot, _, meas, _ = tracker_campaign(n=25, seed=3, orientation=orientation, sessions=sessions)
+    meas.target[::3] = "probe2"  # a second tool frame on every third row
+    robot = replace(robot, convention=convention)
+    model = initial_frames(GeometricModel.nominal(robot, meas.sessions, meas.targets), meas)
+    params = _layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()))
+    prob = _Problem(meas, model, params, 500.0 if orientation else None)
+    r1, J1 = prob.jacobian()
+    r2, J2 = prob.jacobian_autograd()
+    assert torch.allclose(r1, r2, atol=1e-9)
+    assert torch.allclose(J1, J2, atol=1e-8 * float(J2.abs().max()))
+    # central finite differences on a few columns
+    h = 1e-6
+    for j in [0, 4, 9, len(params) - 1, len(params) // 2]:
+        e = torch.zeros(len(params), dtype=torch.float64)
+        e[j] = h
+        fd = (prob.residual(e) - prob.residual(-e)) / (2 * h)
+        assert torch.allclose(fd, J1[:, j], atol=1e-5 * max(1.0, float(J1[:, j].abs().max())))
+
+
+def test_lm_recovers_paper_perturbation_to_micrometres():
+    robot, true, meas, frames = tracker_campaign(n=400, seed=1)
+    res = identify(meas, robot, "lm")
+    assert res.status.value == "converged"
+    P, R = res.model.pose(meas.q)
+    rep = error_report(meas.position, meas.rotation, P, R)
+    assert rep["position_mm"]["max"] < 1e-3  # micrometres
+    assert rep["orientation_deg"]["max"] < 1e-6
+    # the base frame found by itself (tracker 2.6 m away, yaw 130 deg); the predicted poses are exact,
+    # and the frames agree with the truth up to the parameters merged with them (d1, theta1)
+    B = res.model.bases["default"]
+    assert np.allclose(B[:3, :3] @ np.array([0, 0, 1.0]), frames["bases"][0][:3, :3] @ np.array([0, 0, 1.0]), atol=1e-9)
+    fixed = {p.name for p in res.parameters if p.status == "fixed"}
+    assert {"d1", "theta1", "a6", "alpha6", "d6", "theta6"} <= fixed
+
+
+def test_lm_on_noisy_data_reports_std_and_stays_physical():
+    robot, true, meas, _ = tracker_campaign(n=500, seed=2, noise_mm=0.02, noise_deg=0.005)
+    res = identify(meas, robot, "lm")
+    P, R = res.model.pose(meas.q)
+    rep = error_report(meas.position, meas.rotation, P, R)
+    assert rep["position_mm"]["rmse"] < 0.05  # noise RMS 0.035 mm
+    by = {p.name: p for p in res.parameters}
+    assert by["a2"].std is not None and 0 < by["a2"].std < 0.05
+    assert abs(by["a2"].value - true.joints[1].a) < 5 * by["a2"].std + 1e-3
+    # parallel joints 2-3: offsets stay physical (Table 2 of the paper had d2 = -20,141 mm)
+    assert abs(by["d2"].value) < 5 and abs(by["d3"].value - 50) < 5
+    assert "beta2" in by and by["beta2"].status == "identified"
+    assert res.condition_number < 1e4
+
+
+def test_position_only_campaign_fixes_tool_orientation():
+    robot, true, meas, _ = tracker_campaign(n=300, seed=4, orientation=False)
+    res = identify(meas, robot, "lm")
+    by = {p.name: p for p in res.parameters}
+    for k in ("rx", "ry", "rz"):
+        assert by[f"tool[default].{k}"].status == "fixed"
+    P, _ = res.model.pose(meas.q)
+    assert np.abs(P - meas.position).max() < 1e-3
+
+
+def test_frames_method_equals_truth_when_kinematics_are_nominal():
+    robot = load_robot("ur10")
+    _, _, meas, frames = tracker_campaign("ur10", n=200, seed=5, dh=robot.dh_table().numpy())
+    res = identify(meas, robot, "frames")
+    assert np.allclose(res.model.bases["default"], frames["bases"][0], atol=1e-6)
+    assert np.allclose(res.model.tools["default"], frames["tool"], atol=1e-6)
+    assert all(p.status == "fixed" for p in res.parameters if p.group == "kinematics")
+
+
+def test_two_sessions_get_their_own_base():
+    robot, true, meas, frames = tracker_campaign(n=300, seed=6, sessions=2)
+    res = identify(meas, robot, "lm")
+    assert set(res.model.bases) == {"s1", "s2"}
+    P, _ = res.model.pose(meas.q, meas.session)
+    assert np.abs(P - meas.position).max() < 1e-3
+
+
+def test_outliers_are_rejected_and_reported():
+    robot, true, meas, _ = tracker_campaign(n=300, seed=7, noise_mm=0.02, noise_deg=0.005)
+    meas.position[[10, 200]] += np.array([3.0, -2.0, 4.0])  # two bad tracker readings
+    res = identify(meas, robot, "lm")
+    assert res.outliers == [10, 200]
+    res_keep = identify(meas, robot, "lm", {"outliers": "keep"})
+    assert res_keep.outliers == []
+    assert res.rms_position_mm < res_keep.rms_position_mm
+
+
+def test_too_few_poses_is_a_clear_error():
+    robot, _, meas, _ = tracker_campaign(n=8, seed=8)
+    with pytest.raises(DataError, match="poses"):
+        identify(meas, robot, "lm")
+
+
+def test_options_reject_unknown_keys():
+    with pytest.raises(ArmcalError, match="unknown identification option"):
+        IdentificationOptions.from_dict({"damping": 3})
+    with pytest.raises(ArmcalError, match="orientation_weight"):
+        IdentificationOptions.from_dict({"orientation_weight": -1})
+
+
+def test_base_refit_only_moves_the_base():
+    robot, true, meas, frames = tracker_campaign(n=200, seed=9)
+    res = identify(meas, robot, "lm")
+    _, _, meas2, frames2 = tracker_campaign(n=200, seed=10, sessions=2)
+    second = meas2.subset(meas2.session == "s2")
+    new = identify(second, res.model, "base")
+    P, _ = new.model.pose(second.q)
+    assert np.abs(P - second.position).max() < 1e-3
+    assert np.allclose(new.model.robot.dh_table(), res.model.robot.dh_table())
