@@ -278,23 +278,11 @@ def test_robot_file_error_is_an_armcal_value_error():
         parse_robot("not toml = = =")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=TypeError,
-    reason="parse_robot assumes every `joint` entry is a table: `joint = [1, 2, 3, 4, 5, 6]` "
-    "raises TypeError from set(row) (robot.py:177) instead of RobotFileError",
-)
 def test_joint_entries_that_are_not_tables_raise_robot_file_error():
     with pytest.raises(RobotFileError):
         parse_robot("joint = [1, 2, 3, 4, 5, 6]\n", "arm.toml")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=RobotFileError,
-    reason="robot_to_toml writes name = \"{robot.name}\" unescaped (robot.py:234): a name with a "
-    "double quote or a backslash gives a file parse_robot rejects",
-)
 @pytest.mark.parametrize("name", ['arm "left"', "C:\\arms\\left"])
 def test_robot_to_toml_escapes_the_name(name):
     robot = replace(load_robot("ur5e"), name=name)

@@ -241,12 +241,6 @@ def test_matrix_to_rpy_at_gimbal_lock_of_its_own_matrices():
     np.testing.assert_allclose(rpy_to_matrix(matrix_to_rpy(R)).numpy(), R.numpy(), atol=1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=AssertionError,
-    reason="matrix_to_rpy has no gimbal-lock branch: at |pitch| = 90° roll and yaw come from "
-    "atan2 of four entries that are all rounding noise, so R is not reproduced",
-)
 @pytest.mark.parametrize("pitch", [math.pi / 2, -math.pi / 2])
 def test_matrix_to_rpy_at_gimbal_lock_reproduces_any_matrix(pitch):
     R = torch.tensor(Rotation.from_euler("xyz", [0.3, pitch, -0.5]).as_matrix())

@@ -22,6 +22,7 @@ A robot file is TOML with lengths in **mm** and angles in **degrees**::
 
 from __future__ import annotations
 
+import json
 import math
 import tomllib
 from dataclasses import dataclass, field, replace
@@ -174,6 +175,8 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         raise RobotFileError(f"{source}: expected six [[joint]] tables (base to flange), found {n}")
     joints = []
     for i, row in enumerate(rows, start=1):
+        if not isinstance(row, dict):
+            raise RobotFileError(f"{source}: joint {i}: expected a [[joint]] table with a, alpha, d (mm / deg), found {row!r}")
         bad = set(row) - _JOINT_KEYS
         if bad:
             raise RobotFileError(f"{source}: joint {i}: unknown key(s) {', '.join(sorted(bad))}; expected {', '.join(sorted(_JOINT_KEYS))}")
@@ -231,7 +234,7 @@ def robot_to_toml(robot: Robot, header: str | None = None) -> str:
     lines = []
     if header:
         lines += [f"# {ln}" for ln in header.splitlines()]
-    lines += [f'name = "{robot.name}"', f'convention = "{robot.convention}"']
+    lines += [f"name = {json.dumps(robot.name)}", f'convention = "{robot.convention}"']
     for j in robot.joints:
         lines += ["", "[[joint]]", f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
         if j.beta != 0.0:

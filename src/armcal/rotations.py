@@ -187,11 +187,16 @@ def rpy_to_matrix(rpy: torch.Tensor) -> torch.Tensor:
 
 
 def matrix_to_rpy(R: torch.Tensor) -> torch.Tensor:
-    """Fixed-axis roll, pitch, yaw (rad) with ``R = Rz(yaw)·Ry(pitch)·Rx(roll)``."""
+    """Fixed-axis roll, pitch, yaw (rad) with ``R = Rz(yaw)·Ry(pitch)·Rx(roll)``.
+
+    At gimbal lock (pitch = ±90°) only roll ∓ yaw is defined: yaw is set to 0 there.
+    """
     R = _as_tensor(R)
-    pitch = torch.atan2(-R[..., 2, 0], torch.sqrt(R[..., 0, 0] ** 2 + R[..., 1, 0] ** 2))
-    roll = torch.atan2(R[..., 2, 1], R[..., 2, 2])
-    yaw = torch.atan2(R[..., 1, 0], R[..., 0, 0])
+    cp = torch.sqrt(R[..., 0, 0] ** 2 + R[..., 1, 0] ** 2)
+    pitch = torch.atan2(-R[..., 2, 0], cp)
+    locked = cp < 1e-9
+    roll = torch.where(locked, torch.atan2(-R[..., 1, 2], R[..., 1, 1]), torch.atan2(R[..., 2, 1], R[..., 2, 2]))
+    yaw = torch.where(locked, torch.zeros_like(cp), torch.atan2(R[..., 1, 0], R[..., 0, 0]))
     return torch.stack([roll, pitch, yaw], -1)
 
 
