@@ -1,0 +1,678 @@
+"""The virtual robot: measurement campaigns of a simulated arm and laser tracker, with the truth.
+
+:func:`simulate` draws commanded joints for a nominal :class:`~armcal.robot.Robot`, builds a
+"true" arm from it (:class:`Truth`) and returns what a tracker would have measured
+(:class:`~armcal.measurements.Measurements`) together with that truth, so tests and benchmarks
+know the answer and the noise floor. It only *uses* the kinematics
+(:func:`~armcal.kinematics.forward_kinematics`, :meth:`Robot.dh_table`,
+:meth:`Robot.with_dh_table`), like any robot would; nothing here is calibration code.
+
+Internal units: **mm**, **rad**, float64; forces in N, torques in **N·mm**, masses in kg,
+gravity in m/s². The measured chain is the one of :mod:`armcal.kinematics`::
+
+    T_meas_target = T_meas_base[session] · T_base_flange(q + δq(q)) · T_flange_target[target]
+
+with ``T_base_flange`` from the *true* DH table, the true frames ``Truth.bases`` / ``Truth.tools``
+(the ``tool`` / ``base`` written in the robot file are not used by the virtual robot: the true
+frames replace them), and ``δq`` the non-geometric joint errors (compliance + gears) evaluated at
+the commanded joints ``q``. The campaign's ``q`` is always the *commanded* q.
+
+Joints are drawn uniformly in the robot's limits intersected with the working range
+``[-180°, 180°]`` per joint (:data:`WORKING_RANGE_DEG`): the kinematics and every error model
+below are 2π-periodic in each joint, so wider ranges only repeat the same poses.
+
+Protocols
+---------
+``"paper"`` (section 3.4 of the paper): the true robot is the nominal with every length
+(``a``, ``d``) ×1.005 (+0.5 % relative; zero lengths stay zero) and every angle (``alpha``,
+``theta`` offset) +1.0° absolute; ``beta`` unchanged. No noise, no compliance, no gear errors;
+base and tool are the nominal robot's own frames (identity for the built-in robots). One
+session, one target, orientation included. The user splits the rows 6:1:1 themselves.
+
+``"realistic"``: a laser-tracker campaign on a real arm.
+
+* Geometry: every ``a``, ``d`` + N(0, 0.2 mm), every ``alpha``, ``theta`` + N(0, 0.03°), and a
+  Hayati ``beta`` ~ N(0, 0.03°) on each nearly parallel link (:meth:`Robot.parallel_links`).
+* Base (one per session): the tracker stands 2–4 m from the robot base origin (uniform), at
+  arbitrary azimuth, within ±300 mm of its height; the robot base has an arbitrary yaw and a
+  tilt (roll, pitch) uniform in ±3° relative to the tracker frame.
+* Tool (one per target): a probe / T-Mac offset uniform in 100–150 mm along the flange z axis,
+  a lateral offset of 1–5 mm in a random direction and a uniformly random orientation.
+* Joint compliance: point masses ``2 kg + 30 kg/m · L_i`` at the middle of each link segment
+  (the segment joining the points of consecutive joint axes that the DH frames define, the
+  last one ending at the flange) plus a 2 kg payload at the flange; gravity 9.81 m/s² along
+  −z of the robot base; the gravity torque ``τ_j`` (N·mm) on each joint from those masses; the
+  deflection ``δq_j = c_j · τ_j``. ``c_j`` (rad / N·mm) is chosen from a reference set of 512
+  configurations so that the RMS displacement of a probe tip 125 mm out along the flange z
+  axis due to joint j alone is ``[0, 0.10, 0.06, 0.01, 0.01, 0] mm × U(0.75, 1.25)``
+  (mostly joints 2 and 3; joint 1 carries no gravity torque, joint 6 is kept stiff). The total
+  gravity sag of the tip then measures 0.12–0.16 mm RMS over the workspace (seeds 0–7 of
+  staubli_tx2_90l, ur10, ur5e; 1000 poses each).
+* Gear errors: ``δq_j = Σ_{k=1,2} A_jk · sin(k · q_j + φ_jk)``, ``A_jk`` ~ U(0.003°, 0.01°),
+  ``φ_jk`` ~ U(0, 2π).
+* Tracker noise (the datasheet's MPE read as 2σ): per coordinate Gaussian with
+  ``σ = (15 µm + 6 µm/m · ‖P_meas‖) / 2``, ``‖P_meas‖`` the distance from the tracker (the origin
+  of the measurement frame); orientation ``R_meas = Exp(ω) · R_true`` with ``ω`` Gaussian,
+  σ = 0.005° per axis (the 0.01° class read as 2σ).
+
+Measured sizes (1500 poses each, seeds 0–3, position RMSE; frames and DH fitted by a plain
+``scipy.optimize.least_squares`` on positions and orientations, not armcal's identification):
+
+==========================================  ===================  ===================
+                                            staubli_tx2_90l      ur10
+==========================================  ===================  ===================
+nominal model, only base and tool fitted    0.84–1.65 mm         0.82–1.55 mm
+full geometric fit (DH, beta, frames)       0.15–0.21 mm         0.13–0.19 mm
+  gears alone, noise-free (seeds 0–1)       0.13–0.17 mm         0.12–0.16 mm
+  compliance alone, noise-free (seeds 0–1)  0.09 mm              0.08–0.10 mm
+tracker noise floor                         0.025–0.033 mm       0.024–0.033 mm
+==========================================  ===================  ===================
+
+The orientation left by a full geometric fit is ≈ 0.02°, the orientation noise floor 0.0085°.
+
+Everything is seeded: each ingredient (geometry, non-geometric errors, bases, tools, joints,
+noise) draws from its own stream ``np.random.default_rng([seed, stream])``, so the same seed
+gives the same campaign and truth bit for bit, and e.g. the first session's base does not
+depend on ``n`` or ``n_sessions``. :func:`play` with the campaign's seed reproduces it exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ._io import atomic_path
+from .errors import ArmcalError, DataError, RobotFileError
+from .kinematics import forward_kinematics
+from .measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
+from .metrics import error_report
+from .robot import Robot, load_robot, parse_robot, robot_to_toml
+from .rotations import make_pose, quat_to_matrix, rpy_to_matrix, so3_exp
+
+__all__ = [
+    "PROTOCOLS",
+    "WORKING_RANGE_DEG",
+    "TrackerNoise",
+    "Truth",
+    "simulate",
+    "true_pose",
+    "play",
+    "noise_floor",
+    "joint_range",
+    "sample_joints",
+    "paper_robot",
+    "gravity_torque",
+    "gear_error",
+    "link_masses",
+    "joint_error",
+    "save_truth",
+    "load_truth",
+    "truth_path_for",
+]
+
+PROTOCOLS = ("paper", "realistic")
+WORKING_RANGE_DEG = 180.0
+"""Joints are drawn in the robot's limits ∩ ``[-WORKING_RANGE_DEG, WORKING_RANGE_DEG]`` (deg)."""
+
+TRUTH_KIND = "armcal-truth"
+TRUTH_VERSION = 1
+
+# --- magnitudes of the realistic protocol (documented in the module docstring) -------------
+LENGTH_SIGMA_MM = 0.2
+ANGLE_SIGMA_DEG = 0.03
+BETA_SIGMA_DEG = 0.03
+TRACKER_DISTANCE_MM = (2000.0, 4000.0)
+TRACKER_HEIGHT_MM = 300.0
+BASE_TILT_DEG = 3.0
+TOOL_OFFSET_MM = (100.0, 150.0)
+TOOL_LATERAL_MM = (1.0, 5.0)
+LINK_MASS_KG = 2.0
+LINK_DENSITY_KG_PER_M = 30.0
+PAYLOAD_KG = 2.0
+GRAVITY_M_S2 = 9.81
+COMPLIANCE_TIP_RMS_MM = (0.0, 0.10, 0.06, 0.01, 0.01, 0.0)
+COMPLIANCE_SCALE = (0.75, 1.25)
+COMPLIANCE_REFERENCE_N = 512
+GEAR_AMPLITUDE_DEG = (0.003, 0.01)
+GEAR_HARMONICS = 2
+
+# independent random streams of one seed
+_S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE = range(1, 7)
+
+
+def _rng(seed: int, stream: int) -> np.random.Generator:
+    return np.random.default_rng([int(seed), stream])
+
+
+@dataclass(frozen=True)
+class TrackerNoise:
+    """Laser-tracker noise model (1σ values).
+
+    Attributes:
+        position_mm: constant part of the per-coordinate position σ (mm).
+        position_mm_per_m: distance-proportional part of that σ (mm per metre from the tracker).
+        orientation_rad: per-axis σ of the rotation-vector orientation noise (rad).
+    """
+
+    position_mm: float = 0.0
+    position_mm_per_m: float = 0.0
+    orientation_rad: float = 0.0
+
+    @classmethod
+    def laser_tracker(cls) -> "TrackerNoise":
+        """``σ = (15 µm + 6 µm/m · distance) / 2`` per coordinate, 0.005° per orientation axis."""
+        return cls(position_mm=0.015 / 2.0, position_mm_per_m=0.006 / 2.0, orientation_rad=math.radians(0.01 / 2.0))
+
+    def position_sigma(self, distance_mm) -> np.ndarray:
+        """Per-coordinate σ (mm) at ``distance_mm`` (...,) from the tracker (mm)."""
+        return self.position_mm + self.position_mm_per_m * np.asarray(distance_mm, dtype=np.float64) / 1000.0
+
+
+@dataclass(eq=False)
+class Truth:
+    """What the virtual robot really is: the answer a calibration should find.
+
+    Attributes:
+        protocol: ``"paper"`` or ``"realistic"``.
+        seed: the seed of :func:`simulate`.
+        nominal: name of the nominal robot it was built from.
+        robot: the true :class:`Robot` (true DH table, Hayati ``beta`` where used, the nominal's
+            convention; its ``tool`` / ``base`` fields are the nominal's and are not used).
+        bases: ``T_meas_base`` (4, 4) mm per session label.
+        tools: ``T_flange_target`` (4, 4) mm per target label.
+        compliance: (6,) joint compliance ``c_j`` in rad / (N·mm).
+        link_masses: (7,) kg: links 1–6 (at their segment middles) and the payload at the flange.
+        gravity: (3,) gravity vector in the robot base frame, m/s².
+        gear_amplitude: (6, 2) ``A_jk`` of the gear-error harmonics k = 1, 2 (rad).
+        gear_phase: (6, 2) ``φ_jk`` (rad).
+        noise: the tracker noise model.
+        orientation: whether the campaign measures orientation.
+    """
+
+    protocol: str
+    seed: int
+    nominal: str
+    robot: Robot
+    bases: dict[str, np.ndarray]
+    tools: dict[str, np.ndarray]
+    compliance: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    link_masses: np.ndarray = field(default_factory=lambda: np.zeros(7))
+    gravity: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, -GRAVITY_M_S2]))
+    gear_amplitude: np.ndarray = field(default_factory=lambda: np.zeros((6, GEAR_HARMONICS)))
+    gear_phase: np.ndarray = field(default_factory=lambda: np.zeros((6, GEAR_HARMONICS)))
+    noise: TrackerNoise = field(default_factory=TrackerNoise)
+    orientation: bool = True
+
+    @property
+    def sessions(self) -> list[str]:
+        return list(self.bases)
+
+    @property
+    def targets(self) -> list[str]:
+        return list(self.tools)
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict (lists of floats; the robot as its robot-file text)."""
+        return {
+            "kind": TRUTH_KIND,
+            "version": TRUTH_VERSION,
+            "protocol": self.protocol,
+            "seed": int(self.seed),
+            "nominal": self.nominal,
+            "robot_toml": robot_to_toml(self.robot),
+            "bases_mm": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in self.bases.items()},
+            "tools_mm": {k: np.asarray(v, dtype=np.float64).tolist() for k, v in self.tools.items()},
+            "compliance_rad_per_Nmm": np.asarray(self.compliance, dtype=np.float64).tolist(),
+            "link_masses_kg": np.asarray(self.link_masses, dtype=np.float64).tolist(),
+            "gravity_m_s2": np.asarray(self.gravity, dtype=np.float64).tolist(),
+            "gear_amplitude_rad": np.asarray(self.gear_amplitude, dtype=np.float64).tolist(),
+            "gear_phase_rad": np.asarray(self.gear_phase, dtype=np.float64).tolist(),
+            "noise": {
+                "position_mm": float(self.noise.position_mm),
+                "position_mm_per_m": float(self.noise.position_mm_per_m),
+                "orientation_rad": float(self.noise.orientation_rad),
+            },
+            "orientation": bool(self.orientation),
+        }
+
+    @classmethod
+    def from_dict(cls, d, source: str = "<truth>") -> "Truth":
+        """Inverse of :meth:`to_dict`; raises :class:`ArmcalError` naming what is wrong."""
+        if not isinstance(d, dict) or d.get("kind") != TRUTH_KIND:
+            found = d.get("kind") if isinstance(d, dict) else type(d).__name__
+            raise ArmcalError(f"{source}: not an armcal truth file (kind {found!r}, expected {TRUTH_KIND!r}); pass the .truth.json written by armcal simulate")
+        if d.get("version") != TRUTH_VERSION:
+            raise ArmcalError(f"{source}: truth file version {d.get('version')!r} is not supported (expected {TRUTH_VERSION}); re-run armcal simulate")
+        missing = [k for k in _TRUTH_KEYS if k not in d]
+        if missing:
+            raise ArmcalError(f"{source}: truth file lacks {', '.join(missing)}; re-run armcal simulate")
+        if d["protocol"] not in PROTOCOLS:
+            raise ArmcalError(f"{source}: protocol must be one of {', '.join(PROTOCOLS)}, found {d['protocol']!r}")
+        try:
+            robot = parse_robot(d["robot_toml"], f"{source}: robot_toml")
+        except (RobotFileError, AttributeError, TypeError) as exc:
+            raise ArmcalError(f"{source}: the true robot cannot be read ({exc})") from None
+        noise = d["noise"]
+        if not isinstance(noise, dict) or set(noise) != {"position_mm", "position_mm_per_m", "orientation_rad"}:
+            raise ArmcalError(f"{source}: 'noise' must hold position_mm, position_mm_per_m and orientation_rad, found {noise!r}")
+        return cls(
+            protocol=d["protocol"],
+            seed=int(_number(d["seed"], "seed", source)),
+            nominal=str(d["nominal"]),
+            robot=robot,
+            bases=_frames(d["bases_mm"], "bases_mm", source),
+            tools=_frames(d["tools_mm"], "tools_mm", source),
+            compliance=_array(d["compliance_rad_per_Nmm"], (6,), "compliance_rad_per_Nmm", source),
+            link_masses=_array(d["link_masses_kg"], (7,), "link_masses_kg", source),
+            gravity=_array(d["gravity_m_s2"], (3,), "gravity_m_s2", source),
+            gear_amplitude=_array(d["gear_amplitude_rad"], (6, GEAR_HARMONICS), "gear_amplitude_rad", source),
+            gear_phase=_array(d["gear_phase_rad"], (6, GEAR_HARMONICS), "gear_phase_rad", source),
+            noise=TrackerNoise(**{k: _number(v, f"noise.{k}", source) for k, v in noise.items()}),
+            orientation=bool(d["orientation"]),
+        )
+
+
+_TRUTH_KEYS = (
+    "protocol", "seed", "nominal", "robot_toml", "bases_mm", "tools_mm", "compliance_rad_per_Nmm", "link_masses_kg",
+    "gravity_m_s2", "gear_amplitude_rad", "gear_phase_rad", "noise", "orientation",
+)
+
+
+def _number(v, key: str, source: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise ArmcalError(f"{source}: '{key}' must be a finite number, found {v!r}")
+    return float(v)
+
+
+def _array(v, shape: tuple, key: str, source: str) -> np.ndarray:
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != shape or not np.all(np.isfinite(a)):
+        raise ArmcalError(f"{source}: '{key}' must be finite numbers of shape {shape}, found {str(v)[:60]}")
+    return a
+
+
+def _frames(v, key: str, source: str) -> dict[str, np.ndarray]:
+    if not isinstance(v, dict) or not v:
+        raise ArmcalError(f"{source}: '{key}' must map labels to 4x4 poses, found {str(v)[:60]}")
+    out = {}
+    for name, T in v.items():
+        T = _array(T, (4, 4), f"{key}.{name}", source)
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-9) or np.linalg.det(R) < 0 or not np.array_equal(T[3], [0.0, 0.0, 0.0, 1.0]):
+            raise ArmcalError(f"{source}: '{key}.{name}' is not a rigid pose (rotation not orthonormal or last row not 0 0 0 1)")
+        out[str(name)] = T
+    return out
+
+
+# --- truth file ------------------------------------------------------------------------------
+
+
+def truth_path_for(out_path) -> Path:
+    """The truth side file of a measurement file: ``data.csv`` → ``data.truth.json``."""
+    return Path(out_path).with_suffix(".truth.json")
+
+
+def save_truth(truth: Truth, path) -> Path:
+    """Write ``truth`` as JSON to ``path`` (atomically); returns the path."""
+    path = Path(path)
+    text = json.dumps(truth.to_dict(), indent=1)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text + "\n")
+    return path
+
+
+def load_truth(path) -> Truth:
+    """Read a truth file written by :func:`save_truth`; :class:`ArmcalError` if it is not one."""
+    path = Path(path)
+    if not path.is_file():
+        raise ArmcalError(f"truth file {path} not found; pass the .truth.json that armcal simulate wrote beside the measurements")
+    try:
+        d = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArmcalError(f"{path}: not a readable truth file ({str(exc).splitlines()[0]}); re-run armcal simulate") from None
+    return Truth.from_dict(d, str(path))
+
+
+# --- joints ----------------------------------------------------------------------------------
+
+
+def joint_range(robot: Robot) -> np.ndarray:
+    """(6, 2) rad: the robot's joint limits ∩ ``±WORKING_RANGE_DEG``."""
+    lim = robot.limits()
+    w = math.radians(WORKING_RANGE_DEG)
+    return np.stack([np.maximum(lim[:, 0], -w), np.minimum(lim[:, 1], w)], axis=1)
+
+
+def sample_joints(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(n, 6) joint angles (rad) uniform in :func:`joint_range`."""
+    r = joint_range(robot)
+    return r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random((n, robot.n_joints))
+
+
+# --- the true robot --------------------------------------------------------------------------
+
+
+def paper_robot(robot: Robot) -> Robot:
+    """Section 3.4 of the paper: lengths ×1.005, ``alpha`` and ``theta`` +1.0° (file units, exact)."""
+    joints = tuple(replace(j, a=j.a * 1.005, d=j.d * 1.005, alpha=j.alpha + 1.0, theta=j.theta + 1.0) for j in robot.joints)
+    return replace(robot, joints=joints)
+
+
+def _realistic_robot(robot: Robot, rng: np.random.Generator) -> Robot:
+    dh = robot.dh_table().numpy().copy()
+    n = len(dh)
+    dh[:, 0] += rng.normal(0.0, LENGTH_SIGMA_MM, n)
+    dh[:, 1] += rng.normal(0.0, math.radians(ANGLE_SIGMA_DEG), n)
+    dh[:, 2] += rng.normal(0.0, LENGTH_SIGMA_MM, n)
+    dh[:, 3] += rng.normal(0.0, math.radians(ANGLE_SIGMA_DEG), n)
+    beta = rng.normal(0.0, math.radians(BETA_SIGMA_DEG), n)
+    for i in robot.parallel_links():
+        dh[i, 4] += beta[i]
+    return robot.with_dh_table(dh)
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)  # uniform on SO(3) once normalised (w, x, y, z)
+    return quat_to_matrix(torch.as_tensor(q)).numpy()
+
+
+def _random_base(rng: np.random.Generator) -> np.ndarray:
+    """``T_meas_base`` (mm): the robot base seen from a tracker 2–4 m away."""
+    r = rng.uniform(*TRACKER_DISTANCE_MM)
+    h = rng.uniform(-TRACKER_HEIGHT_MM, TRACKER_HEIGHT_MM)
+    az = rng.uniform(-math.pi, math.pi)
+    rho = math.sqrt(r * r - h * h)
+    t = np.array([rho * math.cos(az), rho * math.sin(az), h])
+    tilt = math.radians(BASE_TILT_DEG)
+    rpy = np.array([rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), rng.uniform(-math.pi, math.pi)])
+    return make_pose(rpy_to_matrix(torch.as_tensor(rpy)), torch.as_tensor(t)).numpy()
+
+
+def _random_tool(rng: np.random.Generator) -> np.ndarray:
+    """``T_flange_target`` (mm): a probe 100–150 mm out along z, 1–5 mm aside, any orientation."""
+    z = rng.uniform(*TOOL_OFFSET_MM)
+    lat = rng.uniform(*TOOL_LATERAL_MM)
+    ang = rng.uniform(-math.pi, math.pi)
+    T = np.eye(4)
+    T[:3, :3] = _random_rotation(rng)
+    T[:3, 3] = [lat * math.cos(ang), lat * math.sin(ang), z]
+    return T
+
+
+# --- non-geometric errors --------------------------------------------------------------------
+
+
+def _axes_and_points(q, dh, convention: str):
+    """Joint-axis origins ``o`` (..., 6, 3), directions ``z`` (..., 6, 3) and the skeleton points
+    (..., 7, 3) — the six axis origins and the flange — in the robot base frame (mm)."""
+    q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    dh = torch.as_tensor(np.asarray(dh, dtype=np.float64))
+    T, F = forward_kinematics(q, dh, convention, return_links=True)  # F: (..., 6, 4, 4)
+    if convention == "standard":  # joint i turns about z of frame i-1
+        eye = torch.eye(4, dtype=F.dtype).expand(*F.shape[:-3], 1, 4, 4)
+        A = torch.cat([eye, F[..., :-1, :, :]], dim=-3)
+    else:  # modified: joint i turns about z of frame i
+        A = F
+    o = A[..., :3, 3]
+    z = A[..., :3, 2]
+    pts = torch.cat([o, T[..., None, :3, 3]], dim=-2)
+    return o.numpy(), z.numpy(), pts.numpy()
+
+
+def link_masses(robot: Robot) -> np.ndarray:
+    """(7,) kg: ``2 kg + 30 kg/m · L_i`` per link segment, then the 2 kg payload."""
+    _, _, pts = _axes_and_points(np.zeros(robot.n_joints), robot.dh_table(), robot.convention)
+    lengths_m = np.linalg.norm(np.diff(pts, axis=0), axis=-1) / 1000.0
+    return np.concatenate([LINK_MASS_KG + LINK_DENSITY_KG_PER_M * lengths_m, [PAYLOAD_KG]])
+
+
+def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
+    """Gravity torque on each joint (N·mm) of point masses on the links.
+
+    Mass i (i = 1..6) sits at the middle of link i's segment (from joint i's axis origin to joint
+    i+1's, the last to the flange); mass 7 (the payload) at the flange. Joint j carries the
+    masses j..7: ``τ_j = z_j · Σ_{k≥j} (p_k − o_j) × m_k g`` — the generalised force of gravity,
+    ``−∂V/∂q_j`` with ``V = −Σ m_k g·p_k``.
+
+    Args:
+        q: (..., 6) joint angles (rad).
+        dh: (6, 5) DH table (mm / rad).
+        convention: ``"standard"`` or ``"modified"``.
+        masses: (7,) kg.
+        gravity: (3,) m/s² in the robot base frame.
+    Returns:
+        (..., 6) torques in N·mm.
+    """
+    o, z, pts = _axes_and_points(q, dh, convention)
+    m = np.asarray(masses, dtype=np.float64)
+    p = np.concatenate([0.5 * (pts[..., :-1, :] + pts[..., 1:, :]), pts[..., -1:, :]], axis=-2)  # (..., 7, 3)
+    f = m[:, None] * np.asarray(gravity, dtype=np.float64)  # (7, 3) N
+    n = o.shape[-2]
+    tau = np.empty(o.shape[:-1])
+    for j in range(n):
+        r = p[..., j:, :] - o[..., j : j + 1, :]
+        moment = np.cross(r, f[j:]).sum(axis=-2)
+        tau[..., j] = (moment * z[..., j, :]).sum(-1)
+    return tau
+
+
+def gear_error(q, amplitude, phase) -> np.ndarray:
+    """Low-harmonic gear error ``δq_j = Σ_k A_jk sin(k q_j + φ_jk)`` (rad) for q (..., 6) rad."""
+    q = np.asarray(q, dtype=np.float64)
+    A = np.asarray(amplitude, dtype=np.float64)
+    phi = np.asarray(phase, dtype=np.float64)
+    k = np.arange(1, A.shape[-1] + 1)
+    return (A * np.sin(q[..., :, None] * k + phi)).sum(-1)
+
+
+def joint_error(truth: Truth, q) -> np.ndarray:
+    """(..., 6) rad: ``δq(q) = c ⊙ τ(q) + gear(q)`` at the commanded joints; the arm sits at q + δq."""
+    q = np.asarray(q, dtype=np.float64)
+    dq = gear_error(q, truth.gear_amplitude, truth.gear_phase)
+    if np.any(truth.compliance != 0.0):
+        tau = gravity_torque(q, truth.robot.dh_table(), truth.robot.convention, truth.link_masses, truth.gravity)
+        dq = dq + truth.compliance * tau
+    return dq
+
+
+def _tip_lever(q, dh, convention: str, tip_mm: float) -> np.ndarray:
+    """(..., 6) mm: how far a point ``tip_mm`` out along the flange z axis moves per radian of
+    each joint, ``‖z_j × (p − o_j)‖``."""
+    q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    tool = torch.eye(4, dtype=torch.float64)
+    tool[2, 3] = tip_mm
+    tip = forward_kinematics(q, torch.as_tensor(np.asarray(dh, dtype=np.float64)), convention, tool=tool)[..., :3, 3].numpy()
+    o, z, _ = _axes_and_points(q, dh, convention)
+    return np.linalg.norm(np.cross(z, tip[..., None, :] - o), axis=-1)
+
+
+def _choose_compliance(robot: Robot, masses, gravity, rng: np.random.Generator) -> np.ndarray:
+    q = sample_joints(robot, COMPLIANCE_REFERENCE_N, rng)
+    dh = robot.dh_table()
+    tau = gravity_torque(q, dh, robot.convention, masses, gravity)
+    lever = _tip_lever(q, dh, robot.convention, float(np.mean(TOOL_OFFSET_MM)))
+    per_joint = np.sqrt(np.mean((tau * lever) ** 2, axis=0))  # tip mm per unit c_j (rad / N·mm)
+    target = np.asarray(COMPLIANCE_TIP_RMS_MM) * rng.uniform(*COMPLIANCE_SCALE, size=len(per_joint))
+    ok = (per_joint > 1e-9) & (target > 0)
+    return np.where(ok, target / np.where(ok, per_joint, 1.0), 0.0)
+
+
+# --- the campaign ----------------------------------------------------------------------------
+
+
+def _labels(count: int, prefix: str, default: str) -> list[str]:
+    return [default] if count == 1 else [f"{prefix}{i}" for i in range(1, count + 1)]
+
+
+def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targets: int, orientation: bool) -> Truth:
+    if protocol == "paper":
+        return Truth(
+            protocol="paper",
+            seed=int(seed),
+            nominal=robot.name,
+            robot=paper_robot(robot),
+            bases={DEFAULT_SESSION: robot.base_matrix()},
+            tools={DEFAULT_TARGET: robot.tool_matrix()},
+            orientation=orientation,
+        )
+    true_robot = _realistic_robot(robot, _rng(seed, _S_GEOMETRY))
+    rng = _rng(seed, _S_NONGEOMETRIC)
+    gravity = np.array([0.0, 0.0, -GRAVITY_M_S2])
+    masses = link_masses(true_robot)
+    compliance = _choose_compliance(true_robot, masses, gravity, rng)
+    lo, hi = np.radians(GEAR_AMPLITUDE_DEG)
+    amp = rng.uniform(lo, hi, size=(robot.n_joints, GEAR_HARMONICS))
+    phase = rng.uniform(0.0, 2.0 * math.pi, size=(robot.n_joints, GEAR_HARMONICS))
+    rb, rt = _rng(seed, _S_BASES), _rng(seed, _S_TOOLS)
+    return Truth(
+        protocol="realistic",
+        seed=int(seed),
+        nominal=robot.name,
+        robot=true_robot,
+        bases={s: _random_base(rb) for s in _labels(n_sessions, "s", DEFAULT_SESSION)},
+        tools={t: _random_tool(rt) for t in _labels(n_targets, "t", DEFAULT_TARGET)},
+        compliance=compliance,
+        link_masses=masses,
+        gravity=gravity,
+        gear_amplitude=amp,
+        gear_phase=phase,
+        noise=TrackerNoise.laser_tracker(),
+        orientation=orientation,
+    )
+
+
+def _count(v, name: str, least: int = 1) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < least:
+        kind = "a positive" if least == 1 else "a non-negative"
+        raise ArmcalError(f"{name} must be {kind} integer, found {v!r}")
+    return int(v)
+
+
+def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1, n_targets: int = 1, orientation: bool = True) -> tuple[Measurements, Truth]:
+    """A simulated measurement campaign of ``n`` poses and the truth behind it.
+
+    Args:
+        robot: the nominal :class:`Robot` (or anything :func:`~armcal.robot.load_robot` takes).
+        protocol: ``"paper"`` or ``"realistic"`` (see the module docstring).
+        n: number of poses.
+        seed: seeds everything; the same seed gives the same campaign and truth bit for bit.
+        n_sessions: tracker placements (realistic only); rows are split into consecutive blocks
+            labelled ``"s1"``, ``"s2"``… (``"default"`` when there is one).
+        n_targets: measured targets (realistic only); row i measures target ``i mod n_targets``,
+            labelled ``"t1"``, ``"t2"``… (``"default"`` when there is one).
+        orientation: measure orientation too (else ``rotation`` is None).
+    Returns:
+        ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
+    """
+    robot = load_robot(robot)
+    if protocol not in PROTOCOLS:
+        raise ArmcalError(f"unknown simulation protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
+    n = _count(n, "n (the number of poses)")
+    n_sessions = _count(n_sessions, "n_sessions")
+    n_targets = _count(n_targets, "n_targets")
+    seed = _count(seed, "seed", least=0)
+    if protocol == "paper" and (n_sessions > 1 or n_targets > 1):
+        raise ArmcalError(f"the paper protocol has one session and one target (the nominal frames), found n_sessions={n_sessions}, n_targets={n_targets}; use protocol 'realistic' for several")
+    truth = _make_truth(robot, protocol, seed, n_sessions, n_targets, bool(orientation))
+    q = sample_joints(robot, n, _rng(seed, _S_JOINTS))
+    sessions = np.array(truth.sessions, dtype=object)[np.repeat(np.arange(n_sessions), [len(b) for b in np.array_split(np.arange(n), n_sessions)])]
+    targets = np.array(truth.targets, dtype=object)[np.arange(n) % n_targets]
+    meas = play(truth, q, session=sessions, target=targets, seed=seed, noise=True)
+    return meas, truth
+
+
+def _row_labels(labels, known: dict, n: int, what: str) -> np.ndarray:
+    names = list(known)
+    if labels is None:
+        return np.full(n, names[0], dtype=object)
+    if isinstance(labels, str):
+        arr = np.full(n, labels, dtype=object)
+    else:
+        arr = np.asarray(labels).astype(str).astype(object)
+        if arr.shape != (n,):
+            raise DataError(f"{what} labels: expected one per row ({n}), found shape {arr.shape}")
+    unknown = sorted(set(arr.tolist()) - set(names))
+    if unknown:
+        raise DataError(f"{what} label(s) {', '.join(unknown)} not in the truth (it has {', '.join(names)}); use those labels")
+    return arr
+
+
+def _check_q(q) -> np.ndarray:
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 6:
+        raise DataError(f"joints: expected an (N, 6) array of joint angles in rad, found shape {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise DataError("joints: found non-finite joint angles; remove or fix those rows")
+    return q
+
+
+def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, np.ndarray]:
+    """Noise-free pose of the target in the measurement frame for commanded joints.
+
+    Includes the true geometry, the true frames and the non-geometric joint errors.
+
+    Args:
+        truth: the virtual robot.
+        q: (N, 6) commanded joint angles (rad).
+        session, target: (N,) labels, one label for all rows, or None (the first of the truth).
+    Returns:
+        ``(P, R)``: (N, 3) positions (mm) and (N, 3, 3) rotations, tracker frame.
+    """
+    q = _check_q(q)
+    n = len(q)
+    sess = _row_labels(session, truth.bases, n, "session")
+    tgt = _row_labels(target, truth.tools, n, "target")
+    base = np.stack([truth.bases[s] for s in truth.sessions])[[truth.sessions.index(s) for s in sess]]
+    tool = np.stack([truth.tools[t] for t in truth.targets])[[truth.targets.index(t) for t in tgt]]
+    q_real = q + joint_error(truth, q)
+    T = forward_kinematics(
+        torch.as_tensor(q_real), truth.robot.dh_table(), truth.robot.convention, base=torch.as_tensor(base), tool=torch.as_tensor(tool)
+    ).numpy()
+    return T[:, :3, 3].copy(), T[:, :3, :3].copy()
+
+
+def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bool = True) -> Measurements:
+    """What the simulated arm and tracker measure for commanded joints ``q`` (N, 6) rad.
+
+    The noise is drawn from the seed's noise stream, so ``play`` with the seed, joints and labels
+    of a :func:`simulate` campaign reproduces its measurements exactly. ``noise=False`` gives
+    :func:`true_pose`. The returned ``q`` is the commanded q.
+    """
+    q = _check_q(q)
+    seed = _count(seed, "seed", least=0)
+    n = len(q)
+    sess = _row_labels(session, truth.bases, n, "session")
+    tgt = _row_labels(target, truth.tools, n, "target")
+    P, R = true_pose(truth, q, sess, tgt)
+    if noise:
+        rng = _rng(seed, _S_NOISE)
+        e_p = rng.standard_normal((n, 3))
+        e_r = rng.standard_normal((n, 3))
+        sigma = truth.noise.position_sigma(np.linalg.norm(P, axis=-1))
+        P = P + sigma[:, None] * e_p
+        if truth.noise.orientation_rad > 0:
+            R = so3_exp(torch.as_tensor(truth.noise.orientation_rad * e_r)).numpy() @ R
+    return Measurements(
+        q=q,
+        position=P,
+        rotation=R if truth.orientation else None,
+        session=sess,
+        target=tgt,
+        source=f"armcal.simulate {truth.protocol} {truth.nominal} seed={truth.seed}",
+        meta={"simulated": truth.protocol, "robot": truth.nominal, "seed": int(truth.seed), "noise_seed": int(seed), "noise": bool(noise)},
+    )
+
+
+def noise_floor(truth: Truth, meas: Measurements) -> dict:
+    """:func:`~armcal.metrics.error_report` of ``meas`` against the noise-free truth: the errors
+    a perfect model would score on this campaign (mm / deg)."""
+    P, R = true_pose(truth, meas.q, meas.session, meas.target)
+    return error_report(meas.position, meas.rotation, P, R if meas.rotation is not None else None)
