@@ -128,3 +128,46 @@ def test_base_refit_only_moves_the_base():
     P, _ = new.model.pose(second.q)
     assert np.abs(P - second.position).max() < 1e-3
     assert np.allclose(new.model.robot.dh_table(), res.model.robot.dh_table())
+
+
+def test_joint_error_jacobian_matches_autograd():
+    from armcal.joint_errors import JointErrorModel
+
+    robot, _, meas, _ = tracker_campaign(n=30, seed=11)
+    model = initial_frames(GeometricModel.nominal(robot), meas)
+    model.joints = JointErrorModel.for_kind("all", robot)
+    model.joints.coefficients = np.random.default_rng(0).normal(0, 1e-4, len(model.joints.coefficients))
+    params = _layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()), model.joints)
+    prob = _Problem(meas, model, params, 800.0)
+    r1, J1 = prob.jacobian()
+    r2, J2 = prob.jacobian_autograd()
+    assert torch.allclose(r1, r2, atol=1e-9)
+    assert torch.allclose(J1, J2, atol=1e-9 * float(J2.abs().max()))
+
+
+def test_lm_identifies_gear_harmonics_and_gravity_compliance():
+    """A noise-free arm with gear errors and gravity sag: geometric LM leaves tenths of a mm,
+    the joint-error model removes them down to micrometres."""
+    from armcal.joint_errors import JointErrorModel
+
+    robot = load_robot("staubli_tx2_90l")
+    truth = JointErrorModel.for_kind("all", robot)
+    rng = np.random.default_rng(12)
+    w = np.zeros(len(truth.coefficients))
+    names = truth.feature_names()
+    for k, name in enumerate(names):
+        if ".sin" in name or ".cos" in name:
+            w[k] = math.radians(rng.uniform(0.003, 0.01))
+    w[names.index("q2.gravity@frame3")] = 2e-5  # rad per metre of lever arm
+    w[names.index("q3.gravity@frame4")] = 3e-5
+    truth.coefficients = w
+    _, true, meas_real, _ = tracker_campaign(n=600, seed=12)
+    q_real = meas_real.q + truth.delta_q(torch.as_tensor(meas_real.q)).numpy()
+    T = true.fk(q_real, base=False, tool=False).numpy()  # base and tool identity here
+    meas_real.position = T[:, :3, 3]
+    meas_real.rotation = T[:, :3, :3]
+    plain = identify(meas_real, robot, "lm")
+    full = identify(meas_real, robot, "lm", {"joint_errors": "all"})
+    assert plain.rms_position_mm > 0.05
+    assert full.rms_position_mm < 2e-3
+    assert full.rms_orientation_deg < 1e-5

@@ -189,16 +189,12 @@ class Calibrator:
     def forward_base(self, q: torch.Tensor, target=None) -> torch.Tensor:
         """Differentiable (N, 4, 4) ``T_base_target`` (mm) for joint angles q (N, 6) rad (float64 tensor)."""
         self._fitted()
-        from .kinematics import forward_kinematics
-
         n = q.shape[0]
         if self.method == "dnn":
             Pt = torch.zeros(n, 3, dtype=torch.float64)
             Rt = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
         else:
-            geo = self.geometric_
-            tools = geo._stack(geo.tools, geo.resolve_targets(target, n))
-            T = forward_kinematics(q, geo.robot.dh_table(), geo.robot.convention, tool=tools)
+            T = self.geometric_.base_target(q, target)
             Pt, Rt = T[:, :3, 3], T[:, :3, :3]
         P, R = Pt, Rt
         if self.networks_ is not None:

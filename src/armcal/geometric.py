@@ -14,6 +14,7 @@ import torch
 
 from .errors import ArmcalError
 from .kinematics import forward_kinematics
+from .joint_errors import JointErrorModel
 from .robot import Frame, Robot
 
 __all__ = ["GeometricModel"]
@@ -44,11 +45,14 @@ class GeometricModel:
         robot: the kinematic table and convention; its own ``tool``/``base`` fields are ignored here.
         bases: session name → (4, 4) ``T_meas_base`` (mm).
         tools: target name → (4, 4) ``T_flange_target`` (mm).
+        joints: optional :class:`JointErrorModel` (gear harmonics, gravity compliance): the arm
+            sits at ``q + δq(q)``.
     """
 
     robot: Robot
     bases: dict = field(default_factory=dict)
     tools: dict = field(default_factory=dict)
+    joints: JointErrorModel | None = None
 
     @classmethod
     def nominal(cls, robot: Robot, sessions=("default",), targets=("default",)) -> "GeometricModel":
@@ -56,7 +60,12 @@ class GeometricModel:
         return cls(robot, {s: robot.base_matrix() for s in sessions}, {t: robot.tool_matrix() for t in targets})
 
     def copy(self) -> "GeometricModel":
-        return replace(self, bases={k: np.array(v) for k, v in self.bases.items()}, tools={k: np.array(v) for k, v in self.tools.items()})
+        joints = None if self.joints is None else replace(self.joints, coefficients=self.joints.coefficients.copy())
+        return replace(self, bases={k: np.array(v) for k, v in self.bases.items()}, tools={k: np.array(v) for k, v in self.tools.items()}, joints=joints)
+
+    def effective_q(self, q: torch.Tensor) -> torch.Tensor:
+        """Where the arm really is for commanded joints q (rad): ``q + δq(q)`` (q itself without a joint model)."""
+        return q if self.joints is None else q + self.joints.delta_q(q)
 
     def resolve_sessions(self, session, n: int) -> np.ndarray:
         return _resolve(session, self.bases, "session", n)
@@ -72,9 +81,9 @@ class GeometricModel:
 
     def base_target(self, q, target=None) -> torch.Tensor:
         """(N, 4, 4) ``T_base_target`` (mm) for joints q (N, 6) rad, float64."""
-        q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+        q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         tools = self._stack(self.tools, self.resolve_targets(target, len(q)))
-        return forward_kinematics(q, self.robot.dh_table(), self.robot.convention, tool=tools)
+        return forward_kinematics(self.effective_q(q), self.robot.dh_table(), self.robot.convention, tool=tools)
 
     def base_matrices(self, session, n: int) -> torch.Tensor:
         """(N, 4, 4) ``T_meas_base`` of each row."""
@@ -95,6 +104,7 @@ class GeometricModel:
         return {
             "bases": {k: np.asarray(v).tolist() for k, v in self.bases.items()},
             "tools": {k: np.asarray(v).tolist() for k, v in self.tools.items()},
+            "joint_errors": None if self.joints is None else self.joints.to_dict(),
         }
 
     @classmethod
@@ -110,4 +120,5 @@ class GeometricModel:
                 raise ValueError("no frames")
             return out
 
-        return cls(robot, frames(d["bases"]), frames(d["tools"]))
+        joints = d.get("joint_errors")
+        return cls(robot, frames(d["bases"]), frames(d["tools"]), None if not joints else JointErrorModel.from_dict(joints))

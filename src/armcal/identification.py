@@ -37,6 +37,7 @@ import torch
 
 from .errors import ArmcalError, DataError
 from .geometric import GeometricModel
+from .joint_errors import JOINT_ERROR_KINDS, JointErrorModel
 from .kinematics import forward_kinematics
 from .measurements import Measurements
 from .rotations import make_pose, rigid_registration, so3_exp, so3_log, special_procrustes
@@ -78,6 +79,9 @@ class IdentificationOptions:
         outliers: ``"reject"`` poses whose residual is beyond ``outlier_sigma`` robust sigmas
             (reported, refitted without them), or ``"keep"``.
         outlier_sigma: the threshold in robust (MAD) standard deviations.
+        joint_errors: also identify non-geometric joint errors with ``lm`` — ``"none"``,
+            ``"harmonics"`` (gear errors), ``"gravity"`` (compliance) or ``"all"``; see
+            :mod:`armcal.joint_errors`.
     """
 
     orientation_weight: float | str = "auto"
@@ -88,6 +92,7 @@ class IdentificationOptions:
     xtol: float = 1e-12
     outliers: str = "reject"
     outlier_sigma: float = 8.0
+    joint_errors: str = "none"
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "IdentificationOptions":
@@ -97,6 +102,8 @@ class IdentificationOptions:
         if bad:
             raise ArmcalError(f"unknown identification option(s) {', '.join(bad)}; valid: {', '.join(sorted(valid))}")
         opts = cls(**d)
+        if opts.joint_errors not in JOINT_ERROR_KINDS:
+            raise ArmcalError(f"joint_errors must be one of {', '.join(JOINT_ERROR_KINDS)}, found {opts.joint_errors!r}")
         if opts.outliers not in ("reject", "keep"):
             raise ArmcalError(f"outliers must be 'reject' or 'keep', found {opts.outliers!r}")
         if not (opts.orientation_weight == "auto" or (isinstance(opts.orientation_weight, (int, float)) and opts.orientation_weight > 0)):
@@ -174,7 +181,7 @@ class _Param:
     unit: str
 
 
-def _layout(robot: Robot, sessions, targets, parallel: set[int]) -> list[_Param]:
+def _layout(robot: Robot, sessions, targets, parallel: set[int], joints: JointErrorModel | None = None) -> list[_Param]:
     params = []
     for s in sessions:
         for k in range(6):
@@ -187,6 +194,9 @@ def _layout(robot: Robot, sessions, targets, parallel: set[int]) -> list[_Param]
             if name == "beta" and i not in parallel:
                 continue
             params.append(_Param(f"{name}{i + 1}", "kinematics", i, c, _KIN_UNITS[c]))
+    if joints is not None:
+        for k, name in enumerate(joints.feature_names()):
+            params.append(_Param(f"δ{name}", "joint", k, int(joints.joint_index[k]), "rad/m" if "gravity" in name else "rad"))
     return params
 
 
@@ -217,6 +227,10 @@ class _Problem:
         self.s_idx = torch.as_tensor(np.array([self.sessions.index(s) for s in model.resolve_sessions(meas.session, meas.n)], dtype=np.int64))
         self.t_idx = torch.as_tensor(np.array([self.targets.index(t) for t in model.resolve_targets(meas.target, meas.n)], dtype=np.int64))
         self.mask = torch.ones(meas.n, dtype=torch.bool)
+        self.joint_params = [j for j, p in enumerate(params) if p.group == "joint"]
+        if model.joints is not None:
+            self.Phi = model.joints.features(self.q)
+            self.jidx = torch.as_tensor(model.joints.joint_index)
         self.set_state(model)
 
     def set_state(self, model: GeometricModel):
@@ -224,13 +238,19 @@ class _Problem:
         self.dh0 = model.robot.dh_table()
         self.B0 = torch.as_tensor(np.stack([model.bases[s] for s in self.sessions]))
         self.T0 = torch.as_tensor(np.stack([model.tools[t] for t in self.targets]))
+        self.w0 = None if model.joints is None else torch.as_tensor(model.joints.coefficients)
 
     def _split(self, delta: torch.Tensor):
         dh = self.dh0
         dB = [torch.zeros(6, dtype=torch.float64) for _ in self.sessions]
         dT = [torch.zeros(6, dtype=torch.float64) for _ in self.targets]
         kin_rows, kin_cols, kin_vals = [], [], []
+        w = self.w0
+        if self.joint_params:
+            w = w + torch.stack([delta[j] for j in self.joint_params])
         for j, p in enumerate(self.params):
+            if p.group == "joint":
+                continue
             if p.group == "kinematics":
                 kin_rows.append(p.key)
                 kin_cols.append(p.col)
@@ -246,13 +266,19 @@ class _Problem:
         dT = torch.stack(dT)
         B = self.B0 @ make_pose(so3_exp(dB[:, 3:]), dB[:, :3])
         T = make_pose(self.T0[:, :3, :3] @ so3_exp(dT[:, 3:]), self.T0[:, :3, 3] + dT[:, :3])
-        return dh, B, T
+        return dh, B, T, w
+
+    def _q_eff(self, w, idx) -> torch.Tensor:
+        q = self.q[idx]
+        if w is None:
+            return q
+        return q + torch.zeros_like(q).index_add(1, self.jidx, self.Phi[idx] * w)
 
     def predict(self, delta: torch.Tensor, rows=None) -> torch.Tensor:
-        dh, B, T = self._split(delta)
+        dh, B, T, w = self._split(delta)
         idx = self.mask if rows is None else rows
-        q, s, t = self.q[idx], self.s_idx[idx], self.t_idx[idx]
-        return B[s] @ forward_kinematics(q, dh, self.model.robot.convention, tool=T[t])
+        s, t = self.s_idx[idx], self.t_idx[idx]
+        return B[s] @ forward_kinematics(self._q_eff(w, idx), dh, self.model.robot.convention, tool=T[t])
 
     def residual(self, delta: torch.Tensor) -> torch.Tensor:
         Tp = self.predict(delta)
@@ -281,7 +307,8 @@ class _Problem:
         with torch.no_grad():
             dh = self.dh0
             idx = self.mask
-            q, s, t = self.q[idx], self.s_idx[idx], self.t_idx[idx]
+            s, t = self.s_idx[idx], self.t_idx[idx]
+            q = self._q_eff(self.w0, idx)
             B, Tl = self.B0[s], self.T0[t]
             Tbf, links = forward_kinematics(q, dh, self.model.robot.convention, return_links=True)
             F = B @ Tbf  # meas → flange
@@ -299,7 +326,25 @@ class _Problem:
                 dW[:, j] = w
 
             standard = self.model.robot.convention == "standard"
+            joint_twist = {}
+
+            def twist(i):
+                """(rotation axis, point) of joint i in the meas frame."""
+                if i not in joint_twist:
+                    if standard:
+                        joint_twist[i] = (prev[:, i, :3, 2], prev[:, i, :3, 3])
+                    else:
+                        z = L[:, i, :3, 2]
+                        joint_twist[i] = (z, L[:, i, :3, 3] - dh[i, 2] * z)
+                return joint_twist[i]
+
             for j, par in enumerate(self.params):
+                if par.group == "joint":
+                    w_, o_ = twist(par.col)
+                    phi = self.Phi[idx, par.key][:, None]
+                    dP[:, j] = torch.linalg.cross(w_, p - o_) * phi
+                    dW[:, j] = w_ * phi
+                    continue
                 if par.group == "base":
                     k = par.col
                     if k < 3:
@@ -362,9 +407,11 @@ class _Problem:
 
     def apply(self, delta: np.ndarray) -> GeometricModel:
         with torch.no_grad():
-            dh, B, T = self._split(torch.as_tensor(delta))
+            dh, B, T, w = self._split(torch.as_tensor(delta))
         m = self.model.copy()
         m.robot = m.robot.with_dh_table(dh)
+        if w is not None:
+            m.joints.coefficients = w.numpy().copy()
         m.bases = {s: B[i].numpy().copy() for i, s in enumerate(self.sessions)}
         m.tools = {t: T[i].numpy().copy() for i, t in enumerate(self.targets)}
         return m
@@ -501,7 +548,7 @@ def _lm(problem: _Problem, free: list[int], opts: IdentificationOptions, history
 
 def _frames_and_kin(params: list[_Param], method: str) -> list[int]:
     if method == "frames":
-        return [j for j, p in enumerate(params) if p.group != "kinematics"]
+        return [j for j, p in enumerate(params) if p.group in ("base", "tool")]
     if method == "base":
         return [j for j, p in enumerate(params) if p.group == "base"]
     return list(range(len(params)))
@@ -593,6 +640,9 @@ def _identify(meas, start, method, options) -> IdentificationResult:
     robot = model.robot
     nominal_dh = robot.dh_table().numpy()
     parallel = set(robot.parallel_links(opts.parallel_tol_deg))
+    if method == "lm" and opts.joint_errors != "none" and model.joints is None:
+        model.joints = JointErrorModel.for_kind(opts.joint_errors, robot)
+    joints = model.joints if method == "lm" else None
 
     if method == "nominal":
         params = _layout(robot, list(model.bases), list(model.tools), parallel)
@@ -603,7 +653,7 @@ def _identify(meas, start, method, options) -> IdentificationResult:
         model = initial_frames(model, meas)
     else:
         model = _initial_bases(model, meas)
-    params = _layout(robot, list(model.bases), list(model.tools), parallel)
+    params = _layout(robot, list(model.bases), list(model.tools), parallel, joints)
     omega = None if meas.rotation is None else (DEFAULT_ORIENTATION_WEIGHT if opts.orientation_weight == "auto" else float(opts.orientation_weight))
     problem = _Problem(meas, model, params, omega)
     names = [p.name for p in params]
@@ -712,6 +762,8 @@ def _result(problem, model, method, status, free, reasons, opts, nominal_dh, ite
         scale = 180.0 / math.pi if deg else 1.0
         if p.group == "kinematics":
             nominal, value = nominal_dh[p.key, p.col] * scale, dh[p.key, p.col] * scale
+        elif p.group == "joint":
+            nominal, value = 0.0, float(model.joints.coefficients[p.key])
         else:
             nominal, value = _frame_component(problem, model, p)
         std = stds.get(j)

@@ -1,0 +1,149 @@
+"""Non-geometric joint errors that a physical model can still describe: gear harmonics and gravity compliance.
+
+A real arm sits at ``q + δq(q)`` rather than at the commanded ``q``. armcal models
+
+* **gear / encoder harmonics** of each joint: ``δq_j ∋ a·sin(k·q_j) + b·cos(k·q_j)``, k = 1, 2;
+* **gravity compliance**: a joint deflects in proportion to the gravity torque on it. The torque
+  of any mass distribution along the arm is linear in where the masses sit, so it is spanned by
+  unit point masses at the link-frame origins downstream of the joint (and one point 100 mm out
+  along the flange axis, for the tool's lever): feature ``(z_j × (p_k − o_j)) · ĝ`` in metres, with
+  ``z_j, o_j`` the axis of joint j and ``ĝ`` gravity along −z of the robot base.
+
+So ``δq_j = Σ_m w_m · φ_m(q)``, linear in the coefficients ``w`` (rad, and rad per metre of lever
+arm for the gravity terms), which the LM identifies beside the DH parameters. The features are
+evaluated with a fixed reference kinematic table (the nominal one) at the commanded joints, so
+they are differentiable in ``q`` and independent of the parameters being identified.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .errors import ArmcalError
+from .kinematics import forward_kinematics
+
+__all__ = ["JointErrorModel", "JOINT_ERROR_KINDS"]
+
+JOINT_ERROR_KINDS = ("none", "harmonics", "gravity", "all")
+HARMONICS = (1, 2)
+TOOL_LEVER_MM = 100.0
+
+
+@dataclass
+class JointErrorModel:
+    """``δq(q)`` as a linear combination of harmonic and gravity-torque features.
+
+    Attributes:
+        kinds: subset of ``("harmonics", "gravity")``.
+        reference_dh: (n, 5) kinematic table (mm / rad) the gravity features are evaluated with.
+        convention: its DH convention.
+        coefficients: (K,) coefficients of :meth:`feature_names`, rad (harmonics) or rad/m (gravity).
+        gravity: unit gravity direction in the robot base frame.
+    """
+
+    kinds: tuple
+    reference_dh: np.ndarray
+    convention: str = "standard"
+    coefficients: np.ndarray | None = None
+    gravity: tuple = (0.0, 0.0, -1.0)
+    _names: list = field(default_factory=list, repr=False)
+    _joint: list = field(default_factory=list, repr=False)
+
+    def __post_init__(self):
+        bad = set(self.kinds) - {"harmonics", "gravity"}
+        if bad:
+            raise ArmcalError(f"unknown joint-error kind(s) {', '.join(sorted(bad))}: expected harmonics, gravity")
+        self.kinds = tuple(k for k in ("harmonics", "gravity") if k in self.kinds)
+        self.reference_dh = np.asarray(self.reference_dh, dtype=np.float64)
+        n = self.reference_dh.shape[0]
+        names, joint = [], []
+        if "harmonics" in self.kinds:
+            for j in range(n):
+                for k in HARMONICS:
+                    names += [f"q{j + 1}.sin{k}", f"q{j + 1}.cos{k}"]
+                    joint += [j, j]
+        if "gravity" in self.kinds:
+            for j in range(n):
+                for p in range(j + 1, n + 2):
+                    names.append(f"q{j + 1}.gravity@{'tool' if p == n + 1 else f'frame{p}'}")
+                    joint.append(j)
+        self._names, self._joint = names, joint
+        if self.coefficients is None:
+            self.coefficients = np.zeros(len(names))
+        self.coefficients = np.asarray(self.coefficients, dtype=np.float64)
+        if self.coefficients.shape != (len(names),):
+            raise ArmcalError(f"joint-error coefficients: expected {len(names)} values, found {self.coefficients.shape}")
+
+    @classmethod
+    def for_kind(cls, kind: str, robot) -> "JointErrorModel | None":
+        """The model of ``kind`` (one of :data:`JOINT_ERROR_KINDS`) for a robot, or None for ``"none"``."""
+        if kind not in JOINT_ERROR_KINDS:
+            raise ArmcalError(f"joint errors must be one of {', '.join(JOINT_ERROR_KINDS)}, found {kind!r}")
+        if kind == "none":
+            return None
+        kinds = ("harmonics", "gravity") if kind == "all" else (kind,)
+        return cls(kinds, robot.dh_table().numpy(), robot.convention)
+
+    def feature_names(self) -> list[str]:
+        return list(self._names)
+
+    @property
+    def joint_index(self) -> np.ndarray:
+        """(K,) the joint each feature acts on (0-based)."""
+        return np.asarray(self._joint, dtype=np.int64)
+
+    def features(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, K) features at commanded joints q (N, n) rad; differentiable in q."""
+        q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
+        cols = []
+        n = self.reference_dh.shape[0]
+        if "harmonics" in self.kinds:
+            for j in range(n):
+                for k in HARMONICS:
+                    cols += [torch.sin(k * q[:, j]), torch.cos(k * q[:, j])]
+        if "gravity" in self.kinds:
+            dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
+            _, links = forward_kinematics(q, dh, self.convention, return_links=True)  # (N, n, 4, 4)
+            eye = torch.eye(4, dtype=q.dtype).expand(q.shape[0], 1, 4, 4)
+            frames = torch.cat([eye, links], dim=1)  # frame 0 (base) .. frame n (flange)
+            g = torch.as_tensor(self.gravity, dtype=q.dtype)
+            points = [frames[:, p, :3, 3] for p in range(n + 1)]
+            points.append(frames[:, n, :3, 3] + TOOL_LEVER_MM * frames[:, n, :3, 2])
+            for j in range(n):
+                if self.convention == "standard":
+                    axis, origin = frames[:, j, :3, 2], frames[:, j, :3, 3]
+                else:
+                    axis = frames[:, j + 1, :3, 2]
+                    origin = frames[:, j + 1, :3, 3] - dh[j, 2] * axis
+                for p in range(j + 1, n + 2):
+                    lever = torch.linalg.cross(axis, points[p] - origin) * 1e-3  # metres
+                    cols.append(lever @ g)
+        return torch.stack(cols, dim=-1)
+
+    def delta_q(self, q: torch.Tensor, coefficients=None) -> torch.Tensor:
+        """(N, n) joint errors δq (rad) at commanded joints q (N, n) rad."""
+        q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
+        w = torch.as_tensor(self.coefficients if coefficients is None else coefficients, dtype=q.dtype)
+        phi = self.features(q)
+        out = torch.zeros_like(q)
+        return out.index_add(1, torch.as_tensor(self.joint_index), phi * w)
+
+    def to_dict(self) -> dict:
+        return {
+            "kinds": list(self.kinds),
+            "reference_dh": self.reference_dh.tolist(),
+            "convention": self.convention,
+            "gravity": list(self.gravity),
+            "features": self.feature_names(),
+            "coefficients": self.coefficients.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "JointErrorModel":
+        m = cls(tuple(d["kinds"]), np.asarray(d["reference_dh"]), d.get("convention", "standard"), np.asarray(d["coefficients"]), tuple(d.get("gravity", (0.0, 0.0, -1.0))))
+        if d.get("features") and list(d["features"]) != m.feature_names():
+            raise ValueError("joint-error feature names do not match this armcal's")
+        return m
