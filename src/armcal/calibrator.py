@@ -33,6 +33,7 @@ from .measurements import Measurements
 from .metrics import error_report
 from .modelstore import read_model_dir, write_model_dir
 from .robot import Robot, load_robot
+from .rotations import so3_exp, so3_log
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
 
@@ -40,6 +41,52 @@ GEOMETRIC_METHODS = ("nominal", "frames", "lm")
 NETWORK_METHODS = ("hybrid", "coupled", "dnn")
 METHODS = GEOMETRIC_METHODS + NETWORK_METHODS
 PRIORS = ("lm", "frames", "nominal")
+FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
+AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
+AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
+
+
+class JointRegion:
+    """The joint-space region a network was trained on: per joint, the arc of the circle the
+    training angles cover (the encoding is 2π-periodic), as centre and half-width (rad)."""
+
+    def __init__(self, center, half_width):
+        self.center = np.asarray(center, dtype=np.float64)
+        self.half_width = np.asarray(half_width, dtype=np.float64)
+
+    @classmethod
+    def of(cls, q: np.ndarray) -> "JointRegion":
+        centers, halves = [], []
+        for col in np.asarray(q, dtype=np.float64).T:
+            a = np.sort(np.mod(col, 2 * np.pi))
+            gaps = np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))
+            k = int(np.argmax(gaps))
+            start, width = a[(k + 1) % len(a)], 2 * np.pi - gaps[k]
+            centers.append(start + width / 2)
+            halves.append(np.pi if gaps[k] < 2 * np.radians(FADE_DEG) else width / 2)
+        return cls(centers, halves)
+
+    def weight(self, q: torch.Tensor) -> torch.Tensor:
+        """(N,) 1 inside the region, fading linearly to 0 at FADE_DEG outside it (differentiable)."""
+        c = torch.as_tensor(self.center, dtype=q.dtype)
+        h = torch.as_tensor(self.half_width, dtype=q.dtype)
+        d = torch.remainder(q - c + torch.pi, 2 * torch.pi) - torch.pi  # wrapped to [-π, π)
+        outside = torch.relu(d.abs() - h).amax(dim=-1)
+        return torch.clamp(1.0 - outside / np.radians(FADE_DEG), 0.0, 1.0)
+
+    def to_dict(self) -> dict:
+        return {"center": self.center.tolist(), "half_width": self.half_width.tolist(), "fade_deg": FADE_DEG}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "JointRegion":
+        return cls(d["center"], d["half_width"])
+
+
+class GeometricModelScore:
+    @staticmethod
+    def rmse(model: GeometricModel, meas: Measurements) -> float:
+        P, _ = model.pose(meas.q, meas.session, meas.target)
+        return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
 
 
 def _to_base(geo: GeometricModel, meas: Measurements) -> tuple[np.ndarray, np.ndarray | None]:
@@ -92,17 +139,51 @@ class Calibrator:
         if not (0.0 < float(self.val_fraction) < 0.5):
             raise ArmcalError(f"val_fraction must be in (0, 0.5), found {self.val_fraction}")
 
-    def _skeleton(self, robot: Robot, meas: Measurements) -> tuple[GeometricModel, IdentificationResult | None]:
+    def _ident_options(self) -> dict:
+        opts = self.identification
+        if isinstance(opts, IdentificationOptions):
+            from dataclasses import asdict
+
+            opts = asdict(opts)
+        return dict(opts or {})
+
+    def _skeleton(self, robot: Robot, meas: Measurements, val: Measurements | None = None) -> tuple[GeometricModel, IdentificationResult | None]:
         if self.method == "dnn":
             eye = np.eye(4)
             return GeometricModel(robot, {s: eye.copy() for s in meas.sessions[:1]}, {t: eye.copy() for t in meas.targets[:1]}), None
+        opts = self._ident_options()
         if self.method in GEOMETRIC_METHODS:
-            res = identify(meas, robot, self.method, self.identification)
+            if opts.get("joint_errors") == "auto":
+                raise ArmcalError("joint_errors 'auto' chooses on a validation split: use it with --method hybrid, or give none, harmonics, gravity or all")
+            res = identify(meas, robot, self.method, opts)
             return res.model, res
         if self.prior == "nominal":
             return GeometricModel.nominal(robot, meas.sessions, meas.targets), None
-        res = identify(meas, robot, self.prior, self.identification)
-        return res.model, res
+        if self.prior == "frames" or opts.get("joint_errors", "auto") != "auto":
+            res = identify(meas, robot, self.prior, {**opts, "joint_errors": opts.get("joint_errors", "none")} if self.prior == "lm" else {k: v for k, v in opts.items() if k != "joint_errors"})
+            return res.model, res
+        return self._auto_joint_errors(robot, meas, val, opts)
+
+    def _auto_joint_errors(self, robot, train, val, opts) -> tuple[GeometricModel, IdentificationResult]:
+        """The LM skeleton with the joint-error model that the validation split supports.
+
+        A joint-error model is taken only if it is well conditioned (condition number below
+        AUTO_MAX_CONDITION: harmonics fitted on a small arc of a joint extrapolate badly) and
+        lowers the validation position RMSE by at least AUTO_MIN_GAIN; else the plain DH model.
+        """
+        fits = {}
+        for kind in ("none", "all", "gravity"):
+            if kind == "gravity" and fits.get("all", (None, None, 0))[2] <= AUTO_MAX_CONDITION:
+                break
+            res = identify(train, robot, "lm", {**opts, "joint_errors": kind})
+            rmse = GeometricModelScore.rmse(res.model, val)
+            fits[kind] = (res, rmse, res.condition_number)
+        best = "none"
+        for kind in ("all", "gravity"):
+            if kind in fits and fits[kind][2] <= AUTO_MAX_CONDITION and fits[kind][1] < (1.0 - AUTO_MIN_GAIN) * fits[best][1]:
+                best = kind
+        self.joint_error_choice_ = {k: {"validation_rmse_mm": v[1], "condition_number": v[2]} for k, v in fits.items()} | {"chosen": best}
+        return fits[best][0].model, fits[best][0]
 
     def _skeleton_base(self, q, target) -> tuple[np.ndarray, np.ndarray]:
         n = len(q)
@@ -119,6 +200,8 @@ class Calibrator:
         self.robot_ = robot
         self.orientation_ = data.has_orientation
         self.networks_ = None
+        self.region_ = None
+        self.joint_error_choice_ = None
         self.history_ = None
         self.kept_ = {}
         self.validation_ = None
@@ -133,7 +216,8 @@ class Calibrator:
         cfg = type(cfg).from_dict({"seed": int(self.seed)}, base=cfg)
         self.train_config_ = cfg
         train, val = data.split((1.0 - self.val_fraction, self.val_fraction), seed=self.seed)
-        self.geometric_, self.identification_ = self._skeleton(robot, train)
+        self.joint_error_choice_ = None
+        self.geometric_, self.identification_ = self._skeleton(robot, train, val)
         parts = []
         for part in (train, val):
             P, R = _to_base(self.geometric_, part) if self.method != "dnn" else (part.position, part.rotation)
@@ -143,8 +227,9 @@ class Calibrator:
         mode = "coupled" if self.method == "coupled" else "decoupled"
         self.networks_, self.history_ = fit_residuals(qa, Pta, Rta, Pa, Ra, qv, Ptv, Rtv, Pv, Rv, config=cfg, mode=mode, progress=self.progress)
         self.kept_ = {"position": "network", "orientation": "network" if data.has_orientation else None}
+        self.region_ = JointRegion.of(qa) if self.method != "dnn" else None
         skeleton_rep = error_report(Pv, Rv, Ptv, Rtv)
-        dP, dR = self.networks_.predict(qv)
+        dP, dR = self._corrections(qv)
         hybrid_rep = error_report(Pv, Rv, Ptv + dP, (dR @ Rtv) if Rv is not None else None)
         self.validation_ = {"n": len(qv), "skeleton": skeleton_rep, "networks": hybrid_rep}
         if self.keep_better and self.method != "dnn":
@@ -161,9 +246,15 @@ class Calibrator:
             raise ArmcalError("this Calibrator is not fitted yet: call fit(data) or load(MODEL_DIR)")
 
     def _corrections(self, q) -> tuple[np.ndarray | None, np.ndarray | None]:
+        """Network corrections (ΔP mm, ΔR) of the kept branches, faded outside the trained region."""
         if self.networks_ is None:
             return None, None
         dP, dR = self.networks_.predict(q)
+        if self.region_ is not None:
+            w = self.region_.weight(torch.as_tensor(np.asarray(q, dtype=np.float64)))
+            if bool((w < 1).any()):
+                dP = dP * w.numpy()[:, None]
+                dR = so3_exp(so3_log(torch.as_tensor(dR)) * w[:, None]).numpy()
         if self.kept_.get("position") != "network":
             dP = None
         if self.kept_.get("orientation") != "network":
@@ -199,10 +290,14 @@ class Calibrator:
         P, R = Pt, Rt
         if self.networks_ is not None:
             x = self.networks_.features(q)
+            w = self.region_.weight(q) if self.region_ is not None else torch.ones(n, dtype=torch.float64)
             if self.kept_.get("position") == "network":
-                P = Pt + self.networks_.position_from_features(x)
+                P = Pt + self.networks_.position_from_features(x) * w[:, None]
             if self.kept_.get("orientation") == "network":
-                R = self.networks_.orientation_from_features(x) @ Rt
+                dR = self.networks_.orientation_from_features(x)
+                if self.region_ is not None:
+                    dR = so3_exp(so3_log(dR) * w[:, None])
+                R = dR @ Rt
         from .rotations import make_pose
 
         return make_pose(R, P)
@@ -238,6 +333,8 @@ class Calibrator:
             "identification": None if self.identification_ is None else self.identification_.to_dict(),
             "networks": None if self.networks_ is None else {"config": self.networks_.config(), "file": "networks.npz"},
             "kept": self.kept_,
+            "joint_region": None if self.region_ is None else self.region_.to_dict(),
+            "joint_error_choice": self.joint_error_choice_,
             "training": None if self.history_ is None else {"config": self.train_config_.to_dict(), "history": self.history_},
             "validation": self.validation_,
             "fit_seconds": self.fit_seconds_,
@@ -258,6 +355,8 @@ def load(path) -> Calibrator:
         cal.identification_ = None
         cal.identification_report_ = meta.get("identification")
         cal.kept_ = meta.get("kept") or {}
+        cal.region_ = JointRegion.from_dict(meta["joint_region"]) if meta.get("joint_region") else None
+        cal.joint_error_choice_ = meta.get("joint_error_choice")
         cal.history_ = (meta.get("training") or {}).get("history")
         cal.validation_ = meta.get("validation")
         cal.fit_seconds_ = meta.get("fit_seconds")

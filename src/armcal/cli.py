@@ -136,6 +136,8 @@ def cmd_calibrate(args) -> int:
         ident["orientation_weight"] = args.orientation_weight
     if args.outliers is not None:
         ident["outliers"] = args.outliers
+    if args.joint_errors is not None:
+        ident["joint_errors"] = args.joint_errors
     progress = _progress(args)
     cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=_load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
     cal.fit(meas)
@@ -246,7 +248,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset (paper = Table 7)")
     p.add_argument("--params", help="JSON file of training hyper-parameters (e.g. armcal tune's best.json)")
     p.add_argument("--orientation-weight", type=float, default=None, help="ω in mm²/rad² (default: estimated from the residuals)")
-    p.add_argument("--outliers", choices=("reject", "keep"), default=None)
+    p.add_argument("--outliers", choices=("reject", "keep"), default=None, help="poses beyond 8 robust sigmas of the LM residual (default reject, reported)")
+    p.add_argument(
+        "--joint-errors",
+        choices=("auto", "none", "harmonics", "gravity", "all"),
+        default=None,
+        help="non-geometric joint errors identified with the DH parameters (gear harmonics, gravity compliance); "
+        "default: none for --method lm, auto (chosen on the validation split) for the skeleton of hybrid/coupled",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")
     p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
