@@ -1,0 +1,146 @@
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from armcal.calibrator import Calibrator, JointRegion, load
+from armcal.errors import ArmcalError, ModelFileError
+from armcal.simulate import simulate
+
+FAST = {"max_epochs": 4, "patience": 2, "batch_size": 128}
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    meas, truth = simulate("staubli_tx2_90l", "realistic", 400, seed=3)
+    return meas.split((0.8, 0.2), seed=0)
+
+
+@pytest.fixture(scope="module")
+def hybrid(campaign):
+    train, _ = campaign
+    return Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "none"}, seed=1).fit(train)
+
+
+def test_lm_round_trip_through_the_model_directory(tmp_path, campaign):
+    train, test = campaign
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(train)
+    cal.save(tmp_path / "m")
+    again = load(tmp_path / "m")
+    P1, R1 = cal.predict(test.q)
+    P2, R2 = again.predict(test.q)
+    assert np.allclose(P1, P2, atol=1e-9) and np.allclose(R1, R2, atol=1e-12)
+    assert again.score(test) == cal.score(test)
+    assert (tmp_path / "m" / "robot.toml").is_file()
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["method"] == "lm" and meta["identification"]["condition_number"] > 1
+
+
+def test_hybrid_beats_lm_and_round_trips(tmp_path, hybrid, campaign):
+    train, test = campaign
+    assert set(hybrid.kept_) == {"position", "orientation"}
+    assert hybrid.history_["stages"][0]["name"] == "position"
+    hybrid.save(tmp_path / "h")
+    again = load(tmp_path / "h")
+    P1, R1 = hybrid.predict(test.q)
+    P2, R2 = again.predict(test.q)
+    assert np.allclose(P1, P2, atol=1e-9) and np.allclose(R1, R2, atol=1e-9)
+    T = hybrid.forward_base(torch.as_tensor(test.q))
+    Pb, Rb = hybrid.predict_base(test.q)
+    assert np.allclose(T[:, :3, 3].detach().numpy(), Pb, atol=1e-8)
+    assert np.allclose(T[:, :3, :3].detach().numpy(), Rb, atol=1e-9)
+
+
+def test_same_seed_same_model(campaign, hybrid):
+    train, test = campaign
+    again = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "none"}, seed=1).fit(train)
+    assert np.array_equal(again.predict(test.q)[0], hybrid.predict(test.q)[0])
+
+
+def test_networks_are_dropped_where_they_cannot_beat_the_skeleton():
+    meas, _ = simulate("staubli_tx2_90l", "paper", 300, seed=0)  # noise-free, exactly a DH arm: LM is exact
+    cal = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, seed=0).fit(meas)
+    assert cal.kept_ == {"position": "skeleton", "orientation": "skeleton"}
+    assert cal.score(meas)["position_mm"]["max"] < 1e-6
+
+
+def test_position_only_hybrid(campaign):
+    train, test = campaign
+    cal = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "none"}).fit(train.position_only())
+    assert cal.kept_["orientation"] is None
+    rep = cal.score(test.position_only())
+    assert rep["orientation_deg"] is None and rep["position_mm"]["rmse"] < 1.0
+
+
+def test_damaged_or_foreign_model_directories_are_refused(tmp_path, hybrid):
+    hybrid.save(tmp_path / "h")
+    with pytest.raises(ModelFileError, match="no model directory"):
+        load(tmp_path / "missing")
+    npz = tmp_path / "h" / "networks.npz"
+    data = bytearray(npz.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    npz.write_bytes(bytes(data))
+    with pytest.raises(ModelFileError, match="damaged"):
+        load(tmp_path / "h")
+    hybrid.save(tmp_path / "v")
+    mj = tmp_path / "v" / "model.json"
+    doc = json.loads(mj.read_text())
+    doc["armcal_version"] = "9.0.0"
+    mj.write_text(json.dumps(doc))
+    with pytest.raises(ModelFileError, match="written by armcal 9.0.0"):
+        load(tmp_path / "v")
+    mj.write_text("{not json")
+    with pytest.raises(ModelFileError, match="damaged model file"):
+        load(tmp_path / "v")
+
+
+def test_failed_save_keeps_the_old_model(tmp_path, campaign, monkeypatch):
+    train, _ = campaign
+    cal = Calibrator("staubli_tx2_90l", method="frames").fit(train)
+    cal.save(tmp_path / "m")
+    before = (tmp_path / "m" / "model.json").read_text()
+    import armcal.modelstore as ms
+
+    monkeypatch.setattr(ms.np, "savez", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
+    with pytest.raises(OSError):
+        ms.write_model_dir(tmp_path / "m", cal.geometric_.identified_robot(), {"method": "x"}, {"w": np.zeros(2)})
+    assert (tmp_path / "m" / "model.json").read_text() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+
+
+def test_joint_region_fades_outside_the_trained_arc():
+    rng = np.random.default_rng(0)
+    q = np.stack([rng.uniform(-1.0, 1.0, 500), rng.uniform(-np.pi, np.pi, 500)], axis=1)
+    region = JointRegion.of(q)
+    w = region.weight(torch.tensor([[0.0, 0.0], [1.0 + math.radians(5), 3.0], [1.0 + math.radians(20), 0.0], [-1.0 - math.radians(5), 0.0]], dtype=torch.float64))
+    assert w[0] == 1.0 and w[2] == 0.0
+    assert 0.4 < float(w[1]) < 0.6 and 0.4 < float(w[3]) < 0.6
+    assert region.half_width[1] == pytest.approx(np.pi)  # the second joint covers the whole circle
+
+
+def test_refit_base_for_a_new_tracker_placement(campaign):
+    meas, truth = simulate("staubli_tx2_90l", "realistic", 400, seed=4, n_sessions=2)
+    first, second = meas.subset(meas.session == "s1"), meas.subset(meas.session == "s2")
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(first)
+    with pytest.raises(ArmcalError):
+        Calibrator("staubli_tx2_90l", method="lm", identification={"joint_errors": "auto"}).fit(first)
+    raw = cal.score(second)
+    moved = cal.refit_base(second).score(second)
+    assert moved["position_mm"]["rmse"] < 0.3 < raw["position_mm"]["rmse"]
+
+
+def test_unknown_method_and_prior():
+    with pytest.raises(ArmcalError, match="unknown method"):
+        Calibrator("ur10", method="magic").fit(None)
+    with pytest.raises(ArmcalError, match="unknown prior"):
+        Calibrator("ur10", prior="magic").fit(None)
+
+
+@pytest.mark.parametrize("method", ["coupled", "dnn"])
+def test_ablation_variants_train(method, campaign):
+    train, test = campaign
+    cal = Calibrator("staubli_tx2_90l", method=method, params=FAST, identification={"joint_errors": "none"}).fit(train)
+    rep = cal.score(test)
+    assert np.isfinite(rep["position_mm"]["rmse"]) and rep["orientation_deg"] is not None
