@@ -30,6 +30,7 @@ from .errors import ArmcalError, ModelFileError
 from .geometric import GeometricModel
 from .identification import IdentificationOptions, IdentificationResult, identify
 from .measurements import Measurements
+from .methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from .metrics import error_report
 from .modelstore import read_model_dir, write_model_dir
 from .robot import Robot, load_robot
@@ -37,10 +38,6 @@ from .rotations import so3_exp, so3_log
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
 
-GEOMETRIC_METHODS = ("nominal", "frames", "lm")
-NETWORK_METHODS = ("hybrid", "coupled", "dnn")
-METHODS = GEOMETRIC_METHODS + NETWORK_METHODS
-PRIORS = ("lm", "frames", "nominal")
 FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
 AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share

@@ -12,7 +12,7 @@ import sys
 import warnings
 from pathlib import Path
 
-from . import __version__
+from ._version import __version__
 from .errors import ArmcalError
 
 __all__ = ["main", "build_parser"]
@@ -214,7 +214,7 @@ def _read_joints_or_measurements(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .calibrator import METHODS, PRIORS
+    from .methods import METHODS, PRIORS
 
     ap = argparse.ArgumentParser(prog="armcal", description="Absolute-accuracy calibration of six-axis robot arms (lengths mm, angles deg at every interface).")
     ap.add_argument("--version", action="version", version=f"armcal {__version__}")

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from ._version import __version__
 from ._io import atomic_dir
 from .errors import ModelFileError, RobotFileError
 from .robot import parse_robot, robot_to_toml
