@@ -1,0 +1,549 @@
+"""Training the residual networks: settings, presets, decoupled / coupled training, early stopping.
+
+The networks learn the residual between the skeleton pose ``{P_t, R_t}`` and the measured pose
+``{P, R}`` (both in the robot base frame, mm):
+
+* ``mode="decoupled"`` — the paper's progressive decoupled training (section 3.3). Stage 1
+  trains the position branch with the L1 loss of eq. 15, ``mean_i ‖P_pred − P‖₁`` (mm), the
+  orientation branch frozen; stage 2 trains the orientation branch with the Frobenius loss of
+  eq. 16, ``mean_i ‖R_pred − R‖_F``, the position branch frozen. Since
+  ``‖ΔR·R_t − R‖_F = ‖ΔR − R·R_tᵀ‖_F`` stage 2 fits ``ΔR`` to the precomputed targets
+  ``R·R_tᵀ`` directly.
+* ``mode="coupled"`` — the ablation of Table 3: both branches at once with the element-wise
+  L1 loss on the 4×4 pose (eq. 17), ``mean_i Σ|T_pred − T|`` (positions in mm).
+
+Each stage stops early on its validation loss and restores its best weights. With
+``P_t = 0, R_t = I`` the same code is the no-prior "dnn" variant of the ablation.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .encoding import encode_joints
+from .errors import ArmcalError, DataError
+from .networks import ORIENTATION_HIDDEN, POSITION_HIDDEN, ResidualNetworks, chordal_mean
+
+__all__ = ["TrainConfig", "PRESETS", "resolve_config", "fit_residuals", "MODES", "LR_SCHEDULES", "OPTIMIZERS"]
+
+MODES = ("decoupled", "coupled")
+LR_SCHEDULES = ("none", "cosine", "plateau")
+OPTIMIZERS = ("adam", "adamw")
+_EVAL_CHUNK = 8192
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Settings of :func:`fit_residuals`; :meth:`from_dict` rejects unknown keys.
+
+    Attributes:
+        batch_size: poses per optimiser step.
+        lr_pos, lr_rot: learning rates of the position / orientation branch.
+        weight_decay_pos, weight_decay_rot: weight decay of each branch (L2 added to the
+            gradient for ``optimizer="adam"``, decoupled for ``"adamw"``).
+        dropout_pos, dropout_rot: dropout rate after each hidden ReLU of each branch.
+        max_epochs: most passes over the training set per stage.
+        max_epochs_rot: most epochs of the orientation stage of decoupled training (None: as
+            ``max_epochs``); the orientation branch usually needs far fewer.
+        patience: stop a stage after this many epochs without a validation improvement.
+        min_delta: relative improvement of the validation loss that counts (0.01 = 1 %).
+        lr_schedule: ``"none"``; ``"cosine"`` (per step from ``lr`` to ``lr · lr_final``
+            over ``max_epochs`` after ``warmup_epochs`` of linear warm-up); ``"plateau"``
+            (halve ``lr`` after ``patience // 3`` epochs without improvement).
+        lr_final: final learning rate of the cosine schedule as a fraction of the initial one.
+        warmup_epochs: linear warm-up length of the cosine schedule (epochs, may be 0).
+        optimizer: ``"adam"`` or ``"adamw"``.
+        hidden_pos, hidden_rot: hidden widths of the branches (paper: 256-128-64, 512-256-128-64).
+        ema_decay: if > 0, validate and keep an exponential moving average of the weights
+            (updated every step with this decay, warmed up as ``min(d, (1 + k) / (10 + k))``
+            at step k) instead of the raw weights — it averages out the noise in the last
+            steps; 0 turns it off.
+        seed: seeds the initial weights, the batch order and dropout (same seed → same model).
+        num_threads: torch intra-op threads while training (restored afterwards); None keeps
+            torch's setting. One thread is fastest for these small layers and never
+            oversubscribes a shared CPU; the thread count can change the last bits of the
+            result, so keep it fixed for repeatable models.
+    """
+
+    batch_size: int = 16
+    lr_pos: float = 3.14e-4
+    lr_rot: float = 1e-3
+    weight_decay_pos: float = 1e-6
+    weight_decay_rot: float = 1e-3
+    dropout_pos: float = 0.0
+    dropout_rot: float = 0.0
+    max_epochs: int = 300
+    max_epochs_rot: int | None = None
+    patience: int = 30
+    min_delta: float = 0.0
+    lr_schedule: str = "none"
+    lr_final: float = 0.01
+    warmup_epochs: int = 0
+    optimizer: str = "adam"
+    hidden_pos: tuple = POSITION_HIDDEN
+    hidden_rot: tuple = ORIENTATION_HIDDEN
+    ema_decay: float = 0.0
+    seed: int = 0
+    num_threads: int | None = 1
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden_pos", tuple(self.hidden_pos))
+        object.__setattr__(self, "hidden_rot", tuple(self.hidden_rot))
+        for name in ("batch_size", "max_epochs", "patience"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ArmcalError(f"training setting {name}: expected a positive integer, found {v!r}")
+        if self.max_epochs_rot is not None and (isinstance(self.max_epochs_rot, bool) or not isinstance(self.max_epochs_rot, int) or self.max_epochs_rot < 1):
+            raise ArmcalError(f"training setting max_epochs_rot: expected a positive integer or None, found {self.max_epochs_rot!r}")
+        for name in ("warmup_epochs", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ArmcalError(f"training setting {name}: expected a non-negative integer, found {v!r}")
+        for name in ("lr_pos", "lr_rot"):
+            v = getattr(self, name)
+            if not _is_number(v) or not v > 0:
+                raise ArmcalError(f"training setting {name}: expected a positive learning rate, found {v!r}")
+        for name in ("weight_decay_pos", "weight_decay_rot", "min_delta"):
+            v = getattr(self, name)
+            if not _is_number(v) or v < 0:
+                raise ArmcalError(f"training setting {name}: expected a number >= 0, found {v!r}")
+        if not _is_number(self.ema_decay) or not 0 <= self.ema_decay < 1:
+            raise ArmcalError(f"training setting ema_decay: expected a decay in [0, 1), found {self.ema_decay!r}")
+        for name in ("dropout_pos", "dropout_rot"):
+            v = getattr(self, name)
+            if not _is_number(v) or not 0 <= v < 1:
+                raise ArmcalError(f"training setting {name}: expected a rate in [0, 1), found {v!r}")
+        if self.num_threads is not None and (isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int) or self.num_threads < 1):
+            raise ArmcalError(f"training setting num_threads: expected a positive integer or None, found {self.num_threads!r}")
+        if not _is_number(self.lr_final) or not 0 < self.lr_final <= 1:
+            raise ArmcalError(f"training setting lr_final: expected a fraction in (0, 1], found {self.lr_final!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ArmcalError(f"training setting lr_schedule: expected one of {', '.join(LR_SCHEDULES)}, found {self.lr_schedule!r}")
+        if self.optimizer not in OPTIMIZERS:
+            raise ArmcalError(f"training setting optimizer: expected one of {', '.join(OPTIMIZERS)}, found {self.optimizer!r}")
+        for name in ("hidden_pos", "hidden_rot"):
+            v = getattr(self, name)
+            if not v or not all(isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v):
+                raise ArmcalError(f"training setting {name}: expected a non-empty list of positive layer widths, found {list(v)!r}")
+
+    @classmethod
+    def keys(cls) -> tuple[str, ...]:
+        """Names of all settings."""
+        return tuple(f.name for f in fields(cls))
+
+    @classmethod
+    def from_dict(cls, d: dict, base: "TrainConfig | None" = None) -> "TrainConfig":
+        """Settings from a dict (e.g. JSON), starting from ``base`` (the defaults when None).
+
+        Raises:
+            ArmcalError: for unknown keys (the message names them and the valid keys) or bad values.
+        """
+        if not isinstance(d, dict):
+            raise ArmcalError(f"training settings: expected a mapping of setting → value, found {type(d).__name__}")
+        unknown = sorted(set(d) - set(cls.keys()))
+        if unknown:
+            raise ArmcalError(f"unknown training setting(s) {', '.join(map(str, unknown))}; valid settings are {', '.join(cls.keys())}")
+        return replace(base if base is not None else cls(), **d)
+
+    def to_dict(self) -> dict:
+        """JSON-safe dict; ``TrainConfig.from_dict(c.to_dict()) == c``."""
+        d = asdict(self)
+        d["hidden_pos"] = list(self.hidden_pos)
+        d["hidden_rot"] = list(self.hidden_rot)
+        return d
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+PRESETS: dict[str, TrainConfig] = {
+    # Table 7 of the paper (Adam, batch 16, L2 weight decay, no dropout). The paper gives no
+    # epoch count or stopping rule: 300 epochs per stage with patience 30 is our choice.
+    "paper": TrainConfig(
+        batch_size=16,
+        lr_pos=3.14e-4,
+        lr_rot=1e-3,
+        weight_decay_pos=1e-6,
+        weight_decay_rot=1e-3,
+        dropout_pos=0.0,
+        dropout_rot=0.0,
+        max_epochs=300,
+        patience=30,
+        lr_schedule="none",
+        optimizer="adam",
+    ),
+    # Ours, chosen by measurement on a simulated TX2-90L residual field (2,548 / 546 poses,
+    # noise 0.012 mm, 0.005 deg): batches of 64 at a high learning rate with warm-up + cosine
+    # decay, decoupled weight decay and an average of the weights (EMA) — about 6x faster
+    # than "paper" and more accurate. The orientation branch converges within ~10 epochs.
+    "default": TrainConfig(
+        batch_size=64,
+        lr_pos=1e-2,
+        lr_rot=3e-3,
+        weight_decay_pos=0.5,
+        weight_decay_rot=0.5,
+        max_epochs=60,
+        max_epochs_rot=12,
+        patience=20,
+        lr_schedule="cosine",
+        lr_final=0.2,
+        warmup_epochs=3,
+        optimizer="adamw",
+        ema_decay=0.999,
+    ),
+}
+
+
+def resolve_config(preset: str | None = None, params: dict | None = None) -> TrainConfig:
+    """The settings of ``preset`` (``"default"`` when None) with ``params`` overriding single keys."""
+    name = "default" if preset is None else preset
+    if name not in PRESETS:
+        raise ArmcalError(f"unknown training preset {name!r}; choose one of {', '.join(PRESETS)}")
+    base = PRESETS[name]
+    return TrainConfig.from_dict(params, base=base) if params else base
+
+
+# --- losses (per-pose mean, eq. 15–17) -----------------------------------------------------
+
+
+def position_l1_loss(dP_pred: torch.Tensor, dP_true: torch.Tensor) -> torch.Tensor:
+    """Eq. 15: ``mean_i ‖P_pred − P‖₁`` in mm (``P_t`` cancels, so residuals suffice)."""
+    return (dP_pred - dP_true).abs().sum(-1).mean()
+
+
+def orientation_frobenius_loss(dR_pred: torch.Tensor, dR_true: torch.Tensor) -> torch.Tensor:
+    """Eq. 16: ``mean_i ‖R_pred − R‖_F = mean_i ‖ΔR_pred − R·R_tᵀ‖_F``."""
+    return torch.linalg.matrix_norm(dR_pred - dR_true).mean()
+
+
+def pose_l1_loss(dP_pred, dR_pred, dP_true, R_t, R_true) -> torch.Tensor:
+    """Eq. 17: ``mean_i Σ|T_pred − T|`` over the 4×4 pose (positions mm; the last row cancels)."""
+    loss = (dP_pred - dP_true).abs().sum(-1)
+    if dR_pred is not None:
+        loss = loss + (dR_pred @ R_t - R_true).abs().sum((-2, -1))
+    return loss.mean()
+
+
+# --- input checks ----------------------------------------------------------------------------
+
+
+def _array(x, name: str, shape_tail: tuple, n: int | None) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim != 1 + len(shape_tail) or tuple(a.shape[1:]) != shape_tail or (n is not None and a.shape[0] != n):
+        want = f"({n if n is not None else 'N'}, {', '.join(map(str, shape_tail))})"
+        raise DataError(f"{name}: expected an array of shape {want}, found {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise DataError(f"{name}: contains NaN or inf; drop or fix those poses before training")
+    return a
+
+
+def _check_split(tag, q, Pt, Rt, P, R, orientation: bool):
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[0] < 1:
+        raise DataError(f"q_{tag}: expected joint angles of shape (N, n_joints) in rad with N >= 1, found {q.shape}")
+    q = _array(q, f"q_{tag}", (q.shape[1],), None)
+    n = len(q)
+    Pt = _array(Pt, f"Pt_{tag}", (3,), n)
+    P = _array(P, f"P_{tag}", (3,), n)
+    if orientation:
+        if R is None or Rt is None:
+            raise DataError(f"R_{tag} / Rt_{tag}: the training set has orientations, so both are needed here too (or pass R_train=None for position-only)")
+        Rt = _array(Rt, f"Rt_{tag}", (3, 3), n)
+        R = _array(R, f"R_{tag}", (3, 3), n)
+    elif R is not None:
+        raise DataError(f"R_{tag}: given, but R_train is None (position-only); pass None for both")
+    return q, Pt, Rt, P, R
+
+
+# --- scalers and the stage loop ---------------------------------------------------------------
+
+
+def _fit_scalers(net: ResidualNetworks, x_raw: torch.Tensor, dP: torch.Tensor, dR: torch.Tensor | None) -> None:
+    """Input scaler, ``ΔP`` scaler and the orientation reference ``R0`` / spread ``S`` from training targets."""
+    x_mean = x_raw.mean(0)
+    x_std = x_raw.std(0, unbiased=False)
+    x_std = torch.where(x_std < 1e-8, torch.ones_like(x_std), x_std)
+    p_mean = dP.mean(0)
+    p_std = dP.std(0, unbiased=False).clamp_min(1e-6)
+    net.set_scalers(x_mean, x_std, p_mean, p_std)
+    if dR is not None and net.orientation is not None:
+        R0 = chordal_mean(dR)
+        S = dR.std(0, unbiased=False)
+        rms = float(torch.sqrt((S * S).mean()))
+        net.orientation.set_reference(R0, S.clamp_min(max(0.1 * rms, 1e-9)))
+
+
+def _make_optimizer(groups, cfg: TrainConfig):
+    cls = torch.optim.AdamW if cfg.optimizer == "adamw" else torch.optim.Adam
+    try:
+        return cls(groups, fused=True)  # one kernel for all parameters: ~25 % faster steps on CPU
+    except (RuntimeError, TypeError):
+        return cls(groups)
+
+
+def _lr_lambda(cfg: TrainConfig, max_epochs: int, steps_per_epoch: int):
+    total = max_epochs * steps_per_epoch
+    warm = cfg.warmup_epochs * steps_per_epoch
+
+    def f(step: int) -> float:
+        if warm and step < warm:
+            return (step + 1) / warm
+        t = min(1.0, (step - warm) / max(1, total - warm))
+        return cfg.lr_final + (1.0 - cfg.lr_final) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+    return f
+
+
+def _evaluate(loss_fn, x: torch.Tensor, targets: tuple) -> float:
+    n = x.shape[0]
+    total = 0.0
+    with torch.no_grad():
+        for start in range(0, n, _EVAL_CHUNK):
+            sl = slice(start, start + _EVAL_CHUNK)
+            total += float(loss_fn(x[sl], *(t[sl] for t in targets))) * min(_EVAL_CHUNK, n - start)
+    return total / n
+
+
+class _WeightAverage:
+    """Exponential moving average of parameters, swappable into the live parameters."""
+
+    def __init__(self, params, decay: float):
+        self.params = list(params)
+        self.shadow = [p.detach().clone() for p in self.params]
+        self.decay = decay
+        self.steps = 0
+
+    def update(self) -> None:
+        d = min(self.decay, (1 + self.steps) / (10 + self.steps))
+        self.steps += 1
+        with torch.no_grad():
+            for s, p in zip(self.shadow, self.params):
+                s.lerp_(p, 1.0 - d)
+
+    def swap(self) -> None:
+        with torch.no_grad():
+            for s, p in zip(self.shadow, self.params):
+                tmp = p.detach().clone()
+                p.copy_(s)
+                s.copy_(tmp)
+
+
+def _improved(score: float, best: float, min_delta: float) -> bool:
+    """Whether ``score`` beats ``best`` by more than the relative margin ``min_delta``."""
+    if not math.isfinite(score):
+        return False
+    return not math.isfinite(best) or score < best - min_delta * abs(best)
+
+
+def _run_stage(name, loss_name, modules, groups, loss_fn, train, val, cfg: TrainConfig, max_epochs: int, gen, progress) -> dict:
+    """Mini-batch training of ``modules`` on ``loss_fn`` with early stopping; restores the best epoch."""
+    t0 = time.perf_counter()
+    x_tr, tg_tr = train
+    n = x_tr.shape[0]
+    bs = min(cfg.batch_size, n)
+    steps = math.ceil(n / bs)
+    params = [p for m in modules for p in m.parameters()]
+    for p in params:
+        p.requires_grad_(True)
+    opt = _make_optimizer(groups, cfg)
+    sched = plateau = None
+    if cfg.lr_schedule == "cosine":
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, _lr_lambda(cfg, max_epochs, steps))
+    elif cfg.lr_schedule == "plateau":
+        plateau = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=max(1, cfg.patience // 3))
+    ema = _WeightAverage(params, cfg.ema_decay) if cfg.ema_decay > 0 else None
+    train_hist, val_hist = [], []
+    best, best_epoch, best_state = math.inf, 0, None
+    for epoch in range(1, max_epochs + 1):
+        for m in modules:
+            m.train()
+        perm = torch.randperm(n, generator=gen)
+        running = 0.0
+        for k in range(steps):
+            idx = perm[k * bs : (k + 1) * bs]
+            loss = loss_fn(x_tr[idx], *(t[idx] for t in tg_tr))
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if sched is not None:
+                sched.step()
+            if ema is not None:
+                ema.update()
+            running += float(loss.detach()) * len(idx)
+        train_hist.append(running / n)
+        for m in modules:
+            m.eval()
+        if ema is not None:
+            ema.swap()  # evaluate (and keep) the averaged weights
+        if val is not None:
+            score = _evaluate(loss_fn, *val)
+            val_hist.append(score)
+        else:
+            score = train_hist[-1]
+        if _improved(score, best, cfg.min_delta):
+            best, best_epoch = score, epoch
+            best_state = [copy.deepcopy(m.state_dict()) for m in modules]
+        if ema is not None:
+            ema.swap()
+        if plateau is not None:
+            plateau.step(score)
+        if progress is not None:
+            progress(name, epoch, max_epochs)
+        if epoch - best_epoch >= cfg.patience:
+            break
+    if best_state is None:
+        raise ArmcalError(f"training stage {name}: the loss was never finite; check the data for outliers or lower the learning rate")
+    for m, s in zip(modules, best_state):
+        m.load_state_dict(s)
+        m.eval()
+    return {"name": name, "loss": loss_name, "train": train_hist, "val": val_hist, "best_epoch": best_epoch, "seconds": time.perf_counter() - t0}
+
+
+def _freeze(module) -> None:
+    if module is not None:
+        module.eval()
+        for p in module.parameters():
+            p.requires_grad_(False)
+
+
+def fit_residuals(
+    q_train,
+    Pt_train,
+    Rt_train,
+    P_train,
+    R_train,
+    q_val=None,
+    Pt_val=None,
+    Rt_val=None,
+    P_val=None,
+    R_val=None,
+    config: TrainConfig | dict | None = None,
+    mode: str = "decoupled",
+    progress: Callable[[str, int, int], None] | None = None,
+) -> tuple[ResidualNetworks, dict]:
+    """Train the residual networks on skeleton poses and measured poses (robot base frame).
+
+    Args:
+        q_train: (N, 6) joint angles, rad.
+        Pt_train, Rt_train: (N, 3) mm and (N, 3, 3) skeleton pose (``Rt`` may be None when
+            position-only).
+        P_train, R_train: (N, 3) mm and (N, 3, 3) measured pose; ``R_train=None`` trains a
+            position-only model (no orientation branch).
+        q_val … R_val: the validation split in the same form (used for early stopping); all
+            None to stop on the training loss instead.
+        config: a :class:`TrainConfig`, a dict of overrides of the ``"default"`` preset, or
+            None for the ``"default"`` preset.
+        mode: ``"decoupled"`` (the paper's two stages) or ``"coupled"`` (eq. 17, Table 3 ablation).
+        progress: optional ``callable(stage_name, epoch, max_epochs)`` called after each epoch.
+    Returns:
+        ``(networks, history)``: the trained :class:`ResidualNetworks` (eval mode, best
+        weights of each stage) and ``{"mode", "config", "stages": [{"name", "loss", "train",
+        "val", "best_epoch", "seconds"}, ...]}`` where ``best_epoch`` is 1-based
+        (``train[best_epoch - 1]``) and the losses are per-pose means (mm for L1).
+    """
+    if mode not in MODES:
+        raise ArmcalError(f"training mode: expected one of {', '.join(MODES)}, found {mode!r}")
+    cfg = config if isinstance(config, TrainConfig) else resolve_config(None, config)
+    orientation = R_train is not None
+    q_tr, Pt_tr, Rt_tr, P_tr, R_tr = _check_split("train", q_train, Pt_train, Rt_train, P_train, R_train, orientation)
+    val_given = [v is not None for v in (q_val, Pt_val, P_val)]
+    if any(val_given) and not all(val_given):
+        raise DataError("validation split: give q_val, Pt_val and P_val together (and Rt_val, R_val with orientations), or none of them")
+    has_val = all(val_given)
+    if has_val:
+        q_va, Pt_va, Rt_va, P_va, R_va = _check_split("val", q_val, Pt_val, Rt_val, P_val, R_val, orientation)
+        if q_va.shape[1] != q_tr.shape[1]:
+            raise DataError(f"q_val: expected {q_tr.shape[1]} joints like q_train, found {q_va.shape[1]}")
+
+    threads = torch.get_num_threads()
+    try:
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
+        net, stages = _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, (q_va, Pt_va, Rt_va, P_va, R_va) if has_val else None, cfg, mode, progress)
+    finally:
+        torch.set_num_threads(threads)
+    return net, {"mode": mode, "config": cfg.to_dict(), "stages": stages}
+
+
+def _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, val, cfg: TrainConfig, mode: str, progress):
+    """The body of :func:`fit_residuals` on checked float64 arrays."""
+    orientation = R_tr is not None
+    has_val = val is not None
+    t = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.seed)
+        gen = torch.Generator().manual_seed(cfg.seed)
+        net = ResidualNetworks(
+            n_joints=q_tr.shape[1],
+            hidden_pos=cfg.hidden_pos,
+            hidden_rot=cfg.hidden_rot,
+            dropout_pos=cfg.dropout_pos,
+            dropout_rot=cfg.dropout_rot,
+            orientation=orientation,
+        )
+
+        def split(q, Pt, Rt, P, R):
+            dP = t(P - Pt)
+            dR = t(R @ np.swapaxes(Rt, -1, -2)) if orientation else None
+            return t(q), dP, t(Rt), t(R), dR
+
+        q_tr_t, dP_tr, Rt_tr_t, R_tr_t, dR_tr = split(q_tr, Pt_tr, Rt_tr, P_tr, R_tr)
+        _fit_scalers(net, encode_joints(q_tr_t), dP_tr, dR_tr)
+        x_tr = net.features(q_tr_t)
+        if has_val:
+            q_va_t, dP_va, Rt_va_t, R_va_t, dR_va = split(*val)
+            x_va = net.features(q_va_t)
+
+        pos_group = {"params": list(net.position.parameters()), "lr": cfg.lr_pos, "weight_decay": cfg.weight_decay_pos}
+        rot_group = None
+        if orientation:
+            rot_group = {"params": list(net.orientation.parameters()), "lr": cfg.lr_rot, "weight_decay": cfg.weight_decay_rot}
+
+        stages = []
+        if mode == "decoupled":
+            _freeze(net.orientation)
+            stages.append(
+                _run_stage(
+                    "position", "L1 (mm)", [net.position], [pos_group],
+                    lambda x, dP: position_l1_loss(net.position_from_features(x), dP),
+                    (x_tr, (dP_tr,)), (x_va, (dP_va,)) if has_val else None, cfg, cfg.max_epochs, gen, progress,
+                )
+            )
+            _freeze(net.position)
+            if orientation:
+                stages.append(
+                    _run_stage(
+                        "orientation", "Frobenius", [net.orientation], [rot_group],
+                        lambda x, dR: orientation_frobenius_loss(net.orientation(x), dR),
+                        (x_tr, (dR_tr,)), (x_va, (dR_va,)) if has_val else None, cfg,
+                        cfg.max_epochs_rot or cfg.max_epochs, gen, progress,
+                    )
+                )
+        else:
+            if orientation:
+                modules, groups = [net.position, net.orientation], [pos_group, rot_group]
+
+                def loss_fn(x, dP, Rt, R):
+                    return pose_l1_loss(net.position_from_features(x), net.orientation(x), dP, Rt, R)
+
+                tr, va = (x_tr, (dP_tr, Rt_tr_t, R_tr_t)), ((x_va, (dP_va, Rt_va_t, R_va_t)) if has_val else None)
+            else:
+                modules, groups = [net.position], [pos_group]
+
+                def loss_fn(x, dP):
+                    return pose_l1_loss(net.position_from_features(x), None, dP, None, None)
+
+                tr, va = (x_tr, (dP_tr,)), ((x_va, (dP_va,)) if has_val else None)
+            stages.append(_run_stage("coupled", "L1 pose (mm)", modules, groups, loss_fn, tr, va, cfg, cfg.max_epochs, gen, progress))
+
+    for p in net.parameters():
+        p.requires_grad_(True)
+    return net.eval(), stages
