@@ -1,0 +1,311 @@
+"""Hyper-parameter search of the hybrid calibrator (section 4.4, Tables 6 and 7, Fig. 12).
+
+Optuna's TPE sampler searches the space of Table 6 (:data:`SEARCH_SPACE`, mapped onto
+:class:`~armcal.training.TrainConfig` keys). A trial trains a ``hybrid`` calibrator (LM prior)
+on the training part of a seeded 70 / 15 / 15 split, stopping early on the validation part, and
+scores it on that validation part with eq. 18 (:func:`tuning_objective`)::
+
+    E = 1/N_v Σ_i ( ‖P_pred,i − P_i‖₁ + 0.1 · arccos((tr(R_pred,i · R_iᵀ) − 1) / 2) )
+
+(mm and rad; ‖·‖₁ the sum of the absolute coordinate errors). The best trial is trained again
+and re-scored on the held-out test part.
+
+The study lives in an Optuna storage (a database URL; SQLite ``sqlite:///OUT/study.db`` by
+default) and is opened with ``load_if_exists=True``: a run resumes an existing study, and several
+processes started on one storage and study name share it (give each its own ``worker`` so their
+samplers draw different points). A study remembers the data, split seed and settings it was
+created with and refuses a run on anything else.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ArmcalError
+from .measurements import Measurements
+
+__all__ = ["SEARCH_SPACE", "ORIENTATION_WEIGHT", "suggest_params", "tuning_objective", "default_storage", "data_fingerprint", "open_study", "TuneResult", "tune", "trials_frame"]
+
+SEARCH_SPACE: dict[str, tuple[str, float, float]] = {
+    "batch_size": ("int", 16, 64),
+    "lr_pos": ("log", 1e-5, 1e-3),
+    "lr_rot": ("log", 1e-5, 1e-3),
+    "weight_decay_pos": ("log", 1e-6, 1e-3),
+    "weight_decay_rot": ("log", 1e-6, 1e-3),
+    "dropout_pos": ("float", 0.0, 0.5),
+    "dropout_rot": ("float", 0.0, 0.5),
+}
+"""Table 6: ``TrainConfig`` key → (kind, low, high); ``int`` and ``float`` uniform, ``log`` log-uniform."""
+
+ORIENTATION_WEIGHT = 0.1
+"""Weight of the rotation angle (rad) against the L1 position error (mm) in eq. 18."""
+
+
+def suggest_params(trial) -> dict:
+    """One point of :data:`SEARCH_SPACE` drawn by an Optuna trial (TrainConfig keys)."""
+    out = {}
+    for name, (kind, lo, hi) in SEARCH_SPACE.items():
+        if kind == "int":
+            out[name] = trial.suggest_int(name, int(lo), int(hi))
+        else:
+            out[name] = trial.suggest_float(name, lo, hi, log=(kind == "log"))
+    return out
+
+
+def tuning_objective(P_pred, R_pred, P, R, weight: float = ORIENTATION_WEIGHT) -> float:
+    """Eq. 18: mean over poses of ``‖P_pred − P‖₁`` (mm) ``+ weight · angle(R_pred · Rᵀ)`` (rad).
+
+    Args:
+        P_pred, P: (N, 3) positions, mm.
+        R_pred, R: (N, 3, 3) rotations, or None (position-only: the angle term is dropped).
+    The cosine is clamped to [-1, 1] before the arccos.
+    """
+    P_pred = np.asarray(P_pred, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    if P_pred.shape != P.shape or P.ndim != 2 or P.shape[1] != 3 or len(P) == 0:
+        raise ArmcalError(f"tuning_objective: expected two (N, 3) position arrays with N >= 1, found {P_pred.shape} and {P.shape}")
+    e = np.abs(P_pred - P).sum(-1)
+    if R is not None and R_pred is not None:
+        tr = np.einsum("nij,nij->n", np.asarray(R_pred, dtype=np.float64), np.asarray(R, dtype=np.float64))  # tr(R_pred · Rᵀ)
+        e = e + weight * np.arccos(np.clip((tr - 1.0) / 2.0, -1.0, 1.0))
+    return float(e.mean())
+
+
+def default_storage(out_dir) -> str:
+    """``sqlite:///OUT/study.db`` (absolute path)."""
+    return f"sqlite:///{(Path(out_dir).resolve() / 'study.db').as_posix()}"
+
+
+def data_fingerprint(data: Measurements) -> str:
+    """SHA-256 (first 16 hex digits) of the joints, positions and rotations of a campaign."""
+    h = hashlib.sha256()
+    for a in (data.q, data.position, data.rotation):
+        if a is not None:
+            h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    h.update("|".join(map(str, data.session.tolist() + data.target.tolist())).encode())
+    return h.hexdigest()[:16]
+
+
+def _storage(url: str):
+    import optuna
+    import sqlalchemy.exc
+
+    kwargs = {"connect_args": {"timeout": 120}} if url.startswith("sqlite") else {}
+    last = None
+    for attempt in range(8):  # processes starting together on a fresh database race to create its tables
+        try:
+            return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+        except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.IntegrityError) as exc:
+            last = exc
+            time.sleep(0.2 * (attempt + 1))
+        except (sqlalchemy.exc.ArgumentError, ValueError, ModuleNotFoundError) as exc:
+            raise ArmcalError(f"--storage {url}: not a usable database URL ({exc}); use e.g. sqlite:///study.db") from None
+    raise ArmcalError(f"--storage {url}: cannot open the database ({last}); check the path and permissions")
+
+
+def open_study(storage: str, study_name: str, *, seed: int, worker: int, settings: dict):
+    """Create or load the study ``study_name`` on ``storage`` (TPE sampler, minimise).
+
+    ``settings`` (data fingerprint, split seed, preset …) is stored with a new study; loading a
+    study created with other settings raises :class:`ArmcalError`. The sampler is seeded from
+    ``seed``, ``worker`` and the number of trials the study already has.
+    """
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    st = _storage(storage)
+    probe = optuna.create_study(storage=st, study_name=study_name, direction="minimize", load_if_exists=True)
+    known = probe.user_attrs.get("armcal")
+    if known is None:
+        probe.set_user_attr("armcal", settings)
+    elif known != settings:
+        diff = sorted(k for k in set(known) | set(settings) if known.get(k) != settings.get(k))
+        raise ArmcalError(f"study {study_name!r} on {storage} was created with other {', '.join(diff)}; resume it with the same data and options, or choose another --study")
+    if probe.direction != optuna.study.StudyDirection.MINIMIZE:
+        raise ArmcalError(f"study {study_name!r} maximises; armcal's tuning studies minimise eq. 18: choose another --study")
+    state = np.random.SeedSequence([int(seed), int(worker), len(probe.trials)]).generate_state(1)[0]
+    sampler = optuna.samplers.TPESampler(seed=int(state))
+    return optuna.load_study(storage=st, study_name=study_name, sampler=sampler)
+
+
+def trials_frame(study):
+    """One row per trial: ``number, state, value, <search keys>, duration_s`` and the trial's
+    validation metrics (``val_position_rmse_mm``, ``val_orientation_rmse_deg``)."""
+    import pandas as pd
+
+    rows = []
+    for t in study.get_trials(deepcopy=False):
+        row = {"number": t.number, "state": t.state.name, "value": t.value if t.value is not None else float("nan")}
+        row.update({k: t.params.get(k, float("nan")) for k in SEARCH_SPACE})
+        dur = t.duration
+        row["duration_s"] = dur.total_seconds() if dur is not None else float("nan")
+        for k in ("val_position_rmse_mm", "val_orientation_rmse_deg", "worker"):
+            row[k] = t.user_attrs.get(k, float("nan"))
+        rows.append(row)
+    cols = ["number", "state", "value", *SEARCH_SPACE, "duration_s", "val_position_rmse_mm", "val_orientation_rmse_deg", "worker"]
+    return pd.DataFrame(rows, columns=cols)
+
+
+@dataclass
+class TuneResult:
+    study_name: str
+    storage: str
+    best_params: dict
+    best_value: float
+    best_trial: int
+    test: dict
+    n_trials: int
+    n_added: int
+    paths: list
+
+    def summary(self) -> str:
+        p, o = self.test["position_mm"], self.test.get("orientation_deg")
+        tuned = ", ".join(f"{k}={self.best_params[k]:.3g}" for k in SEARCH_SPACE)
+        lines = [
+            f"study {self.study_name}: {self.n_trials} finished trials ({self.n_added} added by this run); best trial {self.best_trial}, validation objective (eq. 18) {self.best_value:.4f}",
+            f"best: {tuned}",
+            f"test: objective {self.test['objective']:.4f}, position rmse {p['rmse']:.4f} mm" + (f", orientation rmse {o['rmse']:.4f} deg" if o else ""),
+            f"wrote {', '.join(str(x) for x in self.paths)}",
+        ]
+        return "\n".join(lines)
+
+
+def _config(preset: str | None, params: dict, max_epochs: int | None, seed: int):
+    from .training import TrainConfig, resolve_config
+
+    cfg = resolve_config(preset, params)
+    over = {"seed": int(seed)}
+    if max_epochs is not None:
+        over["max_epochs"] = int(max_epochs)
+    return TrainConfig.from_dict(over, base=cfg)
+
+
+class _Fitter:
+    """Fits the trials' hybrid calibrators; every trial has the same skeleton, so the joint-error
+    model the first fit chose on validation is passed to the later ones (one LM fit each, not three)."""
+
+    def __init__(self, robot, fit_data: Measurements, val_fraction: float, seed: int):
+        self.robot, self.fit_data, self.val_fraction, self.seed = robot, fit_data, val_fraction, seed
+        self.identification = None
+
+    def __call__(self, cfg):
+        from .calibrator import Calibrator
+
+        params = {k: v for k, v in cfg.to_dict().items() if k != "num_threads"}
+        cal = Calibrator(self.robot, method="hybrid", prior="lm", params=params, identification=self.identification, seed=self.seed, val_fraction=self.val_fraction, keep_better=False)
+        cal.fit(self.fit_data)
+        choice = getattr(cal, "joint_error_choice_", None)
+        if self.identification is None and isinstance(choice, dict) and "chosen" in choice:
+            self.identification = {"joint_errors": choice["chosen"]}
+        return cal
+
+
+def _score(cal, part: Measurements) -> tuple[float, dict]:
+    P, R = cal.predict(part.q, part.session, part.target)
+    R = R if part.has_orientation else None
+    return tuning_objective(P, R, part.position, part.rotation), cal.score(part)
+
+
+def tune(
+    data: Measurements,
+    robot,
+    *,
+    trials: int,
+    study_name: str,
+    out_dir,
+    storage: str | None = None,
+    seed: int = 0,
+    worker: int = 0,
+    preset: str | None = "paper",
+    max_epochs: int | None = None,
+    progress: bool = False,
+) -> TuneResult:
+    """Add ``trials`` trials to the study, then write ``best.json``, ``trials.csv`` and Fig. 12.
+
+    Args:
+        data: the campaign; split 70 / 15 / 15 with ``seed``.
+        robot: nominal robot.
+        trials: trials this call adds.
+        study_name, storage: the Optuna study and its database URL (default :func:`default_storage`).
+        out_dir: output directory.
+        seed: seeds the split, the networks (every trial the same) and the sampler.
+        worker: number of this process among those sharing the study (seeds its sampler).
+        preset: settings outside the search space (``"paper"``: Adam, constant learning rate).
+        max_epochs: cap on epochs per stage (quick runs).
+        progress: Optuna's progress bar on stderr.
+    Returns:
+        a :class:`TuneResult`; ``best.json`` holds ``{"params": {TrainConfig keys}, "value",
+        "trial", "test": {error report + "objective"}, ...}`` and is accepted by
+        ``armcal calibrate --params``.
+    """
+    import optuna
+
+    from ._io import atomic_path
+    from .compare import calibration_split, experiment_split
+    from .data import write_table
+    from .robot import load_robot
+    from .training import PRESETS
+
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ArmcalError(f"trials must be a positive integer, found {trials!r}")
+    if preset is not None and preset not in PRESETS:
+        raise ArmcalError(f"unknown training preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    robot = load_robot(robot)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    storage = storage or default_storage(out)
+    train, val, test = experiment_split(data, None, seed)
+    fit_data, val_fraction = calibration_split(train, val, seed)
+    _config(preset, {}, max_epochs, seed)  # reject bad settings before touching the study
+    settings = {"data": data_fingerprint(data), "n": int(data.n), "seed": int(seed), "robot": robot.name, "preset": preset, "max_epochs": max_epochs}
+    study = open_study(storage, study_name, seed=seed, worker=worker, settings=settings)
+    fit = _Fitter(robot, fit_data, val_fraction, seed)
+
+    def objective(trial):
+        cfg = _config(preset, suggest_params(trial), max_epochs, seed)
+        cal = fit(cfg)
+        value, rep = _score(cal, val)
+        trial.set_user_attr("val_position_rmse_mm", rep["position_mm"]["rmse"])
+        if rep["orientation_deg"]:
+            trial.set_user_attr("val_orientation_rmse_deg", rep["orientation_deg"]["rmse"])
+        trial.set_user_attr("worker", int(worker))
+        return value
+
+    study.optimize(objective, n_trials=trials, show_progress_bar=progress, gc_after_trial=False)
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        raise ArmcalError(f"study {study_name!r} has no finished trial; see the failed trials in {storage}")
+    best = min(done, key=lambda t: t.value)
+    cfg = _config(preset, {k: best.params[k] for k in SEARCH_SPACE}, max_epochs, seed)
+    cal = fit(cfg)
+    test_value, test_rep = _score(cal, test)
+    params = {k: v for k, v in cfg.to_dict().items() if k not in ("seed", "num_threads")}
+    doc = {
+        "params": params,
+        "value": float(best.value),
+        "trial": int(best.number),
+        "test": {**test_rep, "objective": test_value},
+        "objective": "eq. 18: mean of L1 position error (mm) + 0.1 * rotation angle (rad), validation part",
+        "study": study_name,
+        "storage": storage,
+        "n_trials": len(done),
+        "split": {"train": train.n, "val": val.n, "test": test.n, "seed": int(seed)},
+        "preset": preset,
+    }
+    paths = [out / "best.json", out / "trials.csv"]
+    with atomic_path(out / "best.json") as tmp:
+        tmp.write_text(json.dumps(doc, indent=1))
+    df = trials_frame(study)
+    write_table(df, out / "trials.csv")
+    from . import figures
+
+    ok = df[df["state"] == "COMPLETE"]
+    paths.append(Path(figures.lr_objective_plot(ok[["lr_pos", "lr_rot", "value"]].reset_index(drop=True), out / "lr_objective.png")))
+    return TuneResult(study_name, storage, params, float(best.value), int(best.number), doc["test"], len(done), trials, paths)
