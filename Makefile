@@ -15,6 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 test: $(STAMP)
+	sh scripts/install-chromium.sh
 	$(PY) -m pytest
 
 demo: $(STAMP)
