@@ -289,6 +289,16 @@ def _make_optimizer(groups, cfg: TrainConfig):
         return cls(groups)
 
 
+def _scale_gradients(opt) -> None:
+    """Multiply each parameter group's gradients by its ``grad_scale``."""
+    for group in opt.param_groups:
+        scale = group.get("grad_scale", 1.0)
+        if scale != 1.0:
+            for p in group["params"]:
+                if p.grad is not None:
+                    p.grad.mul_(scale)
+
+
 def _lr_lambda(cfg: TrainConfig, max_epochs: int, steps_per_epoch: int):
     total = max_epochs * steps_per_epoch
     warm = cfg.warmup_epochs * steps_per_epoch
@@ -372,6 +382,7 @@ def _run_stage(name, loss_name, modules, groups, loss_fn, train, val, cfg: Train
             loss = loss_fn(x_tr[idx], *(t[idx] for t in tg_tr))
             opt.zero_grad(set_to_none=True)
             loss.backward()
+            _scale_gradients(opt)
             opt.step()
             if sched is not None:
                 sched.step()
@@ -502,10 +513,21 @@ def _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, val, cfg: TrainConfig, mode: str, progr
             q_va_t, dP_va, Rt_va_t, R_va_t, dR_va = split(*val)
             x_va = net.features(q_va_t)
 
-        pos_group = {"params": list(net.position.parameters()), "lr": cfg.lr_pos, "weight_decay": cfg.weight_decay_pos}
+        # The branches emit standardised outputs (ΔP / p_std, (M − R0) / S), which shrinks
+        # the loss gradients by the output spread. Dividing the gradients by that spread
+        # restores the scale of a network that emits mm / matrix entries directly, as in the
+        # paper, so the L2 weight decay of Table 7 ("adam") keeps its meaning. Adam's steps
+        # themselves do not depend on the gradient scale.
+        pos_group = {
+            "params": list(net.position.parameters()), "lr": cfg.lr_pos, "weight_decay": cfg.weight_decay_pos,
+            "grad_scale": 1.0 / float(net.p_std.mean()),
+        }
         rot_group = None
         if orientation:
-            rot_group = {"params": list(net.orientation.parameters()), "lr": cfg.lr_rot, "weight_decay": cfg.weight_decay_rot}
+            rot_group = {
+                "params": list(net.orientation.parameters()), "lr": cfg.lr_rot, "weight_decay": cfg.weight_decay_rot,
+                "grad_scale": 1.0 / float(torch.sqrt((net.orientation.S**2).mean())),
+            }
 
         stages = []
         if mode == "decoupled":
