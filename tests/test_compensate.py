@@ -1,0 +1,389 @@
+"""Compensated joints: Jacobians, the DLS step, geometric IK, pose and program compensation,
+refusals, the output file and the ``armcal compensate`` command."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from armcal.calibrator import Calibrator
+from armcal.cli import main as armcal
+from armcal.compensate import (
+    STATUSES,
+    compensate_poses,
+    compensate_program,
+    configuration_sign,
+    dls_step,
+    geometric_jacobian,
+    model_jacobian,
+    nominal_ik,
+    reach_bound,
+    skeleton_jacobian,
+    write_compensation,
+)
+from armcal.data import Targets, write_poses
+from armcal.kinematics import forward_kinematics, forward_kinematics_naive
+from armcal.robot import load_robot
+from armcal.rotations import so3_log
+from armcal.simulate import sample_joints, simulate, true_pose
+
+ROBOT = "staubli_tx2_90l"
+
+
+def _well_conditioned(q, dh, convention, ratio=2e-2):
+    """Rows of q whose 6×6 Jacobian (orientation rows × 1000 mm) has σ_min/σ_max ≥ ratio."""
+    T, links = forward_kinematics(torch.as_tensor(q), dh, convention, return_links=True)
+    J = geometric_jacobian(links, T[:, :3, 3], convention).numpy()
+    J[:, 3:] *= 1000.0
+    s = np.linalg.svd(J, compute_uv=False)
+    return s[:, -1] >= ratio * s[:, 0]
+
+
+def _joints(robot, n, seed, margin_deg=10.0):
+    """Random joints inside the limits (with a margin) and away from singularities."""
+    rng = np.random.default_rng(seed)
+    lim = robot.limits()
+    lo = np.maximum(lim[:, 0], -math.pi) + math.radians(margin_deg)
+    hi = np.minimum(lim[:, 1], math.pi) - math.radians(margin_deg)
+    q = lo + (hi - lo) * rng.random((4 * n, 6))
+    q = q[_well_conditioned(q, robot.dh_table(), robot.convention)]
+    return q[:n]
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return load_robot(ROBOT)
+
+
+@pytest.fixture(scope="module")
+def campaign(robot):
+    return simulate(robot, "realistic", 400, seed=3)
+
+
+@pytest.fixture(scope="module")
+def lm_cal(robot, campaign):
+    meas, _ = campaign
+    return Calibrator(robot, method="lm", identification={"joint_errors": "none"}).fit(meas)
+
+
+@pytest.fixture(scope="module")
+def hybrid_cal(robot, campaign):
+    meas, _ = campaign
+    params = {"max_epochs": 3, "hidden_pos": [32, 16], "hidden_rot": [32, 16], "batch_size": 64}
+    return Calibrator(robot, method="hybrid", params=params, identification={"joint_errors": "none"}, keep_better=False).fit(meas)
+
+
+def _angle_deg(R1, R2):
+    return np.degrees(np.linalg.norm(so3_log(torch.as_tensor(R1 @ np.swapaxes(R2, -1, -2))).numpy(), axis=-1))
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure pieces
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_geometric_jacobian_matches_finite_differences(robot, convention):
+    dh = robot.dh_table().clone()
+    dh[1, 4] = math.radians(0.3)  # a Hayati beta
+    tool = np.eye(4)
+    tool[:3, 3] = [3.0, -4.0, 120.0]
+    q = _joints(robot, 4, seed=1)
+    _, J = skeleton_jacobian(torch.as_tensor(q), dh, convention, torch.as_tensor(tool))
+    h = 1e-6
+    for i in range(len(q)):
+        T0 = forward_kinematics_naive(q[i], dh.numpy(), convention, tool=tool)
+        for k in range(6):
+            dq = np.zeros(6)
+            dq[k] = h
+            Tp = forward_kinematics_naive(q[i] + dq, dh.numpy(), convention, tool=tool)
+            Tm = forward_kinematics_naive(q[i] - dq, dh.numpy(), convention, tool=tool)
+            v = (Tp[:3, 3] - Tm[:3, 3]) / (2 * h)
+            W = (Tp[:3, :3] - Tm[:3, :3]) / (2 * h) @ T0[:3, :3].T
+            w = np.array([W[2, 1], W[0, 2], W[1, 0]])
+            np.testing.assert_allclose(J[i, :3, k].numpy(), v, atol=1e-5)
+            np.testing.assert_allclose(J[i, 3:, k].numpy(), w, atol=1e-8)
+
+
+def test_model_jacobian_matches_geometric(robot):
+    q = torch.as_tensor(_joints(robot, 5, seed=2))
+    dh = robot.dh_table()
+    _, J_geo = skeleton_jacobian(q, dh, robot.convention)
+    _, J_ad = model_jacobian(lambda x: forward_kinematics(x, dh, robot.convention), q)
+    torch.testing.assert_close(J_ad, J_geo, atol=1e-10, rtol=0)
+
+
+def test_dls_step_square_and_wide():
+    rng = np.random.default_rng(0)
+    J = rng.normal(size=(3, 6, 6))
+    e = rng.normal(size=(3, 6))
+    dq = dls_step(torch.as_tensor(J), torch.as_tensor(e), torch.zeros(3)).numpy()
+    np.testing.assert_allclose(dq, np.linalg.solve(J, e[..., None])[..., 0], atol=1e-10)
+    Jw = J[:, :3]
+    dq = dls_step(torch.as_tensor(Jw), torch.as_tensor(e[:, :3]), torch.zeros(3)).numpy()
+    np.testing.assert_allclose(dq, np.einsum("nij,nj->ni", np.linalg.pinv(Jw), e[:, :3]), atol=1e-10)  # minimum norm
+    lam = 0.7
+    dq = dls_step(torch.as_tensor(J), torch.as_tensor(e), torch.full((3,), lam)).numpy()
+    ref = np.linalg.solve(np.swapaxes(J, 1, 2) @ J + lam * np.eye(6), np.einsum("nji,nj->ni", J, e)[..., None])[..., 0]
+    np.testing.assert_allclose(dq, ref, atol=1e-10)
+
+
+def test_reach_bound_and_configuration_sign(robot):
+    dh = robot.dh_table()
+    assert reach_bound(dh) == pytest.approx(50 + 500 + 50 + 550 + 100)
+    q = _joints(robot, 200, seed=3)
+    P = robot.fk(q, base=False, tool=False).numpy()[:, :3, 3]
+    assert np.all(np.linalg.norm(P, axis=1) <= reach_bound(dh))
+    # the TX2 wrist: flipping q5 through 0 (q4 + π, −q5, q6 + π is the same pose) flips det J
+    q2 = q.copy()
+    q2[:, 3] += math.pi
+    q2[:, 4] *= -1
+    q2[:, 5] += math.pi
+    np.testing.assert_allclose(robot.fk(q2, base=False, tool=False).numpy(), robot.fk(q, base=False, tool=False).numpy(), atol=1e-9)
+    assert np.all(configuration_sign(q, dh, robot.convention) == -configuration_sign(q2, dh, robot.convention))
+
+
+def test_nominal_ik_finds_in_limit_solutions(robot):
+    q = _joints(robot, 60, seed=4, margin_deg=2.0)
+    T = robot.fk(q).numpy()
+    ik = nominal_ik(robot, T)
+    assert ik.ok.all()
+    lim = robot.limits()
+    assert np.all((ik.q >= lim[:, 0]) & (ik.q <= lim[:, 1]))
+    T_ik = forward_kinematics_naive(ik.q[0], robot.dh_table().numpy(), robot.convention, tool=robot.tool_matrix())
+    np.testing.assert_allclose(T_ik, T[0], atol=1e-6)
+    np.testing.assert_allclose(robot.fk(ik.q).numpy()[:, :3, 3], T[:, :3, 3], atol=1e-6)
+    # from q0 it stays on q0's branch: back to the joints the poses came from
+    ik0 = nominal_ik(robot, T, q0=q + 0.05)
+    assert ik0.ok.all()
+    np.testing.assert_allclose(ik0.q, q, atol=1e-7)
+    # position only: 3 equations, the rest of the arm stays near the start
+    ikp = nominal_ik(robot, T, q0=q + 0.02, orientation=False)
+    np.testing.assert_allclose(robot.fk(ikp.q).numpy()[:, :3, 3], T[:, :3, 3], atol=1e-6)
+    assert np.all(np.isnan(ikp.orientation_deg))
+
+
+# ----------------------------------------------------------------------------------------------
+# Pose compensation
+
+
+def test_model_targets_are_met(hybrid_cal, robot):
+    """Targets the model itself predicts: the joints found reproduce them to < 1e-4 mm."""
+    cal = hybrid_cal
+    assert cal.networks_ is not None and cal.kept_["position"] == "network" and cal.kept_["orientation"] == "network"
+    q = _joints(robot, 40, seed=5)
+    P, R = cal.predict(q)
+    start = q + np.random.default_rng(0).normal(0.0, 0.01, q.shape)
+    res = compensate_poses(cal, Targets(position=P, rotation=R))  # no start joints: geometric IK first
+    assert (res.status == "ok").all(), res.reason[res.status != "ok"]
+    P2, R2 = cal.predict(res.q)
+    assert np.linalg.norm(P2 - P, axis=1).max() < 1e-4
+    assert _angle_deg(R, R2).max() < 1e-5
+    np.testing.assert_allclose(res.residual_mm, np.linalg.norm(P2 - P, axis=1), atol=1e-9)
+    with_start = compensate_poses(cal, Targets(position=P[:20], rotation=R[:20], q=start[:20]))
+    assert (with_start.status == "ok").all()
+    np.testing.assert_allclose(with_start.q, q[:20], atol=1e-5)  # back on the branch of the start
+    np.testing.assert_allclose(with_start.q_start, start[:20])
+    P3, _ = cal.predict(with_start.q)
+    assert np.linalg.norm(P3 - P[:20], axis=1).max() < 1e-4
+
+
+def test_jacobian_choices_reach_the_same_joints(hybrid_cal, robot):
+    q = _joints(robot, 10, seed=6)
+    P, R = hybrid_cal.predict(q)
+    tg = Targets(position=P, rotation=R, q=q + 0.02)
+    sols = {j: compensate_poses(hybrid_cal, tg, jacobian=j) for j in ("auto", "model", "skeleton")}
+    for j, r in sols.items():
+        assert r.ok.all(), j
+    np.testing.assert_allclose(sols["model"].q, sols["skeleton"].q, atol=1e-6)
+    np.testing.assert_allclose(sols["auto"].q, sols["model"].q, atol=1e-6)
+    assert sols["model"].iterations.max() <= 4  # Gauss–Newton on the model's own Jacobian
+
+
+def test_position_only_targets(hybrid_cal, robot):
+    q = _joints(robot, 10, seed=7)
+    P, _ = hybrid_cal.predict(q)
+    res = compensate_poses(hybrid_cal, Targets(position=P, q=q + 0.01))
+    assert res.ok.all()
+    assert np.all(np.isnan(res.residual_deg))
+    P2, _ = hybrid_cal.predict(res.q)
+    assert np.linalg.norm(P2 - P, axis=1).max() < 1e-4
+    assert np.abs(res.q - q).max() < 0.05  # minimum-norm steps: the arm stays near its start
+
+
+def test_tracker_frame_and_session(lm_cal, robot):
+    """Targets are in the tracker frame: the session's base frame maps them into the base frame."""
+    q = _joints(robot, 5, seed=8)
+    P, R = lm_cal.predict(q, session="default")
+    res = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q + 0.01), session="default")
+    assert res.ok.all()
+    Pb, _ = lm_cal.predict_base(res.q)
+    np.testing.assert_allclose(res.desired_base[:, :3, 3], Pb, atol=1e-4)
+    np.testing.assert_allclose(res.q, q, atol=1e-6)
+
+
+def test_unreachable_rows_are_refused_and_the_batch_goes_on(hybrid_cal, robot):
+    q = _joints(robot, 6, seed=9)
+    P, R = hybrid_cal.predict(q)
+    B = hybrid_cal.geometric_.bases[next(iter(hybrid_cal.geometric_.bases))]
+    P[2] = B[:3, :3] @ np.array([3000.0, 0.0, 500.0]) + B[:3, 3]  # 3 m from the robot base
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
+    assert res.status[2] == "unreachable"
+    assert "reach" in res.reason[2] and "3041" in res.reason[2]
+    assert np.isnan(res.q[2]).all()
+    others = np.delete(np.arange(6), 2)
+    assert (res.status[others] == "ok").all()
+    assert res.counts()["unreachable"] == 1 and res.counts()["ok"] == 5
+    s = res.summary_line()
+    assert s.startswith("compensated 5 of 6 targets; refused: unreachable 1; worst residual")
+    # a point inside the reach bound that no orientation can meet from its start: the solve stalls
+    far = q[:1].copy()
+    P4, R4 = hybrid_cal.predict(far)
+    P4 = P4 + 60.0 * (P4 - B[:3, 3]) / np.linalg.norm(P4 - B[:3, 3])  # beyond the arm, pushed outwards
+    r4 = compensate_poses(hybrid_cal, Targets(position=P4, rotation=R4, q=far))
+    assert r4.status[0] in ("unreachable", "branch_change")
+    assert r4.reason[0]
+
+
+def test_solution_outside_joint_limits_is_refused(hybrid_cal, robot):
+    lim_deg = math.degrees(robot.limits()[4, 1])  # joint 5: −115°…140°, no 2π alias inside the limits
+    q = _joints(robot, 3, seed=10)
+    q[:, 4] = math.radians(lim_deg - 5.0)
+    q[1, 4] = math.radians(lim_deg + 0.6)  # the pose needs joint 5 beyond its limit
+    P, R = hybrid_cal.predict(q)
+    start = q.copy()
+    start[1, 4] = math.radians(lim_deg - 0.2)
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R, q=start))
+    assert res.status[1] == "joint_limits"
+    assert "joint 5" in res.reason[1] and "140.00" in res.reason[1]
+    assert res.status[0] == "ok" and res.status[2] == "ok"
+    assert res.residual_mm[1] < 1e-4  # it did converge: refused for the limit alone
+
+
+def test_branch_changes_are_refused(hybrid_cal, robot):
+    q = _joints(robot, 3, seed=11)
+    q[:, 4] = np.where(np.abs(q[:, 4]) < 0.3, 0.5, q[:, 4])
+    P, R = hybrid_cal.predict(q)
+    start = q.copy()
+    start[0, 0] += math.radians(25.0)  # far from the solution: the solve moves joint 1 by 25°
+    # joint 5 just across the wrist singularity: a small move, but the wrist flips
+    q_flip = q[2:3].copy()
+    q_flip[0, 4] = math.radians(-2.0)
+    P[2], R[2] = (x[0] for x in hybrid_cal.predict(q_flip))
+    start[2] = q_flip[0]
+    start[2, 4] = math.radians(2.0)
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R, q=start))
+    assert res.status[0] == "branch_change" and "joint 1 moved" in res.reason[0]
+    assert res.status[1] == "ok"
+    assert res.status[2] == "branch_change" and "flips" in res.reason[2]
+    # a looser threshold accepts the 25° move
+    loose = compensate_poses(hybrid_cal, Targets(position=P[:1], rotation=R[:1], q=start[:1]), max_joint_change_deg=40.0)
+    assert loose.status[0] == "ok"
+
+
+def test_not_converged_when_iterations_run_out(hybrid_cal, robot):
+    q = _joints(robot, 2, seed=12)
+    P, R = hybrid_cal.predict(q)
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R, q=q + 0.01), max_iterations=1, tol_mm=1e-9, tol_deg=1e-9)
+    assert set(res.status) == {"not_converged"}
+    assert "after 1 iterations" in res.reason[0]
+    assert set(res.status) <= set(STATUSES)
+
+
+# ----------------------------------------------------------------------------------------------
+# Program compensation
+
+
+def test_program_moves_the_real_arm_towards_the_nominal_intent(lm_cal, campaign, robot):
+    """A nominal program compensated with an lm model of a simulated arm: the real arm lands
+    closer to what the nominal model intended than the raw program does."""
+    _, truth = campaign
+    geo = lm_cal.geometric_
+    q = _joints(robot, 30, seed=13)
+    res = compensate_program(lm_cal, q)
+    assert res.ok.mean() >= 0.9
+    ok = res.ok
+    # the intent, computed independently: nominal chain in the model's frames (tracker frame)
+    B = geo.bases[next(iter(geo.bases))]
+    tool = geo.tools[next(iter(geo.tools))]
+    intent = np.stack([B @ forward_kinematics_naive(qi, robot.dh_table().numpy(), robot.convention, tool=tool) for qi in q[ok]])
+    P_raw, R_raw = true_pose(truth, q[ok])
+    P_cmp, R_cmp = true_pose(truth, res.q[ok])
+    e_raw = np.linalg.norm(P_raw - intent[:, :3, 3], axis=1)
+    e_cmp = np.linalg.norm(P_cmp - intent[:, :3, 3], axis=1)
+    assert e_raw.mean() > 0.5  # the nominal program misses by about a millimetre
+    assert e_cmp.mean() < 0.3 * e_raw.mean()
+    assert _angle_deg(R_cmp, intent[:, :3, :3]).mean() < _angle_deg(R_raw, intent[:, :3, :3]).mean()
+    # what the model predicts at the compensated joints is the intent
+    P_pred, _ = lm_cal.predict(res.q[ok])
+    assert np.linalg.norm(P_pred - intent[:, :3, 3], axis=1).max() < 1e-4
+    np.testing.assert_allclose(res.q_start, q)
+
+
+# ----------------------------------------------------------------------------------------------
+# Output file and command line
+
+
+def test_write_compensation(tmp_path, hybrid_cal, robot):
+    q = _joints(robot, 4, seed=14)
+    P, R = hybrid_cal.predict(q)
+    P[1] = [1e5, 0.0, 0.0]
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R, q=q + 0.01))
+    out = tmp_path / "comp.csv"
+    write_compensation(res, out, extra=pd.DataFrame({"id": [10, 11, 12, 13]}))
+    df = pd.read_csv(out)
+    assert list(df.columns) == ["id", "q1", "q2", "q3", "q4", "q5", "q6", "status", "reason", "residual_mm", "residual_deg", "session", "target"]
+    assert list(df["id"]) == [10, 11, 12, 13]
+    np.testing.assert_allclose(df.loc[[0, 2, 3], ["q1", "q2", "q3", "q4", "q5", "q6"]].to_numpy(), np.degrees(res.q[[0, 2, 3]]), atol=1e-9)
+    assert df.loc[1, ["q1", "q6"]].isna().all() and df.loc[1, "status"] == "unreachable"
+    assert (df["residual_mm"].fillna(0) < 1e-4).all()
+
+
+@pytest.fixture(scope="module")
+def model_dir(tmp_path_factory, hybrid_cal):
+    d = tmp_path_factory.mktemp("model") / "hybrid"
+    hybrid_cal.save(d)
+    return d
+
+
+def test_cli_compensate_poses_and_program(tmp_path, model_dir, hybrid_cal, robot, capsys):
+    q = _joints(robot, 5, seed=15)
+    P, R = hybrid_cal.predict(q)
+    P[4] = [0.0, 0.0, 1e5]
+    targets = tmp_path / "targets.csv"
+    write_poses(targets, P, R, extra=pd.DataFrame({"name": list("abcde")}))
+    out = tmp_path / "q.csv"
+    assert armcal(["compensate", str(model_dir), str(targets), "--out", str(out)]) == 0
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("compensated 4 of 5 targets; refused: unreachable 1; worst residual") and str(out) in line
+    df = pd.read_csv(out)
+    assert list(df["name"]) == list("abcde") and list(df["status"]) == ["ok"] * 4 + ["unreachable"]
+    P2, _ = hybrid_cal.predict(np.radians(df.loc[:3, ["q1", "q2", "q3", "q4", "q5", "q6"]].to_numpy()))
+    assert np.linalg.norm(P2 - P[:4], axis=1).max() < 1e-4
+
+    prog = tmp_path / "prog.csv"
+    pd.DataFrame(q, columns=[f"q{i}" for i in range(1, 7)]).to_csv(prog, index=False)
+    out2 = tmp_path / "q2.parquet"
+    assert armcal(["compensate", str(model_dir), str(prog), "--joints", "--joint-units", "rad", "--out", str(out2)]) == 0
+    assert capsys.readouterr().out.startswith("compensated 5 of 5 targets; refused: none")
+    df2 = pd.read_parquet(out2)
+    assert (df2["status"] == "ok").all() and np.abs(np.radians(df2[["q1", "q2", "q3", "q4", "q5", "q6"]].to_numpy()) - q).max() < math.radians(2)
+
+
+def test_cli_bad_inputs_are_one_line_errors(tmp_path, model_dir, capsys):
+    targets = tmp_path / "t.csv"
+    pd.DataFrame({"x": [1.0], "y": [2.0]}).to_csv(targets, index=False)
+    assert armcal(["compensate", str(tmp_path / "no-model"), str(targets), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("armcal: error:") and "no model directory" in err and len(err.splitlines()) == 1
+    assert armcal(["compensate", str(model_dir), str(targets), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("armcal: error:") and "z" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o.csv").exists()
+    prog = tmp_path / "p.csv"
+    pd.DataFrame({"q1": [0.0], "q2": [0.0]}).to_csv(prog, index=False)
+    assert armcal(["compensate", str(model_dir), str(prog), "--joints", "--out", str(tmp_path / "o.csv")]) == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
