@@ -1,0 +1,80 @@
+"""``armcal compensate`` and ``armcal export``: the command-line side of :mod:`armcal.compensate`
+and :mod:`armcal.export` (parsing only; heavy imports happen inside the commands).
+
+::
+
+    armcal compensate MODEL_DIR TARGETS --out FILE [--joints] [--joint-units deg|rad] [--session S]
+    armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|all]
+
+``compensate`` prints one summary line (met / refused by reason / worst residual); its exit status
+is 0 whether or not rows were refused (the ``status`` column says which), 2 for bad input.
+"""
+
+from __future__ import annotations
+
+__all__ = ["register", "cmd_compensate", "cmd_export"]
+
+
+def _labels(extra, column):
+    if extra is None or column not in extra:
+        return None
+    return extra[column].astype(str).to_numpy()
+
+
+def cmd_compensate(args) -> int:
+    from .calibrator import load
+    from .compensate import compensate_poses, compensate_program, write_compensation
+
+    cal = load(args.model)
+    if args.joints:
+        from .data import read_joint_file
+
+        q, extra = read_joint_file(args.targets, joint_units=args.joint_units)
+        target = args.target if args.target is not None else _labels(extra, "target")
+        session = args.session if args.session is not None else _labels(extra, "session")
+        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session)
+        extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
+    else:
+        from .data import read_target_file
+
+        targets = read_target_file(args.targets, joint_units=args.joint_units)
+        if args.target is not None:
+            from dataclasses import replace
+
+            targets = replace(targets, target=[args.target] * len(targets))
+        res = compensate_poses(cal, targets, session=args.session)
+        extra = targets.extra
+    write_compensation(res, args.out, extra=extra)
+    print(f"{res.summary_line()}; wrote {args.out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from .export import FORMATS, export_model
+
+    formats = FORMATS if args.format == "all" else (args.format,)
+    written = export_model(args.model, args.out, formats, target=args.target, session=args.session)
+    print("wrote " + ", ".join(f"{f} {p}" for f, p in written.items()))
+    return 0
+
+
+def register(sub) -> None:
+    """Add ``compensate`` and ``export`` to the ``armcal`` sub-command parser ``sub``."""
+    p = sub.add_parser("compensate", help="joint commands that make the real arm reach desired poses (or a nominal program's intent)")
+    p.add_argument("model", help="model directory (armcal calibrate --out)")
+    p.add_argument("targets", help="desired poses x, y, z (mm) [qw, qx, qy, qz] [q1…q6 start joints] [session, target] in the tracker frame; with --joints a joint program q1…q6")
+    p.add_argument("--out", required=True, help="output file (.csv or .parquet): q1…q6 (deg), status, reason, residual_mm, residual_deg")
+    p.add_argument("--joints", action="store_true", help="TARGETS is a joint-space program for the nominal controller: compensate it")
+    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns read (default deg); the output is in deg")
+    p.add_argument("--session", default=None, help="tracker session of every target (default: the file's session column, or the model's only one)")
+    p.add_argument("--target", default=None, help="measured target (tool) of every row (default: the file's target column, or the model's first)")
+    p.add_argument("--robot", default=None, help="with --joints: the controller's nominal robot (default the built-in robot the model was calibrated from)")
+    p.set_defaults(func=cmd_compensate)
+
+    p = sub.add_parser("export", help="write a model as URDF, robot TOML and/or a standalone TorchScript file")
+    p.add_argument("model", help="model directory")
+    p.add_argument("--out", required=True, help="directory to write robot.urdf, robot.toml, model.pt into")
+    p.add_argument("--format", choices=("urdf", "toml", "torchscript", "all"), default="all")
+    p.add_argument("--target", default=None, help="tool frame to export (default the model's first)")
+    p.add_argument("--session", default=None, help="also export this session's base frame (URDF world link; TorchScript in the tracker frame)")
+    p.set_defaults(func=cmd_export)
