@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 from armcal.errors import ArmcalError, DataError
 from armcal.training import PRESETS, TrainConfig, fit_residuals, resolve_config
 
-TINY = dict(hidden_pos=(32, 16), hidden_rot=(32, 16), batch_size=32, lr_pos=1e-2, lr_rot=1e-2, weight_decay_pos=0.0, weight_decay_rot=0.0, lr_schedule="none", optimizer="adam", patience=100)
+TINY = dict(hidden_pos=(32, 16), hidden_rot=(32, 16), batch_size=32, lr_pos=1e-2, lr_rot=1e-2, weight_decay_pos=0.0, weight_decay_rot=0.0, lr_schedule="none", optimizer="adam", patience=100, max_epochs_rot=None, ema_decay=0.0, warmup_epochs=0)
 
 
 def _residual_field(q):
@@ -92,7 +92,7 @@ def test_paper_preset_is_table_7():
 
 
 def test_resolve_config_overrides_and_rejects_unknown_presets():
-    assert resolve_config() == PRESETS["default"]
+    assert resolve_config() == PRESETS["default"] == TrainConfig()
     cfg = resolve_config("paper", {"max_epochs": 5})
     assert cfg.max_epochs == 5 and cfg.batch_size == 16
     with pytest.raises(ArmcalError, match="unknown training preset 'fast'.*paper"):
