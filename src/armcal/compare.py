@@ -136,16 +136,18 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
     """Constructor keyword arguments of each baseline.
 
     The default grids are small on purpose (a comparison of 3,640 poses runs in minutes on two
-    cores): SVR ``C ∈ {1, 10, 100}`` × ``γ ∈ {0.1, 0.3}`` × ``ε ∈ {0.01, 0.05}`` per output,
-    BP / Elman ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold. ``fast``: one
-    grid point, 2 folds and a few epochs (tests).
+    cores): SVR ``C ∈ {1, 10}`` × ``γ ∈ {0.3, 1}`` × ``ε = 0.05`` per output (standardised
+    inputs and outputs; on the LM residuals of 3,640 simulated TX2-90L poses ``C = 100`` cost
+    ten times the CPU of ``C = 10`` and fitted no better, ``γ = 1`` beat ``γ ≤ 0.3``), BP / Elman
+    ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold. ``fast``: one grid point,
+    2 folds and a few epochs (tests).
     """
     if fast:
         net = {"cv": 2, "grid": {"lr": [3e-3], "weight_decay": [0.0]}, "max_epochs": 8, "patience": 4}
         return {"svr": {"cv": 2, "grid": {"C": [10.0], "gamma": [0.3], "epsilon": [0.05]}}, "bp": dict(net), "elman": dict(net)}
     net = {"cv": 3, "grid": {"lr": [1e-3, 3e-3], "weight_decay": [0.0, 1e-4]}}
     return {
-        "svr": {"cv": 3, "grid": {"C": [1.0, 10.0, 100.0], "gamma": [0.1, 0.3], "epsilon": [0.01, 0.05]}},
+        "svr": {"cv": 3, "grid": {"C": [1.0, 10.0], "gamma": [0.3, 1.0], "epsilon": [0.05]}},
         "bp": dict(net),
         "elman": dict(net),
     }

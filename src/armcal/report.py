@@ -265,6 +265,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     images.append((Path(figures.error_distribution(ep_b, ep_a, unit="mm", title="Position error before and after calibration", path=out / "position_before_after.png", labels=("before", "after"))), "Position error before (frames only) and after calibration, mm"))
     if er_a is not None and er_b is not None:
         images.append((Path(figures.error_distribution(er_b, er_a, unit="deg", title="Orientation error before and after calibration", path=out / "orientation_before_after.png", labels=("before", "after"))), "Orientation error before (frames only) and after calibration, deg"))
+    images.append((Path(figures.worst_poses_plot(ep_a, out / "worst_poses.png", unit="mm", title="Largest position errors after calibration", k=min(20, data.n), labels=[str(i + 1) for i in range(data.n)])), "The largest position errors after calibration, by data row (1-based), mm"))
     if cal.history_:
         images.append((Path(figures.training_curves(cal.history_, out / "training_curves.png", title=f"{cal.method}: training and validation loss")), "Training and validation loss per stage"))
     doc = {

@@ -307,5 +307,5 @@ def tune(
     from . import figures
 
     ok = df[df["state"] == "COMPLETE"]
-    paths.append(Path(figures.lr_objective_plot(ok[["lr_pos", "lr_rot", "value"]].reset_index(drop=True), out / "lr_objective.png")))
+    paths.append(Path(figures.lr_objective_plot(ok[["number", "lr_pos", "lr_rot", "value"]].reset_index(drop=True), out / "lr_objective.png")))
     return TuneResult(study_name, storage, params, float(best.value), int(best.number), doc["test"], len(done), trials, paths)
