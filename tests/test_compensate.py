@@ -183,12 +183,14 @@ def test_model_targets_are_met(hybrid_cal, robot):
     assert np.linalg.norm(P2 - P, axis=1).max() < 1e-4
     assert _angle_deg(R, R2).max() < 1e-5
     np.testing.assert_allclose(res.residual_mm, np.linalg.norm(P2 - P, axis=1), atol=1e-9)
-    with_start = compensate_poses(cal, Targets(position=P[:20], rotation=R[:20], q=start[:20]))
+    start[20:] = np.nan  # the second half has no start joints: geometric IK for those rows
+    with_start = compensate_poses(cal, Targets(position=P, rotation=R, q=start))
     assert (with_start.status == "ok").all()
-    np.testing.assert_allclose(with_start.q, q[:20], atol=1e-5)  # back on the branch of the start
-    np.testing.assert_allclose(with_start.q_start, start[:20])
+    np.testing.assert_allclose(with_start.q[:20], q[:20], atol=1e-5)  # back on the branch of the start
+    np.testing.assert_allclose(with_start.q_start[:20], start[:20])
+    assert np.isfinite(with_start.q_start[20:]).all()
     P3, _ = cal.predict(with_start.q)
-    assert np.linalg.norm(P3 - P[:20], axis=1).max() < 1e-4
+    assert np.linalg.norm(P3 - P, axis=1).max() < 1e-4
 
 
 def test_jacobian_choices_reach_the_same_joints(hybrid_cal, robot):

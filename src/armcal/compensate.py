@@ -22,18 +22,20 @@ least squares / Levenberg–Marquardt on the residual ``e = [P* − P(q) (mm); w
 (``w`` = ``orientation_weight`` mm/rad), step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e`` (the minimum-norm step,
 which for the 3×6 position-only rows keeps the rest of the arm where it was), per-row adaptive
 ``λ`` relative to the mean diagonal of ``J Jᵀ`` (accepted step: ``λ/10``; rejected: ``λ·10``; a row
-stops when λ passes 1e4 or after 8 accepted steps that each gain less than 1 %) and a cap on the
+stops when λ passes 1e4 or after 8 steps in a row that gain less than 1 %) and a cap on the
 largest joint step. Rows that
 meet the tolerances leave the batch; the rest go on, so one hard row never holds up the others.
 
 Jacobian (``jacobian=``): ``"model"`` is the model's own 6×6 Jacobian by autograd through the
 skeleton and the residual networks (:meth:`Calibrator.forward_base`: six reverse passes over
 the batch; the SVD layer of the orientation branch has a backward but no forward-mode rule);
-``"skeleton"`` is the analytic geometric Jacobian of the model's DH skeleton, a quasi-Newton
+``"skeleton"`` is the analytic geometric Jacobian of the model's DH skeleton (at ``q + δq(q)`` where the
+model has a joint-error model, whose own slope is left out), a quasi-Newton
 approximation whose error is the networks' (and joint-error model's) own slope, some 1e-3 of the
 skeleton's, so each step still gains about three digits while costing one forward pass instead
 of about thirteen; ``"auto"`` (default) uses the skeleton Jacobian and switches a row to the
-model's Jacobian as soon as a step fails or leaves more than 70 % of its error. The solution
+model's Jacobian as soon as a step fails or leaves more than 70 % of its error while that error is
+still above ten times the tolerance. The solution
 is the root of the *full* model's residual whichever Jacobian is used.
 
 Statuses (:data:`STATUSES`), checked in this order; every refused row says why in ``reason``:
@@ -80,6 +82,7 @@ __all__ = [
     "compensate_poses",
     "compensate_program",
     "nominal_ik",
+    "intended_poses",
     "write_compensation",
     "geometric_jacobian",
     "skeleton_jacobian",
@@ -98,7 +101,7 @@ _LAMBDA0 = 1e-8  # initial damping, relative to the mean diagonal of J Jᵀ
 _LAMBDA_MIN = 1e-14
 _LAMBDA_STALL = 1e4  # a row whose (relative) damping climbs past this has stalled
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
-_PATIENCE = 8  # accepted steps in a row without a 1 % gain after which a row counts as stalled
+_PATIENCE = 8  # steps in a row without a 1 % gain after which a row counts as stalled
 _SLOW = 0.5  # cost ratio (error ratio 0.7) above which an accepted step counts as slow
 
 
@@ -332,13 +335,15 @@ def _solve(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_ra
         lam[acc] = torch.clamp(lam[acc] / 10.0, min=_LAMBDA_MIN)
         rej = active[~better]
         lam[rej] = lam[rej] * 10.0
-        slow = ~better | (c_new > _SLOW * c_old)
         if exact is not None:
+            # a step that fails or leaves most of the error, while the error is still well above
+            # the tolerance (near it, float noise of the model, not the Jacobian, limits the gain)
+            slow = (~better | (c_new > _SLOW * c_old)) & ~met(e_p[active] / 10.0, None if e_r is None else e_r[active] / 10.0)
             use_exact[active[slow]] = True
-        # a row that gains less than 1 % of its cost in _PATIENCE steps in a row has stalled
-        idle = better & (c_new > 0.99 * c_old)
-        no_gain[active[idle]] += 1
-        no_gain[active[better & ~idle]] = 0
+        # a row whose cost has not dropped by 1 % in _PATIENCE steps in a row has stalled
+        gain = better & (c_new < 0.99 * c_old)
+        no_gain[active[~gain]] += 1
+        no_gain[active[gain]] = 0
         stalled |= (lam > _LAMBDA_STALL) | (no_gain >= _PATIENCE)
     return _Solution(q, e_p, e_r, iters, met(e_p, e_r), use_exact)
 
@@ -687,30 +692,25 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, *, max_iterations, tol_mm
     T_des[:, 3] = [0.0, 0.0, 0.0, 1.0]
     if R_des is not None:
         T_des[:, :3, :3] = R_des
-    if q_start is None:
-        q_start = np.full((n, 6), np.nan)
-        rows = np.flatnonzero(~far)
-        if rows.size:
-            Tik = T_des[rows].copy()
-            if R_des is None:
-                Tik[:, :3, :3] = np.eye(3)
-            ik = nominal_ik(robot, Tik, tool=tools[rows].numpy(), orientation=R_des is not None, seeds=ik_seeds, seed=seed)
-            q_start[rows[ik.ok]] = ik.q[ik.ok]
-            failed = np.flatnonzero(~ik.ok)
-            near = _near_singular(ik.q[failed], dh, conv) if failed.size else np.zeros(0, dtype=bool)
-            for f, j in enumerate(failed):
-                i = rows[j]
-                if ik.converged[j]:
-                    status[i], reason[i] = "joint_limits", "every joint solution the geometric IK found leaves the joint limits: " + _limit_text(ik.q[j], lim)
-                else:
-                    miss = f"{ik.position_mm[j]:.3g} mm" + ("" if np.isnan(ik.orientation_deg[j]) else f", {ik.orientation_deg[j]:.3g} deg")
-                    hint = "; the pose lies at or next to a singularity" if near[f] else ""
-                    status[i], reason[i] = "unreachable", f"the geometric IK found no joints for this pose from {_n_seeds(ik_seeds)} seeds (closest {miss}){hint}"
-    else:
-        q_start = np.array(q_start, dtype=np.float64)
-        bad = ~np.all(np.isfinite(q_start), axis=1)
-        for i in np.flatnonzero(bad & (status == "ok")):
-            status[i], reason[i] = "unreachable", "no start joints (non-finite q)"
+    # rows without (finite) start joints start from the geometric IK of the skeleton
+    q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
+    rows = np.flatnonzero(~far & ~np.all(np.isfinite(q_start), axis=1))
+    if rows.size:
+        Tik = T_des[rows].copy()
+        if R_des is None:
+            Tik[:, :3, :3] = np.eye(3)
+        ik = nominal_ik(robot, Tik, tool=tools[rows].numpy(), orientation=R_des is not None, seeds=ik_seeds, seed=seed)
+        q_start[rows[ik.ok]] = ik.q[ik.ok]
+        failed = np.flatnonzero(~ik.ok)
+        near = _near_singular(ik.q[failed], dh, conv) if failed.size else np.zeros(0, dtype=bool)
+        for f, j in enumerate(failed):
+            i = rows[j]
+            if ik.converged[j]:
+                status[i], reason[i] = "joint_limits", "every joint solution the geometric IK found leaves the joint limits: " + _limit_text(ik.q[j], lim)
+            else:
+                miss = f"{ik.position_mm[j]:.3g} mm" + ("" if np.isnan(ik.orientation_deg[j]) else f", {ik.orientation_deg[j]:.3g} deg")
+                hint = "; the pose lies at or next to a singularity" if near[f] else ""
+                status[i], reason[i] = "unreachable", f"the geometric IK found no joints for this pose from {_n_seeds(ik_seeds)} seeds (closest {miss}){hint}"
 
     # 3. solve the rows that have a start
     q_sol = q_start.copy()
@@ -768,6 +768,13 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, *, max_iterations, tol_mm
         if (~converged[r]).any():
             singular[~converged[r]] = _near_singular(q_sol[r][~converged[r]], dh, conv)
         conv_r = converged[r]
+        close = (e_mm[r] <= 10 * tol_mm) & (np.nan_to_num(e_deg[r]) <= 10 * tol_deg)
+        singular &= ~close  # within 10× the tolerance a stall is numerical, not geometric
+        jitter = np.full((r.size, 2), np.nan)
+        stuck = np.flatnonzero(~conv_r & ~far_off & ~singular)
+        if stuck.size:
+            with _eval_mode(cal):
+                jitter[stuck] = _model_jitter(cal, q_sol[r[stuck]], tgt[r[stuck]])
         rules = [
             ("unreachable", ~conv_r & (far_off | singular)),
             ("not_converged", ~conv_r),
@@ -786,6 +793,10 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, *, max_iterations, tol_mm
                         text += " (the arm is at or next to a singularity there)"
                 elif k == 1:
                     text = f"residual {miss} after {iters[i]} iterations (tolerance {tol_mm:g} mm, {tol_deg:g} deg)"
+                    jm, jd = jitter[j]
+                    if jm > 0.1 * tol_mm or (not np.isnan(e_deg[i]) and jd > 0.1 * tol_deg):
+                        text += (f"; the model's own prediction jitters by {jm:.2g} mm, {jd:.2g} deg under 1e-12 rad joint changes"
+                                 " (numerical noise of the model), so it cannot be met more closely: loosen the tolerance or fix the model")
                 elif k == 2:
                     jj = int(np.argmax(moved[j]))
                     text = f"joint {jj + 1} moved {moved[j, jj]:.1f} deg from its start (more than {max_joint_change_deg:g} deg)"
@@ -809,6 +820,18 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, *, max_iterations, tol_mm
         seconds=time.perf_counter() - t0,
         info={"jacobian": jacobian, "rows_with_model_jacobian": n_exact, "tol_mm": tol_mm, "tol_deg": tol_deg, "max_joint_change_deg": max_joint_change_deg},
     )
+
+
+def _model_jitter(cal, q: np.ndarray, labels: np.ndarray, step: float = 1e-12, k: int = 4) -> np.ndarray:
+    """(N, 2) spread (mm, deg) of the model's prediction when every joint moves by 0…k·``step``
+    rad: a smooth model moves by ~1e-9 mm there, a numerically noisy one by far more."""
+    qt = torch.as_tensor(q)
+    with torch.no_grad():
+        T = torch.stack([cal.forward_base(qt + i * step, labels) for i in range(k + 1)])  # (k+1, N, 4, 4)
+    P = T[..., :3, 3]
+    dp = torch.linalg.vector_norm(P - P[0], dim=-1).amax(0)
+    dr = torch.linalg.vector_norm(so3_log(T[..., :3, :3] @ T[0, :, :3, :3].transpose(-1, -2)), dim=-1).amax(0)
+    return torch.stack([dp, torch.rad2deg(dr)], dim=-1).numpy()
 
 
 def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> np.ndarray:
@@ -876,7 +899,8 @@ def compensate_poses(
         cal: a fitted :class:`armcal.calibrator.Calibrator` or a model directory.
         targets: :class:`armcal.data.Targets`: desired positions (mm) and optional rotations in
             the tracker frame of the calibration data, optional start joints ``q`` (rad; they fix
-            the configuration branch), ``session`` and ``target`` labels.
+            the configuration branch; rows without them, or with NaN, start from the geometric
+            IK of the model's skeleton), ``session`` and ``target`` labels.
         session: one session label for every row (overrides ``targets.session``); its base
             frame maps the targets into the robot base frame.
         max_iterations: LM iterations per row.

@@ -1,0 +1,173 @@
+"""Closed-loop compensation benchmark on the virtual Staubli TX2-90L.
+
+Run (about 5–15 minutes on a 2-core CPU, most of it training the hybrid model)::
+
+    .venv/bin/python benchmarks/compensation.py [--n 3640] [--targets 1000] [--methods hybrid lm] [--seed 0] [--threads 1]
+
+What it does, for each calibration method:
+
+1. simulates the realistic protocol (3,640 poses, seed ``--seed``), holds out 15 % for test and
+   calibrates on the rest;
+2. the model's own forward error on the held-out poses: against the measurements (noisy) and
+   against the noise-free truth;
+3. makes ``--targets`` desired poses the real arm can reach: the true target poses of fresh random
+   joints (tracker frame, noise-free);
+4. compensates them (no start joints: geometric IK of the model's skeleton, then LM on the full
+   model), plays the compensated joints on the simulated arm (noise-free and with tracker noise)
+   and reports the achieved pose error against the desired pose;
+5. the same for the joints the *nominal* model gives (nominal DH IK with the model's base and tool
+   frames — what an uncalibrated controller with registered frames would command);
+6. throughput on 10,000 targets (with start joints, and with the geometric IK) and the latency of
+   one target.
+
+Target: achieved error (noise-free) within 1.2× the model's noise-free forward error.
+All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from armcal.calibrator import Calibrator  # noqa: E402
+from armcal.compensate import compensate_poses, nominal_ik  # noqa: E402
+from armcal.data import Targets  # noqa: E402
+from armcal.robot import load_robot  # noqa: E402
+from armcal.rotations import so3_log  # noqa: E402
+from armcal.simulate import play, sample_joints, simulate, true_pose  # noqa: E402
+
+
+def _errors(P_ref, R_ref, P, R) -> dict:
+    dp = np.linalg.norm(P - P_ref, axis=1)
+    da = np.degrees(np.linalg.norm(so3_log(torch.as_tensor(R_ref @ np.swapaxes(R, 1, 2))).numpy(), axis=1))
+
+    def stats(x):
+        return {"mean": float(x.mean()), "rmse": float(np.sqrt((x * x).mean())), "p95": float(np.percentile(x, 95)), "max": float(x.max())}
+
+    return {"n": int(len(dp)), "position_mm": stats(dp), "orientation_deg": stats(da)}
+
+
+def _line(label: str, rep: dict) -> str:
+    p, o = rep["position_mm"], rep["orientation_deg"]
+    return (
+        f"  {label:<44} n={rep['n']:<5} pos mean {p['mean']:.4f} rmse {p['rmse']:.4f} p95 {p['p95']:.4f} max {p['max']:.4f}"
+        f" | ori mean {o['mean']:.4f} rmse {o['rmse']:.4f} max {o['max']:.4f}"
+    )
+
+
+def _throughput(cal, truth, robot, n: int, seed: int, with_start: bool) -> tuple[float, dict]:
+    q = sample_joints(robot, n, np.random.default_rng([seed, 99]))
+    P, R = true_pose(truth, q)
+    tg = Targets(position=P, rotation=R, q=q if with_start else None)
+    t0 = time.perf_counter()
+    res = compensate_poses(cal, tg)
+    dt = time.perf_counter() - t0
+    return n / dt, res.summary()
+
+
+def _latency(cal, truth, robot, seed: int, repeats: int = 20) -> float:
+    q = sample_joints(robot, repeats, np.random.default_rng([seed, 98]))
+    P, R = true_pose(truth, q)
+    times = []
+    for i in range(repeats):
+        tg = Targets(position=P[i : i + 1], rotation=R[i : i + 1], q=q[i : i + 1])
+        t0 = time.perf_counter()
+        compensate_poses(cal, tg)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def run(method: str, args, robot, meas, truth, test) -> dict:
+    print(f"\n== {method} ==", flush=True)
+    t0 = time.perf_counter()
+    ident = None if args.joint_errors is None else {"joint_errors": args.joint_errors}
+    cal = Calibrator(robot, method=method, seed=args.seed, identification=ident).fit(meas)
+    print(f"  calibrated on {meas.n} poses in {time.perf_counter() - t0:.1f} s; kept {cal.kept_}; joint errors {getattr(cal, 'joint_error_choice_', None)}", flush=True)
+    out = {"method": method, "fit_seconds": cal.fit_seconds_}
+
+    # (a) the model's own forward error on held-out poses
+    P_pred, R_pred = cal.predict(test.q, test.session, test.target)
+    P_true, R_true = true_pose(truth, test.q, test.session, test.target)
+    out["forward_vs_measured"] = _errors(test.position, test.rotation, P_pred, R_pred)
+    out["forward_vs_truth"] = _errors(P_true, R_true, P_pred, R_pred)
+    print(_line("model forward error, held out vs measured", out["forward_vs_measured"]))
+    print(_line("model forward error, held out vs truth", out["forward_vs_truth"]))
+
+    # desired poses the real arm can reach
+    q_t = sample_joints(robot, args.targets, np.random.default_rng([args.seed, 77]))
+    P_d, R_d = true_pose(truth, q_t)
+    t1 = time.perf_counter()
+    res = compensate_poses(cal, Targets(position=P_d, rotation=R_d))
+    out["compensation"] = res.summary()
+    out["compensation"]["seconds_with_ik"] = time.perf_counter() - t1
+    print(f"  {res.summary_line()}")
+    for s in sorted(set(res.status) - {"ok"}):
+        i = int(np.flatnonzero(res.status == s)[0])
+        print(f"    e.g. {s}: {res.reason[i]}")
+    ok = res.ok
+    P_a, R_a = true_pose(truth, res.q[ok])
+    out["achieved_noise_free"] = _errors(P_d[ok], R_d[ok], P_a, R_a)
+    m = play(truth, res.q[ok], seed=args.seed + 1000, noise=True)
+    out["achieved_measured"] = _errors(P_d[ok], R_d[ok], m.position, m.rotation)
+    print(_line("compensated joints played, noise-free", out["achieved_noise_free"]))
+    print(_line("compensated joints played, measured (noisy)", out["achieved_measured"]))
+
+    # (b) nominal IK with the model's frames
+    geo = cal.geometric_
+    B = geo.bases[next(iter(geo.bases))]
+    Binv = np.linalg.inv(B)
+    T_d = np.tile(np.eye(4), (len(P_d), 1, 1))
+    T_d[:, :3, 3], T_d[:, :3, :3] = P_d, R_d
+    ik = nominal_ik(robot, Binv @ T_d, tool=geo.tools[next(iter(geo.tools))])
+    P_n, R_n = true_pose(truth, ik.q[ik.ok])
+    out["nominal_ik"] = _errors(P_d[ik.ok], R_d[ik.ok], P_n, R_n)
+    print(_line(f"nominal-IK joints played, noise-free ({int(ik.ok.sum())} solved)", out["nominal_ik"]))
+
+    ratio = out["achieved_noise_free"]["position_mm"]["rmse"] / out["forward_vs_truth"]["position_mm"]["rmse"]
+    out["ratio_achieved_to_forward_rmse"] = ratio
+    print(f"  achieved / forward position RMSE (noise-free): {ratio:.3f} (target <= 1.2)")
+
+    # speed
+    rate_q, s_q = _throughput(cal, truth, robot, args.speed_n, args.seed, with_start=True)
+    rate_ik, s_ik = _throughput(cal, truth, robot, args.speed_n, args.seed, with_start=False)
+    lat = _latency(cal, truth, robot, args.seed)
+    out["speed"] = {"targets_per_s_with_start": rate_q, "targets_per_s_with_ik": rate_ik, "single_target_latency_s": lat, "n": args.speed_n,
+                    "ok_with_start": s_q["ok"], "ok_with_ik": s_ik["ok"]}
+    print(f"  speed on {args.speed_n} targets: {rate_q:,.0f} targets/s with start joints ({s_q['ok']} met), {rate_ik:,.0f} targets/s with the geometric IK ({s_ik['ok']} met); one target: {lat * 1e3:.1f} ms (median of 20)")
+    print(f"  load average now: {os.getloadavg()[0]:.2f} (2-core machine), torch threads {torch.get_num_threads()}", flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=3640, help="simulated poses")
+    ap.add_argument("--targets", type=int, default=1000, help="desired poses to compensate")
+    ap.add_argument("--speed-n", type=int, default=10000, help="targets of the throughput figure")
+    ap.add_argument("--methods", nargs="+", default=["hybrid", "lm"])
+    ap.add_argument("--joint-errors", default=None, help="identification joint_errors option (default: the calibrator's)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
+    ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    robot = load_robot("staubli_tx2_90l")
+    data, truth = simulate(robot, "realistic", args.n, seed=args.seed)
+    meas, test = data.split((0.85, 0.15), seed=args.seed)
+    print(f"Staubli TX2-90L, realistic simulation: {data.n} poses (seed {args.seed}), {meas.n} to calibrate, {test.n} held out; {args.targets} targets")
+    results = [run(m, args, robot, meas, truth, test) for m in args.methods]
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
