@@ -22,7 +22,7 @@ least squares / Levenberg–Marquardt on the residual ``e = [P* − P(q) (mm); w
 (``w`` = ``orientation_weight`` mm/rad), step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e`` (the minimum-norm step,
 which for the 3×6 position-only rows keeps the rest of the arm where it was), per-row adaptive
 ``λ`` relative to the mean diagonal of ``J Jᵀ`` (accepted step: ``λ/10``; rejected: ``λ·10``; a row
-stops when λ passes 1e4 or after 8 steps in a row that gain less than 1 %) and a cap on the
+stops when λ passes 1e4 or after 5 steps in a row that gain less than 1 %) and a cap on the
 largest joint step. Rows that
 meet the tolerances leave the batch; the rest go on, so one hard row never holds up the others.
 
@@ -101,7 +101,7 @@ _LAMBDA0 = 1e-8  # initial damping, relative to the mean diagonal of J Jᵀ
 _LAMBDA_MIN = 1e-14
 _LAMBDA_STALL = 1e4  # a row whose (relative) damping climbs past this has stalled
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
-_PATIENCE = 8  # steps in a row without a 1 % gain after which a row counts as stalled
+_PATIENCE = 5  # steps in a row without a 1 % gain after which a row counts as stalled
 _SLOW = 0.5  # cost ratio (error ratio 0.7) above which an accepted step counts as slow
 
 
@@ -881,7 +881,7 @@ def compensate_poses(
     targets,
     *,
     session=None,
-    max_iterations: int = 30,
+    max_iterations: int = 20,
     tol_mm: float = 1e-4,
     tol_deg: float = 1e-5,
     max_joint_change_deg: float = 20.0,
@@ -998,7 +998,7 @@ def compensate_program(cal, q_program, *, nominal_robot=None, target=None, sessi
     tgt = geo.resolve_targets(_labels(target, next(iter(geo.tools)), n, "target"), n)
     sess = geo.resolve_sessions(_labels(session, next(iter(geo.bases)), n, "session"), n)
     opts = {k: v for k, v in options.items() if k not in ("ik_seeds", "seed")}
-    defaults = dict(max_iterations=30, tol_mm=1e-4, tol_deg=1e-5, max_joint_change_deg=20.0, jacobian="auto", orientation_weight=1000.0,
+    defaults = dict(max_iterations=20, tol_mm=1e-4, tol_deg=1e-5, max_joint_change_deg=20.0, jacobian="auto", orientation_weight=1000.0,
                     chunk_size=8192, unreachable_mm=1.0, unreachable_deg=1.0)
     unknown = sorted(set(opts) - set(defaults))
     if unknown:
