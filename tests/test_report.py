@@ -182,7 +182,7 @@ def test_page_in_headless_chromium(page, tmp_path):
     rows = dom.tables["parameters"][1:]
     assert [r[0] for r in rows] == [p["name"] for p in ident]
     for r, p in zip(rows, ident):
-        assert r[6] == f"{p['std']:.4f}"
+        assert float(r[6]) == pytest.approx(p["std"], rel=1e-5)  # six significant digits
 
     # the error table: before (a frames fit of the nominal robot on the data) and after (the model)
     before = Calibrator("staubli_tx2_90l", method="frames").fit(meas).score(meas)  # independent of the report

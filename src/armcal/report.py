@@ -126,6 +126,13 @@ def _num(x, digits: int = 4) -> str:
     return f"{x:.{digits}f}"
 
 
+def _sig(x) -> str:
+    """Six significant digits (parameters span mm, deg and tiny joint-error coefficients)."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "–"
+    return f"{x:.6g}"
+
+
 def _table(header: list[str], rows: list[list], cls: str = "", left: int = 1) -> str:
     th = "".join(f'<th class="l">{_e(h)}</th>' if i < left else f"<th>{_e(h)}</th>" for i, h in enumerate(header))
     body = []
@@ -176,7 +183,7 @@ def render_html(doc: dict, images: list[tuple[Path, str]]) -> str:
             f'rank {_e(ident.get("rank"))} of {_e(ident.get("n_candidates"))} candidates, condition number {_e(_num(ident.get("condition_number"), 3) if isinstance(ident.get("condition_number"), (int, float)) else ident.get("condition_number"))}.</p>'
         )
         rows = [
-            [p["name"], p["group"], p["unit"], _num(p["nominal"]), _num(p["value"]), _num(p["value"] - p["nominal"]), _num(p.get("std"))]
+            [p["name"], p["group"], p["unit"], _sig(p["nominal"]), _sig(p["value"]), _sig(p["value"] - p["nominal"]), _sig(p.get("std"))]
             for p in ident.get("parameters", [])
             if p.get("status") == "identified"
         ]
