@@ -120,7 +120,6 @@ def test_decoupled_training_reduces_residuals_and_records_history():
         assert s["train"][-1] < s["train"][0]
     assert calls[0] == ("position", 1, 40) and calls[-1] == ("orientation", 40, 40)
     json.dumps(hist)  # the history is JSON-safe
-    assert torch.get_num_threads() >= 1
 
 
 def test_training_leaves_torch_settings_alone():
@@ -184,8 +183,6 @@ def test_coupled_mode_trains_both_branches():
 
 def test_no_prior_variant_learns_whole_poses():
     """P_t = 0, R_t = I: the networks predict the pose itself (hundreds of mm, any orientation)."""
-    rng = np.random.default_rng(7)
-
     def data(n, seed):
         r = np.random.default_rng(seed)
         q = r.uniform(-1.0, 1.0, size=(n, 6))
@@ -193,7 +190,6 @@ def test_no_prior_variant_learns_whole_poses():
         R = Rotation.from_rotvec(np.stack([q[:, 3], q[:, 4], q[:, 0] + 2.5], -1)).as_matrix()
         return q, np.zeros((n, 3)), np.broadcast_to(np.eye(3), (n, 3, 3)).copy(), P, R
 
-    del rng
     tr, va = data(192, 1), data(64, 2)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 40})
     net, _ = fit_residuals(*tr, *va, cfg)
@@ -232,3 +228,11 @@ def test_without_validation_split_the_training_loss_decides():
     for s in hist["stages"]:
         assert s["val"] == [] and len(s["train"]) == 4
         assert s["train"][s["best_epoch"] - 1] == min(s["train"])
+
+
+def test_paper_l2_weight_decay_does_not_flatten_the_orientation_branch():
+    """Table 7's Adam L2 decay (1e-3) on mrad-sized residuals must still let the branch learn."""
+    tr, va = _split()
+    cfg = TrainConfig.from_dict({**TINY, "max_epochs": 1, "max_epochs_rot": 40, "lr_rot": 3e-3, "weight_decay_rot": 1e-3})
+    net, _ = fit_residuals(*tr, *va, cfg)
+    assert _errors(net, va)[1] < 0.4 * _raw_errors(va)[1]
