@@ -420,7 +420,7 @@ def nominal_ik(
     *,
     tool=None,
     orientation: bool = True,
-    seeds=16,
+    seeds=32,
     seed: int = 0,
     table_size: int = 4096,
     max_iterations: int = 100,
@@ -890,7 +890,7 @@ def compensate_poses(
     chunk_size: int = 8192,
     unreachable_mm: float = 1.0,
     unreachable_deg: float = 1.0,
-    ik_seeds=16,
+    ik_seeds=32,
     seed: int = 0,
 ) -> CompensationResult:
     """Joints at which the calibrated model predicts each desired pose of the measured target.
