@@ -26,6 +26,7 @@ from armcal.compensate import (
     write_compensation,
 )
 from armcal.data import Targets, write_poses
+from armcal.errors import ArmcalError
 from armcal.kinematics import forward_kinematics, forward_kinematics_naive
 from armcal.robot import load_robot
 from armcal.rotations import so3_log
@@ -389,3 +390,19 @@ def test_cli_bad_inputs_are_one_line_errors(tmp_path, model_dir, capsys):
     pd.DataFrame({"q1": [0.0], "q2": [0.0]}).to_csv(prog, index=False)
     assert armcal(["compensate", str(model_dir), str(prog), "--joints", "--out", str(tmp_path / "o.csv")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def test_several_sessions_need_a_session_label():
+    from helpers import tracker_campaign
+
+    robot, _, meas, frames = tracker_campaign(n=120, seed=2, sessions=2)
+    cal = Calibrator(robot, method="frames").fit(meas)
+    q = _joints(robot, 4, seed=16)
+    P, R = cal.predict(q, session=np.array(["s2"] * 4))
+    with pytest.raises(ArmcalError, match="several tracker sessions"):
+        compensate_poses(cal, Targets(position=P, rotation=R, q=q + 0.01))
+    res = compensate_poses(cal, Targets(position=P, rotation=R, q=q + 0.01), session="s2")
+    assert res.ok.all()
+    np.testing.assert_allclose(res.q, q, atol=1e-6)
+    wrong = compensate_poses(cal, Targets(position=P, rotation=R, q=q + 0.01, session=["s1"] * 4))
+    assert not np.allclose(np.nan_to_num(wrong.q), q, atol=1e-3)  # the other tracker frame: other joints or refused

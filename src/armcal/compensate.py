@@ -34,7 +34,7 @@ model has a joint-error model, whose own slope is left out), a quasi-Newton
 approximation whose error is the networks' (and joint-error model's) own slope, some 1e-3 of the
 skeleton's, so each step still gains about three digits while costing one forward pass instead
 of about thirteen; ``"auto"`` (default) uses the skeleton Jacobian and switches a row to the
-model's Jacobian as soon as a step fails or leaves more than 70 % of its error while that error is
+model's Jacobian (kept while its steps succeed, recomputed after a failed one) as soon as a step fails or leaves more than 70 % of its error while that error is
 still above ten times the tolerance. The solution
 is the root of the *full* model's residual whichever Jacobian is used.
 
@@ -290,6 +290,8 @@ def _solve(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_ra
     use_exact = torch.zeros(n, dtype=torch.bool)
     stalled = torch.zeros(n, dtype=torch.bool)
     no_gain = torch.zeros(n, dtype=torch.int64)
+    J_cache = torch.zeros(n if exact is not None else 0, 6, q.shape[1], dtype=q.dtype)
+    cache_ok = torch.zeros(n, dtype=torch.bool)
 
     def met(ep, er):
         ok = torch.linalg.vector_norm(ep, dim=-1) <= tol_mm
@@ -306,7 +308,13 @@ def _solve(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_ra
         J = torch.empty(active.numel(), 6, q.shape[1], dtype=q.dtype)
         ex = use_exact[active]
         if exact is not None and bool(ex.any()):
-            J[ex] = exact(qa[ex], active[ex])
+            # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed
+            # after a failed step: autograd through the whole model costs ~ten forward passes
+            redo = ex & ~cache_ok[active]
+            if bool(redo.any()):
+                J_cache[active[redo]] = exact(qa[redo], active[redo])
+                cache_ok[active[redo]] = True
+            J[ex] = J_cache[active[ex]]
         if bool((~ex).any()):
             J[~ex] = jacobian(qa[~ex], active[~ex])
         J = J[:, :m].clone()
@@ -335,6 +343,7 @@ def _solve(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_ra
         lam[acc] = torch.clamp(lam[acc] / 10.0, min=_LAMBDA_MIN)
         rej = active[~better]
         lam[rej] = lam[rej] * 10.0
+        cache_ok[rej] = False
         if exact is not None:
             # a step that fails or leaves most of the error, while the error is still well above
             # the tolerance (near it, float noise of the model, not the Jacobian, limits the gain)
@@ -887,7 +896,7 @@ def compensate_poses(
     max_joint_change_deg: float = 20.0,
     jacobian: str = "auto",
     orientation_weight: float = 1000.0,
-    chunk_size: int = 8192,
+    chunk_size: int = 16384,
     unreachable_mm: float = 1.0,
     unreachable_deg: float = 1.0,
     ik_seeds=32,
@@ -929,7 +938,13 @@ def compensate_poses(
     if q is not None and q.shape != (n, 6):
         raise DataError(f"targets: expected ({n}, 6) start joints in rad, found shape {q.shape}")
     geo = cal.geometric_
-    sess = geo.resolve_sessions(_labels(session, targets.session, n, "session"), n)
+    labels = _labels(session, targets.session, n, "session")
+    if session is None and len(geo.bases) > 1 and set(labels.tolist()) - set(geo.bases):
+        raise ArmcalError(
+            f"the model has several tracker sessions ({', '.join(geo.bases)}) and the targets name none of them: "
+            "say which frame the targets are in (a session column, session=, or armcal compensate --session S)"
+        )
+    sess = geo.resolve_sessions(labels, n)
     tgt = geo.resolve_targets(_labels(None, targets.target, n, "target"), n)
     B = geo.base_matrices(sess, n).numpy()
     Rb = B[:, :3, :3].transpose(0, 2, 1)
@@ -999,7 +1014,7 @@ def compensate_program(cal, q_program, *, nominal_robot=None, target=None, sessi
     sess = geo.resolve_sessions(_labels(session, next(iter(geo.bases)), n, "session"), n)
     opts = {k: v for k, v in options.items() if k not in ("ik_seeds", "seed")}
     defaults = dict(max_iterations=20, tol_mm=1e-4, tol_deg=1e-5, max_joint_change_deg=20.0, jacobian="auto", orientation_weight=1000.0,
-                    chunk_size=8192, unreachable_mm=1.0, unreachable_deg=1.0)
+                    chunk_size=16384, unreachable_mm=1.0, unreachable_deg=1.0)
     unknown = sorted(set(opts) - set(defaults))
     if unknown:
         raise ArmcalError(f"unknown compensation option(s) {', '.join(unknown)}; valid: {', '.join(defaults)}")
