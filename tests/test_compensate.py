@@ -30,7 +30,7 @@ from armcal.errors import ArmcalError
 from armcal.kinematics import forward_kinematics, forward_kinematics_naive
 from armcal.robot import load_robot
 from armcal.rotations import so3_log
-from armcal.simulate import sample_joints, simulate, true_pose
+from armcal.simulate import simulate, true_pose
 
 ROBOT = "staubli_tx2_90l"
 
