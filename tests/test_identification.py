@@ -171,3 +171,7 @@ def test_lm_identifies_gear_harmonics_and_gravity_compliance():
     assert plain.rms_position_mm > 0.05
     assert full.rms_position_mm < 2e-3
     assert full.rms_orientation_deg < 1e-5
+    # features that are zero up to rounding (points on the joint's own axis) stay unfitted
+    by = {p.name: p for p in full.parameters}
+    assert by["δq3.gravity@frame3"].status == "fixed" and by["δq6.gravity@frame6"].status == "fixed"
+    assert np.abs(full.model.joints.coefficients).max() < 1.0

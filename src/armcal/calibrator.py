@@ -21,6 +21,7 @@ skeleton on the validation split.
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +39,7 @@ from .rotations import so3_exp, so3_log
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
 
+_CHUNK = 16384
 FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
 AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
@@ -79,6 +81,19 @@ class JointRegion:
         return cls(d["center"], d["half_width"])
 
 
+@contextmanager
+def _threads(n):
+    if n is None:
+        yield
+        return
+    old = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(old)
+
+
 class GeometricModelScore:
     @staticmethod
     def rmse(model: GeometricModel, meas: Measurements) -> float:
@@ -109,13 +124,15 @@ class Calibrator:
         seed: seeds the split and the networks; the same seed gives the same model.
         keep_better: keep a network branch only where it beats the skeleton on validation.
         progress: optional ``callable(stage, epoch, max_epochs)``.
+        num_threads: torch threads for prediction (None: torch's setting). One is the fastest
+            for these small batched operations on a shared CPU and never oversubscribes it.
 
     Fitted attributes: ``geometric_`` (the skeleton), ``identification_`` (the LM report or None),
     ``networks_`` (None for geometric methods), ``kept_``, ``history_``, ``validation_``,
     ``fit_seconds_``.
     """
 
-    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None):
+    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1):
         self.robot = robot
         self.method = method
         self.prior = prior
@@ -126,6 +143,7 @@ class Calibrator:
         self.seed = seed
         self.keep_better = keep_better
         self.progress = progress
+        self.num_threads = num_threads
 
     # ------------------------------------------------------------------------------------------
     def _check(self):
@@ -186,7 +204,8 @@ class Calibrator:
         n = len(q)
         if self.method == "dnn":
             return np.zeros((n, 3)), np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-        T = self.geometric_.base_target(q, target).numpy()
+        with torch.inference_mode():
+            T = self.geometric_.base_target(q, target).numpy()
         return T[:, :3, 3], T[:, :3, :3]
 
     def fit(self, data: Measurements) -> "Calibrator":
@@ -246,7 +265,8 @@ class Calibrator:
         """Network corrections (ΔP mm, ΔR) of the kept branches, faded outside the trained region."""
         if self.networks_ is None:
             return None, None
-        dP, dR = self.networks_.predict(q)
+        with torch.inference_mode():
+            dP, dR = self.networks_.predict(q)
         if self.region_ is not None:
             w = self.region_.weight(torch.as_tensor(np.asarray(q, dtype=np.float64)))
             if bool((w < 1).any()):
@@ -261,7 +281,14 @@ class Calibrator:
     def predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the robot base frame: (P (N, 3) mm, R (N, 3, 3))."""
         self._fitted()
-        q = np.asarray(q, dtype=np.float64)
+        with _threads(self.num_threads):
+            return self._predict_base(np.asarray(q, dtype=np.float64), target)
+
+    def _predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
+        if len(q) > _CHUNK:  # cache-sized chunks: several times faster than one huge batch
+            labels = self.geometric_.resolve_targets(target, len(q)) if self.method != "dnn" else None
+            parts = [self._predict_base(q[i : i + _CHUNK], None if labels is None else labels[i : i + _CHUNK]) for i in range(0, len(q), _CHUNK)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         Pt, Rt = self._skeleton_base(q, target)
         dP, dR = self._corrections(q)
         P = Pt if dP is None else Pt + dP

@@ -25,6 +25,8 @@ def _resolve(labels, known: dict, kind: str, n: int) -> np.ndarray:
     names = list(known)
     if labels is None:
         return np.full(n, names[0], dtype=object)
+    if isinstance(labels, str) or np.ndim(labels) == 0:  # one label for every row
+        labels = np.full(n, str(labels), dtype=object)
     labels = np.asarray(labels).astype(str).astype(object)
     missing = sorted(set(labels.tolist()) - set(names))
     if missing:

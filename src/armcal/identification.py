@@ -475,8 +475,9 @@ def _select(J: np.ndarray, candidates: list[int], names: list[str], tol: float) 
     reasons: dict[int, str] = {}
     basis = np.zeros((J.shape[0], 0))
     norms = np.linalg.norm(J, axis=0)
+    floor = 1e-9 * float(norms.max()) if norms.size else 0.0  # rounding noise is no effect
     for j in candidates:
-        if norms[j] == 0.0:
+        if norms[j] <= floor:
             reasons[j] = "no effect on the measured quantities"
             continue
         c = J[:, j] / norms[j]

@@ -120,7 +120,9 @@ class JointErrorModel:
                     origin = frames[:, j + 1, :3, 3] - dh[j, 2] * axis
                 for p in range(j + 1, n + 2):
                     lever = torch.linalg.cross(axis, points[p] - origin) * 1e-3  # metres
-                    cols.append(lever @ g)
+                    tau = lever @ g
+                    # a point on the joint's own axis has no lever: exact zero, not rounding noise
+                    cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
         return torch.stack(cols, dim=-1)
 
     def delta_q(self, q: torch.Tensor, coefficients=None) -> torch.Tensor:

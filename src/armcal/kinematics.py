@@ -134,11 +134,26 @@ def forward_kinematics(
         raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {dh.shape[0]} joints")
     dtype = torch.promote_types(q.dtype, dh.dtype)
     q, dh = q.to(dtype), dh.to(dtype)
-    links = dh_transform(q + dh[:, 3], dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], convention)  # (..., n, 4, 4)
-    T = links[..., 0, :, :]
-    frames = [T]
-    for i in range(1, dh.shape[0]):
-        T = T @ links[..., i, :, :]
+    theta = q + dh[:, 3]
+    c, s = torch.cos(theta), torch.sin(theta)
+    zero = torch.zeros_like(dh[:, 0])
+    # Each link is Rz(θ)·C (standard) or C·Rz(θ)·Tz(d) (modified) with C constant in q:
+    # the q-dependent part only mixes two columns, so the chain costs one 4×4 product per joint.
+    if convention == "standard":
+        C = dh_transform(zero, dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], "standard")
+    else:
+        C = dh_transform(zero, zero, dh[:, 0], dh[:, 1], dh[:, 4], "modified")
+    T = torch.eye(4, dtype=dtype, device=q.device).expand(*q.shape[:-1], 4, 4)
+    frames = []
+    for i in range(dh.shape[0]):
+        ci, si = c[..., i, None], s[..., i, None]
+        if convention == "standard":
+            c0, c1 = T[..., :, 0], T[..., :, 1]
+            T = torch.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[..., :, 2], T[..., :, 3]], dim=-1) @ C[i]
+        else:
+            A = T @ C[i]
+            a0, a1, a2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
+            T = torch.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[..., :, 3]], dim=-1)
         frames.append(T)
     if tool is not None:
         T = T @ tool.to(T.dtype)
