@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from .kinematics import _np_rot, _np_trans
 from ._io import atomic_path
 from .errors import ArmcalError
 from .rotations import matrix_to_rpy
@@ -80,20 +81,6 @@ def _pick(frames: dict, name, kind: str) -> tuple[str, np.ndarray]:
 # URDF
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    R = np.eye(4)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
-def _trans(axis: int, dist: float) -> np.ndarray:
-    T = np.eye(4)
-    T[axis, 3] = dist
-    return T
-
-
 def urdf_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarray]:
     """Fixed transforms of a DH chain written as ``Π_i O_i·Rz(q_i)`` then ``F``.
 
@@ -110,14 +97,14 @@ def urdf_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarra
     if convention == "standard":
         prev = np.eye(4)
         for a, alpha, d, theta, beta in dh:
-            origins.append(prev @ _rot(2, theta))
-            prev = _trans(2, d) @ _trans(0, a) @ _rot(0, alpha) @ _rot(1, beta)
+            origins.append(prev @ _np_rot(2, theta))
+            prev = _np_trans(2, d) @ _np_trans(0, a) @ _np_rot(0, alpha) @ _np_rot(1, beta)
         return origins, prev
     if convention == "modified":
         prev = np.eye(4)
         for a, alpha, d, theta, beta in dh:
-            origins.append(prev @ _rot(0, alpha) @ _trans(0, a) @ _rot(1, beta) @ _rot(2, theta))
-            prev = _trans(2, d)
+            origins.append(prev @ _np_rot(0, alpha) @ _np_trans(0, a) @ _np_rot(1, beta) @ _np_rot(2, theta))
+            prev = _np_trans(2, d)
         return origins, prev
     raise ArmcalError(f"unknown DH convention {convention!r}: expected standard or modified")
 
