@@ -68,7 +68,7 @@ def test_search_space_is_table_6_in_trainconfig_keys():
 
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory):
-    meas, _ = simulate("staubli_tx2_90l", "realistic", 140, seed=5)
+    meas, _ = simulate("staubli_tx2_90l", "realistic", 100, seed=5)
     path = tmp_path_factory.mktemp("tune") / "data.csv"
     write_measurements(meas, path)
     return path
@@ -96,7 +96,7 @@ def test_two_processes_share_one_study_then_it_resumes(data_file, tmp_path):
         cfg = TrainConfig.from_dict(b["params"])  # best.json's params are TrainConfig keys
         assert cfg.max_epochs == 2
         assert b["test"]["position_mm"]["rmse"] > 0 and b["test"]["objective"] > 0
-        assert b["split"] == {"train": 98, "val": 21, "test": 21, "seed": 4}
+        assert b["split"] == {"train": 70, "val": 15, "test": 15, "seed": 4}
     csv = pd.read_csv(tmp_path / "out1" / "trials.csv")
     assert {"number", "value", *SEARCH_SPACE}.issubset(csv.columns)
     assert (tmp_path / "out1" / "lr_objective.png").stat().st_size > 1000
