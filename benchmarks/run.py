@@ -89,6 +89,12 @@ def core(args, results):
         geometric_rows("Series C UR10 (real)", train, test, load_robot("ur10"), results)
 
 
+def _timed(f, *a) -> float:
+    t0 = time.perf_counter()
+    f(*a)
+    return time.perf_counter() - t0
+
+
 def _fit(robot, train, **kw):
     t0 = time.perf_counter()
     cal = Calibrator(robot, **kw).fit(train)
@@ -122,21 +128,21 @@ def hybrid(args, results):
     out["noise_floor"] = floor
     results["hybrid_realistic"] = out
 
-    # inference speed
-    q = torch.as_tensor(np.random.default_rng(0).uniform(-2, 2, size=(100_000, 6)))
-    default_cal.predict(q[:1000].numpy())
-    t0 = time.perf_counter()
-    default_cal.predict(q.numpy())
-    batched = time.perf_counter() - t0
-    one = q[:1].numpy()
-    for _ in range(20):
-        default_cal.predict(one)
-    t0 = time.perf_counter()
-    for _ in range(200):
-        default_cal.predict(one)
-    latency = (time.perf_counter() - t0) / 200
-    print(f"inference: {len(q) / batched:,.0f} poses/s batched (100,000 poses in {batched:.3f} s), one pose {latency * 1e3:.2f} ms")
-    results["inference"] = {"poses_per_s": len(q) / batched, "latency_ms": latency * 1e3}
+    # inference speed (the MLPs cost 566 kFLOP a pose: the floor on a 2-core AVX2 CPU)
+    q = np.random.default_rng(0).uniform(-2, 2, size=(100_000, 6))
+    inf = {}
+    for threads in (1, 2):
+        default_cal.num_threads = threads
+        default_cal.predict(q[:20000])
+        batched = min(_timed(default_cal.predict, q) for _ in range(3))
+        one = q[:1]
+        for _ in range(20):
+            default_cal.predict(one)
+        latency = min(_timed(default_cal.predict, one) for _ in range(200))
+        print(f"inference, {threads} thread(s): {len(q) / batched:,.0f} poses/s batched (100,000 poses in {batched:.3f} s), one pose {latency * 1e3:.2f} ms")
+        inf[threads] = {"poses_per_s": len(q) / batched, "latency_ms": latency * 1e3}
+    default_cal.num_threads = 1
+    results["inference"] = inf
 
     # a small campaign and an out-of-region test
     small, _ = simulate(robot, "realistic", 150, seed=args.seed + 1)
