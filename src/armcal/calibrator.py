@@ -94,11 +94,10 @@ def _threads(n):
         torch.set_num_threads(old)
 
 
-class GeometricModelScore:
-    @staticmethod
-    def rmse(model: GeometricModel, meas: Measurements) -> float:
-        P, _ = model.pose(meas.q, meas.session, meas.target)
-        return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
+def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
+    """Position RMSE (mm) of a geometric model on a campaign."""
+    P, _ = model.pose(meas.q, meas.session, meas.target)
+    return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
 
 
 def _to_base(geo: GeometricModel, meas: Measurements) -> tuple[np.ndarray, np.ndarray | None]:
@@ -191,7 +190,7 @@ class Calibrator:
             if kind == "gravity" and fits.get("all", (None, None, 0))[2] <= AUTO_MAX_CONDITION:
                 break
             res = identify(train, robot, "lm", {**opts, "joint_errors": kind})
-            rmse = GeometricModelScore.rmse(res.model, val)
+            rmse = _position_rmse(res.model, val)
             fits[kind] = (res, rmse, res.condition_number)
         best = "none"
         for kind in ("all", "gravity"):

@@ -285,14 +285,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _extensions():
     """Sub-commands that live beside their library modules (experiments, compensation)."""
-    out = []
-    for mod in ("armcal.commands",):
-        try:
-            m = __import__(mod, fromlist=["register"])
-        except ImportError:
-            continue
-        out += list(getattr(m, "REGISTER", []))
-    return out
+    from .commands import REGISTER
+
+    return REGISTER
 
 
 def main(argv=None) -> int:
