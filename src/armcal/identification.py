@@ -35,7 +35,7 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 import torch
 
-from .errors import ArmcalError, DataError
+from .errors import ArmcalError
 from .geometric import GeometricModel
 from .joint_errors import JOINT_ERROR_KINDS, JointErrorModel
 from .kinematics import forward_kinematics

@@ -257,7 +257,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     else:
         nominal, where = model_robot, "the model's kinematics"
     before = Calibrator(nominal, method="frames").fit(data)
-    rows, errs = [], {}
+    rows = []
     rep, ep_b, er_b = _report_row("before: frames only", data, *before.predict(data.q, data.session, data.target))
     rows.append(rep)
     if cal.networks_ is not None and cal.method != "dnn":

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 
 from .errors import RobotFileError
-from .kinematics import CONVENTIONS, DH_COLUMNS, forward_kinematics
+from .kinematics import CONVENTIONS, forward_kinematics
 from .rotations import matrix_to_rpy, pose_from_xyz_rpy
 
 __all__ = ["Joint", "Frame", "Robot", "load_robot", "builtin_robots", "robot_to_toml", "save_robot"]
