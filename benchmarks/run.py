@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from armcal.calibrator import Calibrator
-from armcal.data import read_measurements
-from armcal.identification import identify
-from armcal.metrics import error_report, reduction_percent
-from armcal.robot import load_robot
+from armcal.data.tables import read_measurements
+from armcal.identification.identify import identify
+from armcal.geometry.metrics import error_report, reduction_percent
+from armcal.model.robot import load_robot
 from armcal.simulate import noise_floor, simulate
 
 HERE = Path(__file__).resolve().parent

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from armcal.measurements import Measurements
-from armcal.robot import load_robot
-from armcal.rotations import pose_from_xyz_rpy
+from armcal.data.measurements import Measurements
+from armcal.model.robot import load_robot
+from armcal.geometry.rotations import pose_from_xyz_rpy
 
 
 def paper_truth_dh(robot):
@@ -41,7 +41,7 @@ def tracker_campaign(robot_name="staubli_tx2_90l", n=300, seed=0, noise_mm=0.0, 
     P = T[:, :3, 3] + rng.normal(0.0, noise_mm, size=(n, 3))
     R = T[:, :3, :3]
     if noise_deg:
-        from armcal.rotations import so3_exp
+        from armcal.geometry.rotations import so3_exp
         import torch
 
         R = so3_exp(torch.as_tensor(rng.normal(0.0, math.radians(noise_deg), size=(n, 3)))).numpy() @ R

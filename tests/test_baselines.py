@@ -8,8 +8,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from armcal import baselines as B
-from armcal.baselines import BASELINES, BPBaseline, ElmanBaseline, SVRBaseline, apply_correction, pose_error_targets
+from armcal.experiments import baselines as B
+from armcal.experiments.baselines import BASELINES, BPBaseline, ElmanBaseline, SVRBaseline, apply_correction, pose_error_targets
 from armcal.errors import ArmcalError, DataError
 
 SVR_GRID = {"C": [1.0, 10.0], "gamma": [0.3], "epsilon": [0.05]}

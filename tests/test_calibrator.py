@@ -101,7 +101,7 @@ def test_failed_save_keeps_the_old_model(tmp_path, campaign, monkeypatch):
     cal = Calibrator("staubli_tx2_90l", method="frames").fit(train)
     cal.save(tmp_path / "m")
     before = (tmp_path / "m" / "model.json").read_text()
-    import armcal.modelstore as ms
+    import armcal.data.modelstore as ms
 
     monkeypatch.setattr(ms.np, "savez", lambda *a, **k: (_ for _ in ()).throw(OSError("disk full")))
     with pytest.raises(OSError):

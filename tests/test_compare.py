@@ -12,7 +12,7 @@ import pytest
 
 from armcal.calibrator import Calibrator
 from armcal.cli import main
-from armcal.compare import (
+from armcal.experiments.compare import (
     COMPARE_METHODS,
     baseline_predict,
     baseline_targets,
@@ -21,9 +21,9 @@ from armcal.compare import (
     concat_measurements,
     experiment_split,
 )
-from armcal.data import write_measurements
+from armcal.data.tables import write_measurements
 from armcal.errors import ArmcalError
-from armcal.metrics import orientation_errors, position_errors
+from armcal.geometry.metrics import orientation_errors, position_errors
 from armcal.simulate import simulate
 
 
@@ -133,7 +133,7 @@ def test_compare_command_end_to_end(campaign, tmp_path):
         assert r["train_seconds"] >= 0
         assert r["method"] in text
     # the nominal row, recomputed without the calibrator: the robot file's FK on the test part
-    from armcal.robot import load_robot
+    from armcal.model.robot import load_robot
 
     test = campaign.split((0.7, 0.15, 0.15), seed=1)[2]
     T = load_robot("staubli_tx2_90l").fk(test.q).numpy()

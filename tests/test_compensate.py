@@ -25,11 +25,11 @@ from armcal.compensate import (
     skeleton_jacobian,
     write_compensation,
 )
-from armcal.data import Targets, write_poses
+from armcal.data.tables import Targets, write_poses
 from armcal.errors import ArmcalError
-from armcal.kinematics import forward_kinematics, forward_kinematics_naive
-from armcal.robot import load_robot
-from armcal.rotations import so3_log
+from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_naive
+from armcal.model.robot import load_robot
+from armcal.geometry.rotations import so3_log
 from armcal.simulate import simulate, true_pose
 
 ROBOT = "staubli_tx2_90l"

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from armcal.data import (
+from armcal.data.tables import (
     DataWarning,
     Targets,
     builtin_layouts,
@@ -26,8 +26,8 @@ from armcal.data import (
     write_table,
 )
 from armcal.errors import DataError
-from armcal.measurements import Measurements
-from armcal.robot import load_robot
+from armcal.data.measurements import Measurements
+from armcal.model.robot import load_robot
 
 Q_COLS = [f"q{i}" for i in range(1, 7)]
 R_COLS = [f"r{i}{j}" for i in range(1, 4) for j in range(1, 4)]
@@ -611,7 +611,7 @@ def test_series_c_euler_convention_relative_angles(series_c, tmp_path):
     diff = np.abs(_angle_deg(_relative(m.rotation, i, j)) - ref)
     assert np.median(diff) < 0.1 and np.mean(diff < 0.1) > 0.8
     # The test can fail: the extrinsic reading of the same angles is off by degrees.
-    text = resources.files("armcal").joinpath("layouts", "ipa_series_c.toml").read_text(encoding="utf-8")
+    text = resources.files("armcal.data").joinpath("layouts", "ipa_series_c.toml").read_text(encoding="utf-8")
     (tmp_path / "wrong.toml").write_text(text.replace('sequence = "XYZ"', 'sequence = "xyz"'))
     wrong = read_measurements(SERIES_C, layout=tmp_path / "wrong.toml")
     diff_wrong = np.abs(_angle_deg(_relative(wrong.rotation, i, j)) - ref)

@@ -10,9 +10,9 @@ import pytest
 
 from armcal.cli import main
 from armcal.errors import ArmcalError
-from armcal.experiments import PAPER_REDUCTION, paper_sim
-from armcal.metrics import orientation_errors, position_errors
-from armcal.robot import load_robot
+from armcal.experiments.paper_sim import PAPER_REDUCTION, paper_sim
+from armcal.geometry.metrics import orientation_errors, position_errors
+from armcal.model.robot import load_robot
 from armcal.simulate import simulate
 
 

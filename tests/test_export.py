@@ -15,10 +15,10 @@ import torch
 from armcal.calibrator import Calibrator, load
 from armcal.cli import main as armcal
 from armcal.export import FILE_NAMES, export_robot_toml, export_torchscript, to_urdf, urdf_joint_origins, write_urdf
-from armcal.geometric import GeometricModel
-from armcal.kinematics import forward_kinematics_naive
-from armcal.robot import Joint, Robot, load_robot
-from armcal.rotations import pose_from_xyz_rpy
+from armcal.model.geometric import GeometricModel
+from armcal.geometry.kinematics import forward_kinematics_naive
+from armcal.model.robot import Joint, Robot, load_robot
+from armcal.geometry.rotations import pose_from_xyz_rpy
 from armcal.simulate import sample_joints, simulate
 
 yourdfpy = pytest.importorskip("yourdfpy")

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from armcal import figures
+from armcal.experiments import figures
 from armcal.errors import ArmcalError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

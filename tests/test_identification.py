@@ -5,10 +5,10 @@ import pytest
 import torch
 
 from armcal.errors import ArmcalError, DataError
-from armcal.geometric import GeometricModel
-from armcal.identification import IdentificationOptions, _layout, _Problem, identify, initial_frames
-from armcal.metrics import error_report
-from armcal.robot import load_robot
+from armcal.model.geometric import GeometricModel
+from armcal.identification.identify import IdentificationOptions, _layout, _Problem, identify, initial_frames
+from armcal.geometry.metrics import error_report
+from armcal.model.robot import load_robot
 
 from helpers import tracker_campaign
 
@@ -131,7 +131,7 @@ def test_base_refit_only_moves_the_base():
 
 
 def test_joint_error_jacobian_matches_autograd():
-    from armcal.joint_errors import JointErrorModel
+    from armcal.model.joint_errors import JointErrorModel
 
     robot, _, meas, _ = tracker_campaign(n=30, seed=11)
     model = initial_frames(GeometricModel.nominal(robot), meas)
@@ -148,7 +148,7 @@ def test_joint_error_jacobian_matches_autograd():
 def test_lm_identifies_gear_harmonics_and_gravity_compliance():
     """A noise-free arm with gear errors and gravity sag: geometric LM leaves tenths of a mm,
     the joint-error model removes them down to micrometres."""
-    from armcal.joint_errors import JointErrorModel
+    from armcal.model.joint_errors import JointErrorModel
 
     robot = load_robot("staubli_tx2_90l")
     truth = JointErrorModel.for_kind("all", robot)

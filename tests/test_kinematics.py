@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from armcal.kinematics import CONVENTIONS, DH_COLUMNS, dh_transform, forward_kinematics, forward_kinematics_naive
-from armcal.robot import load_robot
+from armcal.geometry.kinematics import CONVENTIONS, DH_COLUMNS, dh_transform, forward_kinematics, forward_kinematics_naive
+from armcal.model.robot import load_robot
 
 SHAPES = [(), (1,), (7,), (2, 3)]
 

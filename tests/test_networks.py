@@ -10,9 +10,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from armcal.encoding import encode_joints, encode_joints_naive, encoded_size
+from armcal.learning.encoding import encode_joints, encode_joints_naive, encoded_size
 from armcal.errors import ArmcalError, DataError, ModelFileError
-from armcal.networks import OrientationBranch, PositionBranch, ResidualNetworks, chordal_mean, compose_pose
+from armcal.learning.networks import OrientationBranch, PositionBranch, ResidualNetworks, chordal_mean, compose_pose
 
 # --- encoding ---------------------------------------------------------------------------------
 

@@ -17,10 +17,10 @@ import pytest
 
 from armcal.calibrator import Calibrator
 from armcal.cli import main
-from armcal.data import read_measurements, write_measurements
-from armcal.measurements import Measurements
-from armcal.report import build_report, data_summary, nominal_from_identification, worst_poses
-from armcal.robot import load_robot
+from armcal.data.tables import read_measurements, write_measurements
+from armcal.data.measurements import Measurements
+from armcal.experiments.report import build_report, data_summary, nominal_from_identification, worst_poses
+from armcal.model.robot import load_robot
 from armcal.simulate import simulate
 
 CHROMIUM_FLAGS = [

@@ -11,8 +11,8 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from armcal.errors import ArmcalError, RobotFileError
-from armcal.kinematics import forward_kinematics_naive
-from armcal.robot import Frame, Joint, Robot, builtin_robots, load_robot, parse_robot, robot_to_toml, save_robot
+from armcal.geometry.kinematics import forward_kinematics_naive
+from armcal.model.robot import Frame, Joint, Robot, builtin_robots, load_robot, parse_robot, robot_to_toml, save_robot
 
 # Published standard-DH tables (Universal Robots "DH parameters" support page), mm / deg.
 UR_PUBLISHED = {

@@ -10,7 +10,7 @@ import torch
 from scipy.linalg import polar
 from scipy.spatial.transform import Rotation
 
-from armcal.rotations import (
+from armcal.geometry.rotations import (
     make_pose,
     matrix_to_quat,
     matrix_to_rpy,

@@ -13,9 +13,9 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from armcal.errors import ArmcalError
-from armcal.kinematics import forward_kinematics, forward_kinematics_naive
-from armcal.robot import load_robot
-from armcal.rotations import rigid_registration, se3_exp, so3_log
+from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_naive
+from armcal.model.robot import load_robot
+from armcal.geometry.rotations import rigid_registration, se3_exp, so3_log
 from armcal.simulate import (
     TrackerNoise,
     Truth,

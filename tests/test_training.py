@@ -11,7 +11,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from armcal.errors import ArmcalError, DataError
-from armcal.training import PRESETS, TrainConfig, fit_residuals, resolve_config
+from armcal.learning.training import PRESETS, TrainConfig, fit_residuals, resolve_config
 
 TINY = dict(hidden_pos=(32, 16), hidden_rot=(32, 16), batch_size=32, lr_pos=1e-2, lr_rot=1e-2, weight_decay_pos=0.0, weight_decay_rot=0.0, lr_schedule="none", optimizer="adam", patience=100, max_epochs_rot=None, ema_decay=0.0, warmup_epochs=0)
 

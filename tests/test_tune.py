@@ -15,11 +15,11 @@ import pandas as pd
 import pytest
 
 from armcal.cli import main
-from armcal.data import read_measurements, write_measurements
+from armcal.data.tables import read_measurements, write_measurements
 from armcal.errors import ArmcalError
 from armcal.simulate import simulate
-from armcal.training import TrainConfig
-from armcal.tune import SEARCH_SPACE, suggest_params, tune, tuning_objective
+from armcal.learning.training import TrainConfig
+from armcal.experiments.tune import SEARCH_SPACE, suggest_params, tune, tuning_objective
 
 optuna = pytest.importorskip("optuna")
 

@@ -12,23 +12,23 @@ The public API::
     P, R = cal.predict(q_rad)                            # tracker frame, mm
 """
 
-from ._version import __version__
+from armcal._version import __version__
 
 _API = {
     "Calibrator": "calibrator",
     "load": "calibrator",
     "METHODS": "methods",
-    "read_measurements": "data",
-    "write_measurements": "data",
-    "Measurements": "measurements",
-    "Robot": "robot",
-    "load_robot": "robot",
-    "builtin_robots": "robot",
-    "GeometricModel": "geometric",
-    "identify": "identification",
-    "IdentificationOptions": "identification",
-    "IdentificationResult": "identification",
-    "error_report": "metrics",
+    "read_measurements": "data.tables",
+    "write_measurements": "data.tables",
+    "Measurements": "data.measurements",
+    "Robot": "model.robot",
+    "load_robot": "model.robot",
+    "builtin_robots": "model.robot",
+    "GeometricModel": "model.geometric",
+    "identify": "identification.identify",
+    "IdentificationOptions": "identification.identify",
+    "IdentificationResult": "identification.identify",
+    "error_report": "geometry.metrics",
     "ArmcalError": "errors",
     "DataError": "errors",
     "RobotFileError": "errors",

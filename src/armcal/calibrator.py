@@ -21,21 +21,21 @@ skeleton on the validation split.
 from __future__ import annotations
 
 import time
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .errors import ArmcalError, ModelFileError
-from .geometric import GeometricModel
-from .identification import IdentificationOptions, IdentificationResult, identify
-from .measurements import Measurements
-from .methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
-from .metrics import error_report
-from .modelstore import read_model_dir, write_model_dir
-from .robot import Robot, load_robot
-from .rotations import so3_exp, so3_log
+from armcal._threads import limit_threads
+from armcal.errors import ArmcalError, ModelFileError
+from armcal.model.geometric import GeometricModel
+from armcal.identification.identify import IdentificationOptions, IdentificationResult, identify
+from armcal.data.measurements import Measurements
+from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
+from armcal.geometry.metrics import error_report
+from armcal.data.modelstore import read_model_dir, write_model_dir
+from armcal.model.robot import Robot, load_robot
+from armcal.geometry.rotations import so3_exp, so3_log
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
 
@@ -79,19 +79,6 @@ class JointRegion:
     @classmethod
     def from_dict(cls, d: dict) -> "JointRegion":
         return cls(d["center"], d["half_width"])
-
-
-@contextmanager
-def _threads(n):
-    if n is None:
-        yield
-        return
-    old = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old)
 
 
 def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
@@ -225,7 +212,7 @@ class Calibrator:
             self.geometric_, self.identification_ = self._skeleton(robot, data)
             self.fit_seconds_ = time.perf_counter() - t0
             return self
-        from .training import fit_residuals, resolve_config
+        from armcal.learning.training import fit_residuals, resolve_config
 
         cfg = resolve_config(self.preset, self.params)
         cfg = type(cfg).from_dict({"seed": int(self.seed)}, base=cfg)
@@ -280,7 +267,7 @@ class Calibrator:
     def predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the robot base frame: (P (N, 3) mm, R (N, 3, 3))."""
         self._fitted()
-        with _threads(self.num_threads):
+        with limit_threads(self.num_threads):
             return self._predict_base(np.asarray(q, dtype=np.float64), target)
 
     def _predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
@@ -321,7 +308,7 @@ class Calibrator:
                 if self.region_ is not None:
                     dR = so3_exp(so3_log(dR) * w[:, None])
                 R = dR @ Rt
-        from .rotations import make_pose
+        from armcal.geometry.rotations import make_pose
 
         return make_pose(R, P)
 
@@ -388,7 +375,7 @@ def load(path) -> Calibrator:
         if meta.get("networks"):
             if arrays is None:
                 raise ModelFileError(f"{path}: the model needs networks.npz, which is missing; recalibrate")
-            from .networks import ResidualNetworks
+            from armcal.learning.networks import ResidualNetworks
 
             cal.networks_ = ResidualNetworks.from_arrays(arrays, meta["networks"]["config"])
     except ModelFileError:

@@ -70,9 +70,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .errors import ArmcalError, DataError
-from .kinematics import forward_kinematics
-from .rotations import so3_log
+from armcal.errors import ArmcalError, DataError
+from armcal.geometry.kinematics import forward_kinematics
+from armcal.geometry.rotations import so3_log
 
 __all__ = [
     "STATUSES",
@@ -624,7 +624,7 @@ class CompensationResult:
 
 
 def _calibrator(cal):
-    from .calibrator import Calibrator, load
+    from armcal.calibrator import Calibrator, load
 
     if isinstance(cal, Calibrator):
         cal._fitted()
@@ -874,7 +874,7 @@ def _labels(value, default, n: int, what: str) -> np.ndarray:
     if value is None:
         value = default
     if value is None:
-        from .measurements import DEFAULT_SESSION
+        from armcal.data.measurements import DEFAULT_SESSION
 
         value = DEFAULT_SESSION
     arr = np.asarray(value).astype(str).astype(object)
@@ -958,7 +958,7 @@ def compensate_poses(
 
 
 def _nominal_robot(cal, nominal_robot):
-    from .robot import builtin_robots, load_robot
+    from armcal.model.robot import builtin_robots, load_robot
 
     if nominal_robot is not None:
         return load_robot(nominal_robot)
@@ -1032,7 +1032,7 @@ def write_compensation(result: CompensationResult, path, extra=None) -> None:
     """
     import pandas as pd
 
-    from .data import write_table
+    from armcal.data.tables import write_table
 
     q = np.degrees(result.q)
     q = np.where((result.status == "ok")[:, None], q, np.nan)

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 
-from .cli import main as armcal
+from armcal.cli import main as armcal
 
 METHODS = ("nominal", "frames", "lm", "hybrid")
 
@@ -50,8 +50,8 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
 
-    from .data import read_measurements, write_measurements
-    from .simulate import load_truth, noise_floor, truth_path_for
+    from armcal.data.tables import read_measurements, write_measurements
+    from armcal.simulate import load_truth, noise_floor, truth_path_for
 
     campaign = out / "campaign.csv"
     _run(["simulate", "--robot", "staubli_tx2_90l", "--protocol", "realistic", "--n", str(args.n), "--seed", str(args.seed), "--out", str(campaign)])
@@ -92,11 +92,11 @@ def main(argv=None) -> int:
 
 
 def _figures(out: Path, test) -> list[Path]:
-    from .calibrator import load
-    from .metrics import orientation_errors, position_errors
+    from armcal.calibrator import load
+    from armcal.geometry.metrics import orientation_errors, position_errors
 
     try:
-        from . import figures
+        from armcal.experiments import figures
     except ImportError:  # figures come with the experiments module
         return []
     errs_p, errs_r = {}, {}

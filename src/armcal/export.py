@@ -37,10 +37,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from .kinematics import _np_rot, _np_trans
-from ._io import atomic_path
-from .errors import ArmcalError
-from .rotations import matrix_to_rpy
+from armcal.geometry.kinematics import _np_rot, _np_trans
+from armcal._io import atomic_path
+from armcal.errors import ArmcalError
+from armcal.geometry.rotations import matrix_to_rpy
 
 __all__ = ["to_urdf", "write_urdf", "urdf_joint_origins", "export_torchscript", "export_robot_toml", "export_model", "FORMATS"]
 
@@ -54,9 +54,9 @@ FILE_NAMES = {"urdf": "robot.urdf", "toml": "robot.toml", "torchscript": "model.
 
 def _geometric(model):
     """A GeometricModel from a GeometricModel, a Calibrator or a Robot (its own base and tool)."""
-    from .calibrator import Calibrator
-    from .geometric import GeometricModel
-    from .robot import Robot
+    from armcal.calibrator import Calibrator
+    from armcal.model.geometric import GeometricModel
+    from armcal.model.robot import Robot
 
     if isinstance(model, GeometricModel):
         return model
@@ -205,7 +205,7 @@ def write_urdf(model, path, target=None, **kwargs) -> Path:
 
 def export_robot_toml(model, path, *, session=None, target=None) -> Path:
     """Write the identified robot file (kinematics plus the named or first base and tool)."""
-    from .robot import robot_to_toml
+    from armcal.model.robot import robot_to_toml
 
     geo = _geometric(model)
     s, _ = _pick(geo.bases, session, "session")
@@ -286,7 +286,7 @@ class _JointErrors(nn.Module):
         self.enabled = spec is not None
         self.tool_lever_mm = 100.0
         if spec is not None:
-            from . import joint_errors as je
+            from armcal.model import joint_errors as je
 
             self.tool_lever_mm = float(getattr(je, "TOOL_LEVER_MM", 100.0))
             ref = np.asarray(spec["reference_dh"], dtype=np.float64)
@@ -371,7 +371,7 @@ class HybridModelScript(nn.Module):
         super().__init__()
         import copy
 
-        from .encoding import encoded_size
+        from armcal.learning.encoding import encoded_size
 
         geo = cal.geometric_
         robot = geo.robot
@@ -486,7 +486,7 @@ def export_torchscript(cal, path, *, target=None, session=None) -> Path:
     Returns:
         The path.
     """
-    from .calibrator import Calibrator, load
+    from armcal.calibrator import Calibrator, load
 
     if not isinstance(cal, Calibrator):
         cal = load(cal)
@@ -507,7 +507,7 @@ def export_model(model, out_dir, formats=FORMATS, *, target=None, session=None) 
     Files: ``robot.urdf`` (with a ``world`` link when ``session`` is given), ``robot.toml`` and
     ``model.pt`` (TorchScript; tracker frame when ``session`` is given). Returns format → path.
     """
-    from .calibrator import Calibrator, load
+    from armcal.calibrator import Calibrator, load
 
     bad = [f for f in formats if f not in FORMATS]
     if bad:

@@ -86,13 +86,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ._io import atomic_path
-from .errors import ArmcalError, DataError, RobotFileError
-from .kinematics import forward_kinematics
-from .measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
-from .metrics import error_report
-from .robot import Robot, load_robot, parse_robot, robot_to_toml
-from .rotations import make_pose, quat_to_matrix, rpy_to_matrix, so3_exp
+from armcal._io import atomic_path
+from armcal.errors import ArmcalError, DataError, RobotFileError
+from armcal.geometry.kinematics import forward_kinematics
+from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
+from armcal.geometry.metrics import error_report
+from armcal.model.robot import Robot, load_robot, parse_robot, robot_to_toml
+from armcal.geometry.rotations import make_pose, quat_to_matrix, rpy_to_matrix, so3_exp
 
 __all__ = [
     "PROTOCOLS",

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ._version import __version__
-from ._io import atomic_dir
-from .errors import ModelFileError, RobotFileError
-from .robot import parse_robot, robot_to_toml
+from armcal._version import __version__
+from armcal._io import atomic_dir
+from armcal.errors import ModelFileError, RobotFileError
+from armcal.model.robot import parse_robot, robot_to_toml
 
 __all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir"]
 

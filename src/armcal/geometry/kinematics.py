@@ -25,6 +25,7 @@ __all__ = [
     "dh_transform",
     "forward_kinematics",
     "forward_kinematics_naive",
+    "joint_axis_frames",
 ]
 
 DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
@@ -165,6 +166,26 @@ def forward_kinematics(
     if return_links:
         return T, torch.stack(frames, dim=-3)
     return T
+
+
+def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
+    """The frames about whose z axis each joint turns, from the cumulative link frames.
+
+    Standard DH: joint i turns about z of frame i−1 (the base frame for joint 1); modified DH
+    (Craig): about z of frame i. Each frame's origin lies on its joint's axis.
+
+    Args:
+        links: (..., n, 4, 4) cumulative link frames ``T_base_i`` (i = 1…n), as returned by
+            :func:`forward_kinematics` with ``return_links=True`` (mm).
+        convention: ``"standard"`` or ``"modified"``.
+    Returns:
+        (..., n, 4, 4): column 2 of the rotation is joint i's axis, column 3 a point on it (mm).
+    """
+    _check_convention(convention)
+    if convention == "modified":
+        return links
+    eye = torch.eye(4, dtype=links.dtype, device=links.device).expand(*links.shape[:-3], 1, 4, 4)
+    return torch.cat([eye, links[..., :-1, :, :]], dim=-3)
 
 
 def _np_rot(axis: int, angle: float) -> np.ndarray:

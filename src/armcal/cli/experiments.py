@@ -7,62 +7,34 @@ functions so that ``armcal --help`` stays fast.
 
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 
-from .errors import ArmcalError
+from armcal.cli.options import data_opts, load_params, positive_int, read_data, show_progress
+from armcal.errors import ArmcalError
 
 __all__ = ["register"]
 
 
-def _data_opts(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns (default deg)")
-    p.add_argument("--layout", default=None, help="column mapping of a foreign file: a built-in layout name (e.g. ipa-series-c) or a layout TOML")
-
-
-def _read(args, path):
-    from .data import read_measurements
-
-    return read_measurements(path, joint_units=args.joint_units, layout=args.layout)
-
-
-def _show_progress(args) -> bool:
-    return bool(getattr(args, "progress", False)) or sys.stderr.isatty()
-
-
 def _params(args) -> dict | None:
-    from .cli import _load_params
-
-    params = _load_params(getattr(args, "params", None))
+    params = load_params(getattr(args, "params", None))
     if getattr(args, "max_epochs", None) is not None:
         params = dict(params or {}, max_epochs=args.max_epochs)
     return params
-
-
-def _positive(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, found {v}")
-    return v
 
 
 # ----------------------------------------------------------------------------------------------
 
 
 def cmd_compare(args) -> int:
-    from .compare import compare, results_table, write_comparison
-    from .data import check_joint_limits
-    from .robot import load_robot
+    from armcal.experiments.compare import compare, results_table, write_comparison
+    from armcal.data.tables import check_joint_limits
+    from armcal.model.robot import load_robot
 
     robot = load_robot(args.robot)
-    data = _read(args, args.data)
+    data = read_data(args, args.data)
     check_joint_limits(data, robot)
-    test = _read(args, args.test) if args.test else None
-    result = compare(data, robot, test=test, methods=args.methods, seed=args.seed, fast=args.fast, preset=args.preset, params=_params(args), progress=_show_progress(args))
+    test = read_data(args, args.test) if args.test else None
+    result = compare(data, robot, test=test, methods=args.methods, seed=args.seed, fast=args.fast, preset=args.preset, params=_params(args), progress=show_progress(args))
     paths = write_comparison(result, args.out, figures=not args.no_figures)
     if args.json:
         print(json.dumps(result.to_dict()))
@@ -73,11 +45,11 @@ def cmd_compare(args) -> int:
 
 
 def cmd_tune(args) -> int:
-    from .robot import load_robot
-    from .tune import tune
+    from armcal.model.robot import load_robot
+    from armcal.experiments.tune import tune
 
     robot = load_robot(args.robot)
-    data = _read(args, args.data)
+    data = read_data(args, args.data)
     res = tune(
         data,
         robot,
@@ -89,27 +61,27 @@ def cmd_tune(args) -> int:
         worker=args.worker,
         preset=args.preset,
         max_epochs=args.max_epochs,
-        progress=_show_progress(args),
+        progress=show_progress(args),
     )
     print(res.summary())
     return 0
 
 
 def cmd_experiment(args) -> int:
-    from .experiments import EXPERIMENTS, paper_sim, paper_sim_table
+    from armcal.experiments.paper_sim import EXPERIMENTS, paper_sim, paper_sim_table
 
     if args.name not in EXPERIMENTS:  # argparse already restricts the choice
         raise ArmcalError(f"unknown experiment {args.name!r}: choose one of {', '.join(EXPERIMENTS)}")
-    res = paper_sim(n=args.n, seed=args.seed, out_dir=args.out, preset=args.preset, params=_params(args), progress=_show_progress(args))
+    res = paper_sim(n=args.n, seed=args.seed, out_dir=args.out, preset=args.preset, params=_params(args), progress=show_progress(args))
     print(paper_sim_table(res))
     print(f"results and figures in {args.out}")
     return 0
 
 
 def cmd_report(args) -> int:
-    from .report import build_report
+    from armcal.experiments.report import build_report
 
-    data = _read(args, args.data)
+    data = read_data(args, args.data)
     page = build_report(args.model, data, args.out, robot=args.robot, refit_base=args.refit_base)
     print(f"wrote {page}")
     return 0
@@ -120,7 +92,7 @@ def cmd_report(args) -> int:
 
 def register(sub) -> None:
     """Add ``compare``, ``tune``, ``experiment`` and ``report`` to the ``armcal`` sub-parsers."""
-    from .compare import COMPARE_METHODS
+    from armcal.experiments.compare import COMPARE_METHODS
 
     p = sub.add_parser("compare", help="every method (nominal … dnn, SVR/BP/Elman baselines) on one split: table, results.json, figures")
     p.add_argument("data", metavar="TRAIN", help="measurement file; split 70/15/15 (seeded) unless --test is given")
@@ -130,37 +102,37 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset of the network methods")
     p.add_argument("--params", help="JSON file of training hyper-parameters (e.g. armcal tune's best.json)")
-    p.add_argument("--max-epochs", type=_positive, default=None, help="most epochs per training stage (overrides the preset)")
+    p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset)")
     p.add_argument("--fast", action="store_true", help="tiny training and one-point baseline grids (smoke tests)")
     p.add_argument("--no-figures", action="store_true", help="write results.json and results.csv only")
     p.add_argument("--json", action="store_true", help="print results.json instead of the table")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     p.add_argument("--out", required=True, help="output directory")
-    _data_opts(p)
+    data_opts(p)
     p.set_defaults(func=cmd_compare)
 
     p = sub.add_parser("tune", help="Bayesian (TPE) search of the training hyper-parameters (Table 6) on a shared Optuna study")
     p.add_argument("data", metavar="TRAIN", help="measurement file; split 70/15/15 (seeded): objective on validation, best re-scored on test")
     p.add_argument("--robot", required=True, help="nominal robot: built-in name or robot file")
-    p.add_argument("--trials", type=_positive, required=True, help="trials this process adds to the study")
+    p.add_argument("--trials", type=positive_int, required=True, help="trials this process adds to the study")
     p.add_argument("--storage", default=None, help="Optuna storage URL (default sqlite:///OUT/study.db); processes on one storage share the study")
     p.add_argument("--study", required=True, help="study name (an existing study resumes)")
     p.add_argument("--seed", type=int, default=0, help="seeds the split, the networks and the sampler")
     p.add_argument("--worker", type=int, default=0, help="give each process running on one study its own number (seeds its sampler)")
     p.add_argument("--preset", choices=("default", "paper"), default="paper", help="settings outside the search space (default paper: Adam, no schedule)")
-    p.add_argument("--max-epochs", type=_positive, default=None, help="most epochs per training stage (overrides the preset; small for quick runs)")
+    p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset; small for quick runs)")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     p.add_argument("--out", required=True, help="output directory (best.json, trials.csv, lr_objective.png)")
-    _data_opts(p)
+    data_opts(p)
     p.set_defaults(func=cmd_tune)
 
     p = sub.add_parser("experiment", help="the paper's experiments; paper-sim: the simulation of section 3.4 (Figs. 7, 8)")
     p.add_argument("name", choices=("paper-sim",), help="paper-sim: 8,000 TX2-90L poses with the paper's geometric deviations, split 6:1:1")
-    p.add_argument("--n", type=_positive, default=8000, help="poses (default 8000, as the paper)")
+    p.add_argument("--n", type=positive_int, default=8000, help="poses (default 8000, as the paper)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset")
     p.add_argument("--params", help="JSON file of training hyper-parameters")
-    p.add_argument("--max-epochs", type=_positive, default=None, help="most epochs per training stage (overrides the preset)")
+    p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset)")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     p.add_argument("--out", required=True, help="output directory")
     p.set_defaults(func=cmd_experiment)
@@ -171,5 +143,5 @@ def register(sub) -> None:
     p.add_argument("--robot", default=None, help="nominal robot for the 'before' row (default: rebuilt from the model's identification report, else the model's robot)")
     p.add_argument("--refit-base", action="store_true", help="register the model's base frame on DATA first (a new tracker placement)")
     p.add_argument("--out", required=True, help="output directory (report.html and the PNGs)")
-    _data_opts(p)
+    data_opts(p)
     p.set_defaults(func=cmd_report)

@@ -30,8 +30,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .errors import ArmcalError, DataError
-from .measurements import Measurements
+from armcal.errors import ArmcalError, DataError
+from armcal.data.measurements import Measurements
 
 __all__ = [
     "COMPARE_METHODS",
@@ -167,8 +167,8 @@ def baseline_targets(geometric, meas: Measurements) -> np.ndarray:
     """Pose error of the skeleton ``geometric`` on ``meas``, robot base frame of each session:
     (N, 6) ``[δp mm, δψ rad]`` (``δp = P_meas − P_t``, ``δψ = Log(R_meas·R_tᵀ)``), or (N, 3)
     ``δp`` for position-only data."""
-    from .baselines import pose_error_targets
-    from .calibrator import _to_base
+    from armcal.experiments.baselines import pose_error_targets
+    from armcal.calibrator import _to_base
 
     P, R = _to_base(geometric, meas)
     T = geometric.base_target(meas.q, meas.target).numpy()
@@ -179,7 +179,7 @@ def baseline_predict(geometric, model, meas: Measurements) -> tuple[np.ndarray, 
     """Compensated pose of ``meas``'s joints in the measurement frame: skeleton pose plus the
     baseline's predicted error (base frame), mapped by each row's session base frame.
     Returns (P (N, 3) mm, R (N, 3, 3) or None)."""
-    from .baselines import apply_correction
+    from armcal.experiments.baselines import apply_correction
 
     T = geometric.base_target(meas.q, meas.target).numpy()
     y = model.predict(meas.q)
@@ -260,7 +260,7 @@ def _check_methods(methods) -> list[str]:
 
 
 def _errors(meas: Measurements, P, R) -> tuple[dict, np.ndarray, np.ndarray | None]:
-    from .metrics import error_report, orientation_errors, position_errors
+    from armcal.geometry.metrics import error_report, orientation_errors, position_errors
 
     rot = R if meas.has_orientation else None
     rep = error_report(meas.position, meas.rotation, P, rot)
@@ -300,8 +300,8 @@ def compare(
     """
     from tqdm import tqdm
 
-    from .calibrator import Calibrator
-    from .robot import load_robot
+    from armcal.calibrator import Calibrator
+    from armcal.model.robot import load_robot
 
     methods = _check_methods(methods)
     t_start = time.perf_counter()
@@ -324,7 +324,7 @@ def compare(
             warnings.warn(f"dnn skipped: it has no frames and needs one tracker session, the data have {len(fit_data.sessions)}", stacklevel=2)
             continue
         if m in BASELINE_METHODS:
-            from .baselines import BASELINES
+            from armcal.experiments.baselines import BASELINES
 
             if lm_cal is None:
                 lm_cal = Calibrator(robot, method="lm", seed=seed).fit(fit_data)
@@ -395,8 +395,8 @@ def write_comparison(comparison: Comparison, out_dir, *, figures: bool = True) -
     """
     import json
 
-    from ._io import atomic_path
-    from .data import write_table
+    from armcal._io import atomic_path
+    from armcal.data.tables import write_table
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -412,7 +412,7 @@ def write_comparison(comparison: Comparison, out_dir, *, figures: bool = True) -
 
 
 def _figures(c: Comparison, out: Path) -> list[Path]:
-    from . import figures as fig
+    from armcal.experiments import figures as fig
 
     paths = []
     shown = [r for r in c.results if r.method != "nominal"] or list(c.results)

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from .errors import ArmcalError
-from .kinematics import forward_kinematics
-from .joint_errors import JointErrorModel
-from .robot import Frame, Robot
+from armcal.errors import ArmcalError
+from armcal.geometry.kinematics import forward_kinematics
+from armcal.model.joint_errors import JointErrorModel
+from armcal.model.robot import Frame, Robot
 
 __all__ = ["GeometricModel"]
 
@@ -90,6 +90,32 @@ class GeometricModel:
     def base_matrices(self, session, n: int) -> torch.Tensor:
         """(N, 4, 4) ``T_meas_base`` of each row."""
         return self._stack(self.bases, self.resolve_sessions(session, n))
+
+    def to_base(self, P_meas, R_meas=None, session=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """Poses mapped from the tracker (measurement) frame into the robot base frame of their
+        session: ``T_base = T_meas_baseᵀ · T_meas``.
+
+        Args:
+            P_meas: (N, 3) positions in the tracker frame (mm).
+            R_meas: optional (N, 3, 3) rotations in the tracker frame.
+            session: one label, (N,) labels, or None for the only session.
+        Returns:
+            ``(P (N, 3) mm, R (N, 3, 3) or None)`` in the robot base frame.
+        """
+        P_meas = np.asarray(P_meas, dtype=np.float64)
+        B = self.base_matrices(session, len(P_meas)).numpy()
+        Rb = B[:, :3, :3].transpose(0, 2, 1)
+        P = np.einsum("nij,nj->ni", Rb, P_meas - B[:, :3, 3])
+        R = None if R_meas is None else Rb @ np.asarray(R_meas, dtype=np.float64)
+        return P, R
+
+    def to_tracker(self, P_base, R_base=None, session=None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The inverse of :meth:`to_base`: robot-base-frame poses into the session's tracker frame (mm)."""
+        P_base = np.asarray(P_base, dtype=np.float64)
+        B = self.base_matrices(session, len(P_base)).numpy()
+        P = np.einsum("nij,nj->ni", B[:, :3, :3], P_base) + B[:, :3, 3]
+        R = None if R_base is None else B[:, :3, :3] @ np.asarray(R_base, dtype=np.float64)
+        return P, R
 
     def pose(self, q, session=None, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the measurement frame: (P (N, 3) mm, R (N, 3, 3))."""

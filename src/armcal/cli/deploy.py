@@ -12,30 +12,26 @@ is 0 whether or not rows were refused (the ``status`` column says which), 2 for 
 
 from __future__ import annotations
 
+from armcal.cli.options import label_column
+
 __all__ = ["register", "cmd_compensate", "cmd_export"]
 
 
-def _labels(extra, column):
-    if extra is None or column not in extra:
-        return None
-    return extra[column].astype(str).to_numpy()
-
-
 def cmd_compensate(args) -> int:
-    from .calibrator import load
-    from .compensate import compensate_poses, compensate_program, write_compensation
+    from armcal.calibrator import load
+    from armcal.compensate import compensate_poses, compensate_program, write_compensation
 
     cal = load(args.model)
     if args.joints:
-        from .data import read_joint_file
+        from armcal.data.tables import read_joint_file
 
         q, extra = read_joint_file(args.targets, joint_units=args.joint_units)
-        target = args.target if args.target is not None else _labels(extra, "target")
-        session = args.session if args.session is not None else _labels(extra, "session")
+        target = args.target if args.target is not None else label_column(extra, "target")
+        session = args.session if args.session is not None else label_column(extra, "session")
         res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session)
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
-        from .data import read_target_file
+        from armcal.data.tables import read_target_file
 
         targets = read_target_file(args.targets, joint_units=args.joint_units)
         if args.target is not None:
@@ -50,7 +46,7 @@ def cmd_compensate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from .export import FORMATS, export_model
+    from armcal.export import FORMATS, export_model
 
     formats = FORMATS if args.format == "all" else (args.format,)
     written = export_model(args.model, args.out, formats, target=args.target, session=args.session)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .errors import DataError
+from armcal.errors import DataError
 
 __all__ = ["encoded_size", "encode_joints", "encode_joints_naive"]
 

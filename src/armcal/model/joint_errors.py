@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from .errors import ArmcalError
-from .kinematics import forward_kinematics
+from armcal.errors import ArmcalError
+from armcal.geometry.kinematics import forward_kinematics
 
 __all__ = ["JointErrorModel", "JOINT_ERROR_KINDS"]
 

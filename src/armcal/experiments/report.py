@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ArmcalError
-from .measurements import Measurements
+from armcal.errors import ArmcalError
+from armcal.data.measurements import Measurements
 
 __all__ = ["nominal_from_identification", "data_summary", "worst_poses", "build_report", "render_html"]
 
@@ -213,7 +213,7 @@ def render_html(doc: dict, images: list[tuple[Path, str]]) -> str:
 
 
 def _report_row(label: str, data: Measurements, P, R) -> tuple[dict, np.ndarray, np.ndarray | None]:
-    from .metrics import error_report, orientation_errors, position_errors
+    from armcal.geometry.metrics import error_report, orientation_errors, position_errors
 
     rot = R if data.has_orientation else None
     rep = error_report(data.position, data.rotation, P, rot)
@@ -234,10 +234,11 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
         refit_base: register the model's base frame on ``data`` first (a new tracker placement).
         title: page title (default "armcal calibration report: <robot>").
     """
-    from . import __version__, figures
-    from ._io import atomic_path
-    from .calibrator import Calibrator, load
-    from .robot import load_robot
+    from armcal._version import __version__
+    from armcal.experiments import figures
+    from armcal._io import atomic_path
+    from armcal.calibrator import Calibrator, load
+    from armcal.model.robot import load_robot
 
     cal = load(model) if not isinstance(model, Calibrator) else model
     model_name = str(model) if not isinstance(model, Calibrator) else "<memory>"

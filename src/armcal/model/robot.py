@@ -32,9 +32,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import RobotFileError
-from .kinematics import CONVENTIONS, forward_kinematics
-from .rotations import matrix_to_rpy, pose_from_xyz_rpy
+from armcal.errors import RobotFileError
+from armcal.geometry.kinematics import CONVENTIONS, forward_kinematics
+from armcal.geometry.rotations import matrix_to_rpy, pose_from_xyz_rpy
 
 __all__ = ["Joint", "Frame", "Robot", "load_robot", "builtin_robots", "robot_to_toml", "save_robot"]
 
@@ -137,7 +137,7 @@ class Robot:
 
 def builtin_robots() -> list[str]:
     """Names of the robots shipped with armcal."""
-    return sorted(p.name[:-5] for p in resources.files("armcal").joinpath("robots").iterdir() if p.name.endswith(".toml"))
+    return sorted(p.name[:-5] for p in resources.files("armcal.model").joinpath("robots").iterdir() if p.name.endswith(".toml"))
 
 
 def _frame_from(table, where: str) -> Frame:
@@ -210,7 +210,7 @@ def load_robot(spec: str | Path | Robot) -> Robot:
         return spec
     s = str(spec)
     if s in builtin_robots():
-        text = resources.files("armcal").joinpath("robots", f"{s}.toml").read_text()
+        text = resources.files("armcal.model").joinpath("robots", f"{s}.toml").read_text()
         return parse_robot(text, s)
     path = Path(s)
     if path.is_dir():

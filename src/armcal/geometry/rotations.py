@@ -16,7 +16,6 @@ differentiable with torch autograd. This module imports nothing else from armcal
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import torch
@@ -26,6 +25,7 @@ __all__ = [
     "vee",
     "so3_exp",
     "so3_log",
+    "rotation_error",
     "rotation_angle",
     "quat_to_matrix",
     "matrix_to_quat",
@@ -126,6 +126,19 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         sign = torch.where(sign == 0, torch.ones_like(sign), sign)
         out = torch.where(near_pi[..., None], axis * sign * theta[..., None], out)
     return out
+
+
+def rotation_error(R_meas: torch.Tensor, R_pred: torch.Tensor) -> torch.Tensor:
+    """The paper's orientation error ``δψ = Log(R_meas · R_predᵀ)`` (rad), a rotation vector in
+    the frame both rotations are expressed in (the measuring frame). Any leading batch shape.
+
+    Args:
+        R_meas: (..., 3, 3) measured (or desired) rotation.
+        R_pred: (..., 3, 3) predicted rotation.
+    Returns:
+        (..., 3) rotation vector (rad).
+    """
+    return so3_log(R_meas @ R_pred.transpose(-1, -2))
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
@@ -326,13 +339,3 @@ def rigid_registration(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | N
     T[:3, :3] = R
     T[:3, 3] = cd - R @ cs
     return T
-
-
-def deg(x):
-    """Radians → degrees (works on floats, arrays and tensors)."""
-    return x * (180.0 / math.pi)
-
-
-def rad(x):
-    """Degrees → radians (works on floats, arrays and tensors)."""
-    return x * (math.pi / 180.0)

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_path
-from .errors import ArmcalError
+from armcal._io import atomic_path
+from armcal.errors import ArmcalError
 
 __all__ = [
     "violin_plot",

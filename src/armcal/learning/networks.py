@@ -31,9 +31,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .encoding import encode_joints, encoded_size
-from .errors import DataError, ModelFileError
-from .rotations import special_procrustes
+from armcal.learning.encoding import encode_joints, encoded_size
+from armcal.errors import DataError, ModelFileError
+from armcal.geometry.rotations import special_procrustes
 
 __all__ = [
     "POSITION_HIDDEN",

@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ArmcalError
-from .measurements import Measurements
+from armcal.errors import ArmcalError
+from armcal.data.measurements import Measurements
 
 __all__ = ["SEARCH_SPACE", "ORIENTATION_WEIGHT", "suggest_params", "tuning_objective", "default_storage", "data_fingerprint", "open_study", "TuneResult", "tune", "trials_frame"]
 
@@ -177,7 +177,7 @@ class TuneResult:
 
 
 def _config(preset: str | None, params: dict, max_epochs: int | None, seed: int):
-    from .training import TrainConfig, resolve_config
+    from armcal.learning.training import TrainConfig, resolve_config
 
     cfg = resolve_config(preset, params)
     over = {"seed": int(seed)}
@@ -195,7 +195,7 @@ class _Fitter:
         self.identification = None
 
     def __call__(self, cfg):
-        from .calibrator import Calibrator
+        from armcal.calibrator import Calibrator
 
         params = {k: v for k, v in cfg.to_dict().items() if k != "num_threads"}
         cal = Calibrator(self.robot, method="hybrid", prior="lm", params=params, identification=self.identification, seed=self.seed, val_fraction=self.val_fraction, keep_better=False)
@@ -246,11 +246,11 @@ def tune(
     """
     import optuna
 
-    from ._io import atomic_path
-    from .compare import calibration_split, experiment_split
-    from .data import write_table
-    from .robot import load_robot
-    from .training import PRESETS
+    from armcal._io import atomic_path
+    from armcal.experiments.compare import calibration_split, experiment_split
+    from armcal.data.tables import write_table
+    from armcal.model.robot import load_robot
+    from armcal.learning.training import PRESETS
 
     if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
         raise ArmcalError(f"trials must be a positive integer, found {trials!r}")
@@ -303,7 +303,7 @@ def tune(
         tmp.write_text(json.dumps(doc, indent=1))
     df = trials_frame(study)
     write_table(df, out / "trials.csv")
-    from . import figures
+    from armcal.experiments import figures
 
     ok = df[df["state"] == "COMPLETE"]
     paths.append(Path(figures.lr_objective_plot(ok[["number", "lr_pos", "lr_rot", "value"]].reset_index(drop=True), out / "lr_objective.png")))

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from .rotations import rotation_angle
+from armcal.geometry.rotations import rotation_error
 
 __all__ = ["position_errors", "orientation_errors", "summarize", "error_report", "reduction_percent"]
 
@@ -23,7 +23,7 @@ def orientation_errors(R_meas, R_pred) -> np.ndarray:
     """(N,) rotation angle of ``R_meas · R_predᵀ`` in **degrees**."""
     Rm = torch.as_tensor(np.asarray(R_meas, dtype=np.float64))
     Rp = torch.as_tensor(np.asarray(R_pred, dtype=np.float64))
-    return np.degrees(rotation_angle(Rm @ Rp.transpose(-1, -2)).numpy())
+    return np.degrees(torch.linalg.vector_norm(rotation_error(Rm, Rp), dim=-1).numpy())
 
 
 def summarize(errors) -> dict:

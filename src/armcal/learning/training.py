@@ -27,9 +27,10 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .encoding import encode_joints
-from .errors import ArmcalError, DataError
-from .networks import ORIENTATION_HIDDEN, POSITION_HIDDEN, ResidualNetworks, chordal_mean
+from armcal.learning.encoding import encode_joints
+from armcal._threads import limit_threads
+from armcal.errors import ArmcalError, DataError
+from armcal.learning.networks import ORIENTATION_HIDDEN, POSITION_HIDDEN, ResidualNetworks, chordal_mean
 
 __all__ = ["TrainConfig", "PRESETS", "resolve_config", "fit_residuals", "MODES", "LR_SCHEDULES", "OPTIMIZERS"]
 
@@ -471,13 +472,8 @@ def fit_residuals(
         if q_va.shape[1] != q_tr.shape[1]:
             raise DataError(f"q_val: expected {q_tr.shape[1]} joints like q_train, found {q_va.shape[1]}")
 
-    threads = torch.get_num_threads()
-    try:
-        if cfg.num_threads is not None:
-            torch.set_num_threads(cfg.num_threads)
+    with limit_threads(cfg.num_threads):
         net, stages = _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, (q_va, Pt_va, Rt_va, P_va, R_va) if has_val else None, cfg, mode, progress)
-    finally:
-        torch.set_num_threads(threads)
     return net, {"mode": mode, "config": cfg.to_dict(), "stages": stages}
 
 

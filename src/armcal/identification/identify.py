@@ -29,19 +29,19 @@ from __future__ import annotations
 import enum
 import math
 import time
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
 
-from .errors import ArmcalError
-from .geometric import GeometricModel
-from .joint_errors import JOINT_ERROR_KINDS, JointErrorModel
-from .kinematics import forward_kinematics
-from .measurements import Measurements
-from .rotations import make_pose, rigid_registration, so3_exp, so3_log, special_procrustes
-from .robot import Robot
+from armcal._threads import limit_threads
+from armcal.errors import ArmcalError
+from armcal.model.geometric import GeometricModel
+from armcal.model.joint_errors import JOINT_ERROR_KINDS, JointErrorModel
+from armcal.geometry.kinematics import forward_kinematics
+from armcal.data.measurements import Measurements
+from armcal.geometry.rotations import make_pose, rigid_registration, so3_exp, so3_log, special_procrustes
+from armcal.model.robot import Robot
 
 __all__ = [
     "IdentificationOptions",
@@ -202,7 +202,7 @@ def _layout(robot: Robot, sessions, targets, parallel: set[int], joints: JointEr
 
 def _right_jacobian_inverse(phi: torch.Tensor) -> torch.Tensor:
     """``J_r⁻¹(φ)`` with ``Log(R·Exp(δ)) ≈ φ + J_r⁻¹(φ)·δ`` for ``φ = Log(R)`` (..., 3)."""
-    from .rotations import skew
+    from armcal.geometry.rotations import skew
 
     theta = torch.linalg.vector_norm(phi, dim=-1)[..., None, None]
     K = skew(phi)
@@ -580,28 +580,9 @@ def pose_residuals(model: GeometricModel, meas: Measurements) -> tuple[np.ndarra
 
 
 def _candidate_count(meas: Measurements, n_params: int, method: str) -> None:
-    from .data import check_enough_poses  # local: data imports heavy readers
+    from armcal.data.tables import check_enough_poses  # local: data imports heavy readers
 
     check_enough_poses(meas, n_params, f"the '{method}' identification")
-
-
-@contextmanager
-def _one_thread():
-    """LM works on many small tensors: one thread is faster than two and immune to a busy CPU."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scikit-learn
-        threadpool_limits = None
-    try:
-        if threadpool_limits is None:
-            yield
-        else:
-            with threadpool_limits(1):
-                yield
-    finally:
-        torch.set_num_threads(n)
 
 
 def identify(
@@ -623,7 +604,8 @@ def identify(
         :class:`IdentificationResult` with the model, parameter table (value, std), identifiability
         report and convergence history.
     """
-    with _one_thread():
+    # LM works on many small tensors: one thread is faster than two and immune to a busy CPU.
+    with limit_threads(1, blas=True):
         return _identify(meas, start, method, options)
 
 
@@ -808,7 +790,7 @@ def _result(problem, model, method, status, free, reasons, opts, nominal_dh, ite
 
 def _frame_component(problem: _Problem, model: GeometricModel, p: _Param) -> tuple[float, float]:
     """Frame parameters are reported as xyz (mm) and fixed-axis rpy (deg) of the identified frame."""
-    from .robot import Frame
+    from armcal.model.robot import Frame
 
     T = model.bases[p.key] if p.group == "base" else model.tools[p.key]
     fr = Frame.from_matrix(T)

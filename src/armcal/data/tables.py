@@ -30,10 +30,10 @@ import pandas as pd
 import torch
 from scipy.spatial.transform import Rotation
 
-from ._io import atomic_path
-from .errors import DataError
-from .measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
-from .rotations import matrix_to_quat, quat_to_matrix
+from armcal._io import atomic_path
+from armcal.errors import DataError
+from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
+from armcal.geometry.rotations import matrix_to_quat, quat_to_matrix
 
 __all__ = [
     "DataWarning",
@@ -134,7 +134,7 @@ _SECTION_KEYS = {
 
 def builtin_layouts() -> list[str]:
     """Names of the layouts shipped with armcal (file ``layouts/ipa_series_c.toml`` → ``"ipa-series-c"``)."""
-    folder = resources.files("armcal").joinpath("layouts")
+    folder = resources.files("armcal.data").joinpath("layouts")
     return sorted(p.name[:-5].replace("_", "-") for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
@@ -251,7 +251,7 @@ def load_layout(spec: str | Path | Layout | None) -> Layout:
         return spec
     s = str(spec)
     if s in builtin_layouts():
-        text = resources.files("armcal").joinpath("layouts", s.replace("-", "_") + ".toml").read_text(encoding="utf-8")
+        text = resources.files("armcal.data").joinpath("layouts", s.replace("-", "_") + ".toml").read_text(encoding="utf-8")
         return parse_layout(text, s)
     path = Path(s)
     if not path.is_file():

@@ -45,13 +45,13 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from contextlib import contextmanager
 
 import numpy as np
 import torch
 
-from .errors import ArmcalError, DataError
-from .rotations import so3_exp, so3_log
+from armcal._threads import limit_threads
+from armcal.errors import ArmcalError, DataError
+from armcal.geometry.rotations import so3_exp, so3_log
 
 __all__ = [
     "SVRBaseline",
@@ -509,21 +509,6 @@ def _train_ensemble(
     return best_w, best_val.numpy().astype(np.float64), best_epoch.numpy()
 
 
-@contextmanager
-def _one_torch_thread():
-    """Run the block with one intra-op torch thread, then restore the previous count.
-
-    The tensors here are tiny: extra threads only add synchronisation, which costs an order of
-    magnitude on a loaded two-core machine.
-    """
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
 def _lr(x) -> bool:
     return _positive(x) and x < 1.0
 
@@ -550,7 +535,8 @@ class _NetBaseline(_Baseline):
 
     def _fit_standardized(self, x: np.ndarray, y: np.ndarray, cv: int) -> None:
         self._check_training_settings()
-        with _one_torch_thread():
+        # tiny tensors: extra threads only add synchronisation (10x on a loaded 2-core machine)
+        with limit_threads(1):
             self._grid_search_and_refit(x, y, cv)
 
     def _grid_search_and_refit(self, x: np.ndarray, y: np.ndarray, cv: int) -> None:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ArmcalError
+from armcal.errors import ArmcalError
 
 __all__ = ["EXPERIMENTS", "PAPER_REDUCTION", "PAPER_SIM_ROBOT", "PaperSimResult", "paper_sim", "paper_sim_table"]
 
@@ -74,10 +74,10 @@ def paper_sim(*, n: int = 8000, seed: int = 0, out_dir=None, preset: str | None 
     """
     from tqdm import tqdm
 
-    from .calibrator import Calibrator
-    from .compare import calibration_split, experiment_split
-    from .metrics import orientation_errors, position_errors, reduction_percent, summarize
-    from .simulate import simulate
+    from armcal.calibrator import Calibrator
+    from armcal.experiments.compare import calibration_split, experiment_split
+    from armcal.geometry.metrics import orientation_errors, position_errors, reduction_percent, summarize
+    from armcal.simulate import simulate
 
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 16:
         raise ArmcalError(f"paper-sim needs at least 16 poses to split 6:1:1, found n={n!r}")
@@ -112,8 +112,8 @@ def paper_sim(*, n: int = 8000, seed: int = 0, out_dir=None, preset: str | None 
 
 
 def _write(res: PaperSimResult, out: Path) -> None:
-    from . import figures
-    from ._io import atomic_path
+    from armcal.experiments import figures
+    from armcal._io import atomic_path
 
     out.mkdir(parents=True, exist_ok=True)
     with atomic_path(out / "results.json") as tmp:

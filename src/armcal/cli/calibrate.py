@@ -1,0 +1,138 @@
+"""``armcal calibrate``, ``evaluate`` and ``predict``: fit a model, score it, use it (parsing only;
+the library is imported inside the commands)."""
+
+from __future__ import annotations
+
+import json
+
+from armcal.cli.options import data_opts, fmt_report, label_column, load_params, progress_callback, read_data
+
+__all__ = ["register"]
+
+
+def cmd_calibrate(args) -> int:
+    from armcal.calibrator import Calibrator
+    from armcal.data.tables import check_joint_limits
+    from armcal.model.robot import load_robot
+
+    robot = load_robot(args.robot)
+    meas = read_data(args)
+    check_joint_limits(meas, robot)
+    ident = {}
+    if args.orientation_weight is not None:
+        ident["orientation_weight"] = args.orientation_weight
+    if args.outliers is not None:
+        ident["outliers"] = args.outliers
+    if args.joint_errors is not None:
+        ident["joint_errors"] = args.joint_errors
+    progress = progress_callback(args)
+    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
+    cal.fit(meas)
+    cal.save(args.out)
+    if progress is not None:
+        progress.close()
+    if args.json:
+        print(json.dumps(_calibrate_summary(cal, meas)))
+        return 0
+    if cal.identification_ is not None:
+        print(cal.identification_.summary())
+    if cal.validation_:
+        v = cal.validation_
+        print(fmt_report(v["skeleton"], "skeleton"))
+        print(fmt_report(v["networks"], "networks"))
+        print(f"kept on validation: position {cal.kept_.get('position')}, orientation {cal.kept_.get('orientation')}")
+    print(fmt_report(cal.score(meas), "fit data"))
+    print(f"{args.method} calibration of {meas.n} poses in {cal.fit_seconds_:.2f} s; model written to {args.out}")
+    return 0
+
+
+def _calibrate_summary(cal, meas) -> dict:
+    return {
+        "method": cal.method,
+        "fit_seconds": cal.fit_seconds_,
+        "fit": cal.score(meas),
+        "validation": cal.validation_,
+        "kept": cal.kept_,
+        "identification": None if cal.identification_ is None else {k: v for k, v in cal.identification_.to_dict().items() if k != "parameters"},
+    }
+
+
+def cmd_evaluate(args) -> int:
+    from armcal.calibrator import load
+
+    cal = load(args.model)
+    meas = read_data(args)
+    if args.refit_base:
+        cal = cal.refit_base(meas)
+    rep = cal.score(meas)
+    if args.json:
+        print(json.dumps(rep))
+    else:
+        print(fmt_report(rep, cal.method))
+    return 0
+
+
+def cmd_predict(args) -> int:
+    from armcal.calibrator import load
+    from armcal.data.tables import write_poses
+
+    cal = load(args.model)
+    meas = _read_joints_or_measurements(args)
+    P, R = cal.predict(meas.q, meas.session, meas.target)
+    write_poses(args.out, P, R)
+    print(f"wrote {len(P)} predicted poses (x, y, z mm; qw, qx, qy, qz) to {args.out}")
+    return 0
+
+
+def _read_joints_or_measurements(args):
+    """Prediction needs only joints: read a measurement file, or a joint file (q1…q6)."""
+    from armcal.data.tables import read_joint_file
+    from armcal.data.measurements import Measurements
+    import numpy as np
+
+    q, extra = read_joint_file(args.data, joint_units=args.joint_units, layout=args.layout)
+    session = label_column(extra, "session")
+    target = label_column(extra, "target")
+    return Measurements(q=q, position=np.zeros((len(q), 3)), session=session, target=target)
+
+
+def register(sub) -> None:
+    from armcal.methods import METHODS, PRIORS
+
+    p = sub.add_parser("calibrate", help="identify a model from measurements and write MODEL_DIR")
+    p.add_argument("data", help="measurement file (.csv or .parquet)")
+    p.add_argument("--robot", required=True, help="nominal robot: built-in name, robot file or model directory")
+    p.add_argument("--method", choices=METHODS, default="hybrid")
+    p.add_argument("--prior", choices=PRIORS, default="lm", help="skeleton of the network methods (default: the LM-identified model)")
+    p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset (paper = Table 7)")
+    p.add_argument("--params", help="JSON file of training hyper-parameters (e.g. armcal tune's best.json)")
+    p.add_argument("--orientation-weight", type=float, default=None, help="ω in mm²/rad² (default: estimated from the residuals)")
+    p.add_argument("--outliers", choices=("reject", "keep"), default=None, help="poses beyond 8 robust sigmas of the LM residual (default reject, reported)")
+    p.add_argument(
+        "--joint-errors",
+        choices=("auto", "none", "harmonics", "gravity", "all"),
+        default=None,
+        help="non-geometric joint errors identified with the DH parameters (gear harmonics, gravity compliance); "
+        "default: none for --method lm, auto (chosen on the validation split) for the skeleton of hybrid/coupled",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")
+    p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
+    p.add_argument("--out", required=True, help="model directory to write")
+    data_opts(p)
+    p.set_defaults(func=cmd_calibrate)
+
+    p = sub.add_parser("evaluate", help="the paper's error metrics of a model on measurements")
+    p.add_argument("model", help="model directory")
+    p.add_argument("data", help="measurement file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--refit-base", action="store_true", help="register only the base frame on these data (a new tracker placement)")
+    data_opts(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("predict", help="predicted pose (x, y, z, qw, qx, qy, qz) for each row's joints")
+    p.add_argument("model", help="model directory")
+    p.add_argument("data", help="file with q1…q6 columns")
+    p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
+    data_opts(p)
+    p.set_defaults(func=cmd_predict)

@@ -1,0 +1,56 @@
+"""The ``armcal`` command line: parses arguments and calls the library, nothing more.
+
+Bad input (an :class:`armcal.errors.ArmcalError`) is printed as one line on stderr with exit
+status 2; data warnings are printed as ``armcal: warning: …`` lines.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+
+from armcal._version import __version__
+from armcal.cli import calibrate, deploy, experiments, robots
+from armcal.errors import ArmcalError
+
+__all__ = ["main", "build_parser"]
+
+
+# ----------------------------------------------------------------------------------------------
+# Parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="armcal", description="Absolute-accuracy calibration of six-axis robot arms (lengths mm, angles deg at every interface).")
+    ap.add_argument("--version", action="version", version=f"armcal {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    for group in (robots, calibrate, experiments, deploy):
+        group.register(sub)
+    return ap
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"armcal: warning: {message}", file=sys.stderr)
+
+    warnings.showwarning = show
+    try:
+        return int(args.func(args) or 0)
+    except ArmcalError as exc:
+        msg = str(exc).strip().splitlines()
+        print(f"armcal: error: {' '.join(m.strip() for m in msg)}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("armcal: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""Option helpers shared by the ``armcal`` sub-command modules: data options, reading, progress,
+hyper-parameter files and the one-line error summary."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from armcal.errors import ArmcalError
+
+__all__ = ["label_column", "read_data", "data_opts", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int"]
+
+
+
+
+def read_data(args, path=None):
+    from armcal.data.tables import read_measurements
+
+    return read_measurements(path or args.data, joint_units=args.joint_units, layout=args.layout)
+
+
+def data_opts(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns (default deg)")
+    p.add_argument("--layout", default=None, help="column mapping of a foreign file: a built-in layout name (e.g. ipa-series-c) or a layout TOML")
+
+
+def progress_callback(args):
+    if not getattr(args, "progress", False) and not sys.stderr.isatty():
+        return None
+    from tqdm import tqdm
+
+    bars = {}
+
+    def cb(stage, epoch, total):
+        bar = bars.get(stage)
+        if bar is None:
+            bar = bars[stage] = tqdm(total=total, desc=stage, file=sys.stderr, leave=False, unit="epoch")
+        bar.n = epoch
+        bar.refresh()
+        if epoch >= total:
+            bar.close()
+
+    cb.close = lambda: [b.close() for b in bars.values()]
+    return cb
+
+
+def fmt_report(rep: dict, label: str = "") -> str:
+    p = rep["position_mm"]
+    line = f"{label:<10} n={rep['n']:<6} position mm: mean {p['mean']:.4f} rmse {p['rmse']:.4f} max {p['max']:.4f} std {p['std']:.4f} p95 {p['p95']:.4f}"
+    o = rep.get("orientation_deg")
+    if o:
+        line += f" | orientation deg: mean {o['mean']:.4f} rmse {o['rmse']:.4f} max {o['max']:.4f} std {o['std']:.4f} p95 {o['p95']:.4f}"
+    return line
+
+
+def load_params(path):
+    if path is None:
+        return None
+    try:
+        doc = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ArmcalError(f"--params {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ArmcalError(f"--params {path}: not a JSON file of hyper-parameters ({exc})") from None
+    if isinstance(doc, dict) and "params" in doc and isinstance(doc["params"], dict):
+        doc = doc["params"]
+    if not isinstance(doc, dict):
+        raise ArmcalError(f"--params {path}: expected a JSON object of hyper-parameters, found {type(doc).__name__}")
+    return doc
+
+
+def show_progress(args) -> bool:
+    return bool(getattr(args, "progress", False)) or sys.stderr.isatty()
+
+
+def positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, found {v}")
+    return v
+
+
+def label_column(extra, column: str):
+    """The text labels of ``column`` in a table's extra columns (session, target), or None."""
+    if extra is None or column not in extra:
+        return None
+    return extra[column].astype(str).to_numpy()

@@ -1,0 +1,1 @@
+"""The residual networks of the paper: joint encoding, position / orientation branches, training."""
