@@ -329,8 +329,9 @@ class Calibrator:
         return new
 
     # ------------------------------------------------------------------------------------------
-    def save(self, path) -> Path:
-        """Write the model directory (see :mod:`armcal.modelstore`)."""
+    def save(self, path, *, heldout: dict | None = None) -> Path:
+        """Write the model directory (see :mod:`armcal.modelstore`); ``heldout``: optional
+        held-out scores stored as ``model.json``'s ``heldout`` entry."""
         self._fitted()
         meta = {
             "method": self.method,
@@ -349,6 +350,8 @@ class Calibrator:
             "validation": self.validation_,
             "fit_seconds": self.fit_seconds_,
         }
+        if heldout is not None:
+            meta["heldout"] = heldout
         robot = self.geometric_.identified_robot()
         arrays = None if self.networks_ is None else self.networks_.to_arrays()
         return write_model_dir(path, robot, meta, arrays)
