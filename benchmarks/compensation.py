@@ -40,7 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from armcal.calibrator import Calibrator  # noqa: E402
 from armcal.compensate import compensate_poses, nominal_ik  # noqa: E402
-from armcal.data.tables import Targets  # noqa: E402
+from armcal.data.targets import Targets  # noqa: E402
 from armcal.model.robot import load_robot  # noqa: E402
 from armcal.geometry.rotations import so3_log  # noqa: E402
 from armcal.simulate import play, sample_joints, simulate, true_pose  # noqa: E402

@@ -25,7 +25,7 @@ from armcal.compensate import (
     skeleton_jacobian,
     write_compensation,
 )
-from armcal.data.tables import Targets, write_poses
+from armcal.data import Targets, write_poses
 from armcal.errors import ArmcalError
 from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_naive
 from armcal.model.robot import load_robot

@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from scipy.spatial.transform import Rotation
 
-from armcal.data.tables import (
+from armcal.data import (
     DataWarning,
     Targets,
     builtin_layouts,

@@ -12,7 +12,7 @@ __all__ = ["register"]
 
 def cmd_calibrate(args) -> int:
     from armcal.calibrator import Calibrator
-    from armcal.data.tables import check_joint_limits
+    from armcal.data.checks import check_joint_limits
     from armcal.model.robot import load_robot
 
     robot = load_robot(args.robot)

@@ -31,7 +31,7 @@ def cmd_compensate(args) -> int:
         res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session)
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
-        from armcal.data.tables import read_target_file
+        from armcal.data.targets import read_target_file
 
         targets = read_target_file(args.targets, joint_units=args.joint_units)
         if args.target is not None:

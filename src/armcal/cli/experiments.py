@@ -27,7 +27,7 @@ def _params(args) -> dict | None:
 
 def cmd_compare(args) -> int:
     from armcal.experiments.compare import compare, results_table, write_comparison
-    from armcal.data.tables import check_joint_limits
+    from armcal.data.checks import check_joint_limits
     from armcal.model.robot import load_robot
 
     robot = load_robot(args.robot)

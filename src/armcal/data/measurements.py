@@ -7,14 +7,24 @@ Reading, validating and writing files lives in :mod:`armcal.data`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
-import pandas as pd
 
-__all__ = ["Measurements", "DEFAULT_SESSION", "DEFAULT_TARGET"]
+if TYPE_CHECKING:  # the annotations only: importing this module stays free of pandas
+    import pandas as pd
+
+__all__ = ["Measurements", "DEFAULT_SESSION", "DEFAULT_TARGET", "label_array"]
 
 DEFAULT_SESSION = "default"
 DEFAULT_TARGET = "default"
+
+
+def label_array(labels, n: int, default: str) -> np.ndarray:
+    """(n,) object array of str: ``labels`` as text, or ``default`` on every row when None."""
+    if labels is None:
+        return np.full(n, default, dtype=object)
+    return np.asarray(labels).astype(str).astype(object)
 
 
 @dataclass
@@ -47,14 +57,8 @@ class Measurements:
         n = len(self.q)
         if self.rotation is not None:
             self.rotation = np.ascontiguousarray(self.rotation, dtype=np.float64)
-        if self.session is None:
-            self.session = np.full(n, DEFAULT_SESSION, dtype=object)
-        else:
-            self.session = np.asarray(self.session).astype(str).astype(object)
-        if self.target is None:
-            self.target = np.full(n, DEFAULT_TARGET, dtype=object)
-        else:
-            self.target = np.asarray(self.target).astype(str).astype(object)
+        self.session = label_array(self.session, n, DEFAULT_SESSION)
+        self.target = label_array(self.target, n, DEFAULT_TARGET)
 
     def __len__(self) -> int:
         return len(self.q)

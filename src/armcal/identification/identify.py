@@ -39,6 +39,7 @@ from armcal.errors import ArmcalError
 from armcal.model.geometric import GeometricModel
 from armcal.model.joint_errors import JOINT_ERROR_KINDS, JointErrorModel
 from armcal.geometry.kinematics import forward_kinematics
+from armcal.data.checks import check_enough_poses
 from armcal.data.measurements import Measurements
 from armcal.geometry.rotations import make_pose, rigid_registration, so3_exp, so3_log, special_procrustes
 from armcal.model.robot import Robot
@@ -580,8 +581,6 @@ def pose_residuals(model: GeometricModel, meas: Measurements) -> tuple[np.ndarra
 
 
 def _candidate_count(meas: Measurements, n_params: int, method: str) -> None:
-    from armcal.data.tables import check_enough_poses  # local: data imports heavy readers
-
     check_enough_poses(meas, n_params, f"the '{method}' identification")
 
 

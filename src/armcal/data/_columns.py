@@ -1,0 +1,326 @@
+"""Raw tables and their columns: reading a CSV or Parquet file, and turning its columns into
+arrays in internal units (rad, mm, rotation matrices) with errors that name the column and the
+1-based data row.
+
+The plumbing of :mod:`armcal.data.tables` and :mod:`armcal.data.targets`; not public API.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from scipy.spatial.transform import Rotation
+
+from armcal.data.checks import DataWarning
+from armcal.data.layout import JOINT_COLUMNS, JOINT_UNITS, MATRIX_COLUMNS, QUAT_COLUMNS, Layout, builtin_layouts
+from armcal.errors import DataError
+from armcal.geometry.rotations import quat_to_matrix
+
+QUAT_TOL = 1e-3
+"""Largest accepted ``| ‖q‖ − 1 |`` of a quaternion; smaller deviations are normalised."""
+ORTHO_TOL = 1e-3
+"""Largest accepted Frobenius norm ``‖RᵀR − I‖`` of a rotation matrix (with ``det R > 0``);
+accepted matrices are projected onto the nearest rotation."""
+
+_CSV_SUFFIXES = (".csv", ".txt")
+_PARQUET_SUFFIXES = (".parquet", ".pq")
+_LAYOUT_HINT = "pass --layout (layout=) with a built-in layout ({}) or a layout TOML, see docs/data-format.md"
+
+
+# --------------------------------------------------------------------------- raw tables
+
+
+def file_kind(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix in _CSV_SUFFIXES:
+        return "csv"
+    if suffix in _PARQUET_SUFFIXES:
+        return "parquet"
+    raise DataError(f"{path}: unsupported file type {path.suffix!r}; expected .csv or .txt (CSV), .parquet or .pq (Parquet)")
+
+
+def _check_file(path: Path) -> None:
+    if not path.exists():
+        raise DataError(f"{path}: file not found")
+    if not path.is_file():
+        raise DataError(f"{path}: not a file (expected a CSV or Parquet table)")
+
+
+def _check_duplicates(names: list[str], path: Path) -> None:
+    seen, dup = set(), []
+    for n in names:
+        if n in seen and n not in dup:
+            dup.append(n)
+        seen.add(n)
+    if dup:
+        raise DataError(f"{path}: duplicate column name(s) {', '.join(map(repr, dup))} in the header; each column needs a unique name")
+
+
+def _header_line(path: Path) -> str:
+    try:
+        with open(path, encoding="utf-8-sig", newline="") as fh:
+            for line in fh:
+                if line.strip():
+                    return line.rstrip("\r\n")
+    except UnicodeDecodeError:
+        raise DataError(f"{path}: cannot read the file as UTF-8 text; expected a CSV table (or use .parquet for Parquet)") from None
+    except OSError as exc:
+        raise DataError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    raise DataError(f"{path}: empty file; expected a header line and at least one data row")
+
+
+def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFrame, str]:
+    """The table of ``path`` with stripped column names; ``text_cols`` (if present) as strings.
+
+    Returns the frame and the decimal mark its string columns use.
+    """
+    _check_file(path)
+    kind = file_kind(path)
+    if kind == "parquet":
+        try:
+            import pyarrow.parquet as pq
+
+            names = [str(n).strip() for n in pq.read_schema(path).names]
+            _check_duplicates(names, path)
+            df = pd.read_parquet(path)
+        except DataError:
+            raise
+        except Exception as exc:  # pyarrow raises several types for damaged files
+            raise DataError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+        df.columns = names
+        decimal = "."
+    else:
+        header = _header_line(path)
+        sep = layout.separator
+        if sep is None:  # native format: ',' unless the header clearly uses ';' or a tab
+            sep = ","
+            if "," not in header:
+                sep = ";" if ";" in header else ("\t" if "\t" in header else ",")
+        names = [n.strip() for n in next(csv.reader([header], delimiter=sep))]
+        _check_duplicates(names, path)
+        decimal = layout.decimal
+        try:
+            df = pd.read_csv(
+                path,
+                sep=sep,
+                decimal=decimal,
+                header=0,
+                names=names,
+                dtype={c: str for c in names if c in text_cols},
+                encoding="utf-8-sig",
+                skipinitialspace=True,
+            )
+        except pd.errors.EmptyDataError:
+            raise DataError(f"{path}: empty file; expected a header line and at least one data row") from None
+        except pd.errors.ParserError as exc:
+            raise DataError(f"{path}: malformed CSV ({str(exc).strip().splitlines()[-1]}); expected {sep!r}-separated fields with the same count on every line") from None
+        except UnicodeDecodeError:
+            raise DataError(f"{path}: cannot read the file as UTF-8 text; expected a CSV table") from None
+        except OSError as exc:
+            raise DataError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    if len(df) == 0:
+        raise DataError(f"{path}: no data rows below the header; expected one pose a row")
+    return df.reset_index(drop=True), decimal
+
+
+def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str) -> np.ndarray:
+    """(N, len(cols)) float64 of ``cols``; the first non-finite or non-numeric cell raises."""
+    out = np.empty((len(df), len(cols)), dtype=np.float64)
+    for k, c in enumerate(cols):
+        s = df[c]
+        if pd.api.types.is_bool_dtype(s) or not pd.api.types.is_numeric_dtype(s):
+            txt = s.astype(object).where(s.notna(), None)
+            txt = pd.Series([None if v is None else str(v).strip() for v in txt], dtype=object)
+            if decimal != ".":
+                txt = pd.Series([None if v is None else v.replace(decimal, ".") for v in txt], dtype=object)
+            vals = pd.to_numeric(txt, errors="coerce").to_numpy(dtype=np.float64)
+        else:
+            vals = s.to_numpy(dtype=np.float64, na_value=np.nan)
+        bad = ~np.isfinite(vals)
+        if bad.any():
+            rows = np.flatnonzero(bad)
+            raw = s.iloc[rows[0]]
+            found = "an empty cell or NaN" if raw is None or (not isinstance(raw, str) and pd.isna(raw)) or str(raw).strip() == "" else repr(str(raw).strip())
+            more = f" ({len(rows) - 1} more bad row(s) in this column)" if len(rows) > 1 else ""
+            raise DataError(f"{path}: column {c!r}, row {rows[0] + 1}: expected a finite number, found {found}{more}")
+        out[:, k] = vals
+    return out
+
+
+def column_labels(df: pd.DataFrame, col: str | None, path: Path) -> np.ndarray | None:
+    """(N,) str: the name in column ``col`` of each row (``1.0`` read as ``"1"``), or None when
+    ``col`` is None; an empty cell raises."""
+    if col is None:
+        return None
+    s = df[col]
+    missing = s.isna().to_numpy() | (s.astype(str).str.strip() == "").to_numpy()
+    if missing.any():
+        raise DataError(f"{path}: column {col!r}, row {int(np.flatnonzero(missing)[0]) + 1}: empty; expected a name for every row")
+    vals = []
+    for v in s:
+        if isinstance(v, float) and v.is_integer():
+            v = int(v)
+        vals.append(str(v).strip())
+    return np.asarray(vals, dtype=object)
+
+
+def _found(df: pd.DataFrame, limit: int = 40) -> str:
+    cols = [str(c) for c in df.columns]
+    more = f", … ({len(cols) - limit} more)" if len(cols) > limit else ""
+    return ", ".join(cols[:limit]) + more
+
+
+def require_columns(df: pd.DataFrame, cols, path: Path, what: str) -> None:
+    missing = [c for c in cols if c not in df.columns]
+    if missing:
+        raise DataError(
+            f"{path}: missing required column(s) {', '.join(missing)} ({what}); found: {_found(df)}; "
+            + _LAYOUT_HINT.format(", ".join(builtin_layouts()))
+        )
+
+
+def check_native_joints(df: pd.DataFrame, path: Path) -> None:
+    qcols = [c for c in df.columns if re.fullmatch(r"q\d+", str(c))]
+    if not qcols:
+        return  # reported as missing columns, with the layout hint
+    if sorted(qcols) != sorted(JOINT_COLUMNS):
+        raise DataError(
+            f"{path}: expected exactly six joint columns q1…q6 (armcal calibrates six-axis arms), "
+            f"found {len(qcols)}: {', '.join(qcols)}"
+        )
+
+
+def check_joint_units(joint_units: str) -> str:
+    if joint_units not in JOINT_UNITS:
+        raise DataError(f"joint_units must be 'deg' or 'rad', found {joint_units!r}")
+    return joint_units
+
+
+def joints_to_rad(values: np.ndarray, units: str, path: Path) -> np.ndarray:
+    """Joint values in file units → rad, warning when they do not look like ``units``."""
+    n = len(values)
+    peak = float(np.abs(values).max()) if n else 0.0
+    if units == "deg":
+        if n >= 10 and 0.0 < peak <= 2 * math.pi:
+            warnings.warn(
+                f"{path}: all {n} rows have joint values within ±2π (largest |q| = {peak:.3g}) although the joint units are degrees, "
+                "so the arm would hardly have moved; they look like radians: pass --joint-units rad (joint_units='rad') if so",
+                DataWarning,
+                stacklevel=3,
+            )
+        return np.radians(values)
+    if peak > 2 * math.pi * 1.001:
+        warnings.warn(
+            f"{path}: joint values up to |q| = {peak:.4g} although the joint units are radians (more than one turn); "
+            "they look like degrees: pass --joint-units deg (joint_units='deg') if so",
+            DataWarning,
+            stacklevel=3,
+        )
+    return values.copy()
+
+
+def position_to_mm(values: np.ndarray, units: str, path: Path) -> np.ndarray:
+    if units == "m":
+        return values * 1000.0
+    n = len(values)
+    peak = float(np.abs(values).max()) if n else 0.0
+    if n >= 10 and 0.0 < peak < 5.0:
+        warnings.warn(
+            f"{path}: all {n} positions are within ±5 (largest |xyz| = {peak:.3g}) although positions are read in mm; "
+            "they look like metres: convert them to mm, or use a layout with [position] units = 'm'",
+            DataWarning,
+            stacklevel=3,
+        )
+    return values.copy()
+
+
+# --------------------------------------------------------------------------- orientation
+
+
+def _project_rotations(M: np.ndarray) -> np.ndarray:
+    """Nearest proper rotations (SVD) of (N, 3, 3) matrices with positive determinant."""
+    U, _, Vt = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vt))
+    U[:, :, 2] *= d[:, None]
+    return U @ Vt
+
+
+def _quaternions_to_matrix(quat_wxyz: np.ndarray, path: Path, cols) -> np.ndarray:
+    norm = np.linalg.norm(quat_wxyz, axis=1)
+    bad = np.abs(norm - 1.0) > QUAT_TOL
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        raise DataError(
+            f"{path}: row {r + 1}: quaternion ({', '.join(cols)}) has norm {norm[r]:.6g}; expected a unit quaternion "
+            f"(|‖q‖ − 1| ≤ {QUAT_TOL:g}), {int(bad.sum())} row(s) affected"
+        )
+    q = quat_wxyz / norm[:, None]
+    return quat_to_matrix(torch.as_tensor(q)).numpy()
+
+
+def _matrices_to_rotation(flat: np.ndarray, path: Path) -> np.ndarray:
+    M = flat.reshape(-1, 3, 3)
+    err = np.linalg.norm(np.swapaxes(M, 1, 2) @ M - np.eye(3), axis=(1, 2))
+    det = np.linalg.det(M)
+    bad = (err > ORTHO_TOL) | (det <= 0)
+    if bad.any():
+        r = int(np.flatnonzero(bad)[0])
+        raise DataError(
+            f"{path}: row {r + 1}: r11…r33 is not a rotation matrix (‖RᵀR − I‖ = {err[r]:.3g}, det = {det[r]:.4g}); "
+            f"expected orthonormal rows (‖RᵀR − I‖ ≤ {ORTHO_TOL:g}) and det = +1, row-major r11 r12 r13 r21 …; "
+            f"{int(bad.sum())} row(s) affected"
+        )
+    return _project_rotations(M)
+
+
+def native_orientation(df: pd.DataFrame, path: Path) -> tuple[str, tuple[str, ...]]:
+    """Which orientation columns a native file has: ('none'|'quaternion'|'matrix', columns)."""
+    have_q = [c for c in QUAT_COLUMNS if c in df.columns]
+    have_r = [c for c in MATRIX_COLUMNS if c in df.columns]
+    for have, full, what in ((have_q, QUAT_COLUMNS, "quaternion"), (have_r, MATRIX_COLUMNS, "rotation-matrix")):
+        if have and len(have) != len(full):
+            missing = [c for c in full if c not in have]
+            raise DataError(
+                f"{path}: partial {what} columns: found {', '.join(have)} but not {', '.join(missing)}; "
+                f"give all of {', '.join(full)} or none (position-only campaign)"
+            )
+    if have_q and have_r:
+        raise DataError(f"{path}: both quaternion (qw…qz) and rotation-matrix (r11…r33) columns; keep one orientation form")
+    if have_q:
+        return "quaternion", QUAT_COLUMNS
+    if have_r:
+        return "matrix", MATRIX_COLUMNS
+    return "none", ()
+
+
+def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path, decimal: str) -> np.ndarray | None:
+    """(N, 3, 3) rotations from the orientation columns ``cols`` of ``form``, or None for ``"none"``."""
+    if form == "none":
+        return None
+    vals = numeric_columns(df, cols, path, decimal)
+    if form == "quaternion":
+        order = layout.quat_order
+        wxyz = vals[:, [order.index(k) for k in "wxyz"]]
+        return _quaternions_to_matrix(wxyz, path, cols)
+    if form == "matrix":
+        return _matrices_to_rotation(vals, path)
+    return Rotation.from_euler(layout.euler_sequence, vals, degrees=layout.euler_units == "deg").as_matrix()
+
+
+def native_label_columns(df: pd.DataFrame) -> tuple[str | None, str | None]:
+    """The ``session`` and ``target`` columns of a native file (None where absent)."""
+    return ("session" if "session" in df.columns else None, "target" if "target" in df.columns else None)
+
+
+def extra_columns(df: pd.DataFrame, used) -> pd.DataFrame:
+    """The columns of ``df`` not in ``used``, index 0..N-1."""
+    keep = [c for c in df.columns if c not in set(used)]
+    return df[keep].reset_index(drop=True).copy()
+
