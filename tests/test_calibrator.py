@@ -144,3 +144,15 @@ def test_ablation_variants_train(method, campaign):
     cal = Calibrator("staubli_tx2_90l", method=method, params=FAST, identification={"joint_errors": "none"}).fit(train)
     rep = cal.score(test)
     assert np.isfinite(rep["position_mm"]["rmse"]) and rep["orientation_deg"] is not None
+
+
+def test_auto_joint_errors_then_refit_base():
+    """``joint_errors="auto"`` is the Calibrator's choice: refit_base after it must not hand "auto" to the LM."""
+    from helpers import tracker_campaign
+
+    _, _, meas, _ = tracker_campaign(n=240, seed=2, noise_mm=0.01, sessions=2)
+    first, second = meas.subset(meas.session == "s1"), meas.subset(meas.session == "s2")
+    cal = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "auto"}, seed=0).fit(first)
+    assert cal.joint_error_choice_["chosen"] in ("none", "all", "gravity")
+    moved = cal.refit_base(second)
+    assert moved.score(second)["position_mm"]["rmse"] < 0.5 * cal.score(second)["position_mm"]["rmse"]

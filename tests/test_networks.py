@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from armcal.learning.encoding import encode_joints, encode_joints_naive, encoded_size
 from armcal.errors import ArmcalError, DataError, ModelFileError
-from armcal.learning.networks import OrientationBranch, PositionBranch, ResidualNetworks, chordal_mean, compose_pose
+from armcal.learning.networks import OrientationBranch, PositionBranch, ResidualNetworks, chordal_mean
 
 # --- encoding ---------------------------------------------------------------------------------
 
@@ -208,13 +208,3 @@ def test_from_arrays_reports_damaged_files():
         ResidualNetworks.from_arrays(bad, cfg)
     assert issubclass(ModelFileError, ArmcalError)
 
-
-def test_compose_pose_is_eq_14():
-    rng = np.random.default_rng(5)
-    Pt, dP = rng.normal(size=(4, 3)) * 100, rng.normal(size=(4, 3)) * 0.1
-    Rt = Rotation.random(4, random_state=1).as_matrix()
-    dR = Rotation.from_rotvec(rng.normal(size=(4, 3)) * 1e-3).as_matrix()
-    P, R = compose_pose(dP, dR, Pt, Rt)
-    np.testing.assert_allclose(P, Pt + dP)
-    np.testing.assert_allclose(R, np.einsum("nij,njk->nik", dR, Rt))
-    assert compose_pose(dP, None, Pt, None)[1] is None

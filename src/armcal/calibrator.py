@@ -20,7 +20,9 @@ skeleton on the validation split.
 
 from __future__ import annotations
 
+import copy
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -87,15 +89,6 @@ def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
     return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
 
 
-def _to_base(geo: GeometricModel, meas: Measurements) -> tuple[np.ndarray, np.ndarray | None]:
-    """Measured poses mapped from the tracker frame into the robot base frame of their session."""
-    B = geo.base_matrices(meas.session, meas.n).numpy()
-    Rb = B[:, :3, :3].transpose(0, 2, 1)
-    P = np.einsum("nij,nj->ni", Rb, meas.position - B[:, :3, 3])
-    R = None if meas.rotation is None else Rb @ meas.rotation
-    return P, R
-
-
 class Calibrator:
     """Calibrate a robot from a measurement campaign.
 
@@ -140,28 +133,33 @@ class Calibrator:
         if not (0.0 < float(self.val_fraction) < 0.5):
             raise ArmcalError(f"val_fraction must be in (0, 0.5), found {self.val_fraction}")
 
-    def _ident_options(self) -> dict:
+    def _ident_options(self) -> tuple[dict, str | None]:
+        """The identification options without ``joint_errors``, and the ``joint_errors`` choice
+        (None when not given). ``"auto"`` is a Calibrator-level choice, resolved here before
+        anything reaches :class:`IdentificationOptions` (which knows only the concrete kinds)."""
         opts = self.identification
         if isinstance(opts, IdentificationOptions):
-            from dataclasses import asdict
-
             opts = asdict(opts)
-        return dict(opts or {})
+        opts = dict(opts or {})
+        return opts, opts.pop("joint_errors", None)
 
     def _skeleton(self, robot: Robot, meas: Measurements, val: Measurements | None = None) -> tuple[GeometricModel, IdentificationResult | None]:
         if self.method == "dnn":
             eye = np.eye(4)
             return GeometricModel(robot, {s: eye.copy() for s in meas.sessions[:1]}, {t: eye.copy() for t in meas.targets[:1]}), None
-        opts = self._ident_options()
+        opts, joint_errors = self._ident_options()
         if self.method in GEOMETRIC_METHODS:
-            if opts.get("joint_errors") == "auto":
+            if joint_errors == "auto":
                 raise ArmcalError("joint_errors 'auto' chooses on a validation split: use it with --method hybrid, or give none, harmonics, gravity or all")
-            res = identify(meas, robot, self.method, opts)
+            res = identify(meas, robot, self.method, opts if joint_errors is None else {**opts, "joint_errors": joint_errors})
             return res.model, res
         if self.prior == "nominal":
             return GeometricModel.nominal(robot, meas.sessions, meas.targets), None
-        if self.prior == "frames" or opts.get("joint_errors", "auto") != "auto":
-            res = identify(meas, robot, self.prior, {**opts, "joint_errors": opts.get("joint_errors", "none")} if self.prior == "lm" else {k: v for k, v in opts.items() if k != "joint_errors"})
+        if self.prior == "frames":
+            res = identify(meas, robot, "frames", opts)
+            return res.model, res
+        if joint_errors not in (None, "auto"):
+            res = identify(meas, robot, "lm", {**opts, "joint_errors": joint_errors})
             return res.model, res
         return self._auto_joint_errors(robot, meas, val, opts)
 
@@ -222,7 +220,7 @@ class Calibrator:
         self.geometric_, self.identification_ = self._skeleton(robot, train, val)
         parts = []
         for part in (train, val):
-            P, R = _to_base(self.geometric_, part) if self.method != "dnn" else (part.position, part.rotation)
+            P, R = self.geometric_.to_base(part.position, part.rotation, part.session) if self.method != "dnn" else (part.position, part.rotation)
             Pt, Rt = self._skeleton_base(part.q, part.target)
             parts.append((part.q, Pt, Rt if part.has_orientation else None, P, R))
         (qa, Pta, Rta, Pa, Ra), (qv, Ptv, Rtv, Pv, Rv) = parts
@@ -320,10 +318,8 @@ class Calibrator:
     def refit_base(self, data: Measurements) -> "Calibrator":
         """A copy whose base frames are registered on ``data`` (a new tracker placement)."""
         self._fitted()
-        import copy
-
         new = copy.copy(self)
-        res = identify(data, self.geometric_, "base", self.identification)
+        res = identify(data, self.geometric_, "base", self._ident_options()[0])
         new.geometric_ = self.geometric_.copy()
         new.geometric_.bases = res.model.bases
         return new

@@ -168,9 +168,8 @@ def baseline_targets(geometric, meas: Measurements) -> np.ndarray:
     (N, 6) ``[δp mm, δψ rad]`` (``δp = P_meas − P_t``, ``δψ = Log(R_meas·R_tᵀ)``), or (N, 3)
     ``δp`` for position-only data."""
     from armcal.experiments.baselines import pose_error_targets
-    from armcal.calibrator import _to_base
 
-    P, R = _to_base(geometric, meas)
+    P, R = geometric.to_base(meas.position, meas.rotation, meas.session)
     T = geometric.base_target(meas.q, meas.target).numpy()
     return pose_error_targets(P, R, T[:, :3, 3], T[:, :3, :3] if R is not None else None)
 

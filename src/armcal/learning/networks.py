@@ -42,7 +42,6 @@ __all__ = [
     "OrientationBranch",
     "ResidualNetworks",
     "chordal_mean",
-    "compose_pose",
 ]
 
 POSITION_HIDDEN = (256, 128, 64)
@@ -73,24 +72,6 @@ def chordal_mean(R) -> torch.Tensor:
     """Chordal L2 mean rotation of ``R`` (N, 3, 3): the rotation closest to their average."""
     R = torch.as_tensor(R)
     return special_procrustes(R.mean(dim=0))
-
-
-def compose_pose(dP, dR, P_t, R_t) -> tuple[np.ndarray, np.ndarray | None]:
-    """Apply residuals to a skeleton pose (eq. 14): ``P = P_t + ΔP``, ``R = ΔR · R_t``.
-
-    Args:
-        dP: (..., 3) position residuals (mm); dR: (..., 3, 3) rotation residuals or None.
-        P_t: (..., 3) skeleton positions (mm); R_t: (..., 3, 3) skeleton rotations or None.
-    Returns:
-        ``(P, R)`` float64 arrays; ``R`` is None when ``R_t`` is None.
-    """
-    P = np.asarray(P_t, dtype=np.float64) + np.asarray(dP, dtype=np.float64)
-    if R_t is None:
-        return P, None
-    R_t = np.asarray(R_t, dtype=np.float64)
-    if dR is None:
-        return P, R_t.copy()
-    return P, np.asarray(dR, dtype=np.float64) @ R_t
 
 
 class PositionBranch(nn.Module):
