@@ -6,7 +6,8 @@ import torch
 
 from armcal.errors import ArmcalError, DataError
 from armcal.model.geometric import GeometricModel
-from armcal.identification.identify import IdentificationOptions, _layout, _Problem, identify, initial_frames
+from armcal.identification.identify import IdentificationOptions, identify, initial_frames
+from armcal.identification.problem import Problem, layout
 from armcal.geometry.metrics import error_report
 from armcal.model.robot import load_robot
 
@@ -23,8 +24,8 @@ def test_analytic_jacobian_matches_autograd_and_finite_differences(convention, o
     meas.target[::3] = "probe2"  # a second tool frame on every third row
     robot = replace(robot, convention=convention)
     model = initial_frames(GeometricModel.nominal(robot, meas.sessions, meas.targets), meas)
-    params = _layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()))
-    prob = _Problem(meas, model, params, 500.0 if orientation else None)
+    params = layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()))
+    prob = Problem(meas, model, params, 500.0 if orientation else None)
     r1, J1 = prob.jacobian()
     r2, J2 = prob.jacobian_autograd()
     assert torch.allclose(r1, r2, atol=1e-9)
@@ -117,6 +118,60 @@ def test_options_reject_unknown_keys():
         IdentificationOptions.from_dict({"damping": 3})
     with pytest.raises(ArmcalError, match="orientation_weight"):
         IdentificationOptions.from_dict({"orientation_weight": -1})
+    with pytest.raises(ArmcalError, match="valid: .*joint_errors.*outliers"):
+        IdentificationOptions.from_dict({"damping": 3})
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"outliers": "bogus"},
+        {"orientation_weight": 0.0},
+        {"orientation_weight": True},
+        {"orientation_weight": "big"},
+        {"joint_errors": "auto"},
+        {"max_iterations": 0},
+        {"max_iterations": 2.5},
+        {"identifiability_tol": 0.0},
+        {"identifiability_tol": 1.0},
+        {"ftol": -1.0},
+        {"xtol": float("nan")},
+        {"outlier_sigma": 0},
+        {"parallel_tol_deg": -1.0},
+    ],
+)
+def test_options_validate_on_construction(bad):
+    name = next(iter(bad))
+    with pytest.raises(ArmcalError, match=name):
+        IdentificationOptions(**bad)
+    with pytest.raises(ArmcalError, match=name):
+        IdentificationOptions.from_dict(bad)
+
+
+def test_options_round_trip_and_are_frozen():
+    from dataclasses import FrozenInstanceError
+
+    opts = IdentificationOptions(orientation_weight=800.0, outliers="keep", joint_errors="harmonics")
+    assert IdentificationOptions.from_dict(opts.to_dict()) == opts
+    assert IdentificationOptions.from_dict(None) == IdentificationOptions()
+    with pytest.raises(FrozenInstanceError):
+        opts.outliers = "bogus"
+
+
+def test_package_exports_the_function_and_the_module_stays_importable():
+    import importlib
+    import sys
+
+    import armcal
+    import armcal.identification as pkg
+    from armcal.identification.identify import identify as from_module
+
+    assert pkg.identify is from_module is identify is armcal.identify
+    assert callable(pkg.identify)
+    module = importlib.import_module("armcal.identification.identify")
+    assert module is sys.modules["armcal.identification.identify"] and module.identify is identify
+    for name in ("IdentificationOptions", "IdentificationResult", "ParameterInfo", "Status", "initial_frames"):
+        assert getattr(pkg, name) is getattr(module, name)
 
 
 def test_base_refit_only_moves_the_base():
@@ -130,15 +185,19 @@ def test_base_refit_only_moves_the_base():
     assert np.allclose(new.model.robot.dh_table(), res.model.robot.dh_table())
 
 
-def test_joint_error_jacobian_matches_autograd():
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_joint_error_jacobian_matches_autograd(convention):
+    from dataclasses import replace
+
     from armcal.model.joint_errors import JointErrorModel
 
     robot, _, meas, _ = tracker_campaign(n=30, seed=11)
+    robot = replace(robot, convention=convention)
     model = initial_frames(GeometricModel.nominal(robot), meas)
     model.joints = JointErrorModel.for_kind("all", robot)
     model.joints.coefficients = np.random.default_rng(0).normal(0, 1e-4, len(model.joints.coefficients))
-    params = _layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()), model.joints)
-    prob = _Problem(meas, model, params, 800.0)
+    params = layout(robot, list(model.bases), list(model.tools), set(robot.parallel_links()), model.joints)
+    prob = Problem(meas, model, params, 800.0)
     r1, J1 = prob.jacobian()
     r2, J2 = prob.jacobian_autograd()
     assert torch.allclose(r1, r2, atol=1e-9)
