@@ -16,11 +16,9 @@ from armcal.experiments.compare import (
     COMPARE_METHODS,
     baseline_predict,
     baseline_targets,
-    calibration_split,
     compare,
-    concat_measurements,
-    experiment_split,
 )
+from armcal.data.splits import calibration_split, concat_measurements, experiment_split
 from armcal.data.tables import write_measurements
 from armcal.errors import ArmcalError
 from armcal.geometry.metrics import orientation_errors, position_errors

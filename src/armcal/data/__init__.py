@@ -27,6 +27,9 @@ _API = {
     "DataWarning": "checks",
     "check_enough_poses": "checks",
     "check_joint_limits": "checks",
+    "concat_measurements": "splits",
+    "calibration_split": "splits",
+    "experiment_split": "splits",
 }
 
 __all__ = list(_API)

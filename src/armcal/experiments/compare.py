@@ -1,14 +1,14 @@
 """The paper's comparison (Tables 3 and 5, Figs. 3, 10, 11, 13, 14): every method on one split.
 
 :func:`compare` fits ``nominal``, ``frames``, ``lm``, the three error-compensation baselines
-(``svr``, ``bp``, ``elman`` of :mod:`armcal.baselines`) and the three network methods
+(``svr``, ``bp``, ``elman`` of :mod:`armcal.experiments.baselines`) and the three network methods
 (``hybrid``, ``coupled``, ``dnn``) on the same training data and scores them all on the same
 test poses with the paper's metrics (eq. 8, 9: position error mm, orientation error deg).
 
 The split (a seeded 70 / 15 / 15 of one file, or 85 / 15 of the training file plus a separate
 test file):
 
-* the calibrators get train + validation, arranged by :func:`calibration_split` so that the
+* the calibrators get train + validation, arranged by :func:`armcal.data.splits.calibration_split` so that the
   validation rows they hold out for early stopping are exactly the 15 % validation part;
 * the baselines learn the pose error of the **LM skeleton** (the ``lm`` model fitted on train +
   validation, robot base frame: ``y = [δp mm, δψ rad]``) on train + validation with their own
@@ -30,17 +30,15 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from armcal.errors import ArmcalError, DataError
+from armcal.errors import ArmcalError
 from armcal.data.measurements import Measurements
+from armcal.data.splits import calibration_split, experiment_split
 
 __all__ = [
     "COMPARE_METHODS",
     "BASELINE_METHODS",
     "MethodResult",
     "Comparison",
-    "concat_measurements",
-    "calibration_split",
-    "experiment_split",
     "baseline_settings",
     "fast_params",
     "baseline_targets",
@@ -55,78 +53,6 @@ COMPARE_METHODS = ("nominal", "frames", "lm", "svr", "bp", "elman", "hybrid", "c
 BASELINE_METHODS = ("svr", "bp", "elman")
 _NETWORK_METHODS = ("hybrid", "coupled", "dnn")
 _STATS = ("mean", "rmse", "max", "std", "p95")
-
-
-# --------------------------------------------------------------------------- splits
-
-
-def concat_measurements(*parts: Measurements) -> Measurements:
-    """The rows of ``parts`` one after the other (all with or all without orientation)."""
-    if not parts:
-        raise ArmcalError("concat_measurements: give at least one campaign")
-    orient = {p.has_orientation for p in parts}
-    if len(orient) > 1:
-        raise DataError("cannot join campaigns with and without orientation: drop the orientation columns of one, or add them to the other")
-    extras = [p.extra for p in parts]
-    extra = None
-    if all(e is not None for e in extras) and len({tuple(e.columns) for e in extras}) == 1:
-        extra = pd.concat(extras, ignore_index=True)
-    return Measurements(
-        q=np.concatenate([p.q for p in parts]),
-        position=np.concatenate([p.position for p in parts]),
-        rotation=np.concatenate([p.rotation for p in parts]) if parts[0].has_orientation else None,
-        session=np.concatenate([p.session for p in parts]),
-        target=np.concatenate([p.target for p in parts]),
-        extra=extra,
-        source=parts[0].source,
-        meta=dict(parts[0].meta),
-    )
-
-
-def calibration_split(train: Measurements, val: Measurements, seed: int) -> tuple[Measurements, float]:
-    """Train + validation arranged so that a :class:`~armcal.calibrator.Calibrator` with
-    ``val_fraction`` and ``seed`` holds out exactly the rows of ``val``.
-
-    The calibrator splits its data with ``Measurements.split((1 − f, f), seed)``, a seeded
-    permutation; this places the training rows at the positions the permutation sends to the
-    first part and the validation rows at the others.
-
-    Returns:
-        ``(data, val_fraction)`` with ``data.split((1 − f, f), seed)`` = (train rows, val rows)
-        (each in the order of ``data``).
-    """
-    n_tr, n_va = train.n, val.n
-    n = n_tr + n_va
-    f = n_va / n if n else 0.0
-    if n_tr < 1 or not 0.0 < f < 0.5:
-        raise DataError(f"the validation part must be a share in (0, 0.5) of train + validation, found {n_va} validation rows of {n}; use more data")
-    perm = np.random.default_rng(seed).permutation(n)
-    cut = int(np.round(np.cumsum([1.0 - f, f])[:-1] * n)[0])
-    if cut != n_tr:  # pragma: no cover - the rounding of n_tr / n always gives n_tr back
-        raise ArmcalError(f"internal: split cut {cut} != {n_tr} training rows")
-    order = np.empty(n, dtype=np.int64)
-    order[perm[:cut]] = np.arange(n_tr)
-    order[perm[cut:]] = n_tr + np.arange(n_va)
-    return concat_measurements(train, val).subset(order), f
-
-
-def experiment_split(data: Measurements, test: Measurements | None, seed: int, fractions=(0.7, 0.15, 0.15)) -> tuple[Measurements, Measurements, Measurements]:
-    """(train, val, test): a seeded split of ``data`` in ``fractions`` (train, val, test), or,
-    with a separate ``test`` campaign, ``data`` split into train and val in the ratio of the
-    first two fractions."""
-    fr = tuple(float(x) for x in fractions)
-    if test is None:
-        parts = data.split(fr, seed=seed)
-    else:
-        a, b = fr[0], fr[1]
-        parts = [*data.split((a / (a + b), b / (a + b)), seed=seed), test]
-    names = ("training", "validation", "test")
-    for name, part in zip(names, parts):
-        if part.n < 2:
-            raise DataError(f"the {name} part has {part.n} poses: {data.n} poses are too few to split {'/'.join(f'{x:g}' for x in fr)}; use more data")
-    if test is not None and test.has_orientation != data.has_orientation:
-        raise DataError("the training file and the test file must both have orientation columns or both have none")
-    return parts[0], parts[1], parts[2]
 
 
 # --------------------------------------------------------------------------- settings
@@ -183,9 +109,7 @@ def baseline_predict(geometric, model, meas: Measurements) -> tuple[np.ndarray, 
     T = geometric.base_target(meas.q, meas.target).numpy()
     y = model.predict(meas.q)
     P, R = apply_correction(T[:, :3, 3], T[:, :3, :3] if meas.has_orientation else None, y)
-    B = geometric.base_matrices(meas.session, meas.n).numpy()
-    P = np.einsum("nij,nj->ni", B[:, :3, :3], P) + B[:, :3, 3]
-    return P, (None if R is None else B[:, :3, :3] @ R)
+    return geometric.to_tracker(P, R, meas.session)
 
 
 # --------------------------------------------------------------------------- the comparison
@@ -299,7 +223,6 @@ def compare(
     """
     from tqdm import tqdm
 
-    from armcal.calibrator import Calibrator
     from armcal.model.robot import load_robot
 
     methods = _check_methods(methods)
@@ -312,37 +235,58 @@ def compare(
     settings = baseline_settings(fast)
     for k, v in (baselines or {}).items():
         settings.setdefault(k, {}).update(v)
+    run = _Run(robot, fit_data, test, seed, {"preset": preset, "params": params, "val_fraction": val_fraction}, settings)
 
     results: list[MethodResult] = []
-    lm_cal = None
-    multi_session = len(fit_data.sessions) > 1
     bar = tqdm(methods, desc="compare", unit="method", file=sys.stderr, disable=not progress, leave=False)
     for m in bar:
         bar.set_postfix_str(m)
-        if m == "dnn" and multi_session:
+        if m == "dnn" and len(fit_data.sessions) > 1:
             warnings.warn(f"dnn skipped: it has no frames and needs one tracker session, the data have {len(fit_data.sessions)}", stacklevel=2)
             continue
-        if m in BASELINE_METHODS:
-            from armcal.experiments.baselines import BASELINES
-
-            if lm_cal is None:
-                lm_cal = Calibrator(robot, method="lm", seed=seed).fit(fit_data)
-            y = baseline_targets(lm_cal.geometric_, fit_data)
-            model = BASELINES[m](seed=seed, **settings.get(m, {})).fit(fit_data.q, y)
-            rep, ep, er = _errors(test, *baseline_predict(lm_cal.geometric_, model, test))
-            results.append(MethodResult(m, rep, lm_cal.fit_seconds_ + model.fit_seconds_, ep, er, note="on the lm skeleton", details={"best_params": model.best_params_}))
-            continue
-        kw = {}
-        if m in _NETWORK_METHODS:
-            kw = {"preset": preset, "params": params, "val_fraction": val_fraction}
-        cal = Calibrator(robot, method=m, seed=seed, **kw).fit(fit_data)
-        if m == "lm":
-            lm_cal = cal
-        rep, ep, er = _errors(test, *cal.predict(test.q, test.session, test.target))
-        details = {"kept": cal.kept_} if m in _NETWORK_METHODS else {}
-        results.append(MethodResult(m, rep, cal.fit_seconds_, ep, er, history=cal.history_, details=details))
+        results.append(run.baseline(m) if m in BASELINE_METHODS else run.calibrator(m))
     bar.close()
     return Comparison(results, train.n, val.n, test.n, int(seed), robot.name, bool(data.has_orientation), time.perf_counter() - t_start)
+
+
+@dataclass
+class _Run:
+    """What the methods of one comparison share: robot, data, settings and the LM skeleton."""
+
+    robot: object
+    fit_data: Measurements
+    test: Measurements
+    seed: int
+    network_kw: dict
+    baseline_kw: dict
+    lm_cal: object = None
+
+    def calibrator(self, method: str) -> MethodResult:
+        """Fit the calibrator of ``method`` on train + validation and score it on the test part."""
+        from armcal.calibrator import Calibrator
+
+        kw = self.network_kw if method in _NETWORK_METHODS else {}
+        cal = Calibrator(self.robot, method=method, seed=self.seed, **kw).fit(self.fit_data)
+        if method == "lm":
+            self.lm_cal = cal
+        rep, ep, er = _errors(self.test, *cal.predict(self.test.q, self.test.session, self.test.target))
+        details = {"kept": cal.kept_} if method in _NETWORK_METHODS else {}
+        return MethodResult(method, rep, cal.fit_seconds_, ep, er, history=cal.history_, details=details)
+
+    def baseline(self, method: str) -> MethodResult:
+        """Fit the baseline ``method`` to the LM skeleton's pose errors and score the compensated
+        skeleton on the test part; its time includes the LM fit."""
+        from armcal.calibrator import Calibrator
+        from armcal.experiments.baselines import BASELINES
+
+        if self.lm_cal is None:
+            self.lm_cal = Calibrator(self.robot, method="lm", seed=self.seed).fit(self.fit_data)
+        geo = self.lm_cal.geometric_
+        y = baseline_targets(geo, self.fit_data)
+        model = BASELINES[method](seed=self.seed, **self.baseline_kw.get(method, {})).fit(self.fit_data.q, y)
+        rep, ep, er = _errors(self.test, *baseline_predict(geo, model, self.test))
+        seconds = self.lm_cal.fit_seconds_ + model.fit_seconds_
+        return MethodResult(method, rep, seconds, ep, er, note="on the lm skeleton", details={"best_params": model.best_params_})
 
 
 # --------------------------------------------------------------------------- output

@@ -75,7 +75,7 @@ def paper_sim(*, n: int = 8000, seed: int = 0, out_dir=None, preset: str | None 
     from tqdm import tqdm
 
     from armcal.calibrator import Calibrator
-    from armcal.experiments.compare import calibration_split, experiment_split
+    from armcal.data.splits import calibration_split, experiment_split
     from armcal.geometry.metrics import orientation_errors, position_errors, reduction_percent, summarize
     from armcal.simulate import simulate
 

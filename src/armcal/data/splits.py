@@ -1,0 +1,85 @@
+"""Splits of a campaign for experiments: joining campaigns, train / validation / test splits,
+and the arrangement that makes a calibrator hold out exactly a given validation part.
+
+Used by :mod:`armcal.experiments.compare`, :mod:`armcal.experiments.tune` and
+:mod:`armcal.experiments.paper_sim`, so that every experiment splits the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from armcal.data.measurements import Measurements
+from armcal.errors import ArmcalError, DataError
+
+__all__ = ["concat_measurements", "calibration_split", "experiment_split"]
+
+
+def concat_measurements(*parts: Measurements) -> Measurements:
+    """The rows of ``parts`` one after the other (all with or all without orientation)."""
+    if not parts:
+        raise ArmcalError("concat_measurements: give at least one campaign")
+    orient = {p.has_orientation for p in parts}
+    if len(orient) > 1:
+        raise DataError("cannot join campaigns with and without orientation: drop the orientation columns of one, or add them to the other")
+    extras = [p.extra for p in parts]
+    extra = None
+    if all(e is not None for e in extras) and len({tuple(e.columns) for e in extras}) == 1:
+        extra = pd.concat(extras, ignore_index=True)
+    return Measurements(
+        q=np.concatenate([p.q for p in parts]),
+        position=np.concatenate([p.position for p in parts]),
+        rotation=np.concatenate([p.rotation for p in parts]) if parts[0].has_orientation else None,
+        session=np.concatenate([p.session for p in parts]),
+        target=np.concatenate([p.target for p in parts]),
+        extra=extra,
+        source=parts[0].source,
+        meta=dict(parts[0].meta),
+    )
+
+
+def calibration_split(train: Measurements, val: Measurements, seed: int) -> tuple[Measurements, float]:
+    """Train + validation arranged so that a :class:`~armcal.calibrator.Calibrator` with
+    ``val_fraction`` and ``seed`` holds out exactly the rows of ``val``.
+
+    The calibrator splits its data with ``Measurements.split((1 − f, f), seed)``, a seeded
+    permutation; this places the training rows at the positions the permutation sends to the
+    first part and the validation rows at the others.
+
+    Returns:
+        ``(data, val_fraction)`` with ``data.split((1 − f, f), seed)`` = (train rows, val rows)
+        (each in the order of ``data``).
+    """
+    n_tr, n_va = train.n, val.n
+    n = n_tr + n_va
+    f = n_va / n if n else 0.0
+    if n_tr < 1 or not 0.0 < f < 0.5:
+        raise DataError(f"the validation part must be a share in (0, 0.5) of train + validation, found {n_va} validation rows of {n}; use more data")
+    perm = np.random.default_rng(seed).permutation(n)
+    cut = int(np.round(np.cumsum([1.0 - f, f])[:-1] * n)[0])
+    if cut != n_tr:  # pragma: no cover - the rounding of n_tr / n always gives n_tr back
+        raise ArmcalError(f"internal: split cut {cut} != {n_tr} training rows")
+    order = np.empty(n, dtype=np.int64)
+    order[perm[:cut]] = np.arange(n_tr)
+    order[perm[cut:]] = n_tr + np.arange(n_va)
+    return concat_measurements(train, val).subset(order), f
+
+
+def experiment_split(data: Measurements, test: Measurements | None, seed: int, fractions=(0.7, 0.15, 0.15)) -> tuple[Measurements, Measurements, Measurements]:
+    """(train, val, test): a seeded split of ``data`` in ``fractions`` (train, val, test), or,
+    with a separate ``test`` campaign, ``data`` split into train and val in the ratio of the
+    first two fractions."""
+    fr = tuple(float(x) for x in fractions)
+    if test is None:
+        parts = data.split(fr, seed=seed)
+    else:
+        a, b = fr[0], fr[1]
+        parts = [*data.split((a / (a + b), b / (a + b)), seed=seed), test]
+    names = ("training", "validation", "test")
+    for name, part in zip(names, parts):
+        if part.n < 2:
+            raise DataError(f"the {name} part has {part.n} poses: {data.n} poses are too few to split {'/'.join(f'{x:g}' for x in fr)}; use more data")
+    if test is not None and test.has_orientation != data.has_orientation:
+        raise DataError("the training file and the test file must both have orientation columns or both have none")
+    return parts[0], parts[1], parts[2]
