@@ -51,7 +51,7 @@ import torch
 
 from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError
-from armcal.geometry.rotations import so3_exp, so3_log
+from armcal.geometry.rotations import rotation_error, so3_exp
 
 __all__ = [
     "SVRBaseline",
@@ -93,7 +93,7 @@ def pose_error_targets(P_meas, R_meas, P_t, R_t) -> np.ndarray:
     Rt = torch.as_tensor(np.asarray(R_t, dtype=np.float64))
     if Rm.shape != Rt.shape or tuple(Rm.shape) != P_meas.shape[:-1] + (3, 3):
         raise DataError(f"orientations must be (..., 3, 3) matching positions {P_meas.shape}, got {tuple(Rm.shape)} and {tuple(Rt.shape)}")
-    dpsi = so3_log(Rm @ Rt.transpose(-1, -2)).numpy()
+    dpsi = rotation_error(Rm, Rt).numpy()
     return np.concatenate([dp, dpsi], axis=-1)
 
 
