@@ -13,8 +13,11 @@ and re-scored on the held-out test part.
 The study lives in an Optuna storage (a database URL; SQLite ``sqlite:///OUT/study.db`` by
 default) and is opened with ``load_if_exists=True``: a run resumes an existing study, and several
 processes started on one storage and study name share it (give each its own ``worker`` so their
-samplers draw different points). A study remembers the data, split seed and settings it was
-created with and refuses a run on anything else.
+samplers draw different points), on one machine (SQLite) or on several (a PostgreSQL server,
+``postgresql://user@host/db``, with ``pip install 'armcal[postgres]'``). On a database file or
+server the running trials write a heartbeat: a trial whose worker died is marked FAILED by the
+next trial started on the study and its point is tried again. A study remembers the data, split
+seed and settings it was created with and refuses a run on anything else.
 """
 
 from __future__ import annotations
@@ -30,7 +33,7 @@ import numpy as np
 from armcal.errors import ArmcalError
 from armcal.data.measurements import Measurements
 
-__all__ = ["SEARCH_SPACE", "ORIENTATION_WEIGHT", "suggest_params", "tuning_objective", "default_storage", "data_fingerprint", "open_study", "TuneResult", "tune", "trials_frame"]
+__all__ = ["SEARCH_SPACE", "ORIENTATION_WEIGHT", "HEARTBEAT_S", "suggest_params", "tuning_objective", "default_storage", "data_fingerprint", "open_study", "TuneResult", "tune", "trials_frame"]
 
 SEARCH_SPACE: dict[str, tuple[str, float, float]] = {
     "batch_size": ("int", 16, 64),
@@ -92,34 +95,81 @@ def data_fingerprint(data: Measurements) -> str:
     return h.hexdigest()[:16]
 
 
-def _storage(url: str):
+HEARTBEAT_S = 60
+"""Seconds between the heartbeats a running trial writes to its database. A trial silent for twice
+as long (its worker killed, its machine gone) is marked FAILED by the next trial any worker starts
+on the study, and its point is queued to be tried once more."""
+
+
+def _in_memory_sqlite(url: str) -> bool:
+    """True for ``sqlite://`` and ``sqlite:///:memory:``: one database per connection, so a
+    heartbeat thread (its own connection) would write to a database nobody else sees."""
+    from sqlalchemy.engine import make_url
+
+    try:
+        u = make_url(url)
+    except Exception:  # a bad URL is reported by _storage
+        return False
+    return u.get_backend_name() == "sqlite" and (u.database in (None, "", ":memory:") or u.query.get("mode") == "memory")
+
+
+def _heartbeat_kwargs(url: str, heartbeat_s: int | None) -> dict:
+    """``RDBStorage`` arguments that make running trials beat every ``heartbeat_s`` s and fail and
+    retry (once) the stale ones; none for an in-memory SQLite database or ``heartbeat_s=None``."""
+    import inspect
+    import warnings
+
+    import optuna
+
+    if heartbeat_s is None or _in_memory_sqlite(url):
+        return {}
+    if isinstance(heartbeat_s, bool) or not isinstance(heartbeat_s, int) or heartbeat_s < 1:
+        raise ArmcalError(f"heartbeat_s must be a positive integer (seconds) or None, found {heartbeat_s!r}")
+    storages = optuna.storages
+    retry = getattr(storages, "RetryHeartbeatStaleTrialCallback", None) or storages.RetryFailedTrialCallback  # renamed in optuna 4.9
+    name = "heartbeat_stale_trial_callback" if "heartbeat_stale_trial_callback" in inspect.signature(storages.RDBStorage).parameters else "failed_trial_callback"
+    with warnings.catch_warnings():  # optuna calls the heartbeat and the retry "experimental"
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        callback = retry(max_retry=1)
+    return {"heartbeat_interval": heartbeat_s, "grace_period": 2 * heartbeat_s, name: callback}
+
+
+def _storage(url: str, heartbeat_s: int | None = HEARTBEAT_S):
+    import warnings
+
     import optuna
     import sqlalchemy.exc
 
     kwargs = {"connect_args": {"timeout": 120}} if url.startswith("sqlite") else {}
+    beat = _heartbeat_kwargs(url, heartbeat_s)
     last = None
     for attempt in range(8):  # processes starting together on a fresh database race to create its tables
         try:
-            return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                return optuna.storages.RDBStorage(url, engine_kwargs=kwargs, **beat)
         except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.IntegrityError) as exc:
             last = exc
             time.sleep(0.2 * (attempt + 1))
-        except (sqlalchemy.exc.ArgumentError, ValueError, ModuleNotFoundError) as exc:
+        except ImportError as exc:  # optuna re-raises a missing driver as a plain ImportError
+            raise ArmcalError(f"--storage {url}: no database driver for it ({exc.__cause__ or exc}); for PostgreSQL: pip install 'armcal[postgres]'") from None
+        except (sqlalchemy.exc.ArgumentError, ValueError) as exc:
             raise ArmcalError(f"--storage {url}: not a usable database URL ({exc}); use e.g. sqlite:///study.db") from None
-    raise ArmcalError(f"--storage {url}: cannot open the database ({last}); check the path and permissions")
+    raise ArmcalError(f"--storage {url}: cannot open the database ({str(last).splitlines()[0] if last else ''}); check the URL, the server and the permissions")
 
 
-def open_study(storage: str, study_name: str, *, seed: int, worker: int, settings: dict):
+def open_study(storage: str, study_name: str, *, seed: int, worker: int, settings: dict, heartbeat_s: int | None = HEARTBEAT_S):
     """Create or load the study ``study_name`` on ``storage`` (TPE sampler, minimise).
 
     ``settings`` (data fingerprint, split seed, preset …) is stored with a new study; loading a
     study created with other settings raises :class:`ArmcalError`. The sampler is seeded from
-    ``seed``, ``worker`` and the number of trials the study already has.
+    ``seed``, ``worker`` and the number of trials the study already has. On a database its
+    trials beat every ``heartbeat_s`` seconds (see :data:`HEARTBEAT_S`; None: no heartbeat).
     """
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    st = _storage(storage)
+    st = _storage(storage, heartbeat_s)
     probe = optuna.create_study(storage=st, study_name=study_name, direction="minimize", load_if_exists=True)
     known = probe.user_attrs.get("armcal")
     if known is None:
@@ -225,6 +275,7 @@ def tune(
     preset: str | None = "paper",
     max_epochs: int | None = None,
     progress: bool = False,
+    heartbeat_s: int | None = HEARTBEAT_S,
 ) -> TuneResult:
     """Add ``trials`` trials to the study, then write ``best.json``, ``trials.csv`` and Fig. 12.
 
@@ -239,6 +290,8 @@ def tune(
         preset: settings outside the search space (``"paper"``: Adam, constant learning rate).
         max_epochs: cap on epochs per stage (quick runs).
         progress: Optuna's progress bar on stderr.
+        heartbeat_s: seconds between a running trial's heartbeats; a trial silent for twice as
+            long (its worker killed) is marked FAILED and its point retried once (:data:`HEARTBEAT_S`).
     Returns:
         a :class:`TuneResult`; ``best.json`` holds ``{"params": {TrainConfig keys}, "value",
         "trial", "test": {error report + "objective"}, ...}`` and is accepted by
@@ -247,7 +300,7 @@ def tune(
     import optuna
 
     from armcal._io import atomic_path
-    from armcal.experiments.compare import calibration_split, experiment_split
+    from armcal.data.splits import calibration_split, experiment_split
     from armcal.data.tables import write_table
     from armcal.model.robot import load_robot
     from armcal.learning.training import PRESETS
@@ -264,7 +317,7 @@ def tune(
     fit_data, val_fraction = calibration_split(train, val, seed)
     _config(preset, {}, max_epochs, seed)  # reject bad settings before touching the study
     settings = {"data": data_fingerprint(data), "n": int(data.n), "seed": int(seed), "robot": robot.name, "preset": preset, "max_epochs": max_epochs}
-    study = open_study(storage, study_name, seed=seed, worker=worker, settings=settings)
+    study = open_study(storage, study_name, seed=seed, worker=worker, settings=settings, heartbeat_s=heartbeat_s)
     fit = _Fitter(robot, fit_data, val_fraction, seed)
 
     def objective(trial):
