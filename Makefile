@@ -16,6 +16,7 @@ $(STAMP): pyproject.toml
 
 test: $(STAMP)
 	sh scripts/install-chromium.sh
+	sh scripts/install-postgresql.sh
 	$(PY) -m pytest
 
 demo: $(STAMP)
