@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import json
 
-from armcal.cli.options import data_opts, fmt_report, label_column, load_params, progress_callback, read_data
+from armcal._io import record_output
+from armcal.cli.options import check_out, data_opts, fmt_report, force_opt, label_column, load_params, progress_callback, read_data
 
 __all__ = ["register"]
 
@@ -15,9 +16,14 @@ def cmd_calibrate(args) -> int:
     from armcal.data.checks import check_joint_limits
     from armcal.model.robot import load_robot
 
+    check_out(args, "model", args.data, args.test, args.robot, args.params)
     robot = load_robot(args.robot)
     meas = read_data(args)
     check_joint_limits(meas, robot)
+    test = None
+    if args.test:
+        test = read_data(args, args.test)
+        check_joint_limits(test, robot)
     ident = {}
     if args.orientation_weight is not None:
         ident["orientation_weight"] = args.orientation_weight
@@ -28,11 +34,13 @@ def cmd_calibrate(args) -> int:
     progress = progress_callback(args)
     cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
     cal.fit(meas)
-    cal.save(args.out)
+    heldout = None if test is None else _heldout(cal, robot, meas, test, args)
+    cal.save(args.out, heldout=heldout)
+    record_output(args.out, "model")
     if progress is not None:
         progress.close()
     if args.json:
-        print(json.dumps(_calibrate_summary(cal, meas)))
+        print(json.dumps(_calibrate_summary(cal, meas, heldout)))
         return 0
     if cal.identification_ is not None:
         print(cal.identification_.summary())
@@ -41,18 +49,32 @@ def cmd_calibrate(args) -> int:
         print(fmt_report(v["skeleton"], "skeleton"))
         print(fmt_report(v["networks"], "networks"))
         print(f"kept on validation: position {cal.kept_.get('position')}, orientation {cal.kept_.get('orientation')}")
-    print(fmt_report(cal.score(meas), "fit data"))
+    print(fmt_report(cal.score(meas), "fit data (in-sample)"))
+    if heldout is not None:
+        print(fmt_report(heldout["before"], "held-out before (frames only)"))
+        print(fmt_report(heldout["after"], f"held-out after ({args.method})"))
     print(f"{args.method} calibration of {meas.n} poses in {cal.fit_seconds_:.2f} s; model written to {args.out}")
     return 0
 
 
-def _calibrate_summary(cal, meas) -> dict:
+def _heldout(cal, robot, meas, test, args) -> dict:
+    """Scores on the held-out file: the model ("after") and the uncalibrated baseline ("before":
+    the nominal robot with only its base and tool frames fitted on the same fit data, what
+    ``--method frames`` gives)."""
+    from armcal.calibrator import Calibrator
+
+    before = Calibrator(robot, method="frames", seed=args.seed).fit(meas) if args.method != "frames" else cal
+    return {"data": str(args.test), "before_method": "frames", "before": before.score(test), "after": cal.score(test)}
+
+
+def _calibrate_summary(cal, meas, heldout=None) -> dict:
     return {
         "method": cal.method,
         "fit_seconds": cal.fit_seconds_,
         "fit": cal.score(meas),
         "validation": cal.validation_,
         "kept": cal.kept_,
+        "heldout": heldout,
         "identification": None if cal.identification_ is None else {k: v for k, v in cal.identification_.to_dict().items() if k != "parameters"},
     }
 
@@ -76,10 +98,12 @@ def cmd_predict(args) -> int:
     from armcal.calibrator import load
     from armcal.data.tables import write_poses
 
+    check_out(args, "poses", args.model, args.data)
     cal = load(args.model)
     meas = _read_joints_or_measurements(args)
     P, R = cal.predict(meas.q, meas.session, meas.target)
     write_poses(args.out, P, R)
+    record_output(args.out, "poses")
     print(f"wrote {len(P)} predicted poses (x, y, z mm; qw, qx, qy, qz) to {args.out}")
     return 0
 
@@ -118,7 +142,9 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")
     p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
+    p.add_argument("--test", metavar="FILE", help="held-out measurement file (e.g. from armcal split): scored before (frames only) and after calibration, stored in the model")
     p.add_argument("--out", required=True, help="model directory to write")
+    force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_calibrate)
 
@@ -134,5 +160,6 @@ def register(sub) -> None:
     p.add_argument("model", help="model directory")
     p.add_argument("data", help="file with q1…q6 columns")
     p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
+    force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_predict)

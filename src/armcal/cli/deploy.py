@@ -12,7 +12,8 @@ is 0 whether or not rows were refused (the ``status`` column says which), 2 for 
 
 from __future__ import annotations
 
-from armcal.cli.options import label_column
+from armcal._io import output_dir, record_output
+from armcal.cli.options import check_out, force_opt, label_column
 
 __all__ = ["register", "cmd_compensate", "cmd_export"]
 
@@ -21,6 +22,7 @@ def cmd_compensate(args) -> int:
     from armcal.calibrator import load
     from armcal.compensate import compensate_poses, compensate_program, write_compensation
 
+    check_out(args, "compensation", args.model, args.targets, args.robot)
     cal = load(args.model)
     if args.joints:
         from armcal.data.tables import read_joint_file
@@ -41,6 +43,7 @@ def cmd_compensate(args) -> int:
         res = compensate_poses(cal, targets, session=args.session)
         extra = targets.extra
     write_compensation(res, args.out, extra=extra)
+    record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
     return 0
 
@@ -48,8 +51,12 @@ def cmd_compensate(args) -> int:
 def cmd_export(args) -> int:
     from armcal.export import FORMATS, export_model
 
+    from pathlib import Path
+
+    check_out(args, "export", args.model)
     formats = FORMATS if args.format == "all" else (args.format,)
-    written = export_model(args.model, args.out, formats, target=args.target, session=args.session)
+    with output_dir(args.out, "export") as tmp:
+        written = {f: Path(args.out) / p.name for f, p in export_model(args.model, tmp, formats, target=args.target, session=args.session).items()}
     print("wrote " + ", ".join(f"{f} {p}" for f, p in written.items()))
     return 0
 
@@ -65,6 +72,7 @@ def register(sub) -> None:
     p.add_argument("--session", default=None, help="tracker session of every target (default: the file's session column, or the model's only one)")
     p.add_argument("--target", default=None, help="measured target (tool) of every row (default: the file's target column, or the model's first)")
     p.add_argument("--robot", default=None, help="with --joints: the controller's nominal robot (default the built-in robot the model was calibrated from)")
+    force_opt(p)
     p.set_defaults(func=cmd_compensate)
 
     p = sub.add_parser("export", help="write a model as URDF, robot TOML and/or a standalone TorchScript file")
@@ -73,4 +81,5 @@ def register(sub) -> None:
     p.add_argument("--format", choices=("urdf", "toml", "torchscript", "all"), default="all")
     p.add_argument("--target", default=None, help="tool frame to export (default the model's first)")
     p.add_argument("--session", default=None, help="also export this session's base frame (URDF world link; TorchScript in the tracker frame)")
+    force_opt(p)
     p.set_defaults(func=cmd_export)

@@ -8,8 +8,10 @@ functions so that ``armcal --help`` stays fast.
 from __future__ import annotations
 
 import json
+from contextlib import contextmanager
 
-from armcal.cli.options import data_opts, load_params, positive_int, read_data, show_progress
+from armcal._io import output_dir, record_output
+from armcal.cli.options import check_out, data_opts, force_opt, load_params, positive_int, read_data, show_progress
 from armcal.errors import ArmcalError
 
 __all__ = ["register"]
@@ -30,12 +32,14 @@ def cmd_compare(args) -> int:
     from armcal.data.checks import check_joint_limits
     from armcal.model.robot import load_robot
 
+    check_out(args, "compare", args.data, args.test, args.robot, args.params)
     robot = load_robot(args.robot)
     data = read_data(args, args.data)
     check_joint_limits(data, robot)
     test = read_data(args, args.test) if args.test else None
     result = compare(data, robot, test=test, methods=args.methods, seed=args.seed, fast=args.fast, preset=args.preset, params=_params(args), progress=show_progress(args))
-    paths = write_comparison(result, args.out, figures=not args.no_figures)
+    with output_dir(args.out, "compare") as tmp:
+        paths = write_comparison(result, tmp, figures=not args.no_figures)
     if args.json:
         print(json.dumps(result.to_dict()))
         return 0
@@ -48,23 +52,67 @@ def cmd_tune(args) -> int:
     from armcal.model.robot import load_robot
     from armcal.experiments.tune import tune
 
+    check_out(args, "tune", args.data, args.robot)
+    _check_tune_study(args)
     robot = load_robot(args.robot)
     data = read_data(args, args.data)
-    res = tune(
-        data,
-        robot,
-        trials=args.trials,
-        storage=args.storage,
-        study_name=args.study,
-        out_dir=args.out,
-        seed=args.seed,
-        worker=args.worker,
-        preset=args.preset,
-        max_epochs=args.max_epochs,
-        progress=show_progress(args),
-    )
+    with _tune_dir(args.out):
+        res = tune(
+            data,
+            robot,
+            trials=args.trials,
+            storage=args.storage,
+            study_name=args.study,
+            out_dir=args.out,
+            seed=args.seed,
+            worker=args.worker,
+            preset=args.preset,
+            max_epochs=args.max_epochs,
+            progress=show_progress(args),
+        )
     print(res.summary())
     return 0
+
+
+def _check_tune_study(args) -> None:
+    """A tuning directory is resumed in place (its default database is the study's); one that
+    holds another study's ``best.json`` is replaced only with ``--force``."""
+    from pathlib import Path
+
+    from armcal.experiments.tune import default_storage
+
+    out = Path(args.out)
+    best = _json_or_none(out / "best.json")
+    if isinstance(best, dict) and (best.get("study"), best.get("storage")) != (args.study, args.storage or default_storage(out)) and not args.force:
+        raise ArmcalError(f"--out {args.out}: holds the results of study {best.get('study')!r} on {best.get('storage')}; add --force to replace them with this study's, or name another directory")
+
+
+@contextmanager
+def _tune_dir(path):
+    """The tuning directory, recorded as armcal's when the run ends, also when it fails half-way
+    (its study is then resumed by the next run); removed again if the run that made it fails
+    before writing anything."""
+    from pathlib import Path
+
+    out = Path(path)
+    existed = out.exists()
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        yield out
+    except BaseException:
+        if not existed and not any(out.iterdir()):
+            out.rmdir()
+        else:
+            record_output(out, "tune")
+        raise
+    record_output(out, "tune")
+
+
+def _json_or_none(path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
 
 
 def cmd_experiment(args) -> int:
@@ -72,7 +120,9 @@ def cmd_experiment(args) -> int:
 
     if args.name not in EXPERIMENTS:  # argparse already restricts the choice
         raise ArmcalError(f"unknown experiment {args.name!r}: choose one of {', '.join(EXPERIMENTS)}")
-    res = paper_sim(n=args.n, seed=args.seed, out_dir=args.out, preset=args.preset, params=_params(args), progress=show_progress(args))
+    check_out(args, "experiment", args.params)
+    with output_dir(args.out, "experiment") as tmp:
+        res = paper_sim(n=args.n, seed=args.seed, out_dir=tmp, preset=args.preset, params=_params(args), progress=show_progress(args))
     print(paper_sim_table(res))
     print(f"results and figures in {args.out}")
     return 0
@@ -81,9 +131,13 @@ def cmd_experiment(args) -> int:
 def cmd_report(args) -> int:
     from armcal.experiments.report import build_report
 
+    from pathlib import Path
+
+    check_out(args, "report", args.model, args.data, args.robot)
     data = read_data(args, args.data)
-    page = build_report(args.model, data, args.out, robot=args.robot, refit_base=args.refit_base)
-    print(f"wrote {page}")
+    with output_dir(args.out, "report") as tmp:
+        page = build_report(args.model, data, tmp, robot=args.robot, refit_base=args.refit_base)
+    print(f"wrote {Path(args.out) / page.name}")
     return 0
 
 
@@ -96,7 +150,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("compare", help="every method (nominal … dnn, SVR/BP/Elman baselines) on one split: table, results.json, figures")
     p.add_argument("data", metavar="TRAIN", help="measurement file; split 70/15/15 (seeded) unless --test is given")
-    p.add_argument("--test", help="separate test file (TRAIN is then split 85/15 into train and validation)")
+    p.add_argument("--test", help="separate test file (TRAIN is then split 70:15, i.e. about 82/18, into train and validation)")
     p.add_argument("--robot", required=True, help="nominal robot: built-in name or robot file")
     p.add_argument("--methods", nargs="+", choices=COMPARE_METHODS, default=list(COMPARE_METHODS), metavar="METHOD", help=f"methods to run (default all: {' '.join(COMPARE_METHODS)})")
     p.add_argument("--seed", type=int, default=0)
@@ -108,6 +162,7 @@ def register(sub) -> None:
     p.add_argument("--json", action="store_true", help="print results.json instead of the table")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     p.add_argument("--out", required=True, help="output directory")
+    force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_compare)
 
@@ -122,7 +177,8 @@ def register(sub) -> None:
     p.add_argument("--preset", choices=("default", "paper"), default="paper", help="settings outside the search space (default paper: Adam, no schedule)")
     p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset; small for quick runs)")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
-    p.add_argument("--out", required=True, help="output directory (best.json, trials.csv, lr_objective.png)")
+    p.add_argument("--out", required=True, help="output directory (best.json, trials.csv, lr_objective.png); an earlier one of the same study is resumed in place")
+    p.add_argument("--force", action="store_true", help="write into a tuning directory that holds another study's results (replacing them)")
     data_opts(p)
     p.set_defaults(func=cmd_tune)
 
@@ -135,6 +191,7 @@ def register(sub) -> None:
     p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset)")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")
     p.add_argument("--out", required=True, help="output directory")
+    force_opt(p)
     p.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("report", help="one self-contained HTML page on a model and a data set (figures embedded)")
@@ -143,5 +200,6 @@ def register(sub) -> None:
     p.add_argument("--robot", default=None, help="nominal robot for the 'before' row (default: rebuilt from the model's identification report, else the model's robot)")
     p.add_argument("--refit-base", action="store_true", help="register the model's base frame on DATA first (a new tracker placement)")
     p.add_argument("--out", required=True, help="output directory (report.html and the PNGs)")
+    force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_report)

@@ -10,9 +10,26 @@ from pathlib import Path
 
 from armcal.errors import ArmcalError
 
-__all__ = ["label_column", "read_data", "data_opts", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int"]
+__all__ = ["label_column", "read_data", "data_opts", "force_opt", "check_out", "OutputError", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int"]
 
 
+def force_opt(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--force", action="store_true", help="replace an earlier output of this command (never anything else)")
+
+
+class OutputError(ArmcalError):
+    """An output path whose writing would replace something armcal did not write (or an
+    earlier output, without ``--force``)."""
+
+
+def check_out(args, kind: str, *inputs, path=None, option: str = "--out") -> None:
+    """Refuse ``--out`` (or ``path``) before any work if writing it could lose something of the
+    user's (the rule: :func:`armcal._io.output_problem`); ``inputs``: the command's input paths."""
+    from armcal._io import output_problem
+
+    problem = output_problem(args.out if path is None else path, kind, inputs, force=getattr(args, "force", False), option=option)
+    if problem is not None:
+        raise OutputError(problem)
 
 
 def read_data(args, path=None):
