@@ -88,7 +88,7 @@ import torch
 
 from armcal._io import atomic_path
 from armcal.errors import ArmcalError, DataError, RobotFileError
-from armcal.geometry.kinematics import forward_kinematics
+from armcal.geometry.kinematics import forward_kinematics, joint_axis_frames
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
 from armcal.geometry.metrics import error_report
 from armcal.model.robot import Robot, load_robot, parse_robot, robot_to_toml
@@ -416,11 +416,7 @@ def _axes_and_points(q, dh, convention: str):
     q = torch.as_tensor(np.asarray(q, dtype=np.float64))
     dh = torch.as_tensor(np.asarray(dh, dtype=np.float64))
     T, F = forward_kinematics(q, dh, convention, return_links=True)  # F: (..., 6, 4, 4)
-    if convention == "standard":  # joint i turns about z of frame i-1
-        eye = torch.eye(4, dtype=F.dtype).expand(*F.shape[:-3], 1, 4, 4)
-        A = torch.cat([eye, F[..., :-1, :, :]], dim=-3)
-    else:  # modified: joint i turns about z of frame i
-        A = F
+    A = joint_axis_frames(F, convention)
     o = A[..., :3, 3]
     z = A[..., :3, 2]
     pts = torch.cat([o, T[..., None, :3, 3]], dim=-2)
