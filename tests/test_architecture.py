@@ -30,6 +30,7 @@ LAYERS = {
     "armcal.compensate": 6,
     "armcal.export": 7,
     "armcal.experiments": 7,
+    "armcal.iso9283": 7,
     "armcal.cli": 8,
     "armcal.demo": 9,
     "armcal.__main__": 9,

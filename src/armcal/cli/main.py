@@ -11,7 +11,7 @@ import sys
 import warnings
 
 from armcal._version import __version__
-from armcal.cli import calibrate, deploy, experiments, robots
+from armcal.cli import calibrate, deploy, experiments, robots, verify
 from armcal.errors import ArmcalError
 
 __all__ = ["main", "build_parser"]
@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"armcal {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    for group in (robots, calibrate, experiments, deploy):
+    for group in (robots, calibrate, experiments, deploy, verify):
         group.register(sub)
     return ap
 
