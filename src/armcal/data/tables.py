@@ -41,6 +41,17 @@ __all__ = [
 # --------------------------------------------------------------------------- readers
 
 
+def _open_table(path: Path, joint_units: str, layout) -> tuple[Layout, str, pd.DataFrame, str]:
+    """The layout, the joint units in force, the raw table and its decimal mark; a native file
+    must have exactly the six joint columns q1…q6 (when it has any)."""
+    lay = load_layout(layout)
+    units = col.check_joint_units(joint_units) if lay.joint_units is None else lay.joint_units
+    df, decimal = col.read_raw(path, lay, lay.columns_read_as_text())
+    if lay.native:
+        col.check_native_joints(df, path)
+    return lay, units, df, decimal
+
+
 def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None) -> Measurements:
     """Read a measurement campaign (CSV or Parquet) into internal units.
 
@@ -49,7 +60,7 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         joint_units: ``"deg"`` (default) or ``"rad"``: the unit of the joint columns, unless the
             layout declares its own.
         layout: None for the native armcal format, a built-in layout name (see
-            :func:`builtin_layouts`) or the path of a layout TOML.
+            :func:`armcal.data.layout.builtin_layouts`) or the path of a layout TOML.
     Returns:
         :class:`Measurements` with q in rad, position in mm, rotation (N, 3, 3) or None.
     Raises:
@@ -59,11 +70,8 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         positions that look like metres.
     """
     path = Path(path)
-    lay = load_layout(layout)
-    units = col.check_joint_units(joint_units) if lay.joint_units is None else lay.joint_units
-    df, decimal = col.read_raw(path, lay, lay.columns_read_as_text())
+    lay, units, df, decimal = _open_table(path, joint_units, layout)
     if lay.native:
-        col.check_native_joints(df, path)
         col.require_columns(df, JOINT_COLUMNS + POSITION_COLUMNS, path, "joints q1…q6 and position x, y, z in mm")
         form, ocols = col.native_orientation(df, path)
         session, target = col.native_label_columns(df)
@@ -95,11 +103,7 @@ def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str |
         ``(q, other)``: (N, 6) float64 joint angles in **rad** and a DataFrame of the other columns.
     """
     path = Path(path)
-    lay = load_layout(layout)
-    units = col.check_joint_units(joint_units) if lay.joint_units is None else lay.joint_units
-    df, decimal = col.read_raw(path, lay, lay.columns_read_as_text())
-    if lay.native:
-        col.check_native_joints(df, path)
+    lay, units, df, decimal = _open_table(path, joint_units, layout)
     col.require_columns(df, lay.joints, path, "joint angles" + (" q1…q6" if lay.native else f" of layout {lay.name}"))
     q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path)
     return q, col.extra_columns(df, lay.joints)
