@@ -1,0 +1,324 @@
+"""Numerical inverse kinematics: pose residuals, Jacobians and a batched damped-least-squares solver.
+
+The generic pieces behind :func:`armcal.compensate.nominal_ik` and the compensation of a
+calibrated model; nothing here knows about robots files or models, only about joint vectors,
+DH tables and pose functions ``q → T``.
+
+* :func:`pose_residual` — ``e = [P* − P (mm); Log(R*·Rᵀ) (rad)]``, the paper's pose error with
+  the desired pose as the measurement.
+* :func:`geometric_jacobian`, :func:`skeleton_jacobian` — the analytic Jacobian of a revolute DH
+  chain; :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
+  (its naive twin in the tests: finite differences).
+* :func:`dls_step` — the damped least-squares step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e``.
+* :func:`solve_poses` — batched Levenberg–Marquardt over many rows at once, returning a
+  :class:`PoseSolution`.
+
+Solver: residual ``[P* − P(q); w · Log(R*·R(q)ᵀ)]`` (``w`` mm/rad, ``weight``), step
+``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e`` (the minimum-norm step, which for the 3×n position-only rows keeps the
+rest of the arm where it was), per-row adaptive ``λ`` relative to the mean diagonal of ``J Jᵀ``
+(accepted step: ``λ/10``; rejected: ``λ·10``; a row stops when λ passes 1e4 or after 5 steps in a
+row that gain less than 1 %) and a cap on the largest joint step. Rows that meet the tolerances
+leave the batch; the rest go on, so one hard row never holds up the others.
+
+Units: mm and rad; float64 throughout. Only :mod:`armcal.geometry` is used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from armcal.geometry.kinematics import forward_kinematics, joint_axis_frames
+from armcal.geometry.rotations import rotation_error
+
+__all__ = [
+    "pose_residual",
+    "geometric_jacobian",
+    "skeleton_jacobian",
+    "model_jacobian",
+    "dls_step",
+    "solve_poses",
+    "PoseSolution",
+]
+
+_LAMBDA0 = 1e-8  # initial damping, relative to the mean diagonal of J Jᵀ
+_LAMBDA_MIN = 1e-14
+_LAMBDA_STALL = 1e4  # a row whose (relative) damping climbs past this has stalled
+_PATIENCE = 5  # steps in a row without a 1 % gain after which a row counts as stalled
+_SLOW = 0.5  # cost ratio (error ratio 0.7) above which an accepted step counts as slow
+
+
+# ----------------------------------------------------------------------------------------------
+# Pure pieces
+
+
+def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Residual of poses ``T`` (..., 4, 4) against desired ones.
+
+    Args:
+        P_des: (..., 3) desired positions (mm).
+        R_des: (..., 3, 3) desired rotations, or None (position only).
+        T: (..., 4, 4) achieved / predicted poses (mm).
+    Returns:
+        ``(e_p, e_r)``: ``P_des − P`` (..., 3) mm and ``Log(R_des · Rᵀ)`` (..., 3) rad (None
+        without ``R_des``) — the paper's pose error with the desired pose as the measurement.
+    """
+    e_p = P_des - T[..., :3, 3]
+    if R_des is None:
+        return e_p, None
+    return e_p, rotation_error(R_des, T[..., :3, :3])
+
+
+def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) -> torch.Tensor:
+    """Geometric Jacobian of a revolute DH chain at the point ``p``, in the base frame.
+
+    Args:
+        links: (N, n, 4, 4) cumulative link frames ``T_base_i`` (i = 1…n), as returned by
+            :func:`armcal.geometry.kinematics.forward_kinematics` with ``return_links=True``.
+        p: (N, 3) the point whose velocity the rows 0–2 give (mm), e.g. the target origin.
+        convention: ``"standard"`` (joint i turns about z of frame i−1) or ``"modified"``
+            (about z of frame i); see :func:`armcal.geometry.kinematics.joint_axis_frames`.
+    Returns:
+        (N, 6, n): rows ``[v (mm/rad); ω (rad/rad)]``, ``v_i = z_i × (p − o_i)``, ``ω_i = z_i``.
+    """
+    frames = joint_axis_frames(links, convention)
+    z = frames[..., :3, 2]  # (N, n, 3)
+    o = frames[..., :3, 3]
+    v = torch.linalg.cross(z, p[:, None, :] - o, dim=-1)
+    return torch.cat([v, z], dim=-1).transpose(-1, -2)
+
+
+def skeleton_jacobian(q: torch.Tensor, dh: torch.Tensor, convention: str, tool: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose and geometric Jacobian of a DH chain with a tool.
+
+    Args:
+        q: (N, n) joint angles (rad).
+        dh: (n, 5) kinematic table (mm / rad), columns a, alpha, d, theta, beta.
+        convention: ``"standard"`` or ``"modified"``.
+        tool: (N, 4, 4) or (4, 4) ``T_flange_target`` (mm), or None.
+    Returns:
+        ``(T (N, 4, 4) T_base_target, J (N, 6, n))`` — see :func:`geometric_jacobian`.
+    """
+    T, links = forward_kinematics(q, dh, convention, tool=tool, return_links=True)
+    return T, geometric_jacobian(links, T[:, :3, 3], convention)
+
+
+def model_jacobian(forward, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pose and 6×n Jacobian of any differentiable row-wise pose function, by autograd.
+
+    Args:
+        forward: ``q (N, n) → T (N, 4, 4)``, each row depending only on its own joints
+            (e.g. :meth:`armcal.calibrator.Calibrator.forward_base`).
+        q: (N, n) joint angles (rad).
+    Returns:
+        ``(T, J)``: J (N, 6, n) with rows ``∂P/∂q`` (mm/rad) and the angular velocity
+        ``ω = vee(∂R/∂q · Rᵀ)`` (rad/rad) — the same layout as :func:`geometric_jacobian`.
+    """
+    q = q.detach().clone().requires_grad_(True)
+    with torch.enable_grad():
+        T = forward(q)
+        R0 = T[:, :3, :3].detach()
+        W = T[:, :3, :3] @ R0.transpose(-1, -2)
+        outs = [T[:, 0, 3], T[:, 1, 3], T[:, 2, 3], 0.5 * (W[:, 2, 1] - W[:, 1, 2]), 0.5 * (W[:, 0, 2] - W[:, 2, 0]), 0.5 * (W[:, 1, 0] - W[:, 0, 1])]
+        out = torch.stack(outs, dim=1)  # (N, 6)
+        seeds = torch.eye(6, dtype=q.dtype)[:, None, :].expand(6, *out.shape)
+        try:  # one vmapped backward pass for the six rows
+            (g,) = torch.autograd.grad(out, q, grad_outputs=seeds, is_grads_batched=True, retain_graph=True)
+            J = g.permute(1, 0, 2)
+        except RuntimeError:  # an op without a batching rule: six plain passes
+            J = torch.stack([torch.autograd.grad(out[:, k].sum(), q, retain_graph=True)[0] for k in range(6)], dim=1)
+    return T.detach(), J
+
+
+def dls_step(J: torch.Tensor, e: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """Damped least-squares step ``Δq = Jᵀ (J Jᵀ + λ I)⁻¹ e`` (minimum norm for wide J).
+
+    Args:
+        J: (N, m, n) Jacobians (m = 6 pose rows or 3 position rows).
+        e: (N, m) residuals, same units as the rows of J.
+        lam: (N,) damping λ ≥ 0 (units of J Jᵀ).
+    Returns:
+        (N, n) joint steps (rad).
+    """
+    m = J.shape[-2]
+    A = J @ J.transpose(-1, -2) + lam[:, None, None] * torch.eye(m, dtype=J.dtype)
+    y = torch.linalg.solve(A, e[..., None])
+    return (J.transpose(-1, -2) @ y)[..., 0]
+
+
+# ----------------------------------------------------------------------------------------------
+# The batched solver
+
+
+@dataclass
+class PoseSolution:
+    """Result of :func:`solve_poses` (N rows).
+
+    Attributes:
+        q: (N, n) the last accepted joints (rad).
+        e_p: (N, 3) position residual ``P* − P(q)`` (mm).
+        e_r: (N, 3) orientation residual ``Log(R*·R(q)ᵀ)`` (rad), None for position-only rows.
+        iterations: (N,) steps tried per row.
+        converged: (N,) the row met both tolerances.
+        exact_rows: (N,) the row switched to the ``exact`` Jacobian.
+    """
+
+    q: torch.Tensor
+    e_p: torch.Tensor
+    e_r: torch.Tensor | None
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    exact_rows: torch.Tensor
+
+
+@dataclass(frozen=True)
+class _Goal:
+    """What a row must meet and how its cost weighs orientation (mm/rad)."""
+
+    weight: float
+    tol_mm: float
+    tol_rad: float
+
+    def cost(self, e_p: torch.Tensor, e_r: torch.Tensor | None) -> torch.Tensor:
+        c = (e_p * e_p).sum(-1)
+        return c if e_r is None else c + self.weight * self.weight * (e_r * e_r).sum(-1)
+
+    def met(self, e_p: torch.Tensor, e_r: torch.Tensor | None) -> torch.Tensor:
+        ok = torch.linalg.vector_norm(e_p, dim=-1) <= self.tol_mm
+        if e_r is not None:
+            ok &= torch.linalg.vector_norm(e_r, dim=-1) <= self.tol_rad
+        return ok
+
+
+@dataclass
+class _RowState:
+    """The solver's per-row state (N rows), updated in place."""
+
+    q: torch.Tensor
+    e_p: torch.Tensor
+    e_r: torch.Tensor | None
+    cost: torch.Tensor
+    lam: torch.Tensor  # damping relative to the mean diagonal of J Jᵀ
+    iters: torch.Tensor
+    use_exact: torch.Tensor  # the row uses the exact Jacobian
+    stalled: torch.Tensor
+    no_gain: torch.Tensor  # steps in a row without a 1 % gain
+    J_cache: torch.Tensor  # the exact Jacobian, kept while its steps succeed
+    cache_ok: torch.Tensor
+
+    @classmethod
+    def start(cls, q0, e_p, e_r, cost, with_exact: bool) -> "_RowState":
+        n = q0.shape[0]
+        return cls(
+            q=q0.clone(),
+            e_p=e_p,
+            e_r=e_r,
+            cost=cost,
+            lam=torch.full((n,), _LAMBDA0, dtype=q0.dtype),
+            iters=torch.zeros(n, dtype=torch.int64),
+            use_exact=torch.zeros(n, dtype=torch.bool),
+            stalled=torch.zeros(n, dtype=torch.bool),
+            no_gain=torch.zeros(n, dtype=torch.int64),
+            J_cache=torch.zeros(n if with_exact else 0, 6, q0.shape[1], dtype=q0.dtype),
+            cache_ok=torch.zeros(n, dtype=torch.bool),
+        )
+
+
+def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_rad, max_iterations, max_step) -> PoseSolution:
+    """Batched Levenberg–Marquardt on ``e(q) = [P* − P; w·Log(R*·Rᵀ)]`` (see the module docstring).
+
+    Args:
+        forward: ``forward(q, idx) → T (rows, 4, 4)`` evaluates the rows ``idx`` (a long tensor)
+            at joints ``q`` (rows, n).
+        jacobian: ``jacobian(q, idx) → J (rows, 6, n)``, the Jacobian used by default.
+        exact: the same signature, or None: the Jacobian a row switches to when a step fails or
+            contracts slowly while its error is above ten times the tolerance.
+        q0: (N, n) start joints (rad).
+        P_des: (N, 3) desired positions (mm); R_des: (N, 3, 3) desired rotations or None.
+        weight: mm per rad of orientation error in the cost.
+        tol_mm, tol_rad: a row is met when both residual norms are below these.
+        max_iterations: most steps per row.
+        max_step: cap on the largest joint change of one step (rad).
+    Returns:
+        :class:`PoseSolution`.
+    """
+    goal = _Goal(weight, tol_mm, tol_rad)
+    with torch.no_grad():
+        T = forward(q0, torch.arange(q0.shape[0]))
+    e_p, e_r = pose_residual(P_des, R_des, T)
+    s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
+    for _ in range(max_iterations):
+        active = torch.nonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)[:, 0]
+        if active.numel() == 0:
+            break
+        qa = s.q[active]
+        J = _row_jacobians(s, active, qa, jacobian, exact)
+        dq = _capped_step(J, s, active, weight, max_step)
+        q_new = qa + dq
+        with torch.no_grad():
+            T_new = forward(q_new, active)
+        ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
+        _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
+    return PoseSolution(s.q, s.e_p, s.e_r, s.iters, goal.met(s.e_p, s.e_r), s.use_exact)
+
+
+def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> torch.Tensor:
+    """(rows, 6, n) Jacobians of the active rows: the exact one where a row uses it, else the default."""
+    J = torch.empty(active.numel(), 6, qa.shape[1], dtype=qa.dtype)
+    ex = s.use_exact[active]
+    if exact is not None and bool(ex.any()):
+        # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed
+        # after a failed step: autograd through the whole model costs ~ten forward passes
+        redo = ex & ~s.cache_ok[active]
+        if bool(redo.any()):
+            s.J_cache[active[redo]] = exact(qa[redo], active[redo])
+            s.cache_ok[active[redo]] = True
+        J[ex] = s.J_cache[active[ex]]
+    if bool((~ex).any()):
+        J[~ex] = jacobian(qa[~ex], active[~ex])
+    return J
+
+
+def _capped_step(J: torch.Tensor, s: _RowState, active, weight: float, max_step: float) -> torch.Tensor:
+    """The damped step of the active rows on the weighted system, its largest joint change capped."""
+    m = 3 if s.e_r is None else 6
+    J = J[:, :m].clone()
+    e = s.e_p[active]
+    if s.e_r is not None:
+        J[:, 3:] *= weight
+        e = torch.cat([e, weight * s.e_r[active]], dim=-1)
+    scale = (J * J).sum(dim=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
+    dq = dls_step(J, e, s.lam[active] * scale)
+    biggest = dq.abs().amax(-1, keepdim=True)
+    return dq * torch.clamp(max_step / biggest.clamp_min(1e-300), max=1.0)
+
+
+def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact: bool) -> None:
+    """Accept the steps that lowered the cost, adapt λ, switch slow rows to the exact Jacobian
+    and mark the rows that stalled."""
+    c_new = goal.cost(ep_new, er_new)
+    c_old = s.cost[active]
+    better = c_new < c_old
+    s.iters[active] += 1
+    acc = active[better]
+    s.q[acc] = q_new[better]
+    s.e_p[acc] = ep_new[better]
+    if s.e_r is not None:
+        s.e_r[acc] = er_new[better]
+    s.cost[acc] = c_new[better]
+    s.lam[acc] = torch.clamp(s.lam[acc] / 10.0, min=_LAMBDA_MIN)
+    rej = active[~better]
+    s.lam[rej] = s.lam[rej] * 10.0
+    s.cache_ok[rej] = False
+    if with_exact:
+        # a step that fails or leaves most of the error, while the error is still well above
+        # the tolerance (near it, float noise of the model, not the Jacobian, limits the gain)
+        e_r = None if s.e_r is None else s.e_r[active] / 10.0
+        slow = (~better | (c_new > _SLOW * c_old)) & ~goal.met(s.e_p[active] / 10.0, e_r)
+        s.use_exact[active[slow]] = True
+    # a row whose cost has not dropped by 1 % in _PATIENCE steps in a row has stalled
+    gain = better & (c_new < 0.99 * c_old)
+    s.no_gain[active[~gain]] += 1
+    s.no_gain[active[gain]] = 0
+    s.stalled |= (s.lam > _LAMBDA_STALL) | (s.no_gain >= _PATIENCE)
