@@ -17,17 +17,14 @@ from armcal.compensate import (
     compensate_poses,
     compensate_program,
     configuration_sign,
-    dls_step,
-    geometric_jacobian,
-    model_jacobian,
     nominal_ik,
     reach_bound,
-    skeleton_jacobian,
     write_compensation,
 )
 from armcal.data import Targets, write_poses
 from armcal.errors import ArmcalError
 from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_naive
+from armcal.geometry.ik import dls_step, geometric_jacobian, model_jacobian, skeleton_jacobian
 from armcal.model.robot import load_robot
 from armcal.geometry.rotations import so3_log
 from armcal.simulate import simulate, true_pose
