@@ -16,10 +16,10 @@ SRC = Path(__file__).resolve().parents[1] / "src"
 # Units of the same layer (identification / learning, export / experiments) do not import each other.
 LAYERS = {
     "armcal.errors": 0,
-    "armcal._io": 0,
     "armcal._version": 0,
-    "armcal.methods": 0,
-    "armcal._threads": 0,
+    "armcal._io": 0.5,  # utilities that may raise armcal's errors
+    "armcal._threads": 0.5,
+    "armcal.methods": 0.5,
     "armcal.geometry": 1,
     "armcal.model": 2,
     "armcal.data": 3,
