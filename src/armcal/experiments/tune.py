@@ -297,18 +297,10 @@ def tune(
         "trial", "test": {error report + "objective"}, ...}`` and is accepted by
         ``armcal calibrate --params``.
     """
-    import optuna
-
-    from armcal._io import atomic_path
     from armcal.data.splits import calibration_split, experiment_split
-    from armcal.data.tables import write_table
     from armcal.model.robot import load_robot
-    from armcal.learning.training import PRESETS
 
-    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
-        raise ArmcalError(f"trials must be a positive integer, found {trials!r}")
-    if preset is not None and preset not in PRESETS:
-        raise ArmcalError(f"unknown training preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    _check_trials_and_preset(trials, preset)
     robot = load_robot(robot)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -322,8 +314,7 @@ def tune(
 
     def objective(trial):
         cfg = _config(preset, suggest_params(trial), max_epochs, seed)
-        cal = fit(cfg)
-        value, rep = _score(cal, val)
+        value, rep = _score(fit(cfg), val)
         trial.set_user_attr("val_position_rmse_mm", rep["position_mm"]["rmse"])
         if rep["orientation_deg"]:
             trial.set_user_attr("val_orientation_rmse_deg", rep["orientation_deg"]["rmse"])
@@ -331,13 +322,10 @@ def tune(
         return value
 
     study.optimize(objective, n_trials=trials, show_progress_bar=progress, gc_after_trial=False)
-    done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
-    if not done:
-        raise ArmcalError(f"study {study_name!r} has no finished trial; see the failed trials in {storage}")
+    done = _finished_trials(study, study_name, storage)
     best = min(done, key=lambda t: t.value)
     cfg = _config(preset, {k: best.params[k] for k in SEARCH_SPACE}, max_epochs, seed)
-    cal = fit(cfg)
-    test_value, test_rep = _score(cal, test)
+    test_value, test_rep = _score(fit(cfg), test)
     params = {k: v for k, v in cfg.to_dict().items() if k not in ("seed", "num_threads")}
     doc = {
         "params": params,
@@ -351,13 +339,40 @@ def tune(
         "split": {"train": train.n, "val": val.n, "test": test.n, "seed": int(seed)},
         "preset": preset,
     }
+    paths = _write_tune_outputs(doc, study, out)
+    return TuneResult(study_name, storage, params, float(best.value), int(best.number), doc["test"], len(done), trials, paths)
+
+
+def _check_trials_and_preset(trials, preset: str | None) -> None:
+    from armcal.learning.training import PRESETS
+
+    if isinstance(trials, bool) or not isinstance(trials, int) or trials < 1:
+        raise ArmcalError(f"trials must be a positive integer, found {trials!r}")
+    if preset is not None and preset not in PRESETS:
+        raise ArmcalError(f"unknown training preset {preset!r}; choose one of {', '.join(PRESETS)}")
+
+
+def _finished_trials(study, study_name: str, storage: str) -> list:
+    """The study's complete trials (of every worker); raises when there is none."""
+    import optuna
+
+    done = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if not done:
+        raise ArmcalError(f"study {study_name!r} has no finished trial; see the failed trials in {storage}")
+    return done
+
+
+def _write_tune_outputs(doc: dict, study, out: Path) -> list[Path]:
+    """``best.json``, ``trials.csv`` and Fig. 12 (``lr_objective.png``) in ``out``; returns their paths."""
+    from armcal._io import atomic_path
+    from armcal.data.tables import write_table
+    from armcal.experiments import figures
+
     paths = [out / "best.json", out / "trials.csv"]
     with atomic_path(out / "best.json") as tmp:
         tmp.write_text(json.dumps(doc, indent=1))
     df = trials_frame(study)
     write_table(df, out / "trials.csv")
-    from armcal.experiments import figures
-
     ok = df[df["state"] == "COMPLETE"]
     paths.append(Path(figures.lr_objective_plot(ok[["number", "lr_pos", "lr_rot", "value"]].reset_index(drop=True), out / "lr_objective.png")))
-    return TuneResult(study_name, storage, params, float(best.value), int(best.number), doc["test"], len(done), trials, paths)
+    return paths
