@@ -111,3 +111,28 @@ def test_radians_declared_as_degrees_warn(capsys, workdir, tmp_path):
     assert "warning" in err and "rad" in err
     rc, out, err = run(capsys, "calibrate", tmp_path / "rad.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--joint-units", "rad", "--out", tmp_path / "m2")
     assert rc == 0 and "warning" not in err
+
+
+def test_robots_show_toml_prints_a_robot_file(capsys, tmp_path):
+    from armcal.model.robot import load_robot, parse_robot
+
+    rc, out, _ = run(capsys, "robots", "show", "ur10", "--toml")
+    assert rc == 0
+    (tmp_path / "my_ur10.toml").write_text(out)
+    mine, ref = load_robot(tmp_path / "my_ur10.toml"), load_robot("ur10")
+    assert np.allclose(mine.dh_table().numpy(), ref.dh_table().numpy(), atol=1e-12)
+    assert parse_robot(out).convention == ref.convention
+
+
+def test_argument_errors_show_the_sub_commands_usage(capsys):
+    for argv in (["predict", "m", "d", "--out", "o", "--bogus"], ["calibrate", "d", "--robot", "ur10", "--out", "o", "--method", "nope"], ["calibrate", "d", "--robot", "ur10", "--out", "o", "--orientation-weight", "-1"]):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and err.startswith(f"usage: armcal {argv[0]} ") and f"armcal {argv[0]}: error:" in err
+        assert "_" not in err.splitlines()[-1].split("error:")[1].replace("--orientation-weight", "")  # no Python names
+
+
+def test_simulate_paper_protocol_names_the_options(capsys, tmp_path):
+    line = one_line_error(capsys, "simulate", "--robot", "staubli_tx2_90l", "--protocol", "paper", "--n", "10", "--sessions", "2", "--out", tmp_path / "x.csv")
+    assert "--sessions 2" in line and "n_sessions" not in line

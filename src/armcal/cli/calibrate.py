@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from armcal._io import record_output
-from armcal.cli.options import check_out, data_opts, fmt_report, force_opt, label_column, load_params, progress_callback, read_data
+from armcal.cli.options import check_out, data_opts, fmt_report, force_opt, label_column, load_params, positive_float, progress_callback, read_data
 
 __all__ = ["register"]
 
@@ -130,7 +130,7 @@ def register(sub) -> None:
     p.add_argument("--prior", choices=PRIORS, default="lm", help="skeleton of the network methods (default: the LM-identified model)")
     p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset (paper = Table 7)")
     p.add_argument("--params", help="JSON file of training hyper-parameters (e.g. armcal tune's best.json)")
-    p.add_argument("--orientation-weight", type=float, default=None, help="ω in mm²/rad² (default: estimated from the residuals)")
+    p.add_argument("--orientation-weight", type=positive_float, default=None, help="ω in mm²/rad² (default: estimated from the residuals)")
     p.add_argument("--outliers", choices=("reject", "keep"), default=None, help="poses beyond 8 robust sigmas of the LM residual (default reject, reported)")
     p.add_argument(
         "--joint-errors",

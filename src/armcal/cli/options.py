@@ -10,7 +10,7 @@ from pathlib import Path
 
 from armcal.errors import ArmcalError
 
-__all__ = ["label_column", "read_data", "data_opts", "force_opt", "check_out", "OutputError", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int"]
+__all__ = ["label_column", "read_data", "data_opts", "force_opt", "check_out", "OutputError", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int", "positive_float"]
 
 
 def force_opt(p: argparse.ArgumentParser) -> None:
@@ -99,6 +99,16 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, found {text!r}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, found {v}")
+    return v
+
+
+def positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, found {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, found {text}")
     return v
 
 

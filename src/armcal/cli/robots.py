@@ -61,6 +61,8 @@ def cmd_simulate(args) -> int:
         return 0
     if args.robot is None or args.n is None:
         raise ArmcalError("simulate needs --robot and --n (or --truth and --joints to play joint commands)")
+    if args.protocol == "paper" and (args.sessions > 1 or args.targets > 1):
+        raise ArmcalError(f"--protocol paper has one session and one target (the nominal frames), found --sessions {args.sessions} --targets {args.targets}; use --protocol realistic for several")
     from armcal.model.robot import load_robot
 
     tp = truth_path_for(args.out)
