@@ -215,5 +215,5 @@ def test_cli_export(tmp_path, hybrid, capsys):
     assert armcal(["export", str(tmp_path / "missing"), "--out", str(only)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("armcal: error:") and len(err.splitlines()) == 1
-    assert armcal(["export", str(model), "--out", str(only), "--target", "nope"]) == 2
+    assert armcal(["export", str(model), "--out", str(tmp_path / "nope"), "--target", "nope"]) == 2  # a fresh --out: an existing one is refused first
     assert "target 'nope'" in capsys.readouterr().err

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from armcal._threads import limit_threads
-from armcal.errors import ArmcalError, ModelFileError
+from armcal.errors import ArmcalError, DataError, ModelFileError
 from armcal.model.geometric import GeometricModel
 from armcal.identification.identify import IdentificationOptions, IdentificationResult, identify
 from armcal.data.measurements import Measurements
@@ -37,50 +37,13 @@ from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal.geometry.metrics import error_report
 from armcal.data.modelstore import read_model_dir, write_model_dir
 from armcal.model.robot import Robot, load_robot
-from armcal.geometry.rotations import so3_exp, so3_log
+from armcal.learning.forward import HybridForward, JointRegion
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
 
 _CHUNK = 16384
-FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
 AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
-
-
-class JointRegion:
-    """The joint-space region a network was trained on: per joint, the arc of the circle the
-    training angles cover (the encoding is 2π-periodic), as centre and half-width (rad)."""
-
-    def __init__(self, center, half_width):
-        self.center = np.asarray(center, dtype=np.float64)
-        self.half_width = np.asarray(half_width, dtype=np.float64)
-
-    @classmethod
-    def of(cls, q: np.ndarray) -> "JointRegion":
-        centers, halves = [], []
-        for col in np.asarray(q, dtype=np.float64).T:
-            a = np.sort(np.mod(col, 2 * np.pi))
-            gaps = np.diff(np.concatenate([a, a[:1] + 2 * np.pi]))
-            k = int(np.argmax(gaps))
-            start, width = a[(k + 1) % len(a)], 2 * np.pi - gaps[k]
-            centers.append(start + width / 2)
-            halves.append(np.pi if gaps[k] < 2 * np.radians(FADE_DEG) else width / 2)
-        return cls(centers, halves)
-
-    def weight(self, q: torch.Tensor) -> torch.Tensor:
-        """(N,) 1 inside the region, fading linearly to 0 at FADE_DEG outside it (differentiable)."""
-        c = torch.as_tensor(self.center, dtype=q.dtype)
-        h = torch.as_tensor(self.half_width, dtype=q.dtype)
-        d = torch.remainder(q - c + torch.pi, 2 * torch.pi) - torch.pi  # wrapped to [-π, π)
-        outside = torch.relu(d.abs() - h).amax(dim=-1)
-        return torch.clamp(1.0 - outside / np.radians(FADE_DEG), 0.0, 1.0)
-
-    def to_dict(self) -> dict:
-        return {"center": self.center.tolist(), "half_width": self.half_width.tolist(), "fade_deg": FADE_DEG}
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "JointRegion":
-        return cls(d["center"], d["half_width"])
 
 
 def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
@@ -229,8 +192,8 @@ class Calibrator:
         self.kept_ = {"position": "network", "orientation": "network" if data.has_orientation else None}
         self.region_ = JointRegion.of(qa) if self.method != "dnn" else None
         skeleton_rep = error_report(Pv, Rv, Ptv, Rtv)
-        dP, dR = self._corrections(qv)
-        hybrid_rep = error_report(Pv, Rv, Ptv + dP, (dR @ Rtv) if Rv is not None else None)
+        Ph, Rh = self._predict(qv, val.target)
+        hybrid_rep = error_report(Pv, Rv, Ph, Rh if Rv is not None else None)
         self.validation_ = {"n": len(qv), "skeleton": skeleton_rep, "networks": hybrid_rep}
         if self.keep_better and self.method != "dnn":
             if hybrid_rep["position_mm"]["rmse"] >= skeleton_rep["position_mm"]["rmse"]:
@@ -245,70 +208,54 @@ class Calibrator:
         if not hasattr(self, "geometric_"):
             raise ArmcalError("this Calibrator is not fitted yet: call fit(data) or load(MODEL_DIR)")
 
-    def _corrections(self, q) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Network corrections (ΔP mm, ΔR) of the kept branches, faded outside the trained region."""
-        if self.networks_ is None:
-            return None, None
-        with torch.inference_mode():
-            dP, dR = self.networks_.predict(q)
-        if self.region_ is not None:
-            w = self.region_.weight(torch.as_tensor(np.asarray(q, dtype=np.float64)))
-            if bool((w < 1).any()):
-                dP = dP * w.numpy()[:, None]
-                dR = so3_exp(so3_log(torch.as_tensor(dR)) * w[:, None]).numpy()
-        if self.kept_.get("position") != "network":
-            dP = None
-        if self.kept_.get("orientation") != "network":
-            dR = None
-        return dP, dR
+    def _forward(self) -> HybridForward:
+        """The forward model of the fitted state, rebuilt when that state was replaced."""
+        held = (self.geometric_, self.geometric_.robot, self.geometric_.joints, self.networks_, self.region_)
+        state = (held, tuple(sorted((self.kept_ or {}).items())), self.method)
+        cached = self.__dict__.get("_forward_cache")
+        if cached is None or any(a is not b for a, b in zip(cached[0][0], held)) or cached[0][1:] != state[1:]:
+            skeleton = self.method != "dnn"
+            module = HybridForward(self.geometric_.robot if skeleton else None, self.geometric_.joints, self.networks_, self.kept_, self.region_)
+            cached = self._forward_cache = (state, module)
+        return cached[1]
+
+    def _joints(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        n = self.geometric_.robot.n_joints
+        if q.ndim != 2 or q.shape[1] != n:
+            raise DataError(f"joint angles: expected shape (N, {n}) in rad, found {q.shape}")
+        return q
+
+    def _predict(self, q: np.ndarray, target=None, session=None, tracker: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """(P (N, 3) mm, R (N, 3, 3)) of the forward model, in the base frame or (``tracker``) the
+        session's; cache-sized chunks are several times faster than one huge batch."""
+        n = len(q)
+        model = self._forward()
+        tools = self.geometric_.tool_matrices(target, n)
+        bases = self.geometric_.base_matrices(session, n) if tracker else None
+        qt = torch.as_tensor(q)
+        with limit_threads(self.num_threads), torch.inference_mode():
+            parts = [model(qt[i : i + _CHUNK], tools[i : i + _CHUNK], None if bases is None else bases[i : i + _CHUNK]) for i in range(0, n, _CHUNK)]
+        T = (parts[0] if len(parts) == 1 else torch.cat(parts)).numpy()
+        return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
 
     def predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the robot base frame: (P (N, 3) mm, R (N, 3, 3))."""
         self._fitted()
-        with limit_threads(self.num_threads):
-            return self._predict_base(np.asarray(q, dtype=np.float64), target)
-
-    def _predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
-        if len(q) > _CHUNK:  # cache-sized chunks: several times faster than one huge batch
-            labels = self.geometric_.resolve_targets(target, len(q)) if self.method != "dnn" else None
-            parts = [self._predict_base(q[i : i + _CHUNK], None if labels is None else labels[i : i + _CHUNK]) for i in range(0, len(q), _CHUNK)]
-            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-        Pt, Rt = self._skeleton_base(q, target)
-        dP, dR = self._corrections(q)
-        P = Pt if dP is None else Pt + dP
-        R = Rt if dR is None else dR @ Rt
-        return P, R
+        return self._predict(self._joints(q), target)
 
     def predict(self, q, session=None, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the measurement frame: (P (N, 3) mm, R (N, 3, 3)) for q (N, 6) rad."""
-        Pb, Rb = self.predict_base(q, target)
-        B = self.geometric_.base_matrices(session, len(Pb)).numpy()
-        return np.einsum("nij,nj->ni", B[:, :3, :3], Pb) + B[:, :3, 3], B[:, :3, :3] @ Rb
+        self._fitted()
+        return self._predict(self._joints(q), target, session, tracker=True)
 
     def forward_base(self, q: torch.Tensor, target=None) -> torch.Tensor:
         """Differentiable (N, 4, 4) ``T_base_target`` (mm) for joint angles q (N, 6) rad (float64 tensor)."""
         self._fitted()
-        n = q.shape[0]
-        if self.method == "dnn":
-            Pt = torch.zeros(n, 3, dtype=torch.float64)
-            Rt = torch.eye(3, dtype=torch.float64).expand(n, 3, 3)
-        else:
-            T = self.geometric_.base_target(q, target)
-            Pt, Rt = T[:, :3, 3], T[:, :3, :3]
-        P, R = Pt, Rt
-        if self.networks_ is not None:
-            x = self.networks_.features(q)
-            w = self.region_.weight(q) if self.region_ is not None else torch.ones(n, dtype=torch.float64)
-            if self.kept_.get("position") == "network":
-                P = Pt + self.networks_.position_from_features(x) * w[:, None]
-            if self.kept_.get("orientation") == "network":
-                dR = self.networks_.orientation_from_features(x)
-                if self.region_ is not None:
-                    dR = so3_exp(so3_log(dR) * w[:, None])
-                R = dR @ Rt
-        from armcal.geometry.rotations import make_pose
-
-        return make_pose(R, P)
+        n = self.geometric_.robot.n_joints
+        if q.ndim != 2 or q.shape[1] != n:
+            raise DataError(f"joint angles: expected shape (N, {n}) in rad, found {tuple(q.shape)}")
+        return self._forward()(q, self.geometric_.tool_matrices(target, q.shape[0]))
 
     def score(self, data: Measurements) -> dict:
         """The paper's metrics (eq. 8, 9) on ``data``: ``{"n", "position_mm", "orientation_deg"}``."""

@@ -26,6 +26,8 @@ __all__ = [
     "forward_kinematics",
     "forward_kinematics_naive",
     "joint_axis_frames",
+    "link_constants",
+    "chain_frames",
 ]
 
 DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
@@ -135,27 +137,8 @@ def forward_kinematics(
         raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {dh.shape[0]} joints")
     dtype = torch.promote_types(q.dtype, dh.dtype)
     q, dh = q.to(dtype), dh.to(dtype)
-    theta = q + dh[:, 3]
-    c, s = torch.cos(theta), torch.sin(theta)
-    zero = torch.zeros_like(dh[:, 0])
-    # Each link is Rz(θ)·C (standard) or C·Rz(θ)·Tz(d) (modified) with C constant in q:
-    # the q-dependent part only mixes two columns, so the chain costs one 4×4 product per joint.
-    if convention == "standard":
-        C = dh_transform(zero, dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], "standard")
-    else:
-        C = dh_transform(zero, zero, dh[:, 0], dh[:, 1], dh[:, 4], "modified")
-    T = torch.eye(4, dtype=dtype, device=q.device).expand(*q.shape[:-1], 4, 4)
-    frames = []
-    for i in range(dh.shape[0]):
-        ci, si = c[..., i, None], s[..., i, None]
-        if convention == "standard":
-            c0, c1 = T[..., :, 0], T[..., :, 1]
-            T = torch.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[..., :, 2], T[..., :, 3]], dim=-1) @ C[i]
-        else:
-            A = T @ C[i]
-            a0, a1, a2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
-            T = torch.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[..., :, 3]], dim=-1)
-        frames.append(T)
+    frames = chain_frames(q, dh, link_constants(dh, convention), convention)
+    T = frames[-1]
     if tool is not None:
         T = T @ tool.to(T.dtype)
     if base is not None:
@@ -166,6 +149,45 @@ def forward_kinematics(
     if return_links:
         return T, torch.stack(frames, dim=-3)
     return T
+
+
+def link_constants(dh: torch.Tensor, convention: str) -> torch.Tensor:
+    """(n, 4, 4) the part of each DH link that does not depend on q (lengths mm, angles rad).
+
+    Standard: link i is ``Rz(θ_i)·C_i`` with ``C_i = Tz(d)·Tx(a)·Rx(α)·Ry(β)``; modified:
+    ``C_i·Rz(θ_i)·Tz(d_i)`` with ``C_i = Rx(α)·Tx(a)·Ry(β)``. :func:`chain_frames` takes them, so
+    a module that runs the chain many times computes them once.
+    """
+    _check_convention(convention)
+    zero = torch.zeros_like(dh[:, 0])
+    if convention == "standard":
+        return dh_transform(zero, dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], "standard")
+    return dh_transform(zero, zero, dh[:, 0], dh[:, 1], dh[:, 4], "modified")
+
+
+def chain_frames(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convention: str) -> list[torch.Tensor]:
+    """The cumulative link frames ``T_base_i`` (i = 1…n), each (..., 4, 4) mm, for joints q (..., n) rad.
+
+    The chain behind :func:`forward_kinematics`, written for TorchScript (scripted modules call it
+    as it is). ``dh`` (n, 5) and ``links`` (n, 4, 4) = :func:`link_constants` ``(dh, convention)``
+    must share q's dtype. The q-dependent part of a link only mixes two columns, so the chain costs
+    one 4×4 product per joint.
+    """
+    theta = q + dh[:, 3]
+    c, s = torch.cos(theta), torch.sin(theta)
+    T = torch.eye(4, dtype=q.dtype, device=q.device).expand(list(q.shape[:-1]) + [4, 4])
+    frames: list[torch.Tensor] = []
+    for i in range(dh.shape[0]):
+        ci, si = c[..., i].unsqueeze(-1), s[..., i].unsqueeze(-1)
+        if convention == "standard":
+            c0, c1 = T[..., :, 0], T[..., :, 1]
+            T = torch.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[..., :, 2], T[..., :, 3]], dim=-1) @ links[i]
+        else:
+            A = T @ links[i]
+            a0, a1, a2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
+            T = torch.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[..., :, 3]], dim=-1)
+        frames.append(T)
+    return frames
 
 
 def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
@@ -181,10 +203,11 @@ def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
     Returns:
         (..., n, 4, 4): column 2 of the rotation is joint i's axis, column 3 a point on it (mm).
     """
-    _check_convention(convention)
+    if not torch.jit.is_scripting():
+        _check_convention(convention)
     if convention == "modified":
         return links
-    eye = torch.eye(4, dtype=links.dtype, device=links.device).expand(*links.shape[:-3], 1, 4, 4)
+    eye = torch.eye(4, dtype=links.dtype, device=links.device).expand(list(links.shape[:-3]) + [1, 4, 4])
     return torch.cat([eye, links[..., :-1, :, :]], dim=-3)
 
 

@@ -11,7 +11,9 @@ Conventions, stated once and used everywhere in armcal:
   between them and matrices.
 
 Every function takes any leading batch shape, keeps the dtype and device of its input and is
-differentiable with torch autograd. This module imports nothing else from armcal.
+differentiable with torch autograd; ``skew``, ``vee``, ``so3_exp``, ``so3_log``, ``make_pose`` and
+``special_procrustes`` (forward only) also compile with ``torch.jit.script`` (the exported
+TorchScript model calls them). This module imports nothing else from armcal.
 """
 
 from __future__ import annotations
@@ -40,9 +42,6 @@ __all__ = [
     "special_procrustes_naive",
     "rigid_registration",
 ]
-
-_SMALL = 1e-6
-
 
 def _as_tensor(x) -> torch.Tensor:
     if isinstance(x, torch.Tensor):
@@ -84,7 +83,7 @@ def so3_exp(rotvec: torch.Tensor) -> torch.Tensor:
     """
     rotvec = _as_tensor(rotvec)
     theta2 = (rotvec * rotvec).sum(-1, keepdim=True)[..., None]  # (..., 1, 1)
-    small = theta2 < _SMALL**2
+    small = theta2 < 1e-12  # angle below 1e-6 rad: the series (a literal, so TorchScript can compile this)
     theta2_safe = torch.where(small, torch.ones_like(theta2), theta2)
     theta = torch.sqrt(theta2_safe)
     a = torch.where(small, 1.0 - theta2 / 6.0, torch.sin(theta) / theta)
@@ -120,7 +119,7 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         eye = torch.eye(3, dtype=R.dtype, device=R.device)
         S = 0.5 * (R + R.transpose(-1, -2)) - cos[..., None, None] * eye
         col = torch.argmax(torch.diagonal(S, dim1=-2, dim2=-1), dim=-1)
-        axis = torch.gather(S, -1, col[..., None, None].expand(*S.shape[:-1], 1))[..., 0]
+        axis = torch.gather(S, -1, col[..., None, None].expand(list(S.shape[:-1]) + [1]))[..., 0]
         axis = axis / torch.linalg.vector_norm(axis, dim=-1, keepdim=True).clamp_min(1e-30)
         sign = torch.sign((axis * w).sum(-1, keepdim=True))
         sign = torch.where(sign == 0, torch.ones_like(sign), sign)
@@ -216,11 +215,11 @@ def matrix_to_rpy(R: torch.Tensor) -> torch.Tensor:
 def make_pose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Homogeneous (..., 4, 4) pose from a rotation (..., 3, 3) and a translation (..., 3) in mm."""
     R, t = _as_tensor(R), _as_tensor(t)
-    batch = torch.broadcast_shapes(R.shape[:-2], t.shape[:-1])
-    R = R.expand(*batch, 3, 3)
-    t = t.expand(*batch, 3)
+    batch = list(torch.broadcast_shapes(R.shape[:-2], t.shape[:-1]))
+    R = R.expand(batch + [3, 3])
+    t = t.expand(batch + [3])
     top = torch.cat([R, t[..., None]], dim=-1)
-    bottom = torch.zeros(*batch, 1, 4, dtype=R.dtype, device=R.device)
+    bottom = torch.zeros(batch + [1, 4], dtype=R.dtype, device=R.device)
     bottom[..., 0, 3] = 1.0
     return torch.cat([top, bottom], dim=-2)
 
@@ -252,6 +251,16 @@ def se3_exp(xi: torch.Tensor) -> torch.Tensor:
     return make_pose(so3_exp(xi[..., 3:]), xi[..., :3])
 
 
+def _signed_svd(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """SVD of ``M`` (..., 3, 3) with the last singular pair's sign flipped where ``det(U·V^T) < 0``:
+    ``(U', S', Vh)`` with ``U'·Vh`` the proper rotation closest to ``M`` (signed singular values ``S'``)."""
+    U, S, Vh = torch.linalg.svd(M)
+    det = torch.linalg.det(U @ Vh)
+    sign = torch.ones_like(S)
+    sign[..., -1] = torch.where(det < 0, -1.0, 1.0).to(S.dtype)
+    return U * sign[..., None, :], S * sign, Vh
+
+
 class _SpecialProcrustes(torch.autograd.Function):
     """Nearest rotation ``U·diag(1, 1, det(UV^T))·V^T`` with the stable polar-factor gradient.
 
@@ -264,12 +273,7 @@ class _SpecialProcrustes(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, M):  # noqa: D401
-        U, S, Vh = torch.linalg.svd(M)
-        det = torch.linalg.det(U @ Vh)
-        sign = torch.ones_like(S)
-        sign[..., -1] = torch.where(det < 0, -1.0, 1.0).to(S.dtype)
-        U = U * sign[..., None, :]
-        S = S * sign
+        U, S, Vh = _signed_svd(M)
         R = U @ Vh
         ctx.save_for_backward(U, S, Vh)
         return R
@@ -290,7 +294,9 @@ def special_procrustes(M: torch.Tensor) -> torch.Tensor:
     """Differentiable SVD orthogonalisation (eq. 13): the proper rotation closest to ``M``.
 
     ``ΔR = U·V^T``, or ``U·diag(1, 1, −1)·V^T`` where ``det(U·V^T) = −1``, so ``det(ΔR) = +1``.
-    The backward pass is stable at repeated singular values (see ``_SpecialProcrustes``).
+    The backward pass is stable at repeated singular values (see ``_SpecialProcrustes``). Under
+    ``torch.jit.script`` (which cannot compile a custom autograd Function) it runs the same forward
+    without that backward: compiled modules use it for inference.
 
     Args:
         M: (..., 3, 3) matrices.
@@ -298,6 +304,9 @@ def special_procrustes(M: torch.Tensor) -> torch.Tensor:
         (..., 3, 3) rotations.
     """
     M = _as_tensor(M)
+    if torch.jit.is_scripting():  # compiled (an exported model): the same forward, inference only
+        U, _, Vh = _signed_svd(M)
+        return U @ Vh
     shape = M.shape
     return _SpecialProcrustes.apply(M.reshape(-1, 3, 3)).reshape(shape)
 

@@ -44,12 +44,13 @@ def encode_joints(q) -> torch.Tensor:
         q: (..., n) joint angles in **rad** (tensor or array; n = 6 for the paper's arms).
     Returns:
         (..., 2n + 2n(2n+1)/2) features — (..., 90) for six joints — in the dtype and on the
-        device of ``q`` (float64 for non-float input).
+        device of ``q`` (float64 for non-float input). Compiles with ``torch.jit.script``.
     """
-    q = _as_joint_tensor(q)
+    if not torch.jit.is_scripting():  # scripted callers (the exported model) pass a float tensor
+        q = _as_joint_tensor(q)
     sc = torch.stack([torch.sin(q), torch.cos(q)], dim=-1).flatten(-2)  # (..., 2n) = s1, c1, s2, c2, ...
-    i, j = torch.triu_indices(sc.shape[-1], sc.shape[-1], device=sc.device)
-    return torch.cat([sc, sc[..., i] * sc[..., j]], dim=-1)
+    ij = torch.triu_indices(sc.shape[-1], sc.shape[-1], device=sc.device)
+    return torch.cat([sc, sc.index_select(-1, ij[0]) * sc.index_select(-1, ij[1])], dim=-1)
 
 
 def encode_joints_naive(q) -> np.ndarray:

@@ -112,7 +112,7 @@ class OrientationBranch(nn.Module):
 
     def matrix(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3, 3) float64 unconstrained matrix ``M = R0 + S ⊙ out`` before the SVD layer."""
-        out = self.net(x).to(torch.float64).reshape(*x.shape[:-1], 3, 3)
+        out = self.net(x).to(torch.float64).reshape(list(x.shape[:-1]) + [3, 3])
         return self.R0 + self.S * out
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -178,8 +178,12 @@ class ResidualNetworks(nn.Module):
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         if q.ndim != 2 or q.shape[-1] != self.n_joints:
             raise DataError(f"joint angles: expected shape (N, {self.n_joints}) in rad, found {tuple(q.shape)}")
-        x = (encode_joints(q.to(torch.float64)) - self.x_mean) / self.x_std
-        return x.to(self._net_dtype())
+        return self.standardise(q.to(torch.float64)).to(self._net_dtype())
+
+    def standardise(self, q: torch.Tensor) -> torch.Tensor:
+        """(N, n_features) float64 standardised encoding of float64 joint angles q (N, n_joints) rad,
+        unchecked (TorchScript-able; :meth:`features` is the checked entry point)."""
+        return (encode_joints(q) - self.x_mean) / self.x_std
 
     def position_from_features(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3) float64 ``ΔP`` in mm from standardised features."""
@@ -191,6 +195,7 @@ class ResidualNetworks(nn.Module):
             return torch.eye(3, dtype=torch.float64, device=x.device).expand(x.shape[0], 3, 3)
         return self.orientation(x)
 
+    @torch.jit.unused  # the checked Python entry point; compiled callers use standardise + *_from_features
     def forward(self, q) -> tuple[torch.Tensor, torch.Tensor]:
         """Residuals for joint angles ``q`` (N, n_joints) in rad.
 

@@ -81,10 +81,14 @@ class GeometricModel:
         index = torch.as_tensor(np.array([names.index(x) for x in labels], dtype=np.int64))
         return stack[index]
 
+    def tool_matrices(self, target, n: int) -> torch.Tensor:
+        """(N, 4, 4) ``T_flange_target`` of each row."""
+        return self._stack(self.tools, self.resolve_targets(target, n))
+
     def base_target(self, q, target=None) -> torch.Tensor:
         """(N, 4, 4) ``T_base_target`` (mm) for joints q (N, 6) rad, float64."""
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
-        tools = self._stack(self.tools, self.resolve_targets(target, len(q)))
+        tools = self.tool_matrices(target, len(q))
         return forward_kinematics(self.effective_q(q), self.robot.dh_table(), self.robot.convention, tool=tools)
 
     def base_matrices(self, session, n: int) -> torch.Tensor:

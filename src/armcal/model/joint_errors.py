@@ -21,11 +21,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from torch import nn
 
 from armcal.errors import ArmcalError
-from armcal.geometry.kinematics import forward_kinematics, joint_axis_frames
+from armcal.geometry.kinematics import chain_frames, joint_axis_frames, link_constants
 
-__all__ = ["JointErrorModel", "JOINT_ERROR_KINDS"]
+__all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "joint_error_features", "joint_error_delta"]
 
 JOINT_ERROR_KINDS = ("none", "harmonics", "gravity", "all")
 HARMONICS = (1, 2)
@@ -98,37 +99,19 @@ class JointErrorModel:
     def features(self, q: torch.Tensor) -> torch.Tensor:
         """(N, K) features at commanded joints q (N, n) rad; differentiable in q."""
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
-        cols = []
-        n = self.reference_dh.shape[0]
-        if "harmonics" in self.kinds:
-            for j in range(n):
-                for k in HARMONICS:
-                    cols += [torch.sin(k * q[:, j]), torch.cos(k * q[:, j])]
-        if "gravity" in self.kinds:
-            dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
-            _, links = forward_kinematics(q, dh, self.convention, return_links=True)  # (N, n, 4, 4)
-            eye = torch.eye(4, dtype=q.dtype).expand(q.shape[0], 1, 4, 4)
-            frames = torch.cat([eye, links], dim=1)  # frame 0 (base) .. frame n (flange)
-            g = torch.as_tensor(self.gravity, dtype=q.dtype)
-            points = [frames[:, p, :3, 3] for p in range(n + 1)]
-            points.append(frames[:, n, :3, 3] + TOOL_LEVER_MM * frames[:, n, :3, 2])
-            axes = joint_axis_frames(links, self.convention)  # (N, n, 4, 4): z = joint axis, origin on it
-            for j in range(n):
-                axis, origin = axes[:, j, :3, 2], axes[:, j, :3, 3]
-                for p in range(j + 1, n + 2):
-                    lever = torch.linalg.cross(axis, points[p] - origin) * 1e-3  # metres
-                    tau = lever @ g
-                    # a point on the joint's own axis has no lever: exact zero, not rounding noise
-                    cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
-        return torch.stack(cols, dim=-1)
+        dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
+        g = torch.as_tensor(self.gravity, dtype=q.dtype)
+        return joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, "harmonics" in self.kinds, "gravity" in self.kinds, g, list(HARMONICS), TOOL_LEVER_MM)
 
     def delta_q(self, q: torch.Tensor, coefficients=None) -> torch.Tensor:
         """(N, n) joint errors δq (rad) at commanded joints q (N, n) rad."""
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         w = torch.as_tensor(self.coefficients if coefficients is None else coefficients, dtype=q.dtype)
-        phi = self.features(q)
-        out = torch.zeros_like(q)
-        return out.index_add(1, torch.as_tensor(self.joint_index), phi * w)
+        return joint_error_delta(q, self.features(q), w, torch.as_tensor(self.joint_index))
+
+    def module(self) -> "JointErrorTerms":
+        """This model as a TorchScript-able ``torch.nn.Module``: ``q (N, n) rad → q + δq(q)``."""
+        return JointErrorTerms(self)
 
     def to_dict(self) -> dict:
         return {
@@ -146,3 +129,73 @@ class JointErrorModel:
         if d.get("features") and list(d["features"]) != m.feature_names():
             raise ValueError("joint-error feature names do not match this armcal's")
         return m
+
+
+def joint_error_features(
+    q: torch.Tensor,
+    reference_dh: torch.Tensor,
+    reference_links: torch.Tensor,
+    convention: str,
+    harmonics: bool,
+    gravity: bool,
+    gravity_dir: torch.Tensor,
+    orders: list[int],
+    tool_lever_mm: float,
+) -> torch.Tensor:
+    """(N, K) joint-error features at commanded joints q (N, n) rad, in the order of
+    :meth:`JointErrorModel.feature_names`; differentiable in q and compiled as is by TorchScript.
+
+    Args:
+        reference_dh: (n, 5) table the gravity levers are evaluated with (q's dtype), and
+            ``reference_links`` its :func:`~armcal.geometry.kinematics.link_constants`.
+        harmonics, gravity: which feature groups; ``orders`` the harmonic orders (:data:`HARMONICS`).
+        gravity_dir: (3,) unit gravity in the robot base frame; ``tool_lever_mm`` :data:`TOOL_LEVER_MM`.
+    """
+    cols: list[torch.Tensor] = []
+    n = reference_dh.shape[0]
+    if harmonics:
+        for j in range(n):
+            for k in orders:
+                cols += [torch.sin(k * q[:, j]), torch.cos(k * q[:, j])]
+    if gravity:
+        links = torch.stack(chain_frames(q, reference_dh, reference_links, convention), dim=1)  # (N, n, 4, 4)
+        eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(q.shape[0], 1, 4, 4)
+        frames = torch.cat([eye, links], dim=1)  # frame 0 (base) .. frame n (flange)
+        points = [frames[:, p, :3, 3] for p in range(n + 1)]
+        points.append(frames[:, n, :3, 3] + tool_lever_mm * frames[:, n, :3, 2])
+        axes = joint_axis_frames(links, convention)  # (N, n, 4, 4): z = joint axis, origin on it
+        for j in range(n):
+            axis, origin = axes[:, j, :3, 2], axes[:, j, :3, 3]
+            for p in range(j + 1, n + 2):
+                lever = torch.linalg.cross(axis, points[p] - origin) * 1e-3  # metres
+                tau = lever @ gravity_dir
+                # a point on the joint's own axis has no lever: exact zero, not rounding noise
+                cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
+    return torch.stack(cols, dim=-1)
+
+
+def joint_error_delta(q: torch.Tensor, features: torch.Tensor, coefficients: torch.Tensor, joint_index: torch.Tensor) -> torch.Tensor:
+    """(N, n) δq (rad): each feature (N, K) times its coefficient (K,), summed onto its joint (K,)."""
+    return torch.zeros_like(q).index_add(1, joint_index, features * coefficients)
+
+
+class JointErrorTerms(nn.Module):
+    """A :class:`JointErrorModel` as buffers (float64): ``forward(q) = q + δq(q)`` (rad), TorchScript-able."""
+
+    def __init__(self, model: JointErrorModel):
+        super().__init__()
+        dh = torch.as_tensor(model.reference_dh, dtype=torch.float64)
+        self.register_buffer("reference_dh", dh)
+        self.register_buffer("reference_links", link_constants(dh, model.convention))
+        self.register_buffer("gravity_dir", torch.as_tensor(model.gravity, dtype=torch.float64))
+        self.register_buffer("coefficients", torch.as_tensor(model.coefficients, dtype=torch.float64))
+        self.register_buffer("joint_index", torch.as_tensor(model.joint_index))
+        self.convention = model.convention
+        self.harmonics = "harmonics" in model.kinds
+        self.gravity = "gravity" in model.kinds
+        self.orders = list(HARMONICS)
+        self.tool_lever_mm = TOOL_LEVER_MM
+
+    def forward(self, q: torch.Tensor) -> torch.Tensor:
+        phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, self.harmonics, self.gravity, self.gravity_dir, self.orders, self.tool_lever_mm)
+        return q + joint_error_delta(q, phi, self.coefficients, self.joint_index)
