@@ -53,10 +53,17 @@ def cmd_export(args) -> int:
 
     from pathlib import Path
 
+    from armcal.calibrator import load
+    from armcal.errors import ArmcalError
+
+    cal = load(args.model)  # the model's own errors (and a frame it lacks) before the output's
+    for kind, name, frames in (("target", args.target, cal.geometric_.tools), ("session", args.session, cal.geometric_.bases)):
+        if name is not None and str(name) not in frames:
+            raise ArmcalError(f"{kind} {name!r} is not in the model (it has {', '.join(frames)}); pick one of those")
     check_out(args, "export", args.model)
     formats = FORMATS if args.format == "all" else (args.format,)
     with output_dir(args.out, "export") as tmp:
-        written = {f: Path(args.out) / p.name for f, p in export_model(args.model, tmp, formats, target=args.target, session=args.session).items()}
+        written = {f: Path(args.out) / p.name for f, p in export_model(cal, tmp, formats, target=args.target, session=args.session).items()}
     print("wrote " + ", ".join(f"{f} {p}" for f, p in written.items()))
     return 0
 
