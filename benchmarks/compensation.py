@@ -4,6 +4,8 @@ Run (about 5–15 minutes on a 2-core CPU, most of it training the hybrid model)
 
     .venv/bin/python benchmarks/compensation.py [--n 3640] [--targets 1000] [--methods hybrid lm] [--seed 0] [--threads 1]
 
+``--quick`` (a few seconds) is a smoke run: 800 poses, 200 targets, throughput on 2,000, lm only.
+
 What it does, for each calibration method:
 
 1. simulates the realistic protocol (3,640 poses, seed ``--seed``), holds out 15 % for test and
@@ -157,7 +159,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    ap.add_argument("--quick", action="store_true", help="smoke run: --n 800 --targets 200 --speed-n 2000 --methods lm")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.n, args.targets, args.speed_n, args.methods = 800, 200, 2000, ["lm"]
     torch.set_num_threads(args.threads)
     robot = load_robot("staubli_tx2_90l")
     data, truth = simulate(robot, "realistic", args.n, seed=args.seed)

@@ -14,6 +14,8 @@ from armcal.calibrator import Calibrator
 from armcal.cli import main as armcal
 from armcal.compensate import (
     STATUSES,
+    CompensationSettings,
+    Status,
     compensate_poses,
     compensate_program,
     configuration_sign,
@@ -291,6 +293,36 @@ def test_not_converged_when_iterations_run_out(hybrid_cal, robot):
     assert set(res.status) == {"not_converged"}
     assert "after 1 iterations" in res.reason[0]
     assert set(res.status) <= set(STATUSES)
+
+
+def test_settings_validate_reject_unknown_keys_and_round_trip():
+    s = CompensationSettings()
+    assert (s.max_iterations, s.tol_mm, s.tol_deg, s.max_joint_change_deg, s.jacobian) == (20, 1e-4, 1e-5, 20.0, "auto")
+    with pytest.raises(ArmcalError, match=r"unknown compensation setting\(s\) tol_um; valid settings are max_iterations, tol_mm"):
+        CompensationSettings.from_dict({"tol_um": 1.0})
+    for bad in ({"max_iterations": 0}, {"tol_mm": -1.0}, {"jacobian": "numeric"}, {"chunk_size": 2.5}, {"ik_seeds": 0}, {"unreachable_deg": float("nan")}):
+        with pytest.raises(ArmcalError, match=next(iter(bad))):
+            CompensationSettings.from_dict(bad)
+    seeds = np.zeros((2, 6))
+    seeds[1, 2] = 0.5
+    c = CompensationSettings.from_dict({"ik_seeds": seeds, "tol_mm": 1e-3})
+    assert c.ik_seeds == ((0.0,) * 6, (0.0, 0.0, 0.5, 0.0, 0.0, 0.0))
+    assert CompensationSettings.from_dict(c.to_dict()) == c
+    assert tuple(x.value for x in Status) == STATUSES == ("ok", "unreachable", "joint_limits", "branch_change", "not_converged")
+
+
+def test_keyword_options_and_settings_object_agree(lm_cal, robot):
+    q = _joints(robot, 4, seed=17)
+    P, R = lm_cal.predict(q)
+    tg = Targets(position=P, rotation=R, q=q + 0.01)
+    a = compensate_poses(lm_cal, tg, max_iterations=3, tol_mm=1e-3)
+    b = compensate_poses(lm_cal, tg, settings=CompensationSettings(max_iterations=3, tol_mm=1e-3))
+    np.testing.assert_array_equal(a.q, b.q)
+    assert list(a.status) == list(b.status)
+    with pytest.raises(ArmcalError, match="unknown compensation setting.*tolerance"):
+        compensate_poses(lm_cal, tg, tolerance=1e-3)
+    with pytest.raises(ArmcalError, match="unknown compensation setting.*max_iter"):
+        compensate_program(lm_cal, q, max_iter=3)
 
 
 # ----------------------------------------------------------------------------------------------
