@@ -156,3 +156,25 @@ def test_auto_joint_errors_then_refit_base():
     assert cal.joint_error_choice_["chosen"] in ("none", "all", "gravity")
     moved = cal.refit_base(second)
     assert moved.score(second)["position_mm"]["rmse"] < 0.5 * cal.score(second)["position_mm"]["rmse"]
+
+
+def test_loaded_model_has_the_fitted_attributes(tmp_path, campaign):
+    """identification_ and nominal_robot_ read the same after a load as after fit; a model
+    directory without nominal_robot.toml (written before it existed) still loads."""
+    train, _ = campaign
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(train)
+    cal.save(tmp_path / "m")
+    assert (tmp_path / "m" / "nominal_robot.toml").is_file()
+    again = load(tmp_path / "m")
+    assert again.identification_.to_dict() == json.loads(json.dumps(cal.identification_.to_dict()))
+    assert again.identification_.summary() == cal.identification_.summary()
+    torch.testing.assert_close(again.nominal_robot().dh_table(), cal.nominal_robot().dh_table(), atol=1e-12, rtol=0)
+    assert not torch.allclose(again.nominal_robot().dh_table(), again.geometric_.robot.dh_table(), atol=1e-9, rtol=0)
+    (tmp_path / "m" / "nominal_robot.toml").unlink()
+    mj = tmp_path / "m" / "model.json"
+    doc = json.loads(mj.read_text())
+    del doc["files"]["nominal_robot.toml"]
+    mj.write_text(json.dumps(doc))
+    old = load(tmp_path / "m")
+    assert old.nominal_robot().name == "staubli_tx2_90l"
+    torch.testing.assert_close(old.nominal_robot().dh_table(), cal.nominal_robot().dh_table(), atol=1e-12, rtol=0)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +31,12 @@ import torch
 from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError, ModelFileError
 from armcal.model.geometric import GeometricModel
-from armcal.identification.identify import IdentificationOptions, IdentificationResult, identify
+from armcal.identification.identify import IdentificationOptions, IdentificationResult, ParameterInfo, Status, identify
 from armcal.data.measurements import Measurements
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal.geometry.metrics import error_report
-from armcal.data.modelstore import read_model_dir, write_model_dir
-from armcal.model.robot import Robot, load_robot
+from armcal.data.modelstore import read_model_dir, read_nominal_robot, write_model_dir
+from armcal.model.robot import Robot, builtin_robots, load_robot
 from armcal.learning.forward import HybridForward, JointRegion
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
@@ -69,7 +69,10 @@ class Calibrator:
         num_threads: torch threads for prediction (None: torch's setting). One is the fastest
             for these small batched operations on a shared CPU and never oversubscribes it.
 
-    Fitted attributes: ``geometric_`` (the skeleton), ``identification_`` (the LM report or None),
+    Fitted attributes (the same after :func:`load`): ``geometric_`` (the skeleton),
+    ``identification_`` (the :class:`IdentificationResult` or None; after a load its ``model`` is
+    the loaded skeleton), ``nominal_robot_`` (the robot file the calibration started from; None
+    only for a model directory written before armcal saved it and of no built-in robot),
     ``networks_`` (None for geometric methods), ``kept_``, ``history_``, ``validation_``,
     ``fit_seconds_``.
     """
@@ -161,6 +164,7 @@ class Calibrator:
         t0 = time.perf_counter()
         robot = load_robot(self.robot)
         self.robot_ = robot
+        self.nominal_robot_ = robot
         self.orientation_ = data.has_orientation
         self.networks_ = None
         self.region_ = None
@@ -271,6 +275,20 @@ class Calibrator:
         new.geometric_.bases = res.model.bases
         return new
 
+    def nominal_robot(self, robot=None) -> Robot:
+        """The controller's nominal robot: ``robot`` if given (a :class:`Robot`, built-in name or
+        robot file), else the robot this model was calibrated from (``nominal_robot_``); for a model
+        directory written before armcal saved it, the built-in robot of the model's name."""
+        if robot is not None:
+            return load_robot(robot)
+        self._fitted()
+        if self.nominal_robot_ is None:
+            raise ArmcalError(
+                f"the model's nominal robot {self.geometric_.robot.name!r} is not a built-in robot and this model directory predates "
+                "nominal_robot.toml: pass the nominal robot file (nominal_robot=, armcal compensate --robot FILE)"
+            )
+        return self.nominal_robot_
+
     # ------------------------------------------------------------------------------------------
     def save(self, path, *, heldout: dict | None = None) -> Path:
         """Write the model directory (see :mod:`armcal.modelstore`); ``heldout``: optional
@@ -297,19 +315,33 @@ class Calibrator:
             meta["heldout"] = heldout
         robot = self.geometric_.identified_robot()
         arrays = None if self.networks_ is None else self.networks_.to_arrays()
-        return write_model_dir(path, robot, meta, arrays)
+        return write_model_dir(path, robot, meta, arrays, nominal_robot=self.nominal_robot_)
+
+
+def _identification_from_dict(d: dict | None, model: GeometricModel) -> IdentificationResult | None:
+    """The saved identification report (:meth:`IdentificationResult.to_dict`) as the result it
+    was written from, with ``model`` (the loaded skeleton) as its model."""
+    if not d:
+        return None
+    kw = {k: v for k, v in d.items() if k in {f.name for f in fields(IdentificationResult)} - {"model"}}
+    kw["status"] = Status(kw["status"])
+    kw["parameters"] = [ParameterInfo(**p) for p in kw.get("parameters", [])]
+    return IdentificationResult(model=model, **kw)
 
 
 def load(path) -> Calibrator:
     """A fitted :class:`Calibrator` from a model directory; ModelFileError if it is unusable."""
     robot, meta, arrays = read_model_dir(path)
+    nominal = read_nominal_robot(path)
+    if nominal is None and robot.name in builtin_robots():  # written before nominal_robot.toml
+        nominal = load_robot(robot.name)
     try:
-        cal = Calibrator(robot, method=meta["method"], prior=meta.get("prior") or "lm", seed=meta.get("seed", 0))
+        cal = Calibrator(nominal or robot, method=meta["method"], prior=meta.get("prior") or "lm", seed=meta.get("seed", 0))
         cal.robot_ = robot
+        cal.nominal_robot_ = nominal
         cal.geometric_ = GeometricModel.from_dict(robot, meta["frames"])
         cal.orientation_ = bool(meta["orientation"])
-        cal.identification_ = None
-        cal.identification_report_ = meta.get("identification")
+        cal.identification_ = _identification_from_dict(meta.get("identification"), cal.geometric_)
         cal.kept_ = meta.get("kept") or {}
         cal.region_ = JointRegion.from_dict(meta["joint_region"]) if meta.get("joint_region") else None
         cal.joint_error_choice_ = meta.get("joint_error_choice")

@@ -4,6 +4,8 @@ A model directory holds:
 
 * ``robot.toml`` — the identified kinematics in the robot-file schema and the input's convention
   (its ``[base]``/``[tool]`` are the first session's and target's frames);
+* ``nominal_robot.toml`` — the robot file the calibration started from (the controller's nominal
+  robot; absent in directories written before armcal saved it);
 * ``model.json`` — format name and version, armcal version, method, all base and tool frames
   (4×4, mm), the identification report (parameters with standard deviations, what was fixed and
   why, condition number), orientation weight, training configuration and history, network
@@ -28,10 +30,11 @@ from armcal._io import atomic_dir
 from armcal.errors import ModelFileError, RobotFileError
 from armcal.model.robot import parse_robot, robot_to_toml
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot"]
 
 FORMAT = "armcal-model"
 FORMAT_VERSION = 1
+NOMINAL_ROBOT = "nominal_robot.toml"
 
 
 def _sha256(path: Path) -> str:
@@ -43,12 +46,15 @@ def _major_minor(v: str) -> tuple:
     return tuple(parts[:2])
 
 
-def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | None = None) -> Path:
+def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | None = None, nominal_robot=None) -> Path:
     """Write a model directory atomically (an existing one is replaced only on success)."""
     path = Path(path)
     with atomic_dir(path) as tmp:
         (tmp / "robot.toml").write_text(robot_to_toml(robot, header=f"identified by armcal {__version__} ({meta.get('method')}); lengths mm, angles deg"))
         files = {"robot.toml": _sha256(tmp / "robot.toml")}
+        if nominal_robot is not None:
+            (tmp / NOMINAL_ROBOT).write_text(robot_to_toml(nominal_robot, header="the nominal robot this model was calibrated from; lengths mm, angles deg"))
+            files[NOMINAL_ROBOT] = _sha256(tmp / NOMINAL_ROBOT)
         if arrays is not None:
             np.savez(tmp / "networks.npz", **{k: np.asarray(v) for k, v in arrays.items()})
             files["networks.npz"] = _sha256(tmp / "networks.npz")
@@ -96,3 +102,15 @@ def read_model_dir(path) -> tuple:
         except Exception as exc:  # zipfile / ValueError variants
             raise ModelFileError(f"{path}/networks.npz: damaged weights file ({exc}); recalibrate") from None
     return robot, meta, arrays
+
+
+def read_nominal_robot(path):
+    """The nominal robot saved in a model directory (already checked by :func:`read_model_dir`),
+    or None for a directory written before armcal saved it; ModelFileError if it is unreadable."""
+    f = Path(path) / NOMINAL_ROBOT
+    if not f.is_file():
+        return None
+    try:
+        return parse_robot(f.read_text(), str(f))
+    except RobotFileError as exc:
+        raise ModelFileError(str(exc)) from None

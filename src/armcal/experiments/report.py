@@ -247,9 +247,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     if data.has_orientation != bool(cal.orientation_) and cal.orientation_:
         data_o = "position only" if not data.has_orientation else "orientation"
         raise ArmcalError(f"the model was calibrated with orientations but the data are {data_o}; evaluate on data of the same kind")
-    ident = getattr(cal, "identification_report_", None)
-    if ident is None and getattr(cal, "identification_", None) is not None:
-        ident = cal.identification_.to_dict()
+    ident = None if cal.identification_ is None else cal.identification_.to_dict()
     model_robot = cal.geometric_.robot
     if robot is not None:
         nominal, where = load_robot(robot), f"the robot {robot}"
