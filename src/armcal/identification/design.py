@@ -1,0 +1,441 @@
+"""Optimal experimental design: the joint configurations to measure for the best-conditioned identification.
+
+The parameter set is the one :func:`~armcal.identification.identify` would fit on the campaign
+(:func:`~armcal.identification.problem.layout`: one base and one tool frame, the DH rows, Hayati's
+``beta`` on the nearly parallel links, optionally the joint-error coefficients; 3 equations a pose
+position-only, 6 with orientation weighted by ``√ω``). Its identification Jacobian is built with
+the nominal robot at every candidate configuration; the columns that identification would hold
+fixed on the whole candidate pool (its greedy Gram–Schmidt choice on the unit-scaled Jacobian,
+:func:`armcal.identification.identify._select`) are dropped; the others are scaled by their RMS
+over the pool, so that one pose contributes a block ``A_i`` (3 or 6 rows, ``p`` columns) of
+order one to the information matrix ``M = Σ_i A_iᵀ A_i``.
+
+The design maximises ``log det M`` (D-optimality, invariant to any fixed column scaling):
+
+1. **greedy** — start from the fixed poses (an existing campaign) plus a tiny ridge ``εI`` and add,
+   one at a time, the candidate with the largest gain ``log det(I_k + A_j M⁻¹ A_jᵀ)`` (the rank-k
+   update of ``log det M``);
+2. **exchange** — the modified Fedorov exchange (Cook & Nachtsheim 1980, a DETMAX-style single
+   swap): for each chosen pose in turn, replace it by the candidate that most increases
+   ``log det M`` with that pose removed, if that beats the current design; passes repeat until a
+   pass changes nothing or the pass limit is reached. ``log det M`` never decreases.
+
+The observability indices reported (:class:`Observability`) are those of the literature
+(Sun & Hollerbach 2008): ``log det`` and ``det^(1/p)`` of the per-pose information ``M / n``,
+its smallest singular value ``σ_min(S)/√n`` of the scaled Jacobian ``S``, and the condition
+number of ``S`` with unit columns, the number ``identify`` reports.
+
+Units: joints rad, lengths mm, angles rad inside; the settings take mm and deg.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+
+import numpy as np
+import torch
+
+from armcal.data.checks import check_enough_poses
+from armcal.data.measurements import Measurements
+from armcal.errors import ArmcalError, DataError
+from armcal.geometry.kinematics import forward_kinematics
+from armcal.identification.identify import DEFAULT_ORIENTATION_WEIGHT, IdentificationOptions, _select
+from armcal.identification.problem import Problem, layout
+from armcal.model.geometric import GeometricModel
+from armcal.model.joint_errors import JOINT_ERROR_KINDS, JointErrorModel
+from armcal.model.robot import Robot
+
+__all__ = ["PlanSettings", "Observability", "Plan", "plan_poses", "candidate_pool", "admissible", "design_blocks", "greedy_d_optimal", "exchange", "observability", "log_det"]
+
+RIDGE = 1e-6
+"""``ε`` of the greedy start ``M = εI`` (per-pose blocks are of order one): lets the first poses be
+compared before ``M`` has full rank, far below what any pose adds."""
+_GAIN_TOL = 1e-9  # an exchange must raise log det by more than this (rounding is no gain)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _triple(v, name: str) -> tuple[float, ...] | None:
+    if v is None:
+        return None
+    t = tuple(v)
+    if len(t) != 3 or not all(_is_number(x) for x in t):
+        raise ArmcalError(f"{name} must be three numbers x, y, z (mm), found {v!r}")
+    return tuple(float(x) for x in t)
+
+
+@dataclass(frozen=True)
+class PlanSettings:
+    """Settings of :func:`plan_poses`; validated on construction, :meth:`from_dict` rejects unknown keys.
+
+    Attributes:
+        position_only: plan for a position-only campaign (3 equations a pose, no tool orientation).
+        joint_errors: the joint-error model identified with the DH parameters (``calibrate
+            --joint-errors``): one of :data:`~armcal.model.joint_errors.JOINT_ERROR_KINDS`.
+        margin_deg: random candidates stay this far inside every joint limit (deg).
+        pool: number of random candidates (when no candidate configurations are given).
+        seed: seeds the pool and the random comparison set.
+        max_passes: most exchange passes.
+        tool_mm: the target in the flange frame (mm), None for the robot file's tool.
+        tracker_mm: tracker position in the robot base frame (mm), for the two rules below.
+        max_distance_mm: the target at most this far from the tracker (mm).
+        facing_deg: the tool z axis within this angle of the direction to the tracker (deg).
+        box_mm: ``(xmin, xmax, ymin, ymax, zmin, zmax)`` the target must stay inside (mm, base frame).
+        orientation_weight: ω (mm²/rad²) of the orientation rows (identify's default start).
+    """
+
+    position_only: bool = False
+    joint_errors: str = "none"
+    margin_deg: float = 5.0  # clear of the limit switches, and of the limits' soft zone
+    pool: int = 3000  # enough for ~40 parameters: the design gains < 1 % in log det beyond it
+    seed: int = 0
+    max_passes: int = 10  # exchange converges in 2-5 passes on the built-in robots
+    tool_mm: tuple | None = None
+    tracker_mm: tuple | None = None
+    max_distance_mm: float | None = None
+    facing_deg: float | None = None
+    box_mm: tuple | None = None
+    orientation_weight: float = DEFAULT_ORIENTATION_WEIGHT
+
+    def __post_init__(self):
+        if self.joint_errors not in JOINT_ERROR_KINDS:
+            raise ArmcalError(f"joint_errors must be one of {', '.join(JOINT_ERROR_KINDS)}, found {self.joint_errors!r}")
+        if not _is_number(self.margin_deg) or not 0 <= self.margin_deg < 90:
+            raise ArmcalError(f"margin_deg must be an angle in [0, 90) deg, found {self.margin_deg!r}")
+        for name in ("pool", "max_passes"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if name == "pool" else 0):
+                raise ArmcalError(f"{name} must be a {'positive' if name == 'pool' else 'non-negative'} integer, found {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ArmcalError(f"seed must be a non-negative integer, found {self.seed!r}")
+        object.__setattr__(self, "tool_mm", _triple(self.tool_mm, "tool_mm"))
+        object.__setattr__(self, "tracker_mm", _triple(self.tracker_mm, "tracker_mm"))
+        if self.max_distance_mm is not None and not (_is_number(self.max_distance_mm) and self.max_distance_mm > 0):
+            raise ArmcalError(f"max_distance_mm must be a positive distance (mm), found {self.max_distance_mm!r}")
+        if self.facing_deg is not None and not (_is_number(self.facing_deg) and 0 < self.facing_deg <= 180):
+            raise ArmcalError(f"facing_deg must be an angle in (0, 180] deg, found {self.facing_deg!r}")
+        if (self.max_distance_mm is not None or self.facing_deg is not None) and self.tracker_mm is None:
+            raise ArmcalError("max_distance_mm and facing_deg need tracker_mm, the tracker position in the robot base frame (mm)")
+        if self.box_mm is not None:
+            b = tuple(self.box_mm)
+            if len(b) != 6 or not all(_is_number(x) for x in b):
+                raise ArmcalError(f"box_mm must be six numbers xmin, xmax, ymin, ymax, zmin, zmax (mm), found {self.box_mm!r}")
+            for k, axis in enumerate("xyz"):
+                if not b[2 * k] < b[2 * k + 1]:
+                    raise ArmcalError(f"box: {axis}min must be below {axis}max, found {b[2 * k]:g} and {b[2 * k + 1]:g} mm")
+            object.__setattr__(self, "box_mm", tuple(float(x) for x in b))
+        if not (_is_number(self.orientation_weight) and self.orientation_weight > 0):
+            raise ArmcalError(f"orientation_weight must be a positive number (mm²/rad²), found {self.orientation_weight!r}")
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "PlanSettings":
+        """Settings from a dict; unknown keys raise an error naming the valid ones."""
+        d = dict(d or {})
+        valid = {f.name for f in fields(cls)}
+        bad = sorted(set(d) - valid)
+        if bad:
+            raise ArmcalError(f"unknown plan setting(s) {', '.join(bad)}; valid: {', '.join(sorted(valid))}")
+        return cls(**d)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+# ----------------------------------------------------------------------------------------------
+# Candidates
+
+
+def _tool_matrix(robot: Robot, settings: PlanSettings) -> np.ndarray:
+    T = robot.tool_matrix().copy()
+    if settings.tool_mm is not None:
+        T[:3, 3] = settings.tool_mm
+    return T
+
+
+def candidate_pool(robot: Robot, settings: PlanSettings, rng: np.random.Generator) -> np.ndarray:
+    """(pool, n_joints) joint vectors (rad) uniform inside the limits less ``margin_deg``."""
+    lim = robot.limits()
+    m = math.radians(settings.margin_deg)
+    lo, hi = lim[:, 0] + m, lim[:, 1] - m
+    if np.any(lo >= hi):
+        j = int(np.flatnonzero(lo >= hi)[0])
+        raise ArmcalError(f"joint {j + 1} has a range of {math.degrees(lim[j, 1] - lim[j, 0]):g} deg, no room for a margin of {settings.margin_deg:g} deg on both sides")
+    return lo + (hi - lo) * rng.random((settings.pool, robot.n_joints))
+
+
+def admissible(robot: Robot, q: np.ndarray, settings: PlanSettings) -> np.ndarray:
+    """(N,) bool: the configurations inside the joint limits less the margin whose target
+    (nominal robot, base frame) satisfies the box, tracker-distance and facing rules."""
+    q = np.asarray(q, dtype=np.float64)
+    lim = robot.limits()
+    m = math.radians(settings.margin_deg)
+    ok = np.all((q >= lim[:, 0] + m - 1e-12) & (q <= lim[:, 1] - m + 1e-12), axis=1)
+    T = forward_kinematics(torch.as_tensor(q), robot.dh_table(), robot.convention, tool=torch.as_tensor(_tool_matrix(robot, settings))).numpy()
+    p, z = T[:, :3, 3], T[:, :3, 2]
+    if settings.box_mm is not None:
+        b = np.asarray(settings.box_mm).reshape(3, 2)
+        ok &= np.all((p >= b[:, 0]) & (p <= b[:, 1]), axis=1)
+    if settings.tracker_mm is not None:
+        to = np.asarray(settings.tracker_mm) - p
+        dist = np.linalg.norm(to, axis=1)
+        if settings.max_distance_mm is not None:
+            ok &= dist <= settings.max_distance_mm
+        if settings.facing_deg is not None:
+            cos = np.einsum("ni,ni->n", z, to) / np.maximum(dist, 1e-12)
+            ok &= cos >= math.cos(math.radians(settings.facing_deg)) - 1e-12
+    return ok
+
+
+# ----------------------------------------------------------------------------------------------
+# The scaled identification Jacobian, one block per pose
+
+
+def design_blocks(robot: Robot, q: np.ndarray, settings: PlanSettings) -> tuple[np.ndarray, list[str]]:
+    """(N, k, P) identification Jacobian of each configuration (k = 3 or 6 rows) and the names
+    of its P parameters, as :func:`identify` lays them out, at the nominal robot (zero residual)."""
+    q = np.asarray(q, dtype=np.float64)
+    model = GeometricModel.nominal(robot)
+    model.tools = {t: _tool_matrix(robot, settings) for t in model.tools}
+    joints = JointErrorModel.for_kind(settings.joint_errors, robot)
+    model.joints = joints
+    T = torch.as_tensor(model.bases["default"]) @ model.base_target(q)
+    meas = Measurements(q=q, position=T[:, :3, 3].numpy(), rotation=None if settings.position_only else T[:, :3, :3].numpy())
+    parallel = set(robot.parallel_links(IdentificationOptions().parallel_tol_deg))
+    params = layout(robot, list(model.bases), list(model.tools), parallel, joints)
+    problem = Problem(meas, model, params, None if settings.position_only else settings.orientation_weight)
+    _, J = problem.jacobian()
+    k = 3 if settings.position_only else 6
+    return J.numpy().reshape(len(q), k, len(params)), [p.name for p in params]
+
+
+def _identifiable(blocks: np.ndarray, names: list[str]) -> tuple[list[int], dict[int, str]]:
+    """The columns identification would fit on all these configurations (its own rule)."""
+    J = blocks.reshape(-1, blocks.shape[-1])
+    return _select(J, list(range(J.shape[1])), names, IdentificationOptions().identifiability_tol)
+
+
+# ----------------------------------------------------------------------------------------------
+# D-optimal design
+
+
+def log_det(M: np.ndarray) -> float:
+    """``log det M`` of a symmetric matrix (−inf when it is not positive definite)."""
+    sign, val = np.linalg.slogdet(M)
+    return float(val) if sign > 0 else -math.inf
+
+
+def _information(A: np.ndarray, rows) -> np.ndarray:
+    sel = A[np.asarray(rows, dtype=np.int64)]
+    S = sel.reshape(-1, A.shape[-1])
+    return S.T @ S
+
+
+def _gains(A: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N,) ``log det(I_k + A_j M⁻¹ A_jᵀ)``: what adding each pose adds to ``log det M``."""
+    Minv = np.linalg.inv(M)
+    N, k, P = A.shape
+    B = (A.reshape(N * k, P) @ Minv).reshape(N, k, P)  # one large product: BLAS, not a batch loop
+    G = B @ A.transpose(0, 2, 1) + np.eye(k)
+    sign, val = np.linalg.slogdet(G)
+    return np.where(sign > 0, val, -np.inf)
+
+
+def greedy_d_optimal(A: np.ndarray, n: int, fixed: np.ndarray | None = None) -> list[int]:
+    """Greedy D-optimal choice of ``n`` rows of the candidate blocks ``A`` (N, k, P).
+
+    ``fixed``: (F, k, P) blocks already in the design (an existing campaign), or None.
+    Returns the chosen candidate indices in the order they were added.
+    """
+    P = A.shape[-1]
+    M = RIDGE * np.eye(P)
+    if fixed is not None and len(fixed):
+        M = M + _information(fixed, range(len(fixed)))
+    chosen: list[int] = []
+    free = np.ones(len(A), dtype=bool)
+    for _ in range(n):
+        g = _gains(A, M)
+        g[~free] = -np.inf
+        j = int(np.argmax(g))
+        chosen.append(j)
+        free[j] = False
+        M = M + A[j].T @ A[j]
+    return chosen
+
+
+def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, max_passes: int = 10) -> tuple[list[int], list[float]]:
+    """Modified Fedorov exchange of the chosen candidates against the rest of the pool.
+
+    Args:
+        A: (N, k, P) candidate blocks.
+        chosen: indices of the design to improve (the fixed poses are never exchanged).
+        fixed: (F, k, P) blocks of fixed poses, or None.
+        max_passes: most passes over the design.
+    Returns:
+        ``(chosen, history)``: the improved indices and ``log det M`` before and after each pass
+        (non-decreasing).
+    """
+    chosen = list(chosen)
+    P = A.shape[-1]
+    base = RIDGE * np.eye(P)
+    if fixed is not None and len(fixed):
+        base = base + _information(fixed, range(len(fixed)))
+    M = base + _information(A, chosen)
+    history = [log_det(M)]
+    for _ in range(max_passes):
+        swapped = False
+        for pos in range(len(chosen)):
+            i = chosen[pos]
+            M_out = M - A[i].T @ A[i]
+            ld_out = log_det(M_out)
+            if ld_out == -math.inf:
+                continue
+            g = _gains(A, M_out)
+            g[chosen] = -np.inf
+            j = int(np.argmax(g))
+            if ld_out + g[j] > log_det(M) + _GAIN_TOL:
+                chosen[pos] = j
+                M = M_out + A[j].T @ A[j]
+                swapped = True
+        history.append(log_det(M))
+        if not swapped:
+            break
+    return chosen, history
+
+
+# ----------------------------------------------------------------------------------------------
+# Observability
+
+
+@dataclass(frozen=True)
+class Observability:
+    """Observability indices of a design (scaled Jacobian ``S``, ``n`` poses, ``p`` parameters).
+
+    Attributes:
+        log_det: ``log det(SᵀS / n)`` (D-optimality; −inf when a parameter is unobservable).
+        d_optimality: ``det(SᵀS / n)^(1/p)``.
+        sigma_min: smallest singular value of ``S / √n``.
+        condition_number: of ``S`` with unit columns (as :func:`identify` reports it).
+    """
+
+    n_poses: int
+    log_det: float
+    d_optimality: float
+    sigma_min: float
+    condition_number: float
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def observability(blocks: np.ndarray) -> Observability:
+    """:class:`Observability` of the design whose (n, k, P) scaled blocks are ``blocks``."""
+    n, P = len(blocks), blocks.shape[-1]
+    S = blocks.reshape(-1, P)
+    ld = log_det(S.T @ S / n)
+    s = np.linalg.svd(S / math.sqrt(n), compute_uv=False)
+    norms = np.linalg.norm(S, axis=0)
+    u = np.linalg.svd(S / np.where(norms > 0, norms, 1.0), compute_uv=False)
+    cond = float(u[0] / u[-1]) if u[-1] > 0 else math.inf
+    return Observability(n_poses=n, log_det=ld, d_optimality=math.exp(ld / P) if ld > -math.inf else 0.0, sigma_min=float(s[-1]), condition_number=cond)
+
+
+# ----------------------------------------------------------------------------------------------
+# The plan
+
+
+@dataclass
+class Plan:
+    """The result of :func:`plan_poses`.
+
+    Attributes:
+        q: (n, J) joints (rad) of the new poses to measure.
+        existing: (F, J) joints (rad) of the fixed poses (empty without an existing campaign).
+        parameters: the names of the identified parameters the design is for.
+        held: the parameters identification would hold fixed, with the reason.
+        n_candidates: configurations offered; n_admissible: those passing the constraints.
+        planned, random: observability of the planned design and of a random one of the same
+            size from the same admissible pool (both with the existing poses).
+        history: ``log det M`` after greedy and after each exchange pass.
+    """
+
+    q: np.ndarray
+    existing: np.ndarray
+    parameters: list[str]
+    held: dict[str, str]
+    n_candidates: int
+    n_admissible: int
+    planned: Observability
+    random: Observability
+    history: list[float] = field(default_factory=list)
+    random_q: np.ndarray | None = None
+
+
+def _pool(robot: Robot, settings: PlanSettings, candidates, rng) -> tuple[np.ndarray, int]:
+    if candidates is None:
+        q = candidate_pool(robot, settings, rng)
+    else:
+        q = np.asarray(candidates, dtype=np.float64)
+        if q.ndim != 2 or q.shape[1] != robot.n_joints:
+            raise DataError(f"candidates: expected an (N, {robot.n_joints}) array of joint angles (rad), found shape {q.shape}")
+    return q[admissible(robot, q, settings)], len(q)
+
+
+def _check_existing(robot: Robot, existing) -> np.ndarray:
+    if existing is None:
+        return np.zeros((0, robot.n_joints))
+    e = np.asarray(existing, dtype=np.float64)
+    if e.ndim != 2 or e.shape[1] != robot.n_joints or not np.all(np.isfinite(e)):
+        raise DataError(f"existing poses: expected an (N, {robot.n_joints}) array of finite joint angles (rad), found shape {e.shape}")
+    return e
+
+
+def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None, *, candidates=None, existing=None) -> Plan:
+    """Choose ``n`` configurations that make the identification of ``robot`` best conditioned.
+
+    Args:
+        robot: the nominal robot (its base and tool frames, or ``settings.tool_mm``).
+        n: number of new poses.
+        settings: :class:`PlanSettings` or a dict of them.
+        candidates: (N, J) joints (rad) to choose from (e.g. known collision-free), or None for a
+            random pool of ``settings.pool`` inside the limits less the margin.
+        existing: (F, J) joints (rad) already measured: fixed in the design.
+    Raises:
+        ArmcalError / DataError: too few candidates pass the constraints, or ``n`` (with the
+            existing poses) is fewer than the parameters need (:func:`check_enough_poses`).
+    """
+    s = settings if isinstance(settings, PlanSettings) else PlanSettings.from_dict(settings)
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ArmcalError(f"the number of new poses must be a positive integer, found {n!r}")
+    n = int(n)
+    rng = np.random.default_rng([s.seed, 1])
+    fixed_q = _check_existing(robot, existing)
+    pool, offered = _pool(robot, s, candidates, rng)
+    if len(pool) < n:
+        raise DataError(f"only {len(pool)} of {offered} candidate configurations pass the joint margin and the constraints, fewer than the {n} poses asked for; loosen the constraints or give more candidates")
+    blocks, names = design_blocks(robot, np.concatenate([pool, fixed_q]), s)
+    free, reasons = _identifiable(blocks, names)
+    k = blocks.shape[1]
+    dummy = Measurements(q=np.zeros((n + len(fixed_q), robot.n_joints)), position=np.zeros((n + len(fixed_q), 3)), rotation=None if k == 3 else np.tile(np.eye(3), (n + len(fixed_q), 1, 1)))
+    check_enough_poses(dummy, len(free), "the planned identification" + (f" ({len(fixed_q)} existing poses + {n} new)" if len(fixed_q) else ""))
+    blocks = blocks[:, :, free]
+    scale = np.sqrt((blocks**2).sum(axis=(0, 1)) / len(blocks))  # RMS of each column per pose
+    blocks = blocks / scale
+    A, F = blocks[: len(pool)], blocks[len(pool) :]
+    chosen = greedy_d_optimal(A, n, F)
+    chosen, history = exchange(A, chosen, F, s.max_passes)
+    rand = rng.choice(len(pool), size=n, replace=False)
+    return Plan(
+        q=pool[chosen],
+        existing=fixed_q,
+        parameters=[names[j] for j in free],
+        held={names[j]: r for j, r in sorted(reasons.items())},
+        n_candidates=offered,
+        n_admissible=len(pool),
+        planned=observability(np.concatenate([A[chosen], F])),
+        random=observability(np.concatenate([A[rand], F])),
+        history=history,
+        random_q=pool[rand],
+    )
