@@ -32,7 +32,7 @@ from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.networks import ORIENTATION_HIDDEN, POSITION_HIDDEN, ResidualNetworks, chordal_mean
 
-__all__ = ["TrainConfig", "PRESETS", "resolve_config", "fit_residuals", "MODES", "LR_SCHEDULES", "OPTIMIZERS"]
+__all__ = ["TrainConfig", "PRESETS", "resolve_config", "ResidualSet", "train_residual_networks", "fit_residuals", "MODES", "LR_SCHEDULES", "OPTIMIZERS"]
 
 MODES = ("decoupled", "coupled")
 LR_SCHEDULES = ("none", "cosine", "plateau")
@@ -423,6 +423,66 @@ def _freeze(module) -> None:
             p.requires_grad_(False)
 
 
+@dataclass(frozen=True)
+class ResidualSet:
+    """Poses the residual networks learn from, all in the robot base frame.
+
+    Attributes:
+        q: (N, n) joint angles, rad.
+        P_skel, R_skel: (N, 3) mm and (N, 3, 3) skeleton pose (``R_skel`` None when position-only).
+        P_meas, R_meas: (N, 3) mm and (N, 3, 3) measured pose (``R_meas`` None when position-only).
+    """
+
+    q: np.ndarray
+    P_skel: np.ndarray
+    R_skel: np.ndarray | None
+    P_meas: np.ndarray
+    R_meas: np.ndarray | None = None
+
+    def checked(self, tag: str, orientation: bool) -> "ResidualSet":
+        """A float64 copy with every shape and value checked (``tag`` names the split in messages)."""
+        return ResidualSet(*_check_split(tag, self.q, self.P_skel, self.R_skel, self.P_meas, self.R_meas, orientation))
+
+
+def train_residual_networks(
+    train: ResidualSet,
+    val: ResidualSet | None = None,
+    *,
+    config: TrainConfig | dict | None = None,
+    mode: str = "decoupled",
+    progress: Callable[[str, int, int], None] | None = None,
+) -> tuple[ResidualNetworks, dict]:
+    """Train the residual networks on skeleton poses and measured poses (robot base frame).
+
+    Args:
+        train: the training poses; ``train.R_meas=None`` trains a position-only model (no
+            orientation branch).
+        val: the validation poses in the same form (early stopping), or None to stop on the
+            training loss instead.
+        config: a :class:`TrainConfig`, a dict of overrides of the ``"default"`` preset, or
+            None for the ``"default"`` preset.
+        mode: ``"decoupled"`` (the paper's two stages) or ``"coupled"`` (eq. 17, Table 3 ablation).
+        progress: optional ``callable(stage_name, epoch, max_epochs)`` called after each epoch.
+    Returns:
+        ``(networks, history)``: the trained :class:`ResidualNetworks` (eval mode, best
+        weights of each stage) and ``{"mode", "config", "stages": [{"name", "loss", "train",
+        "val", "best_epoch", "seconds"}, ...]}`` where ``best_epoch`` is 1-based
+        (``train[best_epoch - 1]``) and the losses are per-pose means (mm for L1).
+    """
+    if mode not in MODES:
+        raise ArmcalError(f"training mode: expected one of {', '.join(MODES)}, found {mode!r}")
+    cfg = config if isinstance(config, TrainConfig) else resolve_config(None, config)
+    orientation = train.R_meas is not None
+    train = train.checked("train", orientation)
+    if val is not None:
+        val = val.checked("val", orientation)
+        if val.q.shape[1] != train.q.shape[1]:
+            raise DataError(f"q_val: expected {train.q.shape[1]} joints like q_train, found {val.q.shape[1]}")
+    with limit_threads(cfg.num_threads):
+        net, stages = _fit(train, val, cfg, mode, progress)
+    return net, {"mode": mode, "config": cfg.to_dict(), "stages": stages}
+
+
 def fit_residuals(
     q_train,
     Pt_train,
@@ -438,127 +498,112 @@ def fit_residuals(
     mode: str = "decoupled",
     progress: Callable[[str, int, int], None] | None = None,
 ) -> tuple[ResidualNetworks, dict]:
-    """Train the residual networks on skeleton poses and measured poses (robot base frame).
-
-    Args:
-        q_train: (N, 6) joint angles, rad.
-        Pt_train, Rt_train: (N, 3) mm and (N, 3, 3) skeleton pose (``Rt`` may be None when
-            position-only).
-        P_train, R_train: (N, 3) mm and (N, 3, 3) measured pose; ``R_train=None`` trains a
-            position-only model (no orientation branch).
-        q_val … R_val: the validation split in the same form (used for early stopping); all
-            None to stop on the training loss instead.
-        config: a :class:`TrainConfig`, a dict of overrides of the ``"default"`` preset, or
-            None for the ``"default"`` preset.
-        mode: ``"decoupled"`` (the paper's two stages) or ``"coupled"`` (eq. 17, Table 3 ablation).
-        progress: optional ``callable(stage_name, epoch, max_epochs)`` called after each epoch.
-    Returns:
-        ``(networks, history)``: the trained :class:`ResidualNetworks` (eval mode, best
-        weights of each stage) and ``{"mode", "config", "stages": [{"name", "loss", "train",
-        "val", "best_epoch", "seconds"}, ...]}`` where ``best_epoch`` is 1-based
-        (``train[best_epoch - 1]``) and the losses are per-pose means (mm for L1).
-    """
-    if mode not in MODES:
-        raise ArmcalError(f"training mode: expected one of {', '.join(MODES)}, found {mode!r}")
-    cfg = config if isinstance(config, TrainConfig) else resolve_config(None, config)
-    orientation = R_train is not None
-    q_tr, Pt_tr, Rt_tr, P_tr, R_tr = _check_split("train", q_train, Pt_train, Rt_train, P_train, R_train, orientation)
+    """:func:`train_residual_networks` with the splits given as loose arrays (``*_train``, then
+    ``*_val`` in the order q, P_skel, R_skel, P_meas, R_meas; all ``*_val`` None for no
+    validation split)."""
     val_given = [v is not None for v in (q_val, Pt_val, P_val)]
     if any(val_given) and not all(val_given):
         raise DataError("validation split: give q_val, Pt_val and P_val together (and Rt_val, R_val with orientations), or none of them")
-    has_val = all(val_given)
-    if has_val:
-        q_va, Pt_va, Rt_va, P_va, R_va = _check_split("val", q_val, Pt_val, Rt_val, P_val, R_val, orientation)
-        if q_va.shape[1] != q_tr.shape[1]:
-            raise DataError(f"q_val: expected {q_tr.shape[1]} joints like q_train, found {q_va.shape[1]}")
-
-    with limit_threads(cfg.num_threads):
-        net, stages = _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, (q_va, Pt_va, Rt_va, P_va, R_va) if has_val else None, cfg, mode, progress)
-    return net, {"mode": mode, "config": cfg.to_dict(), "stages": stages}
+    val = ResidualSet(q_val, Pt_val, Rt_val, P_val, R_val) if all(val_given) else None
+    return train_residual_networks(ResidualSet(q_train, Pt_train, Rt_train, P_train, R_train), val, config=config, mode=mode, progress=progress)
 
 
-def _fit(q_tr, Pt_tr, Rt_tr, P_tr, R_tr, val, cfg: TrainConfig, mode: str, progress):
-    """The body of :func:`fit_residuals` on checked float64 arrays."""
-    orientation = R_tr is not None
-    has_val = val is not None
-    t = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+class _Tensors:
+    """A checked :class:`ResidualSet` as tensors, with the residual targets ``dP``, ``dR``."""
+
+    def __init__(self, s: ResidualSet):
+        t = lambda a: None if a is None else torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+        self.q, self.Rt, self.R = t(s.q), t(s.R_skel), t(s.R_meas)
+        self.dP = t(s.P_meas - s.P_skel)
+        self.dR = None if s.R_meas is None else t(s.R_meas @ np.swapaxes(s.R_skel, -1, -2))
+
+
+def _param_groups(net: ResidualNetworks, cfg: TrainConfig) -> tuple[dict, dict | None]:
+    """Optimiser groups of the two branches.
+
+    The branches emit standardised outputs (ΔP / p_std, (M − R0) / S), which shrinks the loss
+    gradients by the output spread. Dividing the gradients by that spread restores the scale of
+    a network that emits mm / matrix entries directly, as in the paper, so the L2 weight decay
+    of Table 7 ("adam") keeps its meaning. Adam's steps themselves do not depend on the
+    gradient scale.
+    """
+    pos = {"params": list(net.position.parameters()), "lr": cfg.lr_pos, "weight_decay": cfg.weight_decay_pos, "grad_scale": 1.0 / float(net.p_std.mean())}
+    if net.orientation is None:
+        return pos, None
+    rot = {
+        "params": list(net.orientation.parameters()), "lr": cfg.lr_rot, "weight_decay": cfg.weight_decay_rot,
+        "grad_scale": 1.0 / float(torch.sqrt((net.orientation.S**2).mean())),
+    }
+    return pos, rot
+
+
+def _decoupled_stages(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, cfg: TrainConfig, gen, progress) -> list[dict]:
+    """The paper's two stages: position (L1), then orientation (Frobenius), the other branch frozen."""
+    pos_group, rot_group = groups
+    _freeze(net.orientation)
+    stages = [
+        _run_stage(
+            "position", "L1 (mm)", [net.position], [pos_group],
+            lambda x, dP: position_l1_loss(net.position_from_features(x), dP),
+            (x_tr, (tr.dP,)), (x_va, (va.dP,)) if va is not None else None, cfg, cfg.max_epochs, gen, progress,
+        )
+    ]
+    _freeze(net.position)
+    if rot_group is not None:
+        stages.append(
+            _run_stage(
+                "orientation", "Frobenius", [net.orientation], [rot_group],
+                lambda x, dR: orientation_frobenius_loss(net.orientation(x), dR),
+                (x_tr, (tr.dR,)), (x_va, (va.dR,)) if va is not None else None, cfg,
+                cfg.max_epochs_rot or cfg.max_epochs, gen, progress,
+            )
+        )
+    return stages
+
+
+def _coupled_stage(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, cfg: TrainConfig, gen, progress) -> dict:
+    """The coupled ablation (eq. 17): both branches at once on the element-wise L1 pose loss."""
+    pos_group, rot_group = groups
+    if rot_group is not None:
+        modules, opt_groups = [net.position, net.orientation], [pos_group, rot_group]
+
+        def loss_fn(x, dP, Rt, R):
+            return pose_l1_loss(net.position_from_features(x), net.orientation(x), dP, Rt, R)
+
+        train, val = (x_tr, (tr.dP, tr.Rt, tr.R)), ((x_va, (va.dP, va.Rt, va.R)) if va is not None else None)
+    else:
+        modules, opt_groups = [net.position], [pos_group]
+
+        def loss_fn(x, dP):
+            return pose_l1_loss(net.position_from_features(x), None, dP, None, None)
+
+        train, val = (x_tr, (tr.dP,)), ((x_va, (va.dP,)) if va is not None else None)
+    return _run_stage("coupled", "L1 pose (mm)", modules, opt_groups, loss_fn, train, val, cfg, cfg.max_epochs, gen, progress)
+
+
+def _fit(train: ResidualSet, val: ResidualSet | None, cfg: TrainConfig, mode: str, progress):
+    """The body of :func:`train_residual_networks` on checked float64 sets."""
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         gen = torch.Generator().manual_seed(cfg.seed)
         net = ResidualNetworks(
-            n_joints=q_tr.shape[1],
+            n_joints=train.q.shape[1],
             hidden_pos=cfg.hidden_pos,
             hidden_rot=cfg.hidden_rot,
             dropout_pos=cfg.dropout_pos,
             dropout_rot=cfg.dropout_rot,
-            orientation=orientation,
+            orientation=train.R_meas is not None,
         )
-
-        def split(q, Pt, Rt, P, R):
-            dP = t(P - Pt)
-            dR = t(R @ np.swapaxes(Rt, -1, -2)) if orientation else None
-            return t(q), dP, t(Rt), t(R), dR
-
-        q_tr_t, dP_tr, Rt_tr_t, R_tr_t, dR_tr = split(q_tr, Pt_tr, Rt_tr, P_tr, R_tr)
-        _fit_scalers(net, encode_joints(q_tr_t), dP_tr, dR_tr)
-        x_tr = net.features(q_tr_t)
-        if has_val:
-            q_va_t, dP_va, Rt_va_t, R_va_t, dR_va = split(*val)
-            x_va = net.features(q_va_t)
-
-        # The branches emit standardised outputs (ΔP / p_std, (M − R0) / S), which shrinks
-        # the loss gradients by the output spread. Dividing the gradients by that spread
-        # restores the scale of a network that emits mm / matrix entries directly, as in the
-        # paper, so the L2 weight decay of Table 7 ("adam") keeps its meaning. Adam's steps
-        # themselves do not depend on the gradient scale.
-        pos_group = {
-            "params": list(net.position.parameters()), "lr": cfg.lr_pos, "weight_decay": cfg.weight_decay_pos,
-            "grad_scale": 1.0 / float(net.p_std.mean()),
-        }
-        rot_group = None
-        if orientation:
-            rot_group = {
-                "params": list(net.orientation.parameters()), "lr": cfg.lr_rot, "weight_decay": cfg.weight_decay_rot,
-                "grad_scale": 1.0 / float(torch.sqrt((net.orientation.S**2).mean())),
-            }
-
-        stages = []
+        tr = _Tensors(train)
+        _fit_scalers(net, encode_joints(tr.q), tr.dP, tr.dR)
+        x_tr = net.features(tr.q)
+        va = None if val is None else _Tensors(val)
+        x_va = None if va is None else net.features(va.q)
+        groups = _param_groups(net, cfg)
         if mode == "decoupled":
-            _freeze(net.orientation)
-            stages.append(
-                _run_stage(
-                    "position", "L1 (mm)", [net.position], [pos_group],
-                    lambda x, dP: position_l1_loss(net.position_from_features(x), dP),
-                    (x_tr, (dP_tr,)), (x_va, (dP_va,)) if has_val else None, cfg, cfg.max_epochs, gen, progress,
-                )
-            )
-            _freeze(net.position)
-            if orientation:
-                stages.append(
-                    _run_stage(
-                        "orientation", "Frobenius", [net.orientation], [rot_group],
-                        lambda x, dR: orientation_frobenius_loss(net.orientation(x), dR),
-                        (x_tr, (dR_tr,)), (x_va, (dR_va,)) if has_val else None, cfg,
-                        cfg.max_epochs_rot or cfg.max_epochs, gen, progress,
-                    )
-                )
+            stages = _decoupled_stages(net, groups, x_tr, tr, x_va, va, cfg, gen, progress)
         else:
-            if orientation:
-                modules, groups = [net.position, net.orientation], [pos_group, rot_group]
-
-                def loss_fn(x, dP, Rt, R):
-                    return pose_l1_loss(net.position_from_features(x), net.orientation(x), dP, Rt, R)
-
-                tr, va = (x_tr, (dP_tr, Rt_tr_t, R_tr_t)), ((x_va, (dP_va, Rt_va_t, R_va_t)) if has_val else None)
-            else:
-                modules, groups = [net.position], [pos_group]
-
-                def loss_fn(x, dP):
-                    return pose_l1_loss(net.position_from_features(x), None, dP, None, None)
-
-                tr, va = (x_tr, (dP_tr,)), ((x_va, (dP_va,)) if has_val else None)
-            stages.append(_run_stage("coupled", "L1 pose (mm)", modules, groups, loss_fn, tr, va, cfg, cfg.max_epochs, gen, progress))
-
+            stages = [_coupled_stage(net, groups, x_tr, tr, x_va, va, cfg, gen, progress)]
     for p in net.parameters():
         p.requires_grad_(True)
     return net.eval(), stages
