@@ -78,7 +78,6 @@ from armcal.errors import ArmcalError, DataError
 from armcal.geometry.ik import model_jacobian, skeleton_jacobian, solve_poses
 from armcal.geometry.kinematics import forward_kinematics
 from armcal.geometry.rotations import rotation_error
-from armcal.model.robot import builtin_robots, load_robot
 
 __all__ = [
     "Status",
@@ -968,14 +967,8 @@ def compensate_poses(cal, targets, *, session=None, settings=None, **options) ->
 
 
 def _nominal_robot(cal, nominal_robot):
-    if nominal_robot is not None:
-        return load_robot(nominal_robot)
-    name = cal.geometric_.robot.name
-    if name in builtin_robots():
-        return load_robot(name)
-    if not hasattr(cal, "identification_report_"):  # fitted in this process: cal.robot is the nominal
-        return load_robot(cal.robot)
-    raise ArmcalError(f"the model's nominal robot {name!r} is not a built-in robot: pass the nominal robot file (nominal_robot=, armcal compensate --robot FILE)")
+    """The controller's nominal robot (see :meth:`Calibrator.nominal_robot`)."""
+    return cal.nominal_robot(nominal_robot)
 
 
 def intended_poses(cal, q_program, *, nominal_robot=None, target=None) -> np.ndarray:
