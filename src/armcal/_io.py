@@ -72,11 +72,11 @@ RECORD = ".armcal-outputs.json"
 (a file output has the one relative path ``""``)."""
 
 DIR_KINDS = ("model", "compare", "tune", "experiment", "report", "export")
-FILE_KINDS = ("measurements", "truth", "poses", "compensation")
+FILE_KINDS = ("measurements", "truth", "poses", "compensation", "joints")
 
 _MODEL_FILES = {"model.json", "robot.toml", "networks.npz"}
 _DIR_NAMES = {"model": "model directory", "compare": "comparison directory", "tune": "tuning directory", "experiment": "experiment directory", "report": "report directory", "export": "export directory"}
-_FILE_NAMES = {"measurements": "measurement file", "truth": "simulation truth file", "poses": "pose file", "compensation": "compensation file"}
+_FILE_NAMES = {"measurements": "measurement file", "truth": "simulation truth file", "poses": "pose file", "compensation": "compensation file", "joints": "joint file"}
 
 
 def _read_json(path: Path):
