@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ArmcalError", "DataError", "RobotFileError", "ModelFileError"]
+__all__ = ["ArmcalError", "DataError", "PoorFitError", "RobotFileError", "ModelFileError"]
 
 
 class ArmcalError(ValueError):
@@ -11,6 +11,10 @@ class ArmcalError(ValueError):
 
 class DataError(ArmcalError):
     """A measurement or target file that cannot be used as it is."""
+
+
+class PoorFitError(DataError):
+    """A fit that did not converge, or left residuals no robot and tracker produce: nothing is written."""
 
 
 class RobotFileError(ArmcalError):

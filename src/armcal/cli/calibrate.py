@@ -31,6 +31,8 @@ def cmd_calibrate(args) -> int:
         ident["outliers"] = args.outliers
     if args.joint_errors is not None:
         ident["joint_errors"] = args.joint_errors
+    if args.accept_poor_fit:
+        ident["accept_poor_fit"] = True
     progress = progress_callback(args)
     cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
     cal.fit(meas)
@@ -138,6 +140,11 @@ def register(sub) -> None:
         default=None,
         help="non-geometric joint errors identified with the DH parameters (gear harmonics, gravity compliance); "
         "default: none for --method lm, auto (chosen on the validation split) for the skeleton of hybrid/coupled",
+    )
+    p.add_argument(
+        "--accept-poor-fit",
+        action="store_true",
+        help="write the model even when the identification did not converge or left residuals beyond what an arm and tracker give",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")

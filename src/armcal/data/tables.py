@@ -92,7 +92,7 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         target=col.column_labels(df, target, path),
         extra=col.extra_columns(df, used),
         source=str(path),
-        meta={"layout": lay.name, "joint_units": units, "orientation": form},
+        meta={"layout": lay.name, "native": lay.native, "joint_units": units, "orientation": form, "quat_order": lay.quat_order, "euler_sequence": lay.euler_sequence, "euler_units": lay.euler_units},
     )
 
 

@@ -27,7 +27,8 @@ import torch
 from armcal._threads import limit_threads
 from armcal.data.checks import check_enough_poses
 from armcal.data.measurements import Measurements
-from armcal.errors import ArmcalError
+from armcal.errors import ArmcalError, PoorFitError
+from armcal.identification.consistency import check_consistency
 from armcal.identification.lm import Status, levenberg_marquardt
 from armcal.identification.problem import Param, Problem, layout
 from armcal.identification.start import initial_bases, initial_frames
@@ -50,6 +51,13 @@ DEFAULT_ORIENTATION_WEIGHT = (0.02 / math.radians(0.01)) ** 2  # mm²/rad²: tra
 _AUTO_WEIGHT_BOUNDS = (1e2, 1e8)  # mm²/rad²: keeps one badly fitted component from ruling ω
 _IDENTIFIABILITY_ROUNDS = 3  # re-check the free set at the solution, at most this often
 _OUTLIER_ROUNDS = 2  # reject, refit, reject once more
+# Residuals (position RMS mm, orientation RMS deg) beyond which a fit is refused. A full geometric
+# fit (lm) of a real arm leaves ≤ 1 mm and ≈ 0.1° (Series C: 0.49 mm, 0.056°; the realistic
+# virtual arms 0.15 mm, 0.02°): 10 mm or 2° is far beyond any arm and tracker. With the nominal
+# kinematics kept (frames, base) a real arm leaves a few mm (Series C 1.0 mm, 0.08°; the realistic
+# virtual arms 1–1.6 mm, 0.12°) and the paper's virtual arm, every DH angle 1° off, 31 mm and 3.8°:
+# 100 mm or 10° is beyond any arm. Mixed-up units or conventions leave tens of degrees.
+_POOR_FIT_BOUNDS = {"lm": (10.0, 2.0), "frames": (100.0, 10.0), "base": (100.0, 10.0)}
 
 
 def _is_number(v) -> bool:
@@ -73,6 +81,11 @@ class IdentificationOptions:
         joint_errors: also identify non-geometric joint errors with ``lm`` — ``"none"``,
             ``"harmonics"`` (gear errors), ``"gravity"`` (compliance) or ``"all"``; see
             :mod:`armcal.model.joint_errors`.
+        check_consistency: before any fit, refuse data that do not fit the robot whatever the
+            base and tool (wrong units, quaternion order, Euler sequence; see
+            :mod:`armcal.identification.consistency`).
+        accept_poor_fit: keep a fit that stopped at ``max_iterations`` or left residuals beyond
+            what an arm and tracker give (see ``_POOR_FIT_BOUNDS``); refused by default.
     """
 
     orientation_weight: float | str = "auto"
@@ -84,6 +97,8 @@ class IdentificationOptions:
     outliers: str = "reject"
     outlier_sigma: float = 8.0  # far out: a bad tracker reading, not the tail of the noise
     joint_errors: str = "none"
+    check_consistency: bool = True
+    accept_poor_fit: bool = False
 
     def __post_init__(self):
         w = self.orientation_weight
@@ -105,6 +120,9 @@ class IdentificationOptions:
             raise ArmcalError(f"outlier_sigma must be a positive number of robust sigmas, found {self.outlier_sigma!r}")
         if self.joint_errors not in JOINT_ERROR_KINDS:
             raise ArmcalError(f"joint_errors must be one of {', '.join(JOINT_ERROR_KINDS)}, found {self.joint_errors!r}")
+        for name in ("check_consistency", "accept_poor_fit"):
+            if not isinstance(getattr(self, name), bool):
+                raise ArmcalError(f"{name} must be true or false, found {getattr(self, name)!r}")
 
     @classmethod
     def keys(cls) -> tuple[str, ...]:
@@ -384,7 +402,10 @@ def _identify(meas, start, method, options) -> IdentificationResult:
     if method not in METHODS:
         raise ArmcalError(f"unknown identification method {method!r}: expected nominal, frames, lm or base")
     t0 = time.perf_counter()
-    nominal_dh = (start.robot if isinstance(start, GeometricModel) else start).dh_table().numpy()
+    robot = start.robot if isinstance(start, GeometricModel) else start
+    if opts.check_consistency:
+        check_consistency(meas, robot)
+    nominal_dh = robot.dh_table().numpy()
     model = _start_model(meas, start, method, opts)
     parallel = set(model.robot.parallel_links(opts.parallel_tol_deg))
     params = layout(model.robot, list(model.bases), list(model.tools), parallel, model.joints if method == "lm" else None)
@@ -400,7 +421,30 @@ def _identify(meas, start, method, options) -> IdentificationResult:
     if opts.outliers == "reject":
         fit.reject_outliers()
     _, J = fit.problem.jacobian()
-    return _report(fit, nominal_dh=nominal_dh, seconds=time.perf_counter() - t0, J=J.numpy())
+    result = _report(fit, nominal_dh=nominal_dh, seconds=time.perf_counter() - t0, J=J.numpy())
+    if not opts.accept_poor_fit:
+        _refuse_poor_fit(result, meas.source)
+    return result
+
+
+def _refuse_poor_fit(res: IdentificationResult, source: str) -> None:
+    """Raise :class:`PoorFitError` for a fit that stopped at the iteration limit or whose RMS
+    residual is beyond ``_POOR_FIT_BOUNDS``. A stall (no step lowers the cost) is a minimum
+    reached to rounding, not a failure."""
+    max_mm, max_deg = _POOR_FIT_BOUNDS[res.method]
+    rms = f"position RMS {res.rms_position_mm:.3g} mm" + ("" if res.rms_orientation_deg is None else f", orientation RMS {res.rms_orientation_deg:.3g}°")
+    bad_r = res.rms_orientation_deg is not None and res.rms_orientation_deg > max_deg
+    if res.status is Status.MAX_ITERATIONS:
+        found = f"stopped after {res.iterations} iterations without converging ({rms})"
+        causes = "data that do not belong to this robot (units, joint order or zeros, orientation convention) or many bad readings"
+    elif res.rms_position_mm > max_mm or bad_r:
+        found = f"leaves {rms}, beyond the {max_mm:g} mm and {max_deg:g}° that an arm and a tracker stay within"
+        causes = ("an orientation convention mix-up (quaternion order, Euler sequence, inverted rotations)" if bad_r and res.rms_position_mm <= max_mm
+                  else "wrong units, joint order or zeros, another robot, or many bad readings")
+    else:
+        return
+    raise PoorFitError(f"{source}: the '{res.method}' identification {found}; likely causes: {causes}; "
+                       "no model kept (--accept-poor-fit keeps it anyway)")
 
 
 # ----------------------------------------------------------------------------------------------
