@@ -217,3 +217,95 @@ def test_cli_export(tmp_path, hybrid, capsys):
     assert err.startswith("armcal: error:") and len(err.splitlines()) == 1
     assert armcal(["export", str(model), "--out", str(tmp_path / "nope"), "--target", "nope"]) == 2  # a fresh --out: an existing one is refused first
     assert "target 'nope'" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# Controller formats
+
+
+def _rz(q: float) -> np.ndarray:
+    c, s = math.cos(q), math.sin(q)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def _rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
+    """URDF rpy: R = Rz(yaw)·Ry(pitch)·Rx(roll), written out here, not taken from armcal."""
+    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
+    Rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    Ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    Rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = Rz @ Ry @ Rx
+    return T
+
+
+@pytest.fixture(scope="module")
+def ur_model(tmp_path_factory):
+    robot = load_robot("ur10")
+    meas, _ = simulate(robot, "realistic", 200, seed=9)
+    cal = Calibrator(robot, method="lm", identification={"joint_errors": "none"}).fit(meas)
+    path = tmp_path_factory.mktemp("ur") / "model"
+    cal.save(path)
+    return cal, path
+
+
+def test_ur_kinematics_chain_is_the_identified_skeleton(tmp_path, ur_model):
+    yaml = pytest.importorskip("yaml")
+    cal, model = ur_model
+    out = tmp_path / "ur"
+    assert armcal(["export", str(model), "--out", str(out), "--format", "ur-kinematics"]) == 0
+    doc = yaml.safe_load((out / "ur_kinematics.yaml").read_text())
+    kin = doc["kinematics"]
+    assert str(kin["hash"]).startswith("calib_")
+    names = ["shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3"]
+    robot = cal.geometric_.robot
+    assert not np.allclose(robot.dh_table().numpy(), load_robot("ur10").dh_table().numpy())  # really the identified table
+    for q in sample_joints(robot, 10, np.random.default_rng(10)):
+        T = np.eye(4)
+        for name, qi in zip(names, q):
+            e = kin[name]
+            O = _rpy(e["roll"], e["pitch"], e["yaw"])
+            O[:3, 3] = [e["x"], e["y"], e["z"]]
+            T = T @ O @ _rz(qi)
+        ref = forward_kinematics_naive(q, robot.dh_table().numpy(), robot.convention)  # T_base_flange, mm
+        assert np.abs(T[:3, 3] * 1000.0 - ref[:3, 3]).max() < 1e-6  # mm
+        assert np.abs(T[:3, :3] - ref[:3, :3]).max() < 1e-9
+
+
+def test_ur_kinematics_refuses_other_robots(tmp_path, hybrid, capsys):
+    model = tmp_path / "model"
+    hybrid.save(model)
+    assert armcal(["export", str(model), "--out", str(tmp_path / "x"), "--format", "ur-kinematics"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Universal Robots" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_dh_table_export(tmp_path, ur_model, hybrid, capsys):
+    import pandas as pd
+
+    cal, model = ur_model
+    out = tmp_path / "dh"
+    assert armcal(["export", str(model), "--out", str(out), "--format", "dh-table"]) == 0
+    printed = capsys.readouterr().out
+    assert "geometry only" in printed and "mm RMS" in printed
+    text = (out / "dh_table.csv").read_text()
+    assert text.startswith("# armcal") and "mm RMS" in text
+    df = pd.read_csv(out / "dh_table.csv", comment="#")
+    assert list(df.columns) == ["joint", "parameter", "unit", "nominal", "identified", "delta", "std"]
+    assert len(df) == 30
+    ident = cal.geometric_.robot.dh_table().numpy()
+    nom = load_robot("ur10").dh_table().numpy()
+    a2 = df[(df.joint == 2) & (df.parameter == "a")].iloc[0]
+    assert a2.unit == "mm" and a2.identified == pytest.approx(ident[1, 0]) and a2.nominal == pytest.approx(nom[1, 0])
+    assert a2.delta == pytest.approx(ident[1, 0] - nom[1, 0])
+    th3 = df[(df.joint == 3) & (df.parameter == "theta")].iloc[0]
+    assert th3.unit == "deg" and th3.identified == pytest.approx(math.degrees(ident[2, 3]))
+    stds = {p.name: p.std for p in cal.identification_.parameters if p.group == "kinematics" and p.status == "identified"}
+    assert a2["std"] == pytest.approx(stds["a2"])
+    assert df["std"].notna().sum() == len(stds)
+    # a network model: skeleton alone beside the full model, from the validation split
+    from armcal.export import accuracy_note
+
+    note = accuracy_note(hybrid)
+    assert "skeleton alone" in note and "full model" in note

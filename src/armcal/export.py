@@ -25,12 +25,34 @@ TorchScript file of the whole hybrid model.
   Calibrator's own forward model (:class:`armcal.learning.forward.HybridForward`), so it computes
   exactly what :meth:`~armcal.calibrator.Calibrator.predict` does; only the SVD layer's custom
   backward is left out (scripted, :func:`~armcal.geometry.rotations.special_procrustes` runs its
-  forward alone: inference needs nothing more).
+  forward alone: inference needs nothing more). The scripted module is frozen and optimised for
+  inference (:func:`torch.jit.freeze`), which keeps its numbers and removes per-call overhead.
+
+Controller formats (geometric only; each file states how much of the model's accuracy it keeps,
+:func:`accuracy_note`):
+
+* :func:`to_ur_kinematics` — the ``ur_description`` kinematics file the UR ROS drivers read through
+  ``kinematics_params`` (``kinematics:`` → ``shoulder … wrist_3`` with ``x, y, z`` m and
+  ``roll, pitch, yaw`` rad, plus ``hash``). Each entry is the joint origin of
+  :func:`urdf_joint_origins` (the same factorisation as the URDF export), with the last row's
+  ``Tz(d_n)`` moved in front of ``Rz(q_6)`` (they commute), so that ``wrist_3_link`` *is* armcal's
+  DH flange frame whenever the last row has no ``a``, ``alpha``, ``beta`` (a UR's). Frames:
+  the file's chain starts at ``base_link_inertia`` — ur_description's ``base_link`` rotated by
+  180° about z, the controller's ``base`` frame — which is armcal's robot base frame (DH frame 0),
+  so ``T_base_flange(q) = Π Trans·RPY·Rz(q_i)`` with no further transform (``T_base_link_base =
+  Rz(π)``). ur_description's ``wrist_3_link → flange → tool0`` rotations compose to the identity,
+  so ``tool0`` is armcal's flange; the measured target is ``T_flange_target`` of the model (not in
+  the file).
+* :func:`dh_table_rows` / :func:`write_dh_table` — a CSV DH table (nominal, identified, delta,
+  std of a, alpha, d, theta, beta per joint, mm / deg) to fill a controller's calibration screen.
 """
 
 from __future__ import annotations
 
 import copy
+import csv
+import hashlib
+import io
 import math
 import re
 import warnings
@@ -45,10 +67,18 @@ from armcal._io import atomic_path
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import matrix_to_rpy
 
-__all__ = ["to_urdf", "write_urdf", "urdf_joint_origins", "export_torchscript", "ExportedModel", "export_robot_toml", "export_model", "FORMATS"]
+__all__ = [
+    "to_urdf", "write_urdf", "urdf_joint_origins", "export_torchscript", "ExportedModel", "export_robot_toml", "export_model",
+    "ur_joint_origins", "to_ur_kinematics", "write_ur_kinematics", "dh_table_rows", "write_dh_table", "accuracy_note",
+    "stored_heldout", "FORMATS", "CONTROLLER_FORMATS",
+]
 
-FORMATS = ("urdf", "toml", "torchscript")
+FORMATS = ("urdf", "toml", "torchscript")  # what "all" writes
+CONTROLLER_FORMATS = ("ur-kinematics", "dh-table")  # named explicitly (ur-kinematics is for UR arms only)
 FILE_NAMES = {"urdf": "robot.urdf", "toml": "robot.toml", "torchscript": "model.pt"}
+CONTROLLER_FILE_NAMES = {"ur-kinematics": "ur_kinematics.yaml", "dh-table": "dh_table.csv"}
+UR_JOINTS = ("shoulder", "upper_arm", "forearm", "wrist_1", "wrist_2", "wrist_3")
+DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -221,6 +251,145 @@ def export_robot_toml(model, path, *, session=None, target=None) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------
+# Controller formats (geometric only)
+
+
+def _rms(rep) -> float | None:
+    try:
+        return float(rep["position_mm"]["rmse"])
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def accuracy_note(cal, heldout: dict | None = None) -> str:
+    """One line: the position RMS error (mm) of the skeleton alone — what a geometric export
+    keeps — beside the full model's, from the stored held-out scores (``model.json``'s
+    ``heldout``, written by ``calibrate --test``) and/or the validation split (``validation_``);
+    for a geometric model, its fit residual on the calibration data."""
+    parts = []
+    after = _rms((heldout or {}).get("after"))
+    if after is not None:
+        before = _rms(heldout.get("before"))
+        name = Path(str(heldout.get("data", "?"))).name
+        parts.append(f"held-out {name}: full model {after:.3f} mm RMS" + ("" if before is None else f" (uncalibrated {before:.3f} mm)"))
+    val = getattr(cal, "validation_", None) or {}
+    skel, full = _rms(val.get("skeleton")), _rms(val.get("networks"))
+    if skel is not None and full is not None:
+        if (cal.kept_ or {}).get("position") != "network":
+            full = skel  # the networks were not kept for position: the model is its skeleton there
+        parts.append(f"validation split (n={val.get('n', '?')}): skeleton alone {skel:.3f} mm RMS, full model {full:.3f} mm RMS")
+    elif cal.networks_ is None and cal.identification_ is not None:
+        parts.append(f"geometric model: the export keeps its accuracy (fit residual {cal.identification_.rms_position_mm:.3f} mm RMS)")
+    if not parts:
+        parts.append("no stored accuracy figures in this model")
+    note = "geometry only: " + "; ".join(parts)
+    if getattr(cal.geometric_, "joints", None) is not None:
+        note += "; the identified joint-error model (gear harmonics / compliance) is not in the file"
+    return note
+
+
+def ur_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarray]:
+    """:func:`urdf_joint_origins` with the last row's ``Tz(d_n)`` moved before ``Rz(q_n)`` (it
+    commutes with it): ``(origins, rest)``, ``rest`` the fixed transform (mm) from the last joint
+    frame (UR: ``wrist_3_link``) to the DH flange — the identity when the last row has no a, alpha
+    or beta, as on every UR."""
+    origins, flange = urdf_joint_origins(dh, convention)
+    dz = _np_trans(2, float(flange[2, 3]))  # flange = Tz(d_n)·(Tx(a_n)·Rx(α_n)·Ry(β_n) or I): its z offset is d_n
+    origins[-1] = origins[-1] @ dz
+    return origins, np.linalg.inv(dz) @ flange
+
+
+def _is_ur(cal) -> bool:
+    robots = [cal.geometric_.robot]
+    try:
+        robots.append(cal.nominal_robot())
+    except ArmcalError:
+        pass
+    return any(r.configuration == "ur" for r in robots) and cal.geometric_.robot.n_joints == 6
+
+
+def to_ur_kinematics(cal, heldout: dict | None = None) -> str:
+    """The ``ur_description`` kinematics YAML of a fitted Calibrator's skeleton (see the module
+    docstring for its frames): chaining ``Trans(x, y, z)·RPY(roll, pitch, yaw)·Rz(q_i)`` over
+    ``shoulder … wrist_3`` from ``base_link_inertia`` (= armcal's robot base) gives armcal's
+    ``T_base_flange(q)`` in m. Raises ArmcalError for a robot that is not a UR."""
+    geo = cal.geometric_
+    if not _is_ur(cal):
+        raise ArmcalError(f"the ur-kinematics format is for Universal Robots arms; this model's robot {geo.robot.name!r} is not one (use --format urdf or dh-table)")
+    robot = geo.robot
+    origins, rest = ur_joint_origins(robot.dh_table(), robot.convention)
+    rows = []
+    for name, O in zip(UR_JOINTS, origins):
+        xyz = O[:3, 3] / 1000.0  # mm → m
+        rpy = matrix_to_rpy(torch.as_tensor(O[:3, :3])).numpy()
+        rows.append((name, dict(zip(("x", "y", "z", "roll", "pitch", "yaw"), (*xyz, *rpy)))))
+    digest = hashlib.sha1(repr([sorted(v.items()) for _, v in rows]).encode()).hexdigest()[:20]
+    fixed = "identity" if np.allclose(rest, np.eye(4), atol=1e-12) else f"T = {np.array2string(rest, precision=9, separator=',').replace(chr(10), '')} (mm)"
+    lines = [
+        f"# written by armcal: identified kinematics of {robot.name} ({robot.convention} DH) for ur_description's kinematics_params.",
+        "# Chain Trans(x,y,z)·RPY(roll,pitch,yaw)·Rz(q_i) from base_link_inertia (= the controller's base = armcal's robot base,",
+        "# base_link rotated 180° about z); lengths m, angles rad; joint values are armcal's q (DH theta folded in).",
+        f"# wrist_3_link → armcal's DH flange: {fixed}; the measured target (T_flange_target) is not in this file.",
+        f"# {accuracy_note(cal, heldout)}.",
+        "kinematics:",
+    ]
+    for name, v in rows:
+        lines.append(f"  {name}:")
+        lines += [f"    {k}: {_num(x)}" for k, x in v.items()]
+    lines.append(f'  hash: "calib_{digest}"')
+    return "\n".join(lines) + "\n"
+
+
+def write_ur_kinematics(cal, path, heldout: dict | None = None) -> Path:
+    """Write :func:`to_ur_kinematics` to ``path`` atomically; returns the path."""
+    text = to_ur_kinematics(cal, heldout)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+    return path
+
+
+def dh_table_rows(cal) -> list[dict]:
+    """One row per joint and DH parameter: ``joint, parameter, unit, nominal, identified, delta,
+    std`` (mm or deg; std from the identification's parameter table, empty where the parameter
+    was held fixed or has no statistics). Nominal is :meth:`Calibrator.nominal_robot`'s table."""
+    robot = cal.geometric_.robot
+    ident = robot.dh_table().numpy()
+    try:
+        nominal = cal.nominal_robot().dh_table().numpy()
+    except ArmcalError:
+        nominal = np.full_like(ident, np.nan)
+    stds = {}
+    for p in getattr(cal.identification_, "parameters", None) or []:
+        if p.group == "kinematics" and p.status == "identified" and p.std is not None:
+            stds[p.name] = p.std
+    rows = []
+    for i in range(robot.n_joints):
+        for c, name in enumerate(DH_COLUMNS):
+            scale, unit = (1.0, "mm") if name in ("a", "d") else (180.0 / math.pi, "deg")
+            nom, val = nominal[i, c] * scale, ident[i, c] * scale
+            rows.append({"joint": i + 1, "parameter": name, "unit": unit, "nominal": nom, "identified": val, "delta": val - nom, "std": stds.get(f"{name}{i + 1}")})
+    return rows
+
+
+def write_dh_table(cal, path, heldout: dict | None = None) -> Path:
+    """Write :func:`dh_table_rows` as CSV (``#`` comment header: robot, convention, accuracy kept)."""
+    robot = cal.geometric_.robot
+    buf = io.StringIO()
+    buf.write(f"# armcal identified DH table of {robot.name} ({robot.convention} DH, Hayati beta on parallel links); lengths mm, angles deg\n")
+    buf.write(f"# {accuracy_note(cal, heldout)}\n")
+    fields_ = ("joint", "parameter", "unit", "nominal", "identified", "delta", "std")
+    w = csv.DictWriter(buf, fieldnames=fields_, lineterminator="\n")
+    w.writeheader()
+    for r in dh_table_rows(cal):
+        w.writerow({k: ("" if r[k] is None else (repr(float(r[k])) if isinstance(r[k], float) else r[k])) for k in fields_})
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(buf.getvalue())
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
 # TorchScript
 
 
@@ -278,24 +447,44 @@ def export_torchscript(cal, path, *, target=None, session=None) -> Path:
     return path
 
 
-def export_model(model, out_dir, formats=FORMATS, *, target=None, session=None) -> dict[str, Path]:
-    """Write the chosen ``formats`` (of :data:`FORMATS`) of a model into ``out_dir``.
+def stored_heldout(model_dir) -> dict | None:
+    """The ``heldout`` entry of a model directory's ``model.json`` (``calibrate --test``), or None."""
+    from armcal.data.modelstore import read_model_dir
 
-    Files: ``robot.urdf`` (with a ``world`` link when ``session`` is given), ``robot.toml`` and
-    ``model.pt`` (TorchScript; tracker frame when ``session`` is given). Returns format → path.
+    heldout = read_model_dir(model_dir)[1].get("heldout")
+    return heldout if isinstance(heldout, dict) else None
+
+
+def export_model(model, out_dir, formats=FORMATS, *, target=None, session=None, heldout: dict | None = None) -> dict[str, Path]:
+    """Write the chosen ``formats`` (of :data:`FORMATS` and :data:`CONTROLLER_FORMATS`) of a
+    model into ``out_dir``.
+
+    Files: ``robot.urdf`` (with a ``world`` link when ``session`` is given), ``robot.toml``,
+    ``model.pt`` (TorchScript; tracker frame when ``session`` is given), ``ur_kinematics.yaml``
+    and ``dh_table.csv``. ``heldout``: the stored held-out scores quoted in the controller files
+    (read from ``model.json`` when ``model`` is a directory). Returns format → path.
     """
     from armcal.calibrator import Calibrator, load
 
-    bad = [f for f in formats if f not in FORMATS]
+    known = FORMATS + CONTROLLER_FORMATS
+    bad = [f for f in formats if f not in known]
     if bad:
-        raise ArmcalError(f"unknown export format(s) {', '.join(bad)}: expected {', '.join(FORMATS)} or all")
+        raise ArmcalError(f"unknown export format(s) {', '.join(bad)}: expected {', '.join(known)} or all")
+    if not isinstance(model, Calibrator):
+        heldout = stored_heldout(model) if heldout is None else heldout
     cal = model if isinstance(model, Calibrator) else load(model)
+    if "ur-kinematics" in formats:
+        to_ur_kinematics(cal)  # refuse a non-UR model before writing anything
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = {}
     for f in formats:
-        p = out / FILE_NAMES[f]
-        if f == "urdf":
+        p = out / {**FILE_NAMES, **CONTROLLER_FILE_NAMES}[f]
+        if f == "ur-kinematics":
+            write_ur_kinematics(cal, p, heldout)
+        elif f == "dh-table":
+            write_dh_table(cal, p, heldout)
+        elif f == "urdf":
             write_urdf(cal, p, target, session=session)
         elif f == "toml":
             export_robot_toml(cal, p, session=session, target=target)

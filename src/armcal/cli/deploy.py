@@ -4,7 +4,7 @@ and :mod:`armcal.export` (parsing only; heavy imports happen inside the commands
 ::
 
     armcal compensate MODEL_DIR TARGETS --out FILE [--joints] [--joint-units deg|rad] [--session S]
-    armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|all]
+    armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|ur-kinematics|dh-table|all]
 
 ``compensate`` prints one summary line (met / refused by reason / worst residual); its exit status
 is 0 whether or not rows were refused (the ``status`` column says which), 2 for bad input.
@@ -49,7 +49,7 @@ def cmd_compensate(args) -> int:
 
 
 def cmd_export(args) -> int:
-    from armcal.export import FORMATS, export_model
+    from armcal.export import CONTROLLER_FORMATS, FORMATS, accuracy_note, export_model, stored_heldout, to_ur_kinematics
 
     from pathlib import Path
 
@@ -60,11 +60,16 @@ def cmd_export(args) -> int:
     for kind, name, frames in (("target", args.target, cal.geometric_.tools), ("session", args.session, cal.geometric_.bases)):
         if name is not None and str(name) not in frames:
             raise ArmcalError(f"{kind} {name!r} is not in the model (it has {', '.join(frames)}); pick one of those")
+    if args.format == "ur-kinematics":
+        to_ur_kinematics(cal)  # a non-UR model is refused before the output is checked
     check_out(args, "export", args.model)
     formats = FORMATS if args.format == "all" else (args.format,)
+    heldout = stored_heldout(args.model)
     with output_dir(args.out, "export") as tmp:
-        written = {f: Path(args.out) / p.name for f, p in export_model(cal, tmp, formats, target=args.target, session=args.session).items()}
+        written = {f: Path(args.out) / p.name for f, p in export_model(cal, tmp, formats, target=args.target, session=args.session, heldout=heldout).items()}
     print("wrote " + ", ".join(f"{f} {p}" for f, p in written.items()))
+    if any(f in CONTROLLER_FORMATS for f in formats):
+        print(accuracy_note(cal, heldout))
     return 0
 
 
@@ -85,7 +90,8 @@ def register(sub) -> None:
     p = sub.add_parser("export", help="write a model as URDF, robot TOML and/or a standalone TorchScript file")
     p.add_argument("model", help="model directory")
     p.add_argument("--out", required=True, help="directory to write robot.urdf, robot.toml, model.pt into")
-    p.add_argument("--format", choices=("urdf", "toml", "torchscript", "all"), default="all")
+    p.add_argument("--format", choices=("urdf", "toml", "torchscript", "ur-kinematics", "dh-table", "all"), default="all",
+                   help="all: urdf, toml and torchscript; ur-kinematics: ur_kinematics.yaml for the UR ROS drivers (UR arms only); dh-table: dh_table.csv")
     p.add_argument("--target", default=None, help="tool frame to export (default the model's first)")
     p.add_argument("--session", default=None, help="also export this session's base frame (URDF world link; TorchScript in the tracker frame)")
     force_opt(p)
