@@ -55,10 +55,13 @@ def _connect(psycopg, port: int, dbname: str):
         yield cur
 
 
-def _run(cmd, what: str) -> None:
+def _run(cmd, what: str, log: Path | None = None) -> None:
     done = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, timeout=60)
     if done.returncode != 0:
-        pytest.fail(f"{what} failed ({done.returncode}): {done.stderr.strip() or done.stdout.strip()}")
+        said = done.stderr.strip() or done.stdout.strip()
+        if log is not None and log.is_file():
+            said += " | server log: " + " / ".join(log.read_text(errors="replace").strip().splitlines()[-5:])
+        pytest.fail(f"{what} failed ({done.returncode}): {said}")
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +87,7 @@ def server():
     options = f"-c listen_addresses=127.0.0.1 -p {port} -k {root} -c fsync=off -c max_connections=50"
     try:
         _run([*as_owner, initdb, "-D", data, "-U", "armcal", "--auth=trust", "-E", "UTF8", "--no-sync"], "initdb")
-        _run([*as_owner, pg_ctl, "-D", data, "-l", root / "server.log", "-o", options, "-w", "-t", "30", "start"], f"pg_ctl start (log: {root / 'server.log'})")
+        _run([*as_owner, pg_ctl, "-D", data, "-l", root / "server.log", "-o", options, "-w", "-t", "30", "start"], "pg_ctl start", root / "server.log")
         with _connect(psycopg, port, "postgres") as cur:
             cur.execute("CREATE DATABASE tune")
         connect = functools.partial(_connect, psycopg, port, "tune")
@@ -132,30 +135,28 @@ def test_two_workers_share_a_study_then_one_resumes(server, data_file, tmp_path)
     assert len({tuple(sorted(t.params.items())) for t in trials}) == 5  # every sampler drew its own points
 
 
-def _fitting(connect, study):
-    """Number of a trial of ``study`` that is RUNNING, has beaten once and has drawn all its
-    parameters (so it is training), or None."""
+def _first_trial_fitting(connect, study) -> bool:
+    """Whether trial 0 of ``study`` is RUNNING, has beaten once and has drawn all its parameters:
+    it is fitting, for seconds (its LM fits choose the joint-error model the later trials reuse)."""
     with connect() as cur:
         cur.execute(
             "SELECT t.number FROM trials t JOIN studies s USING (study_id) JOIN trial_heartbeats h USING (trial_id)"
-            " WHERE s.study_name = %s AND t.state = 'RUNNING' AND (SELECT count(*) FROM trial_params p WHERE p.trial_id = t.trial_id) = %s",
+            " WHERE s.study_name = %s AND t.number = 0 AND t.state = 'RUNNING' AND (SELECT count(*) FROM trial_params p WHERE p.trial_id = t.trial_id) = %s",
             (study, len(SEARCH_SPACE)),
         )
-        row = cur.fetchone()
-    return None if row is None else int(row[0])
+        return cur.fetchone() is not None
 
 
 def test_a_worker_killed_in_mid_trial_leaves_it_failed_and_the_next_run_goes_on(server, data_file, tmp_path):
     connect, url = server
     proc = _worker(data_file, url, "killed", 0, 3, tmp_path / "out0")
     try:
-        deadline, killed = time.monotonic() + 120, None
-        while killed is None:
+        deadline = time.monotonic() + 120
+        while not _first_trial_fitting(connect, "killed"):
             if proc.poll() is not None:
                 pytest.fail(f"the worker ended before a trial could be caught running: {proc.communicate()[1]}")
             if time.monotonic() > deadline:
-                pytest.fail("no trial of the worker was seen training (running, with a heartbeat) within 120 s")
-            killed = _fitting(connect, "killed")
+                pytest.fail("the worker's first trial was not seen fitting (running, with a heartbeat) within 120 s")
             time.sleep(0.05)
         proc.send_signal(signal.SIGKILL)
         proc.communicate(timeout=60)
@@ -163,13 +164,13 @@ def test_a_worker_killed_in_mid_trial_leaves_it_failed_and_the_next_run_goes_on(
         if proc.poll() is None:
             proc.kill()
             proc.communicate(timeout=60)
-    before = _states(connect, "killed")
-    assert before.get("RUNNING") == 1  # nothing else will ever finish it
+    killed = 0
+    assert _states(connect, "killed") == {"RUNNING": 1}  # and nothing else would ever finish it
     time.sleep(2.5)  # past the resumed run's grace period (2 heartbeats of 1 s)
 
     res = tune(read_measurements(data_file), ROBOT, trials=1, storage=url, study_name="killed", out_dir=tmp_path / "resumed", seed=4, worker=1, max_epochs=2, heartbeat_s=1)
     after = _states(connect, "killed")
-    assert after == {"FAIL": 1, "COMPLETE": before.get("COMPLETE", 0) + 1}
+    assert after == {"FAIL": 1, "COMPLETE": 1}
     assert res.n_trials == after["COMPLETE"]
     trials = {t.number: t for t in optuna.load_study(study_name="killed", storage=url).trials}
     assert trials[killed].state == optuna.trial.TrialState.FAIL
