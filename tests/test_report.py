@@ -227,3 +227,173 @@ def test_report_of_a_geometric_model_with_a_given_nominal(tmp_path):
     fixed = dom.tables.get("fixed")
     assert fixed is None or fixed[0] == ["parameter", "group", "reason"]
     assert len(dom.images) == 3  # no training curves for a geometric model
+
+
+# --------------------------------------------------------------------------- the certificate
+
+from armcal.experiments.certificate import META_KEYS, MetaError, check_meta, format_value, independence, read_meta, verdict  # noqa: E402
+from armcal.experiments.report import iso_tables  # noqa: E402
+
+META_TOML = """
+customer = "ACME Robotics"
+robot_model = "TX2-90L"
+robot_serial = "SN-TX2-777"
+controller = "CS9"
+instrument = "Leica AT960"
+instrument_serial = "LT-4242"
+operator = "A. Operator"
+place = "Hall 4"
+temperature_c = 20.5
+measurement_date = 2026-12-14
+calibration_date = "2026-12-15"
+"""
+
+
+def _pdf_tool(name: str) -> str:
+    exe = shutil.which(name)
+    if exe is None:
+        pytest.fail(f"{name} (Debian package poppler-utils) is not installed: run make test (scripts/install-chromium.sh installs it)")
+    return exe
+
+
+def test_format_value_and_verdict_by_hand():
+    assert format_value(0.123456) == "0.1235" and format_value(12) == "12.0000"
+    assert format_value(None) == "–" and format_value(float("nan")) == "–"
+    assert verdict(0.5, 0.5) == "PASS" and verdict(0.50001, 0.5) == "FAIL" and verdict(None, 0.5) == "–"
+
+
+def test_meta_file_keys_and_errors(tmp_path):
+    f = tmp_path / "meta.toml"
+    f.write_text(META_TOML, encoding="utf-8")
+    meta = read_meta(f)
+    assert list(meta) == list(META_KEYS)  # every key, in the certificate's order
+    assert check_meta(meta) == meta  # checking twice gives the same
+    f.write_text('robot_serial = "x"\nserial = "y"\n', encoding="utf-8")
+    with pytest.raises(MetaError, match=r"unknown key\(s\) 'serial'; valid keys: customer, robot_model, robot_serial"):
+        read_meta(f)
+    f.write_text('temperature_c = "warm"\n', encoding="utf-8")
+    with pytest.raises(MetaError, match="temperature_c must be a number"):
+        read_meta(f)
+    f.write_text("customer = \n", encoding="utf-8")
+    with pytest.raises(MetaError, match="not a valid TOML file"):
+        read_meta(f)
+
+
+def test_independence_by_hash_and_poses(tmp_path):
+    import hashlib
+
+    meas, _ = simulate("ur10", "realistic", 20, seed=3)
+    path = tmp_path / "d.csv"
+    write_measurements(meas, path)
+    sha = hashlib.sha256(path.read_bytes()).hexdigest()
+    assert independence({"provenance": {"data_sha256": sha}}, meas, path)["status"] == "in-sample"
+    assert independence({"provenance": {"data": {"sha256": sha.upper()}}}, meas, path)["status"] == "in-sample"
+    assert independence({"provenance": {"data_sha256": "0" * 64}}, meas, path)["status"] == "held-out"
+    assert independence({}, meas, path)["status"] == "unverified"
+    assert independence({}, meas, path, train=read_measurements(path))["status"] == "in-sample"
+    test, _ = simulate("ur10", "realistic", 20, seed=4)
+    ind = independence({}, test, None, train=meas)
+    assert ind["status"] == "held-out" and ind["shared"] == 0
+
+
+def test_iso_tables_follow_iso9283():
+    from armcal.iso9283 import pose_characteristics
+
+    rng = np.random.default_rng(0)
+    P = np.array([1.0, 2.0, 3.0]) + 0.01 * rng.standard_normal((5, 3))
+    r = pose_characteristics([1.0, 2.0, 2.9], P)
+    t = iso_tables({"": {"P1": r}}, tolerance_mm=0.05)
+    row = t["tables"][""][0]
+    assert t["header"][:3] == ["pose", "n", "AP_P mm"] and t["header"][-1] == "AP_P verdict"
+    assert row[:3] == ["P1", 5, f"{r.AP_P:.4f}"] and row[6] == f"{r.RP_l:.4f}" and row[-1] == ("PASS" if r.AP_P <= 0.05 else "FAIL")
+    assert row[7] == "–"  # no orientation
+
+
+@pytest.fixture(scope="module")
+def certificate(tmp_path_factory):
+    """A small campaign on a virtual TX2-90L: calibration file, held-out file of the same arm,
+    an ISO 9283 cube test with compensated commands, the metadata; the certificate as PDF."""
+    from armcal.iso9283 import cube_test
+    from armcal.simulate import play
+
+    tmp = tmp_path_factory.mktemp("certificate")
+    meas, truth = simulate("staubli_tx2_90l", "realistic", 150, seed=5)
+    test_q = simulate("staubli_tx2_90l", "realistic", 60, seed=6)[0].q
+    held = play(truth, test_q, session=truth.sessions[0], target=truth.targets[0], seed=7)
+    write_measurements(meas, tmp / "train.csv")
+    write_measurements(held, tmp / "test.csv")
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(meas)
+    cal.save(tmp / "model")
+    cube_test(truth, cal, cycles=3, seed=1).to_csv(tmp / "iso.csv", index=False)
+    (tmp / "meta.toml").write_text(META_TOML, encoding="utf-8")
+    return tmp
+
+
+def _report(tmp, data, out, *extra):
+    buf, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+        rc = main(["report", str(tmp / "model"), str(tmp / data), "--out", str(tmp / out), *extra])
+    return rc, buf.getvalue(), err.getvalue()
+
+
+def test_certificate_pdf_in_chromium(certificate):
+    _chromium()
+    pdfinfo, pdftotext = _pdf_tool("pdfinfo"), _pdf_tool("pdftotext")
+    tmp = certificate
+    rc, out, err = _report(tmp, "test.csv", "cert", "--meta", str(tmp / "meta.toml"), "--iso9283", str(tmp / "iso.csv"),
+                           "--tolerance-mm", "0.8", "--train", str(tmp / "train.csv"), "--pdf")
+    assert rc == 0, err
+    pdf = tmp / "cert" / "report.pdf"
+    info = subprocess.run([pdfinfo, str(pdf)], capture_output=True, text=True, check=True).stdout
+    pages = int(re.search(r"^Pages:\s+(\d+)", info, re.M).group(1))
+    assert pages > 0 and "A4" in info
+    text = subprocess.run([pdftotext, "-layout", str(pdf), "-"], capture_output=True, text=True, check=True).stdout
+    assert "SN-TX2-777" in text and "LT-4242" in text and "ACME Robotics" in text
+    assert re.search(r"Overall: (PASS|FAIL)", text)
+    assert "IN-SAMPLE" not in text and "held out from the calibration" in text
+
+    dom = _parse((tmp / "cert" / "report.html").read_text(encoding="utf-8"))
+    from armcal.calibrator import load
+
+    p95 = load(tmp / "model").score(read_measurements(tmp / "test.csv"))["position_mm"]["p95"]
+    v = dom.tables["verdicts"]
+    assert v[1][2] == f"{p95:.4f}" and v[1][4] == ("PASS" if p95 <= 0.8 else "FAIL")
+    assert [r[0] for r in v[1:]] == ["held-out p95 position error", "ISO 9283 AP_P, nominal commands", "ISO 9283 AP_P, compensated commands"]
+    overall = "PASS" if v[1][4] == v[3][4] == "PASS" else "FAIL"
+    assert f"Overall: {overall}" in text
+    iso = dom.tables["iso9283"]
+    assert len(iso) == 2 * 6  # two command groups, a header and five poses each
+    assert len(dom.tables["certificate"]) == 1 + len(META_KEYS)
+
+
+def test_certificate_says_in_sample(certificate):
+    tmp = certificate
+    rc, _, err = _report(tmp, "train.csv", "insample", "--train", str(tmp / "train.csv"), "--tolerance-mm", "1")
+    assert rc == 0, err
+    text = (tmp / "insample" / "report.html").read_text(encoding="utf-8")
+    dom = _parse(text)
+    assert 'class="warning" id="in-sample">IN-SAMPLE' in text
+    assert text.index("IN-SAMPLE") < text.index('id="errors"')  # at the top
+    assert [r[0] for r in dom.tables["errors"][1:]] == ["before: frames only", "after: lm (in-sample)"]
+    assert dom.tables["verdicts"][1][-1] == "–"  # no held-out scores in the model: no verdict
+    assert "NOT ISSUED" in text
+
+
+def test_report_meta_errors_are_one_line(certificate, tmp_path):
+    tmp = certificate
+    bad = tmp_path / "bad.toml"
+    bad.write_text("customer = [1,\n", encoding="utf-8")
+    rc, _, err = _report(tmp, "test.csv", "x1", "--meta", str(bad))
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "not a valid TOML" in err
+    bad.write_text('serial_number = "1"\n', encoding="utf-8")
+    rc, _, err = _report(tmp, "test.csv", "x2", "--meta", str(bad))
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "valid keys: " + ", ".join(META_KEYS) in err
+    assert not (tmp / "x1").exists() and not (tmp / "x2").exists()
+
+
+def test_report_help_names_the_meta_keys(capsys):
+    with pytest.raises(SystemExit):
+        main(["report", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    for key in META_KEYS:
+        assert key in help_text

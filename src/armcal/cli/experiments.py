@@ -133,11 +133,24 @@ def cmd_report(args) -> int:
 
     from pathlib import Path
 
-    check_out(args, "report", args.model, args.data, args.robot)
+    from armcal.experiments.certificate import find_chromium, read_meta
+
+    check_out(args, "report", args.model, args.data, args.robot, args.meta, args.iso9283, args.train)
+    meta = None if args.meta is None else read_meta(args.meta)  # a bad file fails before any work
+    if args.pdf:
+        find_chromium()
     data = read_data(args, args.data)
+    train = None if args.train is None else read_data(args, args.train)
+    iso = None
+    if args.iso9283 is not None:
+        from armcal.calibrator import load
+        from armcal.iso9283 import iso9283_report, read_cycles
+
+        iso = iso9283_report(read_cycles(args.iso9283), load(args.model).geometric_, source=str(args.iso9283))
     with output_dir(args.out, "report") as tmp:
-        page = build_report(args.model, data, tmp, robot=args.robot, refit_base=args.refit_base)
-    print(f"wrote {Path(args.out) / page.name}")
+        page = build_report(args.model, data, tmp, robot=args.robot, refit_base=args.refit_base, meta=meta, iso9283=iso,
+                            iso9283_source=Path(args.iso9283).name if args.iso9283 else "", tolerance_mm=args.tolerance_mm, data_path=args.data, train=train, pdf=args.pdf)
+    print(f"wrote {Path(args.out) / page.name}" + (f" and {Path(args.out) / 'report.pdf'}" if args.pdf else ""))
     return 0
 
 
@@ -194,12 +207,24 @@ def register(sub) -> None:
     force_opt(p)
     p.set_defaults(func=cmd_experiment)
 
-    p = sub.add_parser("report", help="one self-contained HTML page on a model and a data set (figures embedded)")
+    from armcal.experiments.certificate import META_KEYS
+
+    p = sub.add_parser(
+        "report",
+        help="one self-contained HTML page on a model and a data set (figures embedded); with --meta a calibration certificate, --pdf on A4",
+        epilog=f"--meta TOML keys (all optional, strings unless said): {', '.join(META_KEYS)}; temperature_c a number (°C), the dates TOML dates "
+        "or strings. Unknown keys are refused. Example and the certificate's contents: docs/certificate.md.",
+    )
     p.add_argument("model", metavar="MODEL_DIR", help="model directory written by armcal calibrate")
-    p.add_argument("data", metavar="DATA", help="measurement file to evaluate on")
+    p.add_argument("data", metavar="DATA", help="measurement file to evaluate on (held out from the calibration data, or the page says it is in-sample)")
     p.add_argument("--robot", default=None, help="nominal robot for the 'before' row (default: rebuilt from the model's identification report, else the model's robot)")
     p.add_argument("--refit-base", action="store_true", help="register the model's base frame on DATA first (a new tracker placement)")
-    p.add_argument("--out", required=True, help="output directory (report.html and the PNGs)")
+    p.add_argument("--meta", metavar="TOML", default=None, help="the certificate's metadata: customer, robot model and serial, controller, instrument and serial, operator, place, temperature, dates (keys below)")
+    p.add_argument("--iso9283", metavar="FILE", default=None, help="ISO 9283 cycles file (armcal simulate --protocol iso9283): AP and RP tables, attained poses mapped with the model's base frames")
+    p.add_argument("--tolerance-mm", type=float, default=None, metavar="T", help="pass/fail verdicts: held-out p95 position error and every AP_P (with --iso9283) must be at most T mm")
+    p.add_argument("--train", metavar="FILE", default=None, help="the calibration data: DATA poses also in it mark the figures in-sample (the model's data SHA-256 is compared in any case)")
+    p.add_argument("--pdf", action="store_true", help="also print report.pdf (A4) with headless Chromium (/usr/bin/chromium)")
+    p.add_argument("--out", required=True, help="output directory (report.html, the PNGs, report.pdf)")
     force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_report)

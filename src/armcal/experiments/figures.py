@@ -7,7 +7,10 @@ learning-rate search.
 * :func:`training_curves_comparison` — Fig. 10, one stage's validation loss of several methods;
 * :func:`lr_objective_plot` — Fig. 12, position vs orientation learning rate of each tuning
   trial coloured by the objective;
-* :func:`worst_poses_plot` — the largest per-pose errors and where they sit.
+* :func:`worst_poses_plot` — the largest per-pose errors and where they sit;
+* :func:`error_cdf` — the sorted cumulative distribution of per-pose errors (p95, tolerance);
+* :func:`error_versus` — per-pose errors against a physical quantity (distance from the base, a
+  joint angle), the worst poses labelled.
 
 Every function draws on its own :class:`matplotlib.figure.Figure` with the Agg canvas — pyplot
 is never touched, so nothing needs a display, the global backend is left alone and no figure
@@ -33,6 +36,8 @@ __all__ = [
     "training_curves_comparison",
     "lr_objective_plot",
     "worst_poses_plot",
+    "error_cdf",
+    "error_versus",
 ]
 
 DPI = 120
@@ -411,4 +416,89 @@ def worst_poses_plot(errors, path, *, unit: str, title: str = "Largest per-pose 
     ax.set_title(title)
     ax.grid(axis="y", alpha=0.3)
     ax.legend(loc="upper right", fontsize="small")
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------- report figures
+
+
+def error_cdf(errors: dict, path, *, unit: str, title: str, tolerance: float | None = None) -> Path:
+    """The sorted cumulative distribution of each array of per-pose errors (fraction of poses
+    with an error up to x), with each one's 95th percentile marked and an optional tolerance.
+
+    Args:
+        errors: ``{label: (N,) per-pose errors}``, e.g. before / after.
+        path: output ``.png`` path.
+        unit: unit of the errors.
+        title: figure title.
+        tolerance: a vertical line at this error (same unit), or None.
+    Returns:
+        the PNG path.
+    """
+    path = _png_path(path)
+    if not isinstance(errors, dict) or not errors:
+        raise ArmcalError("error_cdf: expected a non-empty dict {label: errors}")
+    fig = _figure(7.0, 3.4)
+    ax = fig.add_subplot()
+    for i, (name, values) in enumerate(errors.items()):
+        e = np.sort(_errors(values, f"error_cdf[{name!r}]"))
+        color = _COLORS[(3, 0, 2, 1)[i % 4]]
+        frac = np.arange(1, len(e) + 1) / len(e)
+        p95 = float(np.percentile(e, 95))
+        ax.step(e, frac, where="post", color=color, label=f"{name}: p95 {p95:.4f} {unit}")
+        ax.plot([p95], [0.95], marker="o", color=color, markersize=4)
+    ax.axhline(0.95, color="gray", linestyle=":", linewidth=1.0)
+    if tolerance is not None:
+        ax.axvline(float(tolerance), color="black", linestyle="--", linewidth=1.0, label=f"tolerance {float(tolerance):.4f} {unit}")
+    ax.set_xlim(left=0.0)
+    ax.set_ylim(0.0, 1.02)
+    ax.set_xlabel(_label(unit))
+    ax.set_ylabel("fraction of poses")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize="small")
+    return _save(fig, path)
+
+
+def error_versus(x, errors: dict, path, *, xlabel: str, unit: str, title: str, k_labels: int = 5, labels=None) -> Path:
+    """Per-pose errors against a physical quantity ``x`` (e.g. the distance of the measured
+    point from the robot base in mm), one scatter per array; the ``k_labels`` largest errors of
+    the last array are labelled with ``labels`` (e.g. 1-based data rows).
+
+    Args:
+        x: (N,) the quantity of each pose.
+        errors: ``{label: (N,) per-pose errors}``.
+        path: output ``.png`` path.
+        xlabel: the x axis label, with its unit.
+        unit: unit of the errors.
+        title: figure title.
+        k_labels: how many of the largest errors to label.
+        labels: (N,) names of the poses; default the 1-based index.
+    Returns:
+        the PNG path.
+    """
+    path = _png_path(path)
+    xv = np.asarray(x, dtype=np.float64)
+    if xv.ndim != 1 or not np.isfinite(xv).all():
+        raise ArmcalError(f"error_versus: x must be a 1-D array of finite values, found shape {xv.shape}")
+    if not isinstance(errors, dict) or not errors:
+        raise ArmcalError("error_versus: expected a non-empty dict {label: errors}")
+    fig = _figure(7.0, 3.4)
+    ax = fig.add_subplot()
+    ms = 8 if len(xv) < 2000 else 2
+    e = None
+    for i, (name, values) in enumerate(errors.items()):
+        e = _errors(values, f"error_versus[{name!r}]")
+        if len(e) != len(xv):
+            raise ArmcalError(f"error_versus: {len(e)} errors for {len(xv)} values of x; give one error per pose")
+        ax.scatter(xv, e, s=ms, color=_COLORS[(3, 0, 2, 1)[i % 4]], alpha=0.6, label=str(name))
+    names = [str(i + 1) for i in range(len(xv))] if labels is None else [str(v) for v in labels]
+    for i in np.argsort(-e, kind="stable")[: max(0, int(k_labels))]:
+        ax.annotate(names[i], (xv[i], e[i]), textcoords="offset points", xytext=(3, 3), fontsize="x-small")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(_label(unit))
+    ax.set_ylim(bottom=0.0)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small", markerscale=2)
     return _save(fig, path)
