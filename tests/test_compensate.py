@@ -308,7 +308,7 @@ def test_settings_validate_reject_unknown_keys_and_round_trip():
     c = CompensationSettings.from_dict({"ik_seeds": seeds, "tol_mm": 1e-3})
     assert c.ik_seeds == ((0.0,) * 6, (0.0, 0.0, 0.5, 0.0, 0.0, 0.0))
     assert CompensationSettings.from_dict(c.to_dict()) == c
-    assert tuple(x.value for x in Status) == STATUSES == ("ok", "unreachable", "joint_limits", "branch_change", "not_converged")
+    assert tuple(x.value for x in Status) == STATUSES == ("ok", "unreachable", "joint_limits", "branch_change", "not_converged", "configuration_change")
 
 
 def test_keyword_options_and_settings_object_agree(lm_cal, robot):
@@ -367,11 +367,11 @@ def test_write_compensation(tmp_path, hybrid_cal, robot):
     out = tmp_path / "comp.csv"
     write_compensation(res, out, extra=pd.DataFrame({"id": [10, 11, 12, 13]}))
     df = pd.read_csv(out)
-    assert list(df.columns) == ["id", "q1", "q2", "q3", "q4", "q5", "q6", "status", "reason", "residual_mm", "residual_deg", "session", "target"]
+    assert list(df.columns) == ["id", "q1", "q2", "q3", "q4", "q5", "q6", "status", "reason", "solver_residual_mm", "solver_residual_deg", "configuration", "orientation_source", "session", "target"]
     assert list(df["id"]) == [10, 11, 12, 13]
     np.testing.assert_allclose(df.loc[[0, 2, 3], ["q1", "q2", "q3", "q4", "q5", "q6"]].to_numpy(), np.degrees(res.q[[0, 2, 3]]), atol=1e-9)
     assert df.loc[1, ["q1", "q6"]].isna().all() and df.loc[1, "status"] == "unreachable"
-    assert (df["residual_mm"].fillna(0) < 1e-4).all()
+    assert (df["solver_residual_mm"].fillna(0) < 1e-4).all()
 
 
 @pytest.fixture(scope="module")

@@ -78,6 +78,7 @@ from armcal.errors import ArmcalError, DataError
 from armcal.geometry.ik import model_jacobian, skeleton_jacobian, solve_poses
 from armcal.geometry.kinematics import forward_kinematics
 from armcal.geometry.rotations import rotation_error
+from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, matches_configuration, parse_configuration
 
 __all__ = [
     "Status",
@@ -86,7 +87,9 @@ __all__ = [
     "CompensationSettings",
     "CompensationResult",
     "IKResult",
+    "FRAMES",
     "compensate_poses",
+    "work_object_matrix",
     "compensate_program",
     "nominal_ik",
     "intended_poses",
@@ -104,6 +107,7 @@ class Status(str, Enum):
     JOINT_LIMITS = "joint_limits"
     BRANCH_CHANGE = "branch_change"
     NOT_CONVERGED = "not_converged"
+    CONFIGURATION_CHANGE = "configuration_change"
 
 
 STATUSES = tuple(s.value for s in Status)
@@ -111,6 +115,7 @@ JACOBIANS = ("auto", "model", "skeleton")
 
 _LIMIT_TOL = 1e-9  # rad
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
+_CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 
 
 # ----------------------------------------------------------------------------------------------
@@ -549,12 +554,24 @@ class CompensationResult:
         q_start: (N, 6) the start joints (given, program, or geometric IK; NaN where none).
         status: (N,) one of :data:`STATUSES` (the values of :class:`Status`).
         reason: (N,) why a row was refused ("" for ``ok``).
-        residual_mm: (N,) predicted position residual ``‖P* − P(q)‖`` (mm).
-        residual_deg: (N,) predicted orientation residual (deg; NaN for position-only rows).
+        residual_mm: (N,) the solver's position residual ``‖P* − P(q)‖`` (mm) by the model's own
+            prediction: how well the equations were solved (~1e-9), not the arm's accuracy
+            (output column ``solver_residual_mm``; the accuracy is ``pos_r95_mm``).
+        residual_deg: (N,) the solver's orientation residual (deg; NaN for position-only rows;
+            column ``solver_residual_deg``).
         iterations: (N,) LM iterations.
         desired_base: (N, 4, 4) desired ``T_base_target`` (mm); for position-only rows the
             rotation part is NaN.
         session, target: (N,) labels of each row.
+        configuration: (N,) the arm configuration of ``q`` (e.g. ``"righty,epositive,wpositive"``,
+            :mod:`armcal.model.configuration`; ``""`` where the robot has no family or no joints).
+        orientation_source: (N,) where the orientation came from: ``"target"`` (given);
+            for position-only rows, whose minimum-norm steps keep the start's orientation but for
+            what the position correction needs, ``"start"`` (their start joints) or
+            ``"nominal_ik"`` (no start joints: the geometric IK's position solution in the
+            requested configuration, solved from the home pose first, nearest to home).
+        pos_r95_mm: (N,) the model's 95 % position uncertainty radius at ``q`` (mm) where the
+            calibrator offers one (``pose_uncertainty``), else None.
         seconds: wall time of the solve.
         info: solver settings and counters (e.g. rows that used the model's Jacobian).
     """
@@ -569,6 +586,9 @@ class CompensationResult:
     desired_base: np.ndarray
     session: np.ndarray
     target: np.ndarray
+    configuration: np.ndarray | None = None
+    orientation_source: np.ndarray | None = None
+    pos_r95_mm: np.ndarray | None = None
     seconds: float = 0.0
     info: dict = field(default_factory=dict)
 
@@ -612,8 +632,10 @@ class CompensationResult:
 
         Columns: the ``extra`` columns first (e.g. the input's ids; those named like a result
         column are left out), then ``q1…q6`` in **degrees** (NaN for refused rows, so a refused
-        row can never be played by mistake), ``status``, ``reason``, ``residual_mm``,
-        ``residual_deg`` (predicted, NaN for position-only rows), ``session`` and ``target``.
+        row can never be played by mistake), ``status``, ``reason``, ``solver_residual_mm``,
+        ``solver_residual_deg`` (how well the model's equations were solved, NaN for
+        position-only rows — not an accuracy), ``pos_r95_mm`` (only where the model gives one),
+        ``configuration``, ``orientation_source``, ``session`` and ``target``.
         """
         q = np.degrees(self.q)
         q = np.where(self.ok[:, None], q, np.nan)
@@ -622,8 +644,17 @@ class CompensationResult:
             {
                 "status": np.asarray(self.status, dtype=object),
                 "reason": np.asarray(self.reason, dtype=object),
-                "residual_mm": self.residual_mm,
-                "residual_deg": self.residual_deg,
+                "solver_residual_mm": self.residual_mm,
+                "solver_residual_deg": self.residual_deg,
+            }
+        )
+        if self.pos_r95_mm is not None:
+            cols["pos_r95_mm"] = np.where(self.ok, self.pos_r95_mm, np.nan)
+        n = len(self)
+        cols.update(
+            {
+                "configuration": np.asarray(self.configuration if self.configuration is not None else [""] * n, dtype=object),
+                "orientation_source": np.asarray(self.orientation_source if self.orientation_source is not None else [""] * n, dtype=object),
                 "session": np.asarray(self.session, dtype=object),
                 "target": np.asarray(self.target, dtype=object),
             }
@@ -723,28 +754,139 @@ def _desired_poses(P_des: np.ndarray, R_des: np.ndarray | None) -> np.ndarray:
     return T_des
 
 
-def _start_from_ik(robot, T_des, orientation: bool, tools, q_start, far, s: CompensationSettings, verdicts: _Verdicts) -> None:
-    """Fill in ``q_start`` (N, 6) where it is missing (or not finite) with the geometric IK of the
-    skeleton; refuse the rows the IK cannot solve."""
-    rows = np.flatnonzero(~far & ~np.all(np.isfinite(q_start), axis=1))
-    if not rows.size:
-        return
-    Tik = T_des[rows].copy()
+@dataclass
+class _Jobs:
+    """IK jobs of :func:`_configured_ik`: one (row, full configuration) pair each."""
+
+    rows: np.ndarray  # (J,) row of each job
+    config: np.ndarray  # (J, 3) the job's full configuration (±1 flags)
+    starts: np.ndarray  # (J, S, 6) its seeds (rad)
+
+
+def _full_configurations(requested: np.ndarray) -> np.ndarray:
+    """(K, 3) the full configurations (±1 each flag) compatible with ``requested`` (3,) (0 = free)."""
+    opts = [[int(v)] if v != 0 else [1, -1] for v in requested]
+    return np.array([[a, b, c] for a in opts[0] for b in opts[1] for c in opts[2]], dtype=np.int8)
+
+
+def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: CompensationSettings) -> _Jobs:
+    """Every (row, full configuration) job with its seeds: the ``ik_seeds`` table poses nearest
+    to the row's desired flange pose among the table's joints *of that configuration*; for
+    position-only rows the home pose first (the position solve then moves the arm least from it)."""
+    from scipy.spatial import cKDTree
+
+    n_seeds = int(s.ik_seeds) if _is_count(s.ik_seeds) else None
+    q_tab = _random_joints(robot, _CONFIG_TABLE, s.seed)
+    f_tab = configuration_flags(q_tab, robot, family)
+    F_tab = forward_kinematics(torch.as_tensor(q_tab), robot.dh_table(), robot.convention).numpy()
+    length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
+    feat_tab, feat = _pose_features(F_tab, orientation, length), _pose_features(T_flange, orientation, length)
+    rows, configs = [], []
+    for i, req in enumerate(requested):
+        for c in _full_configurations(req):
+            rows.append(i)
+            configs.append(c)
+    rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
+    home_w = _wrap_into_limits(home[None], robot.limits(), home[None])[0]
+    if n_seeds is None:  # the given (S, 6) seeds for every job
+        given = np.asarray(s.ik_seeds, dtype=np.float64)
+        starts = np.broadcast_to(given[None], (len(rows), *given.shape)).copy()
+    else:
+        starts = np.zeros((len(rows), n_seeds, 6))
+        for c in np.unique(configs, axis=0):
+            sel = np.flatnonzero(np.all(configs == c, axis=1))
+            pool = np.flatnonzero(np.all(f_tab == c, axis=1))
+            if not pool.size:
+                pool = np.arange(len(q_tab))
+            k = min(n_seeds, pool.size)
+            _, idx = cKDTree(feat_tab[pool]).query(feat[rows[sel]], k=k)
+            idx = np.asarray(idx).reshape(sel.size, k)
+            starts[sel] = q_tab[pool[idx[:, np.arange(n_seeds) % k]]]
     if not orientation:
-        Tik[:, :3, :3] = np.eye(3)
-    ik = nominal_ik(robot, Tik, tool=tools[rows].numpy(), orientation=orientation, seeds=s.ik_seeds, seed=s.seed)
-    q_start[rows[ik.ok]] = ik.q[ik.ok]
-    failed = np.flatnonzero(~ik.ok)
-    near = _near_singular(ik.q[failed], robot.dh_table(), robot.convention) if failed.size else np.zeros(0, dtype=bool)
-    n_seeds = s.ik_seeds if _is_count(s.ik_seeds) else len(s.ik_seeds)
-    for f, j in enumerate(failed):
-        if ik.converged[j]:
-            text = "every joint solution the geometric IK found leaves the joint limits: " + _limit_text(ik.q[j], robot.limits())
-            verdicts.refuse(rows[j], Status.JOINT_LIMITS, text)
+        starts = np.concatenate([np.broadcast_to(home_w, (len(rows), 1, 6)), starts], axis=1)
+    return _Jobs(rows, configs, starts)
+
+
+def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, home, s: CompensationSettings):
+    """Joints of the geometric (skeleton) model for each desired pose in the requested
+    configuration, nearest to ``home`` (each joint moved by turns of 2π into its limits, nearest
+    to home).
+
+    Args:
+        robot: the model's skeleton; family: its configuration family (None: any solution).
+        T_des: (N, 4, 4) desired ``T_base_target`` (mm; rotations ignored when not ``orientation``).
+        tools: (N, 4, 4) tensor ``T_flange_target``; requested: (N, 3) flags (0 = free); home (6,) rad.
+    Returns:
+        ``(q, status, text)``: (N, 6) joints (NaN where none) and, for rows without, the refusal
+        status (``joint_limits`` when a solution of the configuration exists only outside the
+        limits, else ``unreachable``) and a reason fragment.
+    """
+    n = len(T_des)
+    lim = robot.limits()
+    if family is None:  # no named flags: the nearest in-limit solution of the plain geometric IK
+        requested = np.zeros((n, 3), dtype=np.int8)
+    Tn = np.asarray(T_des, dtype=np.float64).copy()
+    if not orientation:
+        Tn[:, :3, :3] = np.eye(3)
+    T_flange = Tn @ np.linalg.inv(tools.numpy())
+    if not orientation:
+        T_flange[:, :3, 3] = Tn[:, :3, 3]
+    jobs = _ik_jobs(robot, family, T_flange, requested, home, orientation, s)
+    T_t, tool_t = torch.as_tensor(Tn[jobs.rows]), tools[torch.as_tensor(jobs.rows)]
+    J, S = jobs.starts.shape[:2]
+    found = np.full((J, 6), np.nan)
+    in_config_outside = np.zeros(J, dtype=bool)  # the configuration's solution exists, but not inside the limits
+    closest = np.full(J, np.inf)
+    todo, k = np.arange(J), 0
+    while todo.size and k < S:
+        ks = list(range(k, S)) if todo.size * (S - k) <= _BATCH_SEEDS else [k]
+        k += len(ks)
+        jf, kf = np.repeat(todo, len(ks)), np.tile(np.asarray(ks), todo.size)
+        a = _solve_ik_pairs(robot, T_t, tool_t, jobs.starts, jf, kf, orientation=orientation, max_iterations=100,
+                            tol_mm=1e-6, tol_deg=1e-6, orientation_weight=float(s.orientation_weight))
+        qk = _wrap_into_limits(a.q, lim, np.broadcast_to(home, a.q.shape))
+        inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
+        same = np.ones(len(jf), dtype=bool) if family is None else np.all(configuration_flags(qk, robot, family) == jobs.config[jf], axis=1)
+        np.minimum.at(closest, jf, a.position_mm)
+        good = a.converged & same
+        for j in np.flatnonzero(good & inside):
+            if not np.isfinite(found[jf[j]]).all() or np.linalg.norm(qk[j] - home) < np.linalg.norm(found[jf[j]] - home):
+                found[jf[j]] = qk[j]
+        in_config_outside[jf[good & ~inside]] = True
+        done = np.isfinite(found[:, 0]) | (in_config_outside if family is not None else False)
+        todo = todo[~done[todo]]
+    q = np.full((n, 6), np.nan)
+    dist = np.where(np.isfinite(found[:, 0]), np.linalg.norm(np.nan_to_num(found) - home, axis=1), np.inf)
+    for j in np.argsort(dist):
+        if np.isfinite(dist[j]) and not np.isfinite(q[jobs.rows[j], 0]):
+            q[jobs.rows[j]] = found[j]
+    status = np.full(n, Status.OK.value, dtype=object)
+    text = np.full(n, "", dtype=object)
+    for i in np.flatnonzero(~np.isfinite(q[:, 0])):
+        mine = jobs.rows == i
+        if in_config_outside[mine].any():
+            status[i], text[i] = Status.JOINT_LIMITS.value, "the pose's joint solution in the requested configuration lies outside the joint limits"
         else:
-            hint = "; the pose lies at or next to a singularity" if near[f] else ""
-            text = f"the geometric IK found no joints for this pose from {int(n_seeds)} seeds (closest {_miss_text(ik.position_mm[j], ik.orientation_deg[j])}){hint}"
-            verdicts.refuse(rows[j], Status.UNREACHABLE, text)
+            status[i] = Status.UNREACHABLE.value
+            text[i] = f"the geometric IK found no joints in the requested configuration from {S} seeds (closest {closest[mine].min():.3g} mm)"
+    return q, status, text
+
+
+def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requested, home, far, s: CompensationSettings, verdicts: _Verdicts) -> np.ndarray:
+    """Fill in ``q_start`` (N, 6) where it is missing (or not finite) with the geometric IK of the
+    skeleton in the requested configuration nearest to home; refuse the rows it cannot solve.
+    Returns the (N,) rows it filled in."""
+    rows = np.flatnonzero(~far & ~np.all(np.isfinite(q_start), axis=1))
+    filled = np.zeros(len(q_start), dtype=bool)
+    if not rows.size:
+        return filled
+    q, status, text = _configured_ik(robot, family, T_des[rows], orientation, tools[torch.as_tensor(rows)], requested[rows], home, s)
+    ok = np.isfinite(q[:, 0])
+    q_start[rows[ok]] = q[ok]
+    filled[rows[ok]] = True
+    for j in np.flatnonzero(~ok):
+        verdicts.refuse(rows[j], Status(status[j]), str(text[j]))
+    return filled
 
 
 @dataclass
@@ -827,7 +969,7 @@ class _Rule:
     explain: Callable[[int], str]
 
 
-def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings) -> list[_Rule]:
+def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings, requested: np.ndarray, family) -> list[_Rule]:
     """The refusal rules of the solved rows ``r``, in the order they are checked (module docstring)."""
     robot = cal.geometric_.robot
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
@@ -859,6 +1001,17 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
                      " (numerical noise of the model), so it cannot be met more closely: loosen the tolerance or fix the model")
         return text
 
+    if family is None:
+        landed = np.zeros((r.size, 3), dtype=np.int8)
+        other = np.zeros(r.size, dtype=bool)
+    else:
+        landed = configuration_flags(np.nan_to_num(q), robot, family)
+        other = ~matches_configuration(landed, requested[r])
+
+    def config_changed(j):
+        want = configuration_names(requested[r[j]], family)
+        return f"the solved joints are in configuration {configuration_names(landed[j], family) or '(singular)'}, not the requested {want}"
+
     def joint_moved(j):
         jj = int(np.argmax(moved[j]))
         return f"joint {jj + 1} moved {moved[j, jj]:.1f} deg from its start (more than {s.max_joint_change_deg:g} deg)"
@@ -868,6 +1021,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
         _Rule(Status.NOT_CONVERGED, ~conv_r, not_met),
         _Rule(Status.BRANCH_CHANGE, moved.max(axis=1) > s.max_joint_change_deg, joint_moved),
         _Rule(Status.BRANCH_CHANGE, flipped, lambda j: "the arm configuration flips between start and solution (det J changes sign: a shoulder, elbow or wrist singularity lies between them)"),
+        _Rule(Status.CONFIGURATION_CHANGE, other, config_changed),
         _Rule(Status.JOINT_LIMITS, outside, lambda j: _limit_text(q[j], lim)),
     ]
 
@@ -881,21 +1035,81 @@ def _apply_rules(rules: list[_Rule], r: np.ndarray, verdicts: _Verdicts) -> None
         taken |= rule.hit
 
 
-def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float) -> CompensationResult:
+def _home(cal, home) -> np.ndarray:
+    """(6,) home pose (rad): ``home`` if given, else the model's robot file's, else the nominal
+    robot's, else zeros."""
+    if home is not None:
+        h = np.asarray(home, dtype=np.float64)
+        if h.shape != (6,) or not np.all(np.isfinite(h)):
+            raise DataError(f"home: expected six finite joint angles in rad, found {h.tolist() if h.size <= 12 else h.shape}")
+        return h
+    if cal.geometric_.robot.home is not None:
+        return cal.geometric_.robot.home_joints()
+    with contextlib.suppress(ArmcalError):
+        return cal.nominal_robot().home_joints()
+    return np.zeros(6)
+
+
+def _requested_flags(configuration, family, n: int) -> np.ndarray:
+    """(n, 3) int8 requested flags (0 = free) from one configuration text or one per row."""
+    if configuration is None:
+        return np.zeros((n, 3), dtype=np.int8)
+    arr = np.asarray(configuration, dtype=object)
+    if arr.ndim == 0:
+        return np.broadcast_to(parse_configuration(arr.item(), family), (n, 3)).copy()
+    if arr.shape != (n,):
+        raise DataError(f"configuration: expected one configuration or {n}, found shape {arr.shape}")
+    cache: dict = {}
+    return np.stack([cache.setdefault(t, parse_configuration(t, family)) for t in arr.tolist()]) if n else np.zeros((0, 3), dtype=np.int8)
+
+
+def _pos_r95(cal, q: np.ndarray, tgt: np.ndarray, ok: np.ndarray) -> np.ndarray | None:
+    """(N,) the model's 95 % position uncertainty radius (mm) at the compensated joints, where the
+    calibrator offers one (``cal.pose_uncertainty(q, target=...)`` with a ``pos_r95_mm`` entry);
+    None otherwise (the column is then left out)."""
+    method = getattr(cal, "pose_uncertainty", None)
+    if not callable(method):
+        return None
+    out = np.full(len(q), np.nan)
+    if ok.any():
+        u = method(q[ok], target=tgt[ok])
+        out[ok] = np.asarray(u["pos_r95_mm"] if not hasattr(u, "pos_r95_mm") else u.pos_r95_mm, dtype=np.float64)
+    return out
+
+
+def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
     """The shared back end: desired poses in the base frame (P_des (N, 3) mm, R_des (N, 3, 3) or
-    None), start joints (N, 6) rad or None (→ geometric IK of the skeleton)."""
+    None), start joints (N, 6) rad or None (→ geometric IK of the skeleton in the requested
+    configuration nearest to home), requested flags (N, 3) (0 = free; rows with start joints and
+    no request keep the start's configuration)."""
     geo = cal.geometric_
+    robot = geo.robot
+    family = configuration_family(robot)
     n = len(P_des)
     tools = _tool_stack(geo, tgt)
     verdicts = _Verdicts(n)
-    far = _refuse_out_of_reach(P_des, geo.robot.dh_table(), tools, verdicts)
+    far = _refuse_out_of_reach(P_des, robot.dh_table(), tools, verdicts)
     T_des = _desired_poses(P_des, R_des)
     q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
-    _start_from_ik(geo.robot, T_des, R_des is not None, tools, q_start, far, s, verdicts)
+    given = np.all(np.isfinite(q_start), axis=1)
+    req = np.zeros((n, 3), dtype=np.int8) if requested is None else np.array(requested, dtype=np.int8)
+    if family is not None and given.any():
+        start_flags = configuration_flags(q_start[given], robot, family)
+        req[given] = np.where(req[given] == 0, start_flags, req[given])
+    filled = _start_from_ik(robot, family, T_des, R_des is not None, tools, q_start, req, _home(cal, home), far, s, verdicts)
+    source = np.full(n, "target" if R_des is not None else "none", dtype=object)
+    if R_des is None:  # position only: minimum-norm steps from the start keep its orientation but for what the position needs
+        source[given] = "start"
+        source[filled] = "nominal_ik"
     solve_rows = verdicts.pending()
     sol = _solve_rows(cal, P_des, R_des, q_start, tgt, tools, solve_rows, s)
     if solve_rows.size:
-        _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s), solve_rows, verdicts)
+        _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family), solve_rows, verdicts)
+    shown = np.all(np.isfinite(sol.q), axis=1)
+    config = np.full(n, "", dtype=object)
+    if family is not None and shown.any():
+        config[shown] = configuration_names(configuration_flags(sol.q[shown], robot, family), family)
+    ok = verdicts.status == Status.OK.value
     return CompensationResult(
         q=sol.q,
         q_start=q_start,
@@ -907,9 +1121,12 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, 
         desired_base=T_des,
         session=np.asarray(sess, dtype=object),
         target=np.asarray(tgt, dtype=object),
+        configuration=config,
+        orientation_source=source,
+        pos_r95_mm=_pos_r95(cal, sol.q, tgt, ok),
         seconds=time.perf_counter() - t0,
         info={"jacobian": s.jacobian, "rows_with_model_jacobian": sol.n_exact, "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
-              "max_joint_change_deg": s.max_joint_change_deg},
+              "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family},
     )
 
 
@@ -929,17 +1146,86 @@ def _target_arrays(targets) -> tuple[np.ndarray, np.ndarray | None, np.ndarray |
     return P, R, q
 
 
-def compensate_poses(cal, targets, *, session=None, settings=None, **options) -> CompensationResult:
+FRAMES = ("base", "tracker", "work")
+
+
+def work_object_matrix(spec) -> np.ndarray:
+    """(4, 4) ``T_base_work`` (mm) of a work object: a (4, 4) pose, six numbers
+    ``x, y, z, rx, ry, rz`` (mm, deg; fixed-axis roll-pitch-yaw as the ``[tool]`` / ``[base]``
+    frames of a robot file), their text ``"x,y,z,rx,ry,rz"``, or a TOML file with ``xyz`` and
+    ``rpy`` (top level or in a ``[work_object]`` table)."""
+    import tomllib
+    from pathlib import Path
+
+    if isinstance(spec, (str, Path)) and Path(str(spec)).suffix == ".toml":
+        path = Path(str(spec))
+        try:
+            doc = tomllib.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+            raise DataError(f"{path}: cannot read the work-object file ({exc})") from None
+        doc = doc.get("work_object", doc)
+        if set(doc) != {"xyz", "rpy"}:
+            raise DataError(f"{path}: expected xyz = [x, y, z] (mm) and rpy = [rx, ry, rz] (deg), found keys {', '.join(sorted(doc)) or 'none'}")
+        spec = list(doc["xyz"]) + list(doc["rpy"])
+    if isinstance(spec, str):
+        try:
+            spec = [float(v) for v in spec.replace(";", ",").split(",")]
+        except ValueError:
+            raise DataError(f"work object: expected x,y,z,rx,ry,rz (mm, deg) or a .toml file, found {spec!r}") from None
+    arr = np.asarray(spec, dtype=np.float64)
+    if arr.shape == (4, 4):
+        return arr
+    if arr.shape != (6,) or not np.all(np.isfinite(arr)):
+        raise DataError(f"work object: expected six numbers x,y,z,rx,ry,rz (mm, deg) or a (4, 4) pose, found shape {arr.shape}")
+    return Frame(tuple(arr[:3]), tuple(arr[3:])).matrix()
+
+
+def _frame_poses(cal, P, R, labels, session, frame: str, work_object) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Positions (N, 3) mm and rotations of the targets mapped into the base frame, and the session
+    label of every row, for targets given in ``frame``."""
+    geo, n = cal.geometric_, len(P)
+    if frame not in FRAMES:
+        raise ArmcalError(f"frame: expected one of {', '.join(FRAMES)}, found {frame!r}")
+    if (work_object is not None) != (frame == "work"):
+        raise ArmcalError("a work object (work_object=, --work-object) goes with frame 'work', and frame 'work' needs one")
+    if frame == "base":
+        return P, R, labels
+    if frame == "work":
+        W = work_object_matrix(work_object)
+        return P @ W[:3, :3].T + W[:3, 3], None if R is None else W[:3, :3] @ R, labels
+    if session is None and len(geo.bases) > 1 and set(labels.tolist()) - set(geo.bases):
+        raise ArmcalError(
+            f"the model has several tracker sessions ({', '.join(geo.bases)}) and the targets name none of them: "
+            "say which frame the targets are in (a session column, session=, or armcal compensate --session S)"
+        )
+    sess = geo.resolve_sessions(labels, n)
+    P_base, R_base = geo.to_base(P, R, sess)
+    return P_base, R_base, sess
+
+
+def compensate_poses(cal, targets, *, session=None, frame="tracker", work_object=None, configuration=None, home=None, settings=None, **options) -> CompensationResult:
     """Joints at which the calibrated model predicts each desired pose of the measured target.
 
     Args:
         cal: a fitted :class:`armcal.calibrator.Calibrator` or a model directory.
         targets: :class:`armcal.data.Targets`: desired positions (mm) and optional rotations in
-            the tracker frame of the calibration data, optional start joints ``q`` (rad; they fix
-            the configuration branch; rows without them, or with NaN, start from the geometric
-            IK of the model's skeleton), ``session`` and ``target`` labels.
-        session: one session label for every row (overrides ``targets.session``); its base
-            frame maps the targets into the robot base frame.
+            ``frame``, optional start joints ``q`` (rad; they fix the configuration; rows without
+            them, or with NaN, start from the geometric IK of the model's skeleton in the requested
+            configuration nearest to ``home``), ``session``, ``target`` and ``configuration`` labels.
+        session: one session label for every row (overrides ``targets.session``); with the
+            tracker frame its base frame maps the targets into the robot base frame.
+        frame: the frame the targets are in: ``"tracker"`` (default here, the frame of the
+            calibration data and of :meth:`Calibrator.predict`), ``"base"`` (the robot base frame
+            of the model, frame 0 of its chain: what a robot program uses; the default of
+            ``armcal compensate``) or ``"work"`` (a work object given by ``work_object``).
+        work_object: with ``frame="work"``, ``T_base_work``: see :func:`work_object_matrix`.
+        configuration: the arm configuration wanted (one text or one per row, e.g.
+            ``"righty,epositive,wpositive"``, a subset leaves flags free; overrides
+            ``targets.configuration``); see :mod:`armcal.model.configuration`. Rows with start
+            joints and none requested keep the start's. A solution in another configuration is
+            refused (``configuration_change``).
+        home: (6,) joints (rad) the IK solution is chosen nearest to; default the robot file's
+            ``home`` (zeros without one).
         settings: a :class:`CompensationSettings` (or a dict of them); default the defaults.
         **options: single settings by name (``max_iterations=``, ``tol_mm=``, ``tol_deg=``,
             ``max_joint_change_deg=``, ``jacobian=``, ``orientation_weight=``, ``chunk_size=``,
@@ -955,15 +1241,11 @@ def compensate_poses(cal, targets, *, session=None, settings=None, **options) ->
     n = len(P)
     geo = cal.geometric_
     labels = _row_labels(session, targets.session, n, "session")
-    if session is None and len(geo.bases) > 1 and set(labels.tolist()) - set(geo.bases):
-        raise ArmcalError(
-            f"the model has several tracker sessions ({', '.join(geo.bases)}) and the targets name none of them: "
-            "say which frame the targets are in (a session column, session=, or armcal compensate --session S)"
-        )
-    sess = geo.resolve_sessions(labels, n)
+    P_base, R_base, sess = _frame_poses(cal, P, R, labels, session, frame, work_object)
     tgt = geo.resolve_targets(_row_labels(None, targets.target, n, "target"), n)
-    P_base, R_base = geo.to_base(P, R, sess)
-    return _compensate(cal, P_base, R_base, q, sess, tgt, s, t0)
+    wanted = configuration if configuration is not None else getattr(targets, "configuration", None)
+    requested = _requested_flags(wanted, configuration_family(geo.robot), n)
+    return _compensate(cal, P_base, R_base, q, sess, tgt, s, t0, requested=requested, home=home)
 
 
 def _nominal_robot(cal, nominal_robot):

@@ -84,6 +84,8 @@ class Robot:
     convention: str = "standard"
     tool: Frame = field(default_factory=Frame)
     base: Frame = field(default_factory=Frame)
+    configuration: str | None = None  # configuration-flag family (armcal.model.configuration): "staubli", "ur"
+    home: tuple[float, ...] | None = None  # home pose (deg); None: zeros
 
     @property
     def n_joints(self) -> int:
@@ -106,6 +108,10 @@ class Robot:
     def limits(self) -> np.ndarray:
         """(n, 2) joint limits in **rad**."""
         return np.radians([[j.min, j.max] for j in self.joints])
+
+    def home_joints(self) -> np.ndarray:
+        """(n,) home pose in **rad** (zeros where the file gives none)."""
+        return np.radians(self.home) if self.home is not None else np.zeros(self.n_joints)
 
     def tool_matrix(self) -> np.ndarray:
         return self.tool.matrix()
@@ -163,9 +169,9 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RobotFileError(f"{source}: not valid TOML ({exc})") from None
-    unknown = set(doc) - {"name", "convention", "joint", "tool", "base"}
+    unknown = set(doc) - {"name", "convention", "configuration", "home", "joint", "tool", "base"}
     if unknown:
-        raise RobotFileError(f"{source}: unknown key(s) {', '.join(sorted(unknown))}; expected name, convention, [[joint]], [tool], [base]")
+        raise RobotFileError(f"{source}: unknown key(s) {', '.join(sorted(unknown))}; expected name, convention, configuration, home, [[joint]], [tool], [base]")
     convention = doc.get("convention", "standard")
     if convention not in CONVENTIONS:
         raise RobotFileError(f"{source}: convention must be one of {', '.join(CONVENTIONS)}, found {convention!r}")
@@ -195,12 +201,22 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
         raise RobotFileError(f"{source}: name must be a non-empty string")
+    configuration = doc.get("configuration")
+    if configuration is not None and (not isinstance(configuration, str) or not configuration):
+        raise RobotFileError(f"{source}: configuration must be a non-empty string (e.g. \"staubli\" or \"ur\"), found {configuration!r}")
+    home = doc.get("home")
+    if home is not None:
+        if not isinstance(home, list) or len(home) != 6 or not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in home):
+            raise RobotFileError(f"{source}: home must be a list of six joint angles in deg, found {home!r}")
+        home = tuple(float(v) for v in home)
     return Robot(
         name=name,
         joints=tuple(joints),
         convention=convention,
         tool=_frame_from(doc.get("tool"), f"{source}: [tool]"),
         base=_frame_from(doc.get("base"), f"{source}: [base]"),
+        configuration=configuration,
+        home=home,
     )
 
 
@@ -235,6 +251,10 @@ def robot_to_toml(robot: Robot, header: str | None = None) -> str:
     if header:
         lines += [f"# {ln}" for ln in header.splitlines()]
     lines += [f"name = {json.dumps(robot.name)}", f'convention = "{robot.convention}"']
+    if robot.configuration is not None:
+        lines.append(f"configuration = {json.dumps(robot.configuration)}")
+    if robot.home is not None:
+        lines.append("home = [" + ", ".join(_fmt(v) for v in robot.home) + "]")
     for j in robot.joints:
         lines += ["", "[[joint]]", f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
         if j.beta != 0.0:
