@@ -312,9 +312,10 @@ def consistency(meas: Measurements, robot: Robot, *, n_pairs: int = N_PAIRS, see
 
 
 def _joint_fix(key: str, meta: dict) -> str:
-    layout = "" if meta.get("native", True) else f" (or set units = '{key}' under [joints] in the layout)"
     name = "radians" if key == "rad" else "degrees"
-    return f"joint angles look like {name}: pass --joint-units {key}{layout}"
+    if meta.get("native", True):
+        return f"joint angles look like {name}: pass --joint-units {key}"
+    return f"joint angles look like {name}: set units = '{key}' under [joints] in the layout (or pass --joint-units {key} if it gives none)"
 
 
 def _position_fix(key: str, meta: dict) -> str:
