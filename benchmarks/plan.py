@@ -1,0 +1,132 @@
+"""Planned (D-optimal, ``armcal plan``) against random calibration poses on the virtual TX2-90L.
+
+Run (about 4–6 minutes on a busy 2-core CPU; ``--no-default`` skips the slow default method)::
+
+    .venv/bin/python benchmarks/plan.py [--sizes 25,60,150] [--seeds 5] [--pool 3000] [--no-default]
+
+What it does:
+
+1. plans ``n`` poses for each size with :func:`armcal.identification.design.plan_poses` on the
+   *nominal* TX2-90L (full pose, a probe 125 mm out along the flange z axis, the pool seeded 0):
+   the plan knows nothing of the arm it will be played on, as in a real cell;
+2. for each seed, builds the realistic virtual arm (``simulate(robot, "realistic", …)``: DH errors,
+   beta, random base and tool, compliance, gear errors, tracker noise) and measures on it, with
+   :func:`armcal.simulate.play`, the planned poses and a random set of the same size
+   (:func:`armcal.simulate.sample_joints`, seeded per seed and size);
+3. calibrates each campaign with LM (``Calibrator(robot, method="lm")``) and with the default
+   method (``Calibrator(robot)``), and scores both on 1,000 random test poses of the same arm.
+
+Reported: test position RMSE (mm), mean ± standard deviation over the seeds, min–max, and the mean
+fit wall time (s). Targets (from the issue): 25 planned poses give LM within 5 % of 150 random
+ones; 25 planned poses beat the mean of the random 25-pose sets by 10 %.
+
+Measured (this machine, 2 shared cores, 153 s in all; planning 7 / 12 / 32 s for 25 / 60 / 150)::
+
+    poses set          lm RMSE mm (5 seeds)          default RMSE mm
+       25 planned  0.1854 ± 0.0275 (0.142–0.223)  0.0580 ± 0.0097 (0.045–0.071)
+       25 random   0.2048 ± 0.0318 (0.153–0.247)  0.0553 ± 0.0088 (0.048–0.072)
+       60 planned  0.1778 ± 0.0281 (0.137–0.217)  0.0343 ± 0.0041 (0.029–0.040)
+       60 random   0.1767 ± 0.0278 (0.133–0.217)  0.0343 ± 0.0035 (0.028–0.038)
+      150 planned  0.1746 ± 0.0267 (0.135–0.211)  0.0306 ± 0.0038 (0.026–0.035)
+      150 random   0.1719 ± 0.0269 (0.130–0.208)  0.0302 ± 0.0035 (0.026–0.034)
+
+LM: 25 planned / 150 random = 1.078 (target ≤ 1.05, missed); 25 planned / 25 random = 0.905
+(target ≤ 0.90, just missed). LM here is geometric only, so its floor (≈ 0.17 mm) is the
+unmodelled gear and compliance error, which D-optimality (parameter variance under white noise)
+does not address; the default method models those and is at the noise level from 60 poses on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
+
+from armcal.calibrator import Calibrator  # noqa: E402
+from armcal.errors import ArmcalError  # noqa: E402
+from armcal.identification.design import plan_poses  # noqa: E402
+from armcal.model.robot import load_robot  # noqa: E402
+from armcal.simulate import play, sample_joints, simulate  # noqa: E402
+
+PROBE_MM = (0.0, 0.0, 125.0)  # the middle of the virtual arm's 100-150 mm probes
+N_TEST = 1000
+
+
+def _fit_score(robot, method, meas, test) -> tuple[float, float]:
+    """(test position RMSE mm, fit seconds), NaN where the method refuses the campaign."""
+    t0 = time.perf_counter()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cal = Calibrator(robot, **({} if method == "default" else {"method": method})).fit(meas)
+    except ArmcalError as exc:
+        print(f"  {method} refused {meas.n} poses: {exc}", file=sys.stderr)
+        return float("nan"), time.perf_counter() - t0
+    return float(cal.score(test)["position_mm"]["rmse"]), time.perf_counter() - t0
+
+
+def _cell(values) -> str:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return f"{'—':>26}"
+    return f"{v.mean():7.4f} ± {v.std():.4f} ({v.min():.3f}–{v.max():.3f})"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="25,60,150", help="campaign sizes (poses)")
+    ap.add_argument("--seeds", type=int, default=5, help="virtual arms (seeds 0…seeds-1)")
+    ap.add_argument("--pool", type=int, default=3000, help="random candidates of the planner")
+    ap.add_argument("--no-default", action="store_true", help="LM only (the default method trains networks: slower)")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(1)
+    sizes = [int(x) for x in args.sizes.split(",")]
+    methods = ["lm"] if args.no_default else ["lm", "default"]
+    robot = load_robot("staubli_tx2_90l")
+    t_all = time.perf_counter()
+    plans = {}
+    for n in sizes:
+        t0 = time.perf_counter()
+        plans[n] = plan_poses(robot, n, {"tool_mm": PROBE_MM, "pool": args.pool, "seed": 0})
+        p = plans[n]
+        print(f"planned {n:>4} poses in {time.perf_counter() - t0:5.1f} s: log det {p.planned.log_det:7.3f} (random {p.random.log_det:7.3f}), "
+              f"σ_min {p.planned.sigma_min:.4f} ({p.random.sigma_min:.4f}), cond {p.planned.condition_number:.2f} ({p.random.condition_number:.2f})")
+    res = {(n, kind, m): [] for n in sizes for kind in ("planned", "random") for m in methods}
+    secs = {key: [] for key in res}
+    for seed in range(args.seeds):
+        _, truth = simulate(robot, "realistic", 1, seed=seed)
+        rng = np.random.default_rng([seed, 7])
+        test = play(truth, sample_joints(robot, N_TEST, rng), seed=10_000 + seed)
+        for n in sizes:
+            sets = {"planned": plans[n].q, "random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))}
+            for k, (kind, q) in enumerate(sets.items()):
+                meas = play(truth, q, seed=1000 * seed + 10 * n + k)
+                for m in methods:
+                    r, s = _fit_score(robot, m, meas, test)
+                    res[(n, kind, m)].append(r)
+                    secs[(n, kind, m)].append(s)
+        print(f"seed {seed} done ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
+
+    print(f"\nStaubli TX2-90L, realistic virtual arm, test position RMSE (mm) on {N_TEST} random poses; {args.seeds} seeds: mean ± std (min–max), mean fit time")
+    head = f"{'poses':>5} {'set':<8}" + "".join(f"{m + ' RMSE mm':>30}{'fit s':>7}" for m in methods)
+    print(head)
+    for n in sizes:
+        for kind in ("planned", "random"):
+            print(f"{n:>5} {kind:<8}" + "".join(f"{_cell(res[(n, kind, m)]):>30}{np.mean(secs[(n, kind, m)]):7.1f}" for m in methods))
+    if 25 in sizes and 150 in sizes:
+        p25, r25, r150 = (np.nanmean(res[key]) for key in ((25, "planned", "lm"), (25, "random", "lm"), (150, "random", "lm")))
+        print(f"\nLM: 25 planned / 150 random = {p25 / r150:.3f} (target ≤ 1.05); 25 planned / 25 random = {p25 / r25:.3f} (target ≤ 0.90)")
+    print(f"total wall time {time.perf_counter() - t_all:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
