@@ -21,6 +21,8 @@ skeleton on the validation split.
 from __future__ import annotations
 
 import copy
+import datetime
+import hashlib
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -34,9 +36,10 @@ from armcal.model.geometric import GeometricModel
 from armcal.identification.identify import IdentificationOptions, IdentificationResult, ParameterInfo, Status, identify
 from armcal.data.measurements import Measurements
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
-from armcal.geometry.metrics import error_report
+from armcal._version import __version__
+from armcal.geometry.metrics import error_report, orientation_errors, position_errors
 from armcal.data.modelstore import read_model_dir, read_nominal_robot, write_model_dir
-from armcal.model.robot import Robot, builtin_robots, load_robot
+from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
 from armcal.learning.forward import HybridForward, JointRegion
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
@@ -50,6 +53,91 @@ def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
     """Position RMSE (mm) of a geometric model on a campaign."""
     P, _ = model.pose(meas.q, meas.session, meas.target)
     return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
+
+
+MIN_VALIDATION_POSES = 20
+"""A network branch is kept on at least this many validation poses. Below ~20 pairs the
+Wilcoxon test has almost no power (its smallest one-sided p-value is 2⁻ⁿ, and a few lucky poses
+decide it), while the networks have thousands of weights: 8 validation poses kept networks that
+were worse than LM on 555 held-out Series C poses."""
+KEEP_P_VALUE = 0.05  # one-sided Wilcoxon signed-rank: skeleton errors greater than the networks'
+NETWORK_OUTLIER_SIGMA = 8.0  # rows beyond this many robust (MAD) sigmas of the skeleton residual
+
+
+def _split_rows(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices of the training and validation parts, exactly as ``Measurements.split`` draws them."""
+    perm = np.random.default_rng(seed).permutation(n)
+    cut = int(np.round((1.0 - val_fraction) * n))
+    return np.sort(perm[:cut]), np.sort(perm[cut:])
+
+
+def robust_outliers(e: np.ndarray, sigma: float = NETWORK_OUTLIER_SIGMA) -> np.ndarray:
+    """Mask of the errors ``e`` (N,) beyond ``sigma`` robust sigmas (1.4826 · MAD) of their median."""
+    e = np.asarray(e, dtype=np.float64)
+    if len(e) == 0:
+        return np.zeros(0, dtype=bool)
+    med = np.median(e)
+    mad = 1.4826 * np.median(np.abs(e - med))
+    return (e - med) > sigma * mad if mad > 0 else np.zeros(len(e), dtype=bool)
+
+
+def _inliers(s, flagged: set) -> np.ndarray:
+    """Rows of a ResidualSet kept for the networks: not flagged by the LM (indices into this
+    set) and within NETWORK_OUTLIER_SIGMA robust sigmas of the skeleton position residual."""
+    keep = ~robust_outliers(np.linalg.norm(s.P_meas - s.P_skel, axis=-1))
+    if flagged:
+        keep[[i for i in flagged if i < len(keep)]] = False
+    return keep
+
+
+def _subset(s, keep: np.ndarray):
+    pick = lambda a: None if a is None else a[keep]  # noqa: E731
+    return type(s)(s.q[keep], s.P_skel[keep], pick(s.R_skel), s.P_meas[keep], pick(s.R_meas))
+
+
+def _branch_tests(va, Ph, Rh) -> dict:
+    """Per branch, whether the networks beat the skeleton on the validation poses: a one-sided
+    Wilcoxon signed-rank test on the paired per-pose errors (skeleton > networks) at
+    KEEP_P_VALUE, on at least MIN_VALIDATION_POSES poses, and a lower RMSE."""
+    from scipy.stats import wilcoxon
+
+    pairs = {"position": (position_errors(va.P_meas, va.P_skel), position_errors(va.P_meas, Ph))}
+    if va.R_meas is not None:
+        pairs["orientation"] = (orientation_errors(va.R_meas, va.R_skel), orientation_errors(va.R_meas, Rh))
+    out = {}
+    for branch, (e_skel, e_net) in pairs.items():
+        n = len(e_skel)
+        d = e_skel - e_net
+        p = float(wilcoxon(e_skel, e_net, alternative="greater").pvalue) if n and np.any(d != 0) else 1.0
+        better = float(np.sqrt(np.mean(e_net**2))) < float(np.sqrt(np.mean(e_skel**2))) if n else False
+        kept = bool(better and n >= MIN_VALIDATION_POSES and p < KEEP_P_VALUE)
+        why = "significant" if kept else (f"only {n} validation poses (needs {MIN_VALIDATION_POSES})" if n < MIN_VALIDATION_POSES else ("not better" if not better else f"p = {p:.3g} ≥ {KEEP_P_VALUE}"))
+        out[branch] = {"test": "wilcoxon signed-rank, one-sided (skeleton > networks)", "p_value": p, "n": int(n), "kept": kept, "reason": why}
+    return out
+
+
+def pose_fingerprints(q: np.ndarray) -> list[str]:
+    """One 16-hex-digit hash per joint vector (rad, rounded to 1e-6 rad): a compact record of the
+    training poses, to tell later whether scored poses were seen in training."""
+    q = np.round(np.asarray(q, dtype=np.float64), 6) + 0.0  # + 0.0: -0.0 and 0.0 hash alike
+    return [hashlib.blake2b(row.tobytes(), digest_size=8).hexdigest() for row in np.ascontiguousarray(q)]
+
+
+def make_provenance(data: Measurements, robot: Robot, source: dict | None = None) -> dict:
+    """What a model was fitted on: the caller's ``source`` entries (data file, its SHA-256, the
+    command line, the robot file's SHA-256) and the pose count, UTC date, armcal version, the
+    hash of the robot's TOML text (unless given) and the training-pose fingerprints."""
+    prov = {
+        "data_file": data.source,
+        "n_poses": int(data.n),
+        "position_only": not data.has_orientation,
+        "date_utc": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "armcal_version": __version__,
+        "robot_sha256": hashlib.sha256(robot_to_toml(robot).encode()).hexdigest(),
+    }
+    prov.update(source or {})
+    prov["training_poses"] = pose_fingerprints(data.q)
+    return prov
 
 
 class Calibrator:
@@ -158,8 +246,13 @@ class Calibrator:
             T = self.geometric_.base_target(q, target).numpy()
         return T[:, :3, 3], T[:, :3, :3]
 
-    def fit(self, data: Measurements) -> "Calibrator":
-        """Fit the model to ``data`` (tracker frame); returns ``self``."""
+    def fit(self, data: Measurements, *, source: dict | None = None) -> "Calibrator":
+        """Fit the model to ``data`` (tracker frame); returns ``self``.
+
+        ``source``: what the caller knows of where the data and the robot came from (e.g.
+        ``{"data_file", "data_sha256", "command", "robot_sha256"}``), stored in ``provenance_``
+        with what the library records itself (pose count, UTC date, armcal version, a
+        fingerprint of the training poses)."""
         self._check()
         t0 = time.perf_counter()
         robot = load_robot(self.robot)
@@ -173,39 +266,60 @@ class Calibrator:
         self.kept_ = {}
         self.validation_ = None
         self.train_config_ = None
+        self.rejected_rows_ = []
+        self.provenance_ = make_provenance(data, robot, source)
         if self.method in GEOMETRIC_METHODS:
             self.geometric_, self.identification_ = self._skeleton(robot, data)
+            self.rejected_rows_ = list(self.identification_.outliers) if self.identification_ is not None else []
             self.fit_seconds_ = time.perf_counter() - t0
             return self
-        from armcal.learning.training import fit_residuals, resolve_config
+        self._fit_networks(robot, data)
+        self.fit_seconds_ = time.perf_counter() - t0
+        return self
+
+    def _fit_networks(self, robot: Robot, data: Measurements) -> None:
+        """Skeleton on the training split, then the residual networks on the rows that are not
+        outliers, then the keep-the-better test of each branch on the validation split."""
+        from armcal.learning.training import ResidualSet, resolve_config, train_residual_networks
 
         cfg = resolve_config(self.preset, self.params)
         cfg = type(cfg).from_dict({"seed": int(self.seed)}, base=cfg)
         self.train_config_ = cfg
         train, val = data.split((1.0 - self.val_fraction, self.val_fraction), seed=self.seed)
-        self.joint_error_choice_ = None
+        rows_train, rows_val = _split_rows(data.n, self.val_fraction, self.seed)
         self.geometric_, self.identification_ = self._skeleton(robot, train, val)
-        parts = []
+        sets = []
         for part in (train, val):
             P, R = self.geometric_.to_base(part.position, part.rotation, part.session) if self.method != "dnn" else (part.position, part.rotation)
             Pt, Rt = self._skeleton_base(part.q, part.target)
-            parts.append((part.q, Pt, Rt if part.has_orientation else None, P, R))
-        (qa, Pta, Rta, Pa, Ra), (qv, Ptv, Rtv, Pv, Rv) = parts
+            sets.append(ResidualSet(part.q, Pt, Rt if part.has_orientation else None, P, R))
+        lm_out = set(self.identification_.outliers) if self.identification_ is not None else set()
+        keep_a, keep_v = _inliers(sets[0], lm_out), _inliers(sets[1], set())
+        self.rejected_rows_ = sorted(int(rows_train[i]) for i in np.flatnonzero(~keep_a)) + sorted(int(rows_val[i]) for i in np.flatnonzero(~keep_v))
+        tr, va = _subset(sets[0], keep_a), _subset(sets[1], keep_v)
         mode = "coupled" if self.method == "coupled" else "decoupled"
-        self.networks_, self.history_ = fit_residuals(qa, Pta, Rta, Pa, Ra, qv, Ptv, Rtv, Pv, Rv, config=cfg, mode=mode, progress=self.progress)
+        self.networks_, self.history_ = train_residual_networks(tr, va, config=cfg, mode=mode, progress=self.progress)
         self.kept_ = {"position": "network", "orientation": "network" if data.has_orientation else None}
-        self.region_ = JointRegion.of(qa) if self.method != "dnn" else None
-        skeleton_rep = error_report(Pv, Rv, Ptv, Rtv)
-        Ph, Rh = self._predict(qv, val.target)
-        hybrid_rep = error_report(Pv, Rv, Ph, Rh if Rv is not None else None)
-        self.validation_ = {"n": len(qv), "skeleton": skeleton_rep, "networks": hybrid_rep}
+        self.region_ = JointRegion.of(tr.q) if self.method != "dnn" else None
+        Ph, Rh = self._predict(va.q, val.target[keep_v] if val.target is not None else None)
+        self.validation_ = {"n": len(va.q), "skeleton": error_report(va.P_meas, va.R_meas, va.P_skel, va.R_skel)}
+        self.validation_["networks"] = error_report(va.P_meas, va.R_meas, Ph, Rh if va.R_meas is not None else None)
+        self.validation_["tests"] = tests = _branch_tests(va, Ph, Rh)
         if self.keep_better and self.method != "dnn":
-            if hybrid_rep["position_mm"]["rmse"] >= skeleton_rep["position_mm"]["rmse"]:
-                self.kept_["position"] = "skeleton"
-            if Rv is not None and hybrid_rep["orientation_deg"]["rmse"] >= skeleton_rep["orientation_deg"]["rmse"]:
-                self.kept_["orientation"] = "skeleton"
-        self.fit_seconds_ = time.perf_counter() - t0
-        return self
+            for branch, t in tests.items():
+                if not t["kept"]:
+                    self.kept_[branch] = "skeleton"
+            if all(v in ("skeleton", None) for v in self.kept_.values()) and self.prior == "lm":
+                self._refit_skeleton(robot, data)
+
+    def _refit_skeleton(self, robot: Robot, data: Measurements) -> None:
+        """No branch kept: the model is its skeleton, so identify it on every pose (training and
+        validation), with the joint-error model chosen on the split, as ``method="lm"`` would."""
+        opts, joint_errors = self._ident_options()
+        chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
+        res = identify(data, robot, "lm", {**opts, "joint_errors": chosen})
+        self.geometric_, self.identification_ = res.model, res
+        self.rejected_rows_ = list(res.outliers)
 
     # ------------------------------------------------------------------------------------------
     def _fitted(self):
@@ -262,9 +376,35 @@ class Calibrator:
         return self._forward()(q, self.geometric_.tool_matrices(target, q.shape[0]))
 
     def score(self, data: Measurements) -> dict:
-        """The paper's metrics (eq. 8, 9) on ``data``: ``{"n", "position_mm", "orientation_deg"}``."""
+        """The paper's metrics (eq. 8, 9) on ``data``: ``{"n", "position_mm", "orientation_deg"}``;
+        ``orientation_deg`` is None on position-only data and for a position-only model (its
+        tool orientation was never identified)."""
         P, R = self.predict(data.q, data.session, data.target)
-        return error_report(data.position, data.rotation, P, R if data.has_orientation else None)
+        return error_report(data.position, data.rotation, P, R if data.has_orientation and self.orientation_ else None)
+
+    @property
+    def position_only_(self) -> bool:
+        """True when the model was fitted on positions only: it predicts no meaningful orientation."""
+        self._fitted()
+        return not self.orientation_
+
+    def pose_errors(self, data: Measurements) -> dict:
+        """Per-pose errors on ``data``: ``{"position_mm": (N,), "orientation_deg": (N,) or None,
+        "outlier": (N,) bool}``; ``outlier`` marks poses beyond NETWORK_OUTLIER_SIGMA robust sigmas
+        of these errors (position, or orientation when scored)."""
+        P, R = self.predict(data.q, data.session, data.target)
+        ep = position_errors(data.position, P)
+        eo = orientation_errors(data.rotation, R) if data.has_orientation and self.orientation_ else None
+        flag = robust_outliers(ep) | (robust_outliers(eo) if eo is not None else False)
+        return {"position_mm": ep, "orientation_deg": eo, "outlier": flag}
+
+    def training_overlap(self, data: Measurements) -> int | None:
+        """How many poses of ``data`` are training poses (same joints to 1e-6 rad), or None for a
+        model saved without the fingerprints."""
+        seen = set((getattr(self, "provenance_", None) or {}).get("training_poses") or [])
+        if not seen:
+            return None
+        return sum(h in seen for h in pose_fingerprints(data.q))
 
     def refit_base(self, data: Measurements) -> "Calibrator":
         """A copy whose base frames are registered on ``data`` (a new tracker placement)."""
@@ -290,9 +430,10 @@ class Calibrator:
         return self.nominal_robot_
 
     # ------------------------------------------------------------------------------------------
-    def save(self, path, *, heldout: dict | None = None) -> Path:
+    def save(self, path, *, heldout: dict | None = None, provenance: dict | None = None) -> Path:
         """Write the model directory (see :mod:`armcal.modelstore`); ``heldout``: optional
-        held-out scores stored as ``model.json``'s ``heldout`` entry."""
+        held-out scores stored as ``model.json``'s ``heldout`` entry; ``provenance``: entries
+        added to (or replacing) those recorded by :meth:`fit` (``model.json``'s ``provenance``)."""
         self._fitted()
         meta = {
             "method": self.method,
@@ -310,6 +451,9 @@ class Calibrator:
             "training": None if self.history_ is None else {"config": self.train_config_.to_dict(), "history": self.history_},
             "validation": self.validation_,
             "fit_seconds": self.fit_seconds_,
+            "position_only": not self.orientation_,
+            "rejected_rows": [int(i) for i in getattr(self, "rejected_rows_", None) or []],
+            "provenance": (getattr(self, "provenance_", None) or {}) | (provenance or {}) or None,
         }
         if heldout is not None:
             meta["heldout"] = heldout
@@ -348,6 +492,8 @@ def load(path) -> Calibrator:
         cal.history_ = (meta.get("training") or {}).get("history")
         cal.validation_ = meta.get("validation")
         cal.fit_seconds_ = meta.get("fit_seconds")
+        cal.rejected_rows_ = list(meta.get("rejected_rows") or [])
+        cal.provenance_ = meta.get("provenance")  # None for a model written before armcal recorded it
         cal.train_config_ = None
         cal.networks_ = None
         if meta.get("networks"):

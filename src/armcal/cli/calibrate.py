@@ -35,7 +35,7 @@ def cmd_calibrate(args) -> int:
         ident["accept_poor_fit"] = True
     progress = progress_callback(args)
     cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
-    cal.fit(meas)
+    cal.fit(meas, source=_source(args))
     heldout = None if test is None else _heldout(cal, robot, meas, test, args)
     cal.save(args.out, heldout=heldout)
     record_output(args.out, "model")
@@ -45,18 +45,54 @@ def cmd_calibrate(args) -> int:
         print(json.dumps(_calibrate_summary(cal, meas, heldout)))
         return 0
     if cal.identification_ is not None:
-        print(cal.identification_.summary())
+        print(_identification_text(cal))
     if cal.validation_:
         v = cal.validation_
         print(fmt_report(v["skeleton"], "skeleton"))
         print(fmt_report(v["networks"], "networks"))
-        print(f"kept on validation: position {cal.kept_.get('position')}, orientation {cal.kept_.get('orientation')}")
+        print("kept on validation: " + ", ".join(_kept_text(cal, b) for b in ("position", "orientation")))
     print(fmt_report(cal.score(meas), "fit data (in-sample)"))
     if heldout is not None:
         print(fmt_report(heldout["before"], "held-out before (frames only)"))
         print(fmt_report(heldout["after"], f"held-out after ({args.method})"))
     print(f"{args.method} calibration of {meas.n} poses in {cal.fit_seconds_:.2f} s; model written to {args.out}")
     return 0
+
+
+def _source(args) -> dict:
+    """Provenance the CLI knows: the data file and its SHA-256, the command line, the robot's SHA-256."""
+    import sys
+
+    from armcal.data.modelstore import file_sha256, robot_sha256
+
+    return {"data_file": str(args.data), "data_sha256": file_sha256(args.data), "command": " ".join(["armcal", *sys.argv[1:]]), "robot_sha256": robot_sha256(args.robot)}
+
+
+def _kept_text(cal, branch: str) -> str:
+    t = ((cal.validation_ or {}).get("tests") or {}).get(branch)
+    kept = cal.kept_.get(branch)
+    return f"{branch} {kept}" + (f" (Wilcoxon one-sided p = {t['p_value']:.3g}, n = {t['n']}: {t['reason']})" if t else "")
+
+
+def _identification_text(cal) -> str:
+    """The identification headline, the identified parameters with their standard deviations,
+    the held-fixed parameters (joint-error terms grouped into one line) and the joint-error model."""
+    res = cal.identification_
+    lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith(("outliers", "kinematics held"))]
+    choice = cal.joint_error_choice_
+    if choice:
+        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto' on the validation split)")
+    lines.append(f"{'parameter':<28} {'value':>14} {'std':>11}  unit")
+    for p in res.parameters:
+        if p.status == "identified":
+            std = "—" if p.std is None else f"{p.std:.3g}"
+            lines.append(f"{p.name:<28} {p.value:14.6f} {std:>11}  {p.unit}")
+    fixed = [p for p in res.parameters if p.status == "fixed" and p.reason and not p.reason.startswith("not fitted")]
+    joint = [p for p in fixed if p.group == "joint"]
+    if joint:
+        lines.append(f"held fixed: {len(joint)} joint-error terms (not identifiable from these data)")
+    lines += [f"held fixed: {p.name}: {p.reason}" for p in fixed if p.group != "joint"]
+    return "\n".join(lines)
 
 
 def _heldout(cal, robot, meas, test, args) -> dict:
@@ -78,6 +114,12 @@ def _calibrate_summary(cal, meas, heldout=None) -> dict:
         "kept": cal.kept_,
         "heldout": heldout,
         "identification": None if cal.identification_ is None else {k: v for k, v in cal.identification_.to_dict().items() if k != "parameters"},
+        "parameters": None if cal.identification_ is None else [
+            {"name": p.name, "group": p.group, "unit": p.unit, "value": p.value, "std": p.std} for p in cal.identification_.parameters if p.status == "identified"
+        ],
+        "held_fixed_joint_terms": None if cal.identification_ is None else sum(p.status == "fixed" and p.group == "joint" and not p.reason.startswith("not fitted") for p in cal.identification_.parameters),
+        "joint_error_model": (cal.joint_error_choice_ or {}).get("chosen"),
+        "rejected_rows": cal.rejected_rows_,
     }
 
 
@@ -89,11 +131,39 @@ def cmd_evaluate(args) -> int:
     if args.refit_base:
         cal = cal.refit_base(meas)
     rep = cal.score(meas)
+    note = _overlap_note(cal, meas, args)
+    if args.residuals:
+        _write_residuals(cal, meas, args)
     if args.json:
-        print(json.dumps(rep))
+        print(json.dumps(rep | ({"note": note} if note else {})))
     else:
         print(fmt_report(rep, cal.method))
+        if cal.position_only_:
+            print("orientation: not scored (a position-only model: its tool orientation was never identified)")
+        if note:
+            print(note)
     return 0
+
+
+def _overlap_note(cal, meas, args) -> str | None:
+    """The in-sample note: the scored file is the training file, or some scored poses are training poses."""
+    from armcal.data.modelstore import data_overlap_note, file_sha256
+
+    return data_overlap_note(cal.provenance_, file_sha256(args.data), meas.n, cal.training_overlap(meas))
+
+
+def _write_residuals(cal, meas, args) -> None:
+    """Per-pose errors (position mm, orientation deg) and an outlier flag (beyond 8 robust sigmas)."""
+    import pandas as pd
+
+    from armcal.data.tables import write_table
+
+    e = cal.pose_errors(meas)
+    cols = {"row": range(1, meas.n + 1), "position_mm": e["position_mm"]}
+    if e["orientation_deg"] is not None:
+        cols["orientation_deg"] = e["orientation_deg"]
+    cols["outlier"] = e["outlier"]
+    write_table(pd.DataFrame(cols), args.residuals)
 
 
 def cmd_predict(args) -> int:
@@ -104,9 +174,9 @@ def cmd_predict(args) -> int:
     cal = load(args.model)
     meas = _read_joints_or_measurements(args)
     P, R = cal.predict(meas.q, meas.session, meas.target)
-    write_poses(args.out, P, R)
+    write_poses(args.out, P, None if cal.position_only_ else R)
     record_output(args.out, "poses")
-    print(f"wrote {len(P)} predicted poses (x, y, z mm; qw, qx, qy, qz) to {args.out}")
+    print(f"wrote {len(P)} predicted poses (x, y, z mm{'' if cal.position_only_ else '; qw, qx, qy, qz'}) to {args.out}")
     return 0
 
 
@@ -160,6 +230,7 @@ def register(sub) -> None:
     p.add_argument("data", help="measurement file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--refit-base", action="store_true", help="register only the base frame on these data (a new tracker placement)")
+    p.add_argument("--residuals", metavar="FILE", help="write the per-pose errors (position mm, orientation deg) and an outlier flag (beyond 8 robust sigmas) to FILE (.csv or .parquet)")
     data_opts(p)
     p.set_defaults(func=cmd_evaluate)
 

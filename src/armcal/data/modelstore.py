@@ -30,7 +30,7 @@ from armcal._io import atomic_dir
 from armcal.errors import ModelFileError, RobotFileError
 from armcal.model.robot import parse_robot, robot_to_toml
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note"]
 
 FORMAT = "armcal-model"
 FORMAT_VERSION = 1
@@ -39,6 +39,44 @@ NOMINAL_ROBOT = "nominal_robot.toml"
 
 def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def file_sha256(path) -> str:
+    """SHA-256 (hex) of a file's bytes."""
+    return _sha256(Path(path))
+
+
+def robot_sha256(spec) -> str | None:
+    """SHA-256 of the robot a calibration started from: the robot file's bytes, a model
+    directory's ``robot.toml``, or a built-in robot's TOML text; None for an in-memory robot."""
+    from importlib import resources
+
+    if isinstance(spec, (str, Path)):
+        f = Path(spec)
+        if f.is_dir() and (f / "robot.toml").is_file():
+            return _sha256(f / "robot.toml")
+        if f.is_file():
+            return _sha256(f)
+        builtin = resources.files("armcal.model").joinpath("robots", f"{spec}.toml")
+        if builtin.is_file():
+            return hashlib.sha256(builtin.read_bytes()).hexdigest()
+    return None
+
+
+def data_overlap_note(provenance: dict | None, data_sha256: str | None, n_scored: int, n_training: int | None) -> str | None:
+    """A one-line note when scored data are (or overlap) a model's training data, else None.
+
+    Args:
+        provenance: the model's ``provenance`` entry (None for a model written before it).
+        data_sha256: SHA-256 of the scored file (None if unknown).
+        n_scored: poses scored; n_training: how many of them are training poses (None: unknown).
+    """
+    same_file = bool(provenance and data_sha256 and provenance.get("data_sha256") == data_sha256)
+    if same_file or (n_training is not None and n_training == n_scored and n_scored > 0):
+        return "note: these data are the training data (in-sample): not a measure of accuracy"
+    if n_training:
+        return f"note: {n_training} of {n_scored} poses are training poses (in-sample): the figures flatter the model"
+    return None
 
 
 def _major_minor(v: str) -> tuple:

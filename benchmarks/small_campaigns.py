@@ -1,0 +1,68 @@
+"""Does hybrid stay at or below LM on small campaigns? Real UR10 data, IPA Series C.
+
+    .venv/bin/python benchmarks/small_campaigns.py                 # 50 / 100 / 200 / 400 poses, seeds 0 1 2
+    .venv/bin/python benchmarks/small_campaigns.py --sizes 50 --seeds 0
+
+A fixed 30 % of the random-pose campaign (split seed 0) is held out; for each size and seed,
+that many training poses are drawn at random from the other 70 % and both ``lm`` and ``hybrid``
+(the default: LM skeleton + residual networks, each branch kept only on a significant
+validation test) are fitted on them and scored on the same held-out poses (position RMSE mm).
+The claim checked: hybrid ≤ LM at every size (a branch the validation split cannot support is
+dropped, so hybrid falls back to its LM skeleton).
+"""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+
+import numpy as np
+
+from armcal import Calibrator
+from armcal.data.tables import read_measurements
+
+DATA = "/work/shared/data/ipa-robot-accuracy/Series_C/measurements_random_poses.csv"
+
+
+def run(sizes, seeds) -> list[dict]:
+    meas = read_measurements(DATA, layout="ipa-series-c")
+    pool, test = meas.split((0.7, 0.3), seed=0)
+    rows = []
+    for n in sizes:
+        for seed in seeds:
+            pick = np.sort(np.random.default_rng(1000 + seed).choice(pool.n, size=n, replace=False))
+            train = pool.subset(pick)
+            row = {"n": n, "seed": seed}
+            for method in ("lm", "hybrid"):
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    cal = Calibrator("ur10", method=method, seed=seed).fit(train)
+                row[method] = cal.score(test)["position_mm"]["rmse"]
+                if method == "hybrid":
+                    t = (cal.validation_ or {}).get("tests", {}).get("position", {})
+                    row["kept"] = cal.kept_.get("position")
+                    row["val_n"], row["p"] = t.get("n"), t.get("p_value")
+            print(f"n={n:4d} seed={seed} lm {row['lm']:.4f} hybrid {row['hybrid']:.4f} kept {row['kept']} (val n={row['val_n']}, p={row['p']:.3g})", flush=True)
+            rows.append(row)
+    return rows
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    args = ap.parse_args()
+    rows = run(args.sizes, args.seeds)
+    print(f"\n{'poses':>5} {'LM rmse mm':>11} {'hybrid rmse mm':>15}  hybrid ≤ LM (all seeds)")
+    ok = True
+    for n in args.sizes:
+        r = [x for x in rows if x["n"] == n]
+        lm, hy = np.mean([x["lm"] for x in r]), np.mean([x["hybrid"] for x in r])
+        good = all(x["hybrid"] <= x["lm"] + 1e-9 for x in r)
+        ok &= good
+        print(f"{n:5d} {lm:11.4f} {hy:15.4f}  {'yes' if good else 'NO'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
