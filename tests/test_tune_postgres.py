@@ -22,7 +22,8 @@ from pathlib import Path
 import pytest
 
 from armcal.data.tables import read_measurements, write_measurements
-from armcal.experiments.tune import SEARCH_SPACE, tune
+from armcal.errors import ArmcalError
+from armcal.experiments.tune import SEARCH_SPACE, _heartbeat_kwargs, tune
 from armcal.simulate import simulate
 
 optuna = pytest.importorskip("optuna")
@@ -96,6 +97,18 @@ def server():
     finally:
         subprocess.run([*as_owner, pg_ctl, "-D", str(data), "-m", "immediate", "-w", "stop"], capture_output=True, timeout=60)
         shutil.rmtree(root, ignore_errors=True)
+
+
+def test_heartbeat_on_database_files_and_servers_not_on_in_memory_sqlite():
+    for url in ("sqlite:////tmp/study.db", "postgresql+psycopg://armcal@db/tune"):
+        kwargs = _heartbeat_kwargs(url, 60)  # interval, grace period and the retry callback (its name depends on optuna's version)
+        assert len(kwargs) == 3 and (kwargs["heartbeat_interval"], kwargs["grace_period"]) == (60, 120)
+    for url in ("sqlite://", "sqlite:///:memory:"):  # a heartbeat thread would open a database of its own
+        assert _heartbeat_kwargs(url, 60) == {}
+    assert _heartbeat_kwargs("sqlite:////tmp/study.db", None) == {}
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ArmcalError, match="heartbeat_s"):
+            _heartbeat_kwargs("sqlite:////tmp/study.db", bad)
 
 
 @pytest.fixture(scope="module")
