@@ -65,15 +65,16 @@ def _row(name, eP, eR, rP, rR, seconds) -> dict:
     return row
 
 
-def evaluate(name: str, train, test, seed: int) -> dict:
-    """Fit candidate ``name`` on ``train`` and score it on ``test`` (base frame, mm / deg)."""
+def evaluate(name: str, train, test, seed: int, robot="ur10", extra_tests=()) -> dict | list[dict]:
+    """Fit candidate ``name`` on ``train`` and score it on ``test`` (base frame, mm / deg); with
+    ``extra_tests``, a list of rows: ``test`` first, then each extra test set, one fit."""
     t0 = time.perf_counter()
     skeleton = {"method": "lm"} | ({"identification": {"joint_errors": "all"}} if "lmje" in name else {})
     if name in ("hybrid", "sgp_hybrid"):
-        cal = Calibrator("ur10", seed=seed).fit(train)
+        cal = Calibrator(robot, seed=seed).fit(train)
         predict = cal.predict_base
     else:
-        cal = Calibrator("ur10", seed=seed, **skeleton).fit(train)
+        cal = Calibrator(robot, seed=seed, **skeleton).fit(train)
         predict = _skeleton_predict(cal)
     gp = None
     if name.startswith(("gp_", "sgp_")):
@@ -81,15 +82,18 @@ def evaluate(name: str, train, test, seed: int) -> dict:
         opts = {"sparse_above": 10**9} if name.startswith("gp_") else {"sparse_above": 0}
         gp = ResidualGP(features="encoded" if name.endswith("_enc") else "sincos", seed=seed, **opts).fit(train.q, dP, dpsi)
     seconds = time.perf_counter() - t0
-    dP, dpsi = base_residuals(predict, cal.geometric_, test)
-    rP = rR = None
-    if gp is not None:
-        mP, mpsi = gp.predict(test.q)
-        dP = dP - mP
-        E = so3_exp(torch.as_tensor(dpsi)) @ so3_exp(torch.as_tensor(-mpsi))  # R_meas·(Exp(mpsi)·R_t)ᵀ
-        dpsi = so3_log(E).numpy()
-        rP, rR = gp.radius95(test.q)
-    return _row(name, np.linalg.norm(dP, axis=1), np.degrees(np.linalg.norm(dpsi, axis=1)), rP, rR, seconds)
+    rows = []
+    for part in (test, *extra_tests):
+        dP, dpsi = base_residuals(predict, cal.geometric_, part)
+        rP = rR = None
+        if gp is not None:
+            mP, mpsi = gp.predict(part.q)
+            dP = dP - mP
+            E = so3_exp(torch.as_tensor(dpsi)) @ so3_exp(torch.as_tensor(-mpsi))  # R_meas·(Exp(mpsi)·R_t)ᵀ
+            dpsi = so3_log(E).numpy()
+            rP, rR = gp.radius95(part.q)
+        rows.append(_row(name, np.linalg.norm(dP, axis=1), np.degrees(np.linalg.norm(dpsi, axis=1)), rP, rR, seconds))
+    return rows if extra_tests else rows[0]
 
 
 def print_table(rows: list[dict], title: str):
@@ -111,18 +115,54 @@ def main(argv=None):
     ap.add_argument("--only", nargs="+", choices=CANDIDATES, default=list(DEFAULT))
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--data", default=SERIES_C)
+    ap.add_argument("--campaigns", action="store_true", help="50 / 100 / 200 training poses, the same 832 test poses")
+    ap.add_argument("--sim", action="store_true", help="realistic simulation (staubli_tx2_90l, 3640 poses, 70/30) against its noise floor")
+    ap.add_argument("--out-of-region", action="store_true", help="train q1 < 0, test q1 > 0: r95 out of region against in region")
     args = ap.parse_args(argv)
     torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
     meas = read_measurements(args.data, layout="ipa-series-c")
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    if args.sim:
+        return simulation(args.only, args.seeds[0])
+    if args.out_of_region:
+        return out_of_region(meas, args.only)
     rows = []
     for seed in args.seeds:
         train, test = meas.split((0.7, 0.3), seed=seed)
-        for name in args.only:
-            rows.append(evaluate(name, train, test, seed))
+        sizes = (50, 100, 200) if args.campaigns else (None,)
+        for size, name in [(k, c) for k in sizes for c in args.only]:
+            part = train if size is None else train.subset(np.sort(np.random.default_rng(seed).permutation(train.n)[:size]))
+            rows.append(evaluate(name, part, test, seed) | ({} if size is None else {"model": f"{name}@{size}"}))
             print(f"seed {seed} {name}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items() if k != "model"), flush=True)
     print_table(rows, f"Series C random 70/30, seeds {args.seeds} (mm / deg; cov = share inside the 95 % radius)")
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
+
+
+def simulation(names, seed: int):
+    """The candidates on the realistic simulation: position RMSE against the noise floor."""
+    from armcal.model.robot import load_robot
+    from armcal.simulate import noise_floor, simulate
+
+    meas, truth = simulate(load_robot("staubli_tx2_90l"), "realistic", 3640, seed=seed)
+    train, test = meas.split((0.7, 0.3), seed=seed)
+    floor = noise_floor(truth, test)
+    rows = [evaluate(name, train, test, seed, robot="staubli_tx2_90l") for name in names]
+    print_table(rows, f"realistic simulation, staubli_tx2_90l, 70/30 of 3640, seed {seed}")
+    rmse = floor["position_mm"]["rmse"]
+    for r in rows:
+        print(f"{r['model']:<12} position RMSE / noise floor = {r['pos_rmse']:.4f} / {rmse:.4f} = {r['pos_rmse'] / rmse:.3f}")
+
+
+def out_of_region(meas, names):
+    """Train on q1 < 0, test on q1 > 0 (out of region) and on held-out q1 < 0 poses (in region)."""
+    inside = np.flatnonzero(meas.q[:, 0] < 0)
+    rng = np.random.default_rng(0).permutation(inside)
+    train, test_in = meas.subset(np.sort(rng[: int(0.7 * len(rng))])), meas.subset(np.sort(rng[int(0.7 * len(rng)) :]))
+    test_out = meas.subset(np.flatnonzero(meas.q[:, 0] > 0))
+    print(f"train {train.n} (q1 < 0), in-region test {test_in.n}, out-of-region test {test_out.n}")
+    for name in [n for n in names if "gp" in n]:
+        a, b = evaluate(name, train, test_in, 0, extra_tests=(test_out,))
+        print(f"{name:<12} in: mean {a['pos_mean']:.4f} cov {a['pos_cov']:.3f} r95 median {a['pos_r95_med']:.4f} | out: mean {b['pos_mean']:.4f} cov {b['pos_cov']:.3f} r95 median {b['pos_r95_med']:.4f} | ratio {b['pos_r95_med'] / a['pos_r95_med']:.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -28,6 +28,7 @@ posterior refitted without each fold) so that 95 % of the folds' errors fall ins
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import torch
@@ -41,7 +42,7 @@ __all__ = ["ResidualGP", "gaussian_norm_quantile", "gaussian_norm_cdf", "joint_f
 FEATURES = ("sincos", "encoded")
 SPARSE_ABOVE = 2500  # exact GP up to this many poses: measured on 2 cores, see benchmarks/residual_models.py
 N_INDUCING = 400  # inducing points of the sparse path: within 1 % of the exact GP's error on Series C
-EXACT_SUBSET = 1000  # poses of the exact fit that starts the sparse path's hyper-parameters
+EXACT_SUBSET = 500  # poses of the exact fit that starts the sparse path's hyper-parameters (O(n³): kept small)
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
 
 
@@ -173,6 +174,16 @@ class _OutputGP:
         var = var.clamp_min(0.0) + sn2
         return mean.numpy() * self.y_std + self.y_mean, var.numpy()
 
+    def mean_torch(self, Xs: torch.Tensor) -> torch.Tensor:
+        """Differentiable predictive mean (N, p) in target units for features Xs (N, F) float64."""
+        ls, sf2 = self._t(self.log_ls), self._t(self.log_sf2)
+        if self.Z is None:
+            mean = self.kernel(Xs, self._t(self.X), ls, sf2) @ self._alpha
+        else:
+            V = torch.linalg.solve_triangular(self._L, self.kernel(self._t(self.Z), Xs, ls, sf2), upper=False)
+            mean = V.T @ self._w
+        return mean * self._t(self.y_std) + self._t(self.y_mean)
+
     def refit(self, X, Y) -> "_OutputGP":
         """The same hyper-parameters (and inducing inputs) conditioned on other data."""
         return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2, self.Z)
@@ -191,12 +202,15 @@ def _fit_exact(X: np.ndarray, Y: np.ndarray, seed: int, n_restarts: int) -> tupl
     """ARD-RBF + white-noise hyper-parameters (log ℓ, log s², log σ², standardised units) by
     scikit-learn's exact marginal likelihood (``normalize_y=True``, three outputs, one fit)."""
     from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.exceptions import ConvergenceWarning
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
     d = X.shape[1]
     kernel = ConstantKernel(1.0, (1e-3, 1e3)) * RBF(np.ones(d), (1e-2, 1e3)) + WhiteKernel(0.1, (1e-6, 1.0))
     gp = GaussianProcessRegressor(kernel, normalize_y=True, n_restarts_optimizer=n_restarts, random_state=seed)
-    gp.fit(X, Y)
+    with warnings.catch_warnings():  # a length scale at its upper bound is ARD switching a feature off
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        gp.fit(X, Y)
     k = gp.kernel_
     return np.log(np.atleast_1d(k.k1.k2.length_scale)), math.log(k.k1.k1.constant_value), math.log(k.k2.noise_level)
 
@@ -341,6 +355,16 @@ class ResidualGP:
             out.append(mean)
             std.append(np.sqrt(var)[:, None] * part.y_std[None, :])
         return (out[0], out[1], std[0], std[1]) if return_std else (out[0], out[1])
+
+    def predict_torch(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Differentiable mean residuals ``(dP (N, 3) mm, dpsi (N, 3) rad or None)`` for joint
+        angles q (N, 6) rad, a float64 tensor (for ``Calibrator.forward_base``)."""
+        self._fitted()
+        if self.features == "sincos":
+            X = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
+        else:
+            X = encode_joints(q)
+        return self.position_.mean_torch(X), None if self.orientation_ is None else self.orientation_.mean_torch(X)
 
     def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
         """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` within which the

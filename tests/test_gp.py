@@ -1,0 +1,142 @@
+"""The GP residual model: shapes and units, seeding, the 95 % radius (exact quantile, coverage,
+growth away from the data), the sparse path against the exact one, and state round-trips."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.stats import chi, norm
+
+from armcal.errors import ArmcalError, DataError
+from armcal.learning.gp import ResidualGP, _OutputGP, gaussian_norm_quantile, joint_features
+
+NOISE_MM = 0.03
+
+
+def _residual(q):
+    """A smooth position residual (mm) of the joints, like an unmodelled compliance."""
+    return np.stack([0.3 * np.sin(q[:, 0] + q[:, 1]), 0.2 * np.cos(2 * q[:, 2]), 0.1 * np.sin(q[:, 3]) * np.cos(q[:, 1])], axis=1)
+
+
+def _data(n, seed, low=-2.0, high=2.0):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(low, high, (n, 6))
+    return q, _residual(q) + NOISE_MM * rng.standard_normal((n, 3))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    q, dP = _data(150, 0)
+    return ResidualGP(seed=0).fit(q, dP, dP * 1e-3), q, dP
+
+
+def test_norm_quantile_matches_known_distributions():
+    assert gaussian_norm_quantile([1.0, 1.0, 1.0]) == pytest.approx(chi(3).ppf(0.95), rel=1e-9)
+    assert gaussian_norm_quantile([4.0, 4.0, 4.0], 0.5) == pytest.approx(2.0 * chi(3).ppf(0.5), rel=1e-9)
+    assert gaussian_norm_quantile([1.0, 0.0, 0.0]) == pytest.approx(norm.ppf(0.975), rel=1e-6)
+    assert gaussian_norm_quantile([1.0, 1.0, 0.0]) == pytest.approx(chi(2).ppf(0.95), rel=1e-6)
+    z = np.random.default_rng(0).standard_normal((400_000, 3)) * np.sqrt([4.0, 1.0, 0.25])
+    assert gaussian_norm_quantile([4.0, 1.0, 0.25]) == pytest.approx(np.quantile(np.linalg.norm(z, axis=1), 0.95), rel=3e-3)
+    assert gaussian_norm_quantile([1.0, 1.0, 1.0]) > 1.96 * 1.4  # a 3-D radius, not 1.96 σ
+    with pytest.raises(ArmcalError):
+        gaussian_norm_quantile([1.0, -1.0, 1.0])
+
+
+def test_shapes_and_units(fitted):
+    gp, _, _ = fitted
+    qt, _ = _data(7, 1)
+    dP, dpsi, sP, spsi = gp.predict(qt, return_std=True)
+    assert dP.shape == dpsi.shape == sP.shape == spsi.shape == (7, 3)
+    assert dP.dtype == np.float64
+    np.testing.assert_allclose(dpsi, dP * 1e-3, rtol=1e-3, atol=1e-7)  # a scaled target: the same GP (to the optimiser's tolerance), scaled
+    rP, rR = gp.radius95(qt)
+    assert rP.shape == rR.shape == (7,)
+    np.testing.assert_allclose(rR, np.degrees(rP * 1e-3), rtol=2e-2)  # rad targets, deg radii
+    assert np.all(rP > 0)
+    only_pos = ResidualGP(seed=0, cv_folds=0).fit(*_data(60, 2))
+    assert only_pos.predict(qt)[1] is None and only_pos.radius95(qt)[1] is None
+
+
+def test_same_seed_same_model_and_state_round_trip(fitted, tmp_path):
+    gp, q, dP = fitted
+    again = ResidualGP(seed=0).fit(q, dP, dP * 1e-3)
+    qt, _ = _data(20, 3)
+    np.testing.assert_array_equal(gp.predict(qt)[0], again.predict(qt)[0])
+    np.testing.assert_array_equal(gp.radius95(qt)[0], again.radius95(qt)[0])
+    np.savez(tmp_path / "gp.npz", **gp.to_arrays())
+    with np.load(tmp_path / "gp.npz") as z:
+        loaded = ResidualGP.from_dict(json.loads(json.dumps(gp.to_dict())), dict(z))
+    np.testing.assert_allclose(loaded.predict(qt)[1], gp.predict(qt)[1], rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(loaded.radius95(qt)[0], gp.radius95(qt)[0], rtol=1e-12)
+
+
+def test_coverage_near_95_percent_on_held_out_data(fitted):
+    gp, _, _ = fitted
+    qt, dPt = _data(600, 4)
+    e = np.linalg.norm(dPt - gp.predict(qt)[0], axis=1)
+    assert 0.90 <= float((e <= gp.radius95(qt)[0]).mean()) <= 0.99
+    assert 0.5 <= gp.r95_scale_["position"] <= 2.0  # the CV factor corrects, it does not replace
+
+
+def test_radius_grows_out_of_region():
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-2.0, 2.0, (500, 6))
+    dP = _residual(q) + NOISE_MM * rng.standard_normal((500, 3))
+    inside, outside = q[:, 0] < 0, q[:, 0] > 0.5
+    gp = ResidualGP(seed=0).fit(q[inside][:200], dP[inside][:200])
+    r_in, r_out = gp.radius95(q[inside][200:])[0], gp.radius95(q[outside])[0]
+    assert np.median(r_out) >= 2.0 * np.median(r_in)
+
+
+def test_exact_posterior_matches_scikit_learn():
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    q, dP = _data(80, 6)
+    X, Xt = joint_features(q), joint_features(_data(10, 7)[0])
+    ls = np.linspace(0.8, 3.0, 12)
+    kernel = ConstantKernel(0.7, "fixed") * RBF(ls, "fixed") + WhiteKernel(0.05, "fixed")
+    sk = GaussianProcessRegressor(kernel, normalize_y=True, optimizer=None).fit(X, dP)
+    mean_sk, std_sk = sk.predict(Xt, return_std=True)
+    ours = _OutputGP(X, dP, np.log(ls), np.log(0.7), np.log(0.05))
+    mean, var = ours.predict(Xt)
+    np.testing.assert_allclose(mean, mean_sk, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(np.sqrt(var)[:, None] * ours.y_std, std_sk, rtol=1e-5)
+
+
+def test_sparse_agrees_with_exact():
+    q, dP = _data(150, 8)
+    X, Xt = joint_features(q), joint_features(_data(30, 9)[0])
+    hyper = (np.log(np.full(12, 1.5)), np.log(0.8), np.log(0.02))
+    exact, full = _OutputGP(X, dP, *hyper), _OutputGP(X, dP, *hyper, Z=X)  # every pose inducing: the same GP
+    for a, b in zip(exact.predict(Xt), full.predict(Xt)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
+    qt, dPt = _data(200, 10)
+    e_exact = np.linalg.norm(dPt - ResidualGP(seed=0, cv_folds=0).fit(q, dP).predict(qt)[0], axis=1)
+    sparse = ResidualGP(seed=0, cv_folds=0, sparse_above=0, n_inducing=100).fit(q, dP)
+    assert sparse.sparse_
+    e_sparse = np.linalg.norm(dPt - sparse.predict(qt)[0], axis=1)
+    assert e_sparse.mean() <= 1.15 * e_exact.mean()
+
+
+def test_bad_input_is_refused():
+    q, dP = _data(30, 11)
+    with pytest.raises(DataError):
+        ResidualGP().fit(q, dP[:, :2])
+    with pytest.raises(ArmcalError):
+        ResidualGP(features="fourier").fit(q, dP)
+    with pytest.raises(ArmcalError):
+        ResidualGP().predict(q)
+
+
+def test_torch_mean_matches_numpy_and_has_gradients(fitted):
+    import torch
+
+    gp, _, _ = fitted
+    qt = torch.as_tensor(_data(5, 12)[0], dtype=torch.float64).requires_grad_(True)
+    dP, dpsi = gp.predict_torch(qt)
+    np.testing.assert_allclose(dP.detach().numpy(), gp.predict(qt.detach().numpy())[0], rtol=1e-10, atol=1e-12)
+    dP.sum().backward()
+    assert torch.isfinite(qt.grad).all() and qt.grad.abs().sum() > 0
