@@ -1,0 +1,222 @@
+"""Real-time speed of a calibrated model: one pose, batches, and compensation, each beside a plain
+NumPy forward pass of the same networks on the same input (run in the same process).
+
+    .venv/bin/python benchmarks/realtime.py [MODEL_DIR] [--repeat N] [--threads 2] [--batch 100000]
+
+Without MODEL_DIR a paper-sized hybrid model (MLPs 90-256-128-64-3 and 90-512-256-128-64-9) is
+fitted for one epoch on a simulated Stäubli TX2-90L: the timings depend on the network sizes,
+not on how well the model is trained. Each figure is the best of ``--repeat`` runs; the load
+average (``/proc/loadavg``) is printed beside it, since the machine may be shared. The NumPy
+reference (:func:`numpy_forward`) reads the weights from the model, checks its result against
+``Calibrator.predict_base`` and is timed on the same input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def loadavg() -> str:
+    try:
+        return Path("/proc/loadavg").read_text().split()[0]
+    except OSError:
+        return "?"
+
+
+def best(fn, repeat: int, inner: int = 1) -> float:
+    """Best wall time of ``fn()`` in seconds (per call: ``inner`` calls per run)."""
+    fn()  # warm-up
+    t = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(inner):
+            fn()
+        t = min(t, (time.perf_counter() - t0) / inner)
+    return t
+
+
+# ----------------------------------------------------------------------------------------------
+# The NumPy reference: FK + encoding + MLPs + SVD, weights read from the model
+
+
+def _mlp_layers(state: dict, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    idx = sorted({int(k[len(prefix):].split(".")[0]) for k in state if k.startswith(prefix) and k.endswith(".weight")})
+    return [(state[f"{prefix}{i}.weight"].astype(np.float32), state[f"{prefix}{i}.bias"].astype(np.float32)) for i in idx]
+
+
+def _mlp(x: np.ndarray, layers) -> np.ndarray:
+    for k, (W, b) in enumerate(layers):
+        x = x @ W.T + b
+        if k < len(layers) - 1:
+            x = np.maximum(x, 0.0)
+    return x
+
+
+class NumpyForward:
+    """``T_base_target`` (N, 4, 4) mm of a hybrid model (standard or modified DH, no joint-error
+    model), written with NumPy only from the model's DH table, tool, scalers and weights."""
+
+    def __init__(self, cal, target=None):
+        geo = cal.geometric_
+        self.dh = geo.robot.dh_table().numpy()
+        self.convention = geo.robot.convention
+        self.tool = np.asarray(next(iter(geo.tools.values())) if target is None else geo.tools[target])
+        nets = cal.networks_
+        st = nets.to_arrays()
+        self.x_mean, self.x_std, self.p_mean, self.p_std = st["x_mean"], st["x_std"], st["p_mean"], st["p_std"]
+        self.pos = _mlp_layers(st, "position.net.") if cal.kept_.get("position") == "network" else None
+        self.rot = _mlp_layers(st, "orientation.net.") if cal.kept_.get("orientation") == "network" and nets.has_orientation else None
+        if self.rot is not None:
+            self.R0, self.S = st["orientation.R0"], st["orientation.S"]
+        m = 2 * self.dh.shape[0]
+        self.iu = np.triu_indices(m)
+        self.region = None if cal.region_ is None else (cal.region_.center, cal.region_.half_width)
+
+    def _fk(self, q: np.ndarray) -> np.ndarray:
+        n = len(q)
+        T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
+        for i, (a, alpha, d, theta, beta) in enumerate(self.dh):
+            th = q[:, i] + theta
+            ct, st = np.cos(th), np.sin(th)
+            ca, sa, cb, sb = math.cos(alpha), math.sin(alpha), math.cos(beta), math.sin(beta)
+            L = np.zeros((n, 4, 4))
+            if self.convention == "standard":  # Rz(θ)·Tz(d)·Tx(a)·Rx(α)·Ry(β)
+                Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+                Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+                Rz = np.zeros((n, 3, 3))
+                Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = ct, -st, st, ct, 1.0
+                L[:, :3, :3] = Rz @ (Rx @ Ry)
+                L[:, :3, 3] = np.stack([a * ct, a * st, np.full(n, d)], axis=-1)
+            else:  # Rx(α)·Tx(a)·Ry(β)·Rz(θ)·Tz(d)
+                Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+                Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+                Rz = np.zeros((n, 3, 3))
+                Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1], Rz[:, 2, 2] = ct, -st, st, ct, 1.0
+                R = (Rx @ Ry) @ Rz
+                L[:, :3, :3] = R
+                L[:, :3, 3] = Rx @ np.array([a, 0.0, 0.0]) + R[:, :, 2] * d
+            L[:, 3, 3] = 1.0
+            T = T @ L
+        return T @ self.tool
+
+    def __call__(self, q: np.ndarray) -> np.ndarray:
+        T = self._fk(q)
+        P, R = T[:, :3, 3], T[:, :3, :3]
+        sc = np.stack([np.sin(q), np.cos(q)], axis=-1).reshape(len(q), -1)
+        x = ((np.concatenate([sc, sc[:, self.iu[0]] * sc[:, self.iu[1]]], axis=-1) - self.x_mean) / self.x_std).astype(np.float32)
+        w = np.ones(len(q))
+        if self.region is not None:
+            c, h = self.region
+            dq = np.mod(q - c + np.pi, 2 * np.pi) - np.pi
+            w = np.clip(1.0 - np.maximum(np.abs(dq) - h, 0.0).max(axis=-1) / math.radians(10.0), 0.0, 1.0)
+        if self.pos is not None:
+            P = P + (self.p_mean + self.p_std * _mlp(x, self.pos).astype(np.float64)) * w[:, None]
+        if self.rot is not None:
+            M = self.R0 + self.S * _mlp(x, self.rot).astype(np.float64).reshape(-1, 3, 3)
+            U, _, Vh = np.linalg.svd(M)
+            d = np.sign(np.linalg.det(U @ Vh))
+            U[:, :, 2] *= d[:, None]
+            dR = U @ Vh
+            if np.any(w < 1.0):  # Exp(w·Log ΔR) via scipy-free Rodrigues
+                from scipy.spatial.transform import Rotation
+
+                dR = Rotation.from_rotvec(Rotation.from_matrix(dR).as_rotvec() * w[:, None]).as_matrix()
+            R = dR @ R
+        out = np.zeros((len(q), 4, 4))
+        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, P, 1.0
+        return out
+
+
+# ----------------------------------------------------------------------------------------------
+
+
+def _model(path):
+    from armcal.calibrator import Calibrator, load
+    from armcal.model.robot import load_robot
+    from armcal.simulate import simulate
+
+    if path:
+        return load(path)
+    robot = load_robot("staubli_tx2_90l")
+    meas, _ = simulate(robot, "realistic", 400, seed=1)
+    return Calibrator(robot, method="hybrid", params={"max_epochs": 1}, identification={"joint_errors": "none"}, keep_better=False).fit(meas)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("model", nargs="?", help="model directory (default: a paper-sized model fitted for one epoch on simulated data)")
+    ap.add_argument("--repeat", type=int, default=7, help="runs per figure; the best is shown (default 7)")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads for the batched figures (default 2)")
+    ap.add_argument("--batch", type=int, default=100_000, help="poses in the batched figure (default 100000)")
+    ap.add_argument("--targets", type=int, default=10_000, help="targets in the compensation figure (default 10000; 0 skips it)")
+    args = ap.parse_args(argv)
+
+    from armcal.export import export_torchscript
+    from armcal.simulate import sample_joints
+
+    warnings.filterwarnings("ignore", category=DeprecationWarning)
+    cal = _model(args.model)
+    robot = cal.geometric_.robot
+    rng = np.random.default_rng(0)
+    q1 = sample_joints(robot, 1, rng)
+    qb = sample_joints(robot, args.batch, rng)
+    ref = NumpyForward(cal)
+    P, R = cal.predict_base(qb[:2000])
+    Tn = ref(qb[:2000])
+    err_mm = float(np.abs(Tn[:, :3, 3] - P).max())
+    with tempfile.TemporaryDirectory() as d:
+        ts = torch.jit.load(str(export_torchscript(cal, Path(d) / "m.pt")))
+    qt1 = torch.as_tensor(q1)
+    with torch.inference_mode():
+        err_ts = float((ts(qt1) - torch.as_tensor(ref(q1))).abs().max())
+
+    rows = []
+
+    def row(name, seconds, n, ref_seconds=None, goal=""):
+        ratio = "" if ref_seconds is None else f"{seconds / ref_seconds:.2f}×"
+        rows.append((name, f"{seconds * 1e3:.3f} ms", f"{n / seconds:,.0f}/s", ratio, goal, loadavg()))
+
+    torch.set_num_threads(1)
+    t_np1 = best(lambda: ref(q1), args.repeat, 200)
+    row("numpy reference, 1 pose", t_np1, 1)
+    row("Calibrator.predict_base, 1 pose", best(lambda: cal.predict_base(q1), args.repeat, 200), 1, t_np1, "≤3× ref, <0.2 ms")
+    row("Calibrator.predict, 1 pose", best(lambda: cal.predict(q1), args.repeat, 200), 1, t_np1, "≤3× ref, <0.2 ms")
+
+    def run_ts():
+        with torch.inference_mode():
+            ts(qt1)
+
+    row("TorchScript file, 1 pose", best(run_ts, args.repeat, 200), 1, t_np1, "≤3× ref, <0.2 ms")
+
+    torch.set_num_threads(args.threads)
+    cal.num_threads = args.threads
+    t_npb = best(lambda: ref(qb), max(2, args.repeat // 2))
+    row(f"numpy reference, {args.batch} poses", t_npb, args.batch)
+    row(f"Calibrator.predict, {args.batch} poses ({args.threads} threads)", best(lambda: cal.predict(qb), max(2, args.repeat // 2)), args.batch, t_npb, "≥100,000/s")
+    if args.targets:
+        from armcal.compensate import compensate_poses
+        from armcal.data.targets import Targets
+
+        qc = sample_joints(robot, args.targets, rng)
+        Pc, Rc = cal.predict(qc)
+        many, one = Targets(Pc, Rc), Targets(Pc[:1], Rc[:1])
+        row("compensate, 1 target", best(lambda: compensate_poses(cal, one), args.repeat), 1, None, "≤2 ms")
+        row(f"compensate, {args.targets} targets", best(lambda: compensate_poses(cal, many), 1), args.targets, None, "≥10,000/s")
+
+    print(f"model: {cal.method} on {robot.name}; numpy reference vs predict_base: max |ΔP| = {err_mm:.2e} mm; TorchScript vs numpy: {err_ts:.2e}")
+    widths = [max(len(str(r[i])) for r in rows + [("what", "time", "rate", "vs numpy", "goal", "load")]) for i in range(6)]
+    for r in [("what", "time", "rate", "vs numpy", "goal", "load")] + rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
