@@ -148,7 +148,7 @@ def page(tmp_path_factory):
     cal.save(tmp / "model")
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        rc = main(["report", str(tmp / "model"), str(data_path), "--out", str(tmp / "rep")])
+        rc = main(["report", str(tmp / "model"), str(data_path), "--out", str(tmp / "rep"), "--train", str(data_path)])  # in-sample, and said so
     assert rc == 0
     return tmp, read_measurements(data_path), tmp / "rep" / "report.html"
 
@@ -190,13 +190,13 @@ def test_page_in_headless_chromium(page, tmp_path):
 
     model = load(tmp / "model").score(meas)
     err = {r[0]: r for r in dom.tables["errors"][1:]}
-    assert set(err) == {"before: frames only", "hybrid skeleton alone", "after: hybrid"}
-    for label, rep in (("before: frames only", before), ("after: hybrid", model)):
+    assert set(err) == {"before: frames only", "hybrid skeleton alone (in-sample)", "after: hybrid (in-sample)"}
+    for label, rep in (("before: frames only", before), ("after: hybrid (in-sample)", model)):
         row = err[label]
         assert row[1] == str(meas.n)
         assert row[2:7] == [f"{rep['position_mm'][k]:.4f}" for k in ("mean", "rmse", "max", "std", "p95")]
         assert row[7:12] == [f"{rep['orientation_deg'][k]:.4f}" for k in ("mean", "rmse", "max", "std", "p95")]
-    assert float(err["after: hybrid"][3]) < float(err["before: frames only"][3])
+    assert float(err["after: hybrid (in-sample)"][3]) < float(err["before: frames only"][3])
 
     # the worst poses: ten rows, largest position error first, equal to the model's
     P, _ = load(tmp / "model").predict(meas.q, meas.session, meas.target)
@@ -220,10 +220,10 @@ def test_page_in_headless_chromium(page, tmp_path):
 def test_report_of_a_geometric_model_with_a_given_nominal(tmp_path):
     meas, _ = simulate("ur10", "realistic", 80, seed=1)
     cal = Calibrator("ur10", method="lm").fit(meas)
-    page = build_report(cal, meas, tmp_path, robot="ur10")
+    page = build_report(cal, meas, tmp_path, robot="ur10", train=meas)
     dom = _parse(page.read_text(encoding="utf-8"))
     labels = [r[0] for r in dom.tables["errors"][1:]]
-    assert labels == ["before: frames only", "after: lm"]
+    assert labels == ["before: frames only", "after: lm (in-sample)"]
     fixed = dom.tables.get("fixed")
     assert fixed is None or fixed[0] == ["parameter", "group", "reason"]
     assert len(dom.images) == 3  # no training curves for a geometric model

@@ -140,16 +140,33 @@ def _flatten(d: dict, prefix: str = "") -> list[tuple[str, object]]:
     return items
 
 
+_PROVENANCE_LABELS = {
+    "data_file": "calibration data file",
+    "data_sha256": "calibration data SHA-256",
+    "n_poses": "calibration poses",
+    "position_only": "position only",
+    "date_utc": "calibrated (UTC)",
+    "armcal_version": "armcal version",
+    "command": "command line",
+    "robot_sha256": "robot file SHA-256",
+    "training_poses": "training-pose fingerprints",
+}
+
+
 def provenance_items(model_meta: dict) -> list[tuple[str, str]]:
-    """(name, value) rows of a model.json's ``provenance`` (nested tables flattened to
-    ``a.b``), plus the armcal version that wrote the model; empty values are skipped."""
-    rows = [("armcal version of the model", str(model_meta.get("armcal_version", "–")))]
-    prov = model_meta.get("provenance")
-    if isinstance(prov, dict):
-        for name, v in _flatten(prov):
-            if v is None or v == "":
-                continue
-            rows.append((name, " ".join(map(str, v)) if isinstance(v, (list, tuple)) else str(v)))
+    """(label, value) rows of a model.json's ``provenance`` (known keys named in words, others
+    as they are, nested tables flattened to ``a.b``, long lists counted), and the armcal version
+    that wrote the model; empty values are skipped."""
+    prov = model_meta.get("provenance") if isinstance(model_meta.get("provenance"), dict) else {}
+    rows = [] if "armcal_version" in prov else [("armcal version", str(model_meta.get("armcal_version", "–")))]
+    for name, v in _flatten(prov):
+        if v is None or v == "":
+            continue
+        if isinstance(v, (list, tuple)):
+            v = f"{len(v)} recorded" if len(v) > 8 else " ".join(map(str, v))
+        elif isinstance(v, bool):
+            v = "yes" if v else "no"
+        rows.append((_PROVENANCE_LABELS.get(name, name), str(v)))
     return rows
 
 
@@ -185,11 +202,13 @@ def _pose_keys(data) -> set:
     return {tuple(r) for r in np.hstack([q, p])}
 
 
-def independence(model_meta: dict, data, data_path=None, train=None) -> dict:
+def independence(model_meta: dict, data, data_path=None, train=None, seen: int | None = None) -> dict:
     """Whether the evaluation ``data`` are independent of the model's calibration data.
 
     Compares the SHA-256 of ``data_path`` with the calibration data's in the model's provenance,
-    and, given the calibration data ``train`` (Measurements), the poses themselves.
+    and the poses themselves: with the calibration data ``train`` (Measurements), and ``seen``,
+    the number of ``data`` poses found among the training-pose fingerprints the model carries
+    (None when it carries none).
 
     Returns:
         ``{"status": "held-out" | "in-sample" | "unverified", "shared": poses also in ``train``
@@ -197,9 +216,10 @@ def independence(model_meta: dict, data, data_path=None, train=None) -> dict:
     """
     want = _training_sha256(model_meta)
     have = None if data_path is None else data_sha256(data_path)
-    shared = None
+    counts = [] if seen is None else [int(seen)]
     if train is not None:
-        shared = len(_pose_keys(data) & _pose_keys(train))
+        counts.append(len(_pose_keys(data) & _pose_keys(train)))
+    shared = max(counts) if counts else None
     if want is not None and have is not None and want == have:
         return {"status": "in-sample", "shared": shared, "text": "The evaluation data are the calibration data (same SHA-256): every figure below is in-sample and is not a measure of accuracy."}
     if shared:
@@ -209,7 +229,7 @@ def independence(model_meta: dict, data, data_path=None, train=None) -> dict:
         if shared == 0:
             how = f"{how}{'; ' if how else ''}no pose in common with the calibration data"
         return {"status": "held-out", "shared": shared, "text": f"The evaluation data are held out from the calibration ({how})."}
-    return {"status": "unverified", "shared": shared, "text": "The model carries no SHA-256 of its calibration data and no calibration file was given (--train): that these data are held out cannot be checked."}
+    return {"status": "unverified", "shared": shared, "text": "The model carries no SHA-256 or pose fingerprints of its calibration data and no calibration file was given (--train): that these data are held out cannot be checked."}
 
 
 def verdict(value, tolerance) -> str:

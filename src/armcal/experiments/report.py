@@ -59,7 +59,7 @@ h1{font-size:1.6em;margin-bottom:.2em}h2{font-size:1.25em;margin-top:1.8em;borde
 table{border-collapse:collapse;margin:.6em 0;font-size:.9em}
 th,td{border:1px solid #ccc;padding:.25em .6em;text-align:right}
 th{background:#f3f3f3}td.l,th.l{text-align:left}
-table.certificate{min-width:60%}table.certificate td,table.certificate th{text-align:left}table.certificate td:first-child{width:14em;font-weight:bold}
+table.certificate{min-width:60%}table.certificate td,table.certificate th{text-align:left}table.certificate td:first-child{width:17em;font-weight:bold}
 figure{margin:1em 0}img{max-width:100%;border:1px solid #eee}
 .note{color:#555;font-size:.9em}
 .warning{border:2px solid #b00;background:#fdecea;color:#600;padding:.5em .8em;font-weight:bold}
@@ -73,7 +73,7 @@ td.PASS{color:#060;font-weight:bold}td.FAIL{color:#b00;font-weight:bold}
  body{max-width:none;margin:0;padding:0;font-size:8.5pt}
  h1{font-size:15pt}h2{font-size:11pt;margin-top:1.1em;break-after:avoid}h3{font-size:9.5pt;break-after:avoid}
  table{font-size:7.5pt;break-inside:avoid}th,td{padding:.12em .35em}
- figure{break-inside:avoid;margin:.5em 0}img{max-width:100%;max-height:95mm;border:none}
+ figure{break-inside:avoid;margin:.5em 0}.keep{break-inside:avoid}img{max-width:100%;max-height:95mm;border:none}
  .warning,.heldout,.unverified,.overall{break-inside:avoid;-webkit-print-color-adjust:exact;print-color-adjust:exact}
  th{-webkit-print-color-adjust:exact;print-color-adjust:exact}
 }
@@ -210,7 +210,7 @@ def _provenance_html(doc: dict) -> list[str]:
     out = ['<h2 id="provenance">Data and provenance</h2>']
     rows = [[k, v] for k, v in doc["provenance"]]
     out.append(_table(["calibration (from the model)", "value"], rows, "provenance", left=2))
-    if len(rows) == 1:
+    if not isinstance(doc.get("provenance_raw"), dict):
         out.append('<p class="note">This model directory records no provenance of its calibration data (written before armcal kept it).</p>')
     out.append(
         _table(
@@ -260,9 +260,9 @@ def _iso_html(doc: dict) -> list[str]:
 
 
 def _parameters_html(ident, method) -> list[str]:
-    out = ['<h2 id="parameters">Identified parameters</h2>']
+    out = ['<div class="keep"><h2 id="parameters">Identified parameters</h2>']  # the heading stays with its table
     if not ident:
-        out.append(f'<p class="note">This model ({_e(method)}) has no identification report.</p>')
+        out.append(f'<p class="note">This model ({_e(method)}) has no identification report.</p></div>')
         return out
     cond = ident.get("condition_number")
     cond = f"{cond:.3g}" if isinstance(cond, (int, float)) else cond
@@ -275,7 +275,7 @@ def _parameters_html(ident, method) -> list[str]:
         for p in ident.get("parameters", [])
         if p.get("status") == "identified"
     ]
-    out.append(_table(["parameter", "group", "unit", "nominal", "identified", "change", "std"], rows, "parameters", left=3))
+    out.append(_table(["parameter", "group", "unit", "nominal", "identified", "change", "std"], rows, "parameters", left=3) + "</div>")
     fixed = [[p["name"], p["group"], p.get("reason", "")] for p in ident.get("parameters", []) if p.get("status") != "identified" and p.get("reason") and not str(p.get("reason")).startswith("not fitted")]
     out.append("<h3>Not identifiable from these data (held fixed)</h3>")
     out.append(_table(["parameter", "group", "reason"], fixed, "fixed", left=3) if fixed else '<p class="note">none: every candidate parameter was identified.</p>')
@@ -416,6 +416,32 @@ def _iso(iso9283, source, tolerance_mm) -> dict | None:
     return tables
 
 
+def _error_rows(cal, data: Measurements, robot, ident: dict | None, tag: str) -> tuple[list[dict], str, dict]:
+    """The error rows before (a frames fit of the nominal robot on ``data``), of a network
+    model's skeleton, and after; where the nominal robot came from; the per-pose errors
+    ``{"ep_b", "ep_a" (mm), "er_b", "er_a" (deg or None), "tag"}``."""
+    from armcal.calibrator import Calibrator
+    from armcal.model.robot import load_robot
+
+    model_robot = cal.geometric_.robot
+    if robot is not None:
+        nominal, where = load_robot(robot), f"the robot {robot}"
+    elif ident and any(p.get("group") == "kinematics" for p in ident.get("parameters", [])):
+        nominal, where = nominal_from_identification(model_robot, ident), "the model's nominal kinematics (from its identification report)"
+    else:
+        nominal, where = model_robot, "the model's kinematics"
+    before = Calibrator(nominal, method="frames").fit(data)
+    rows = []
+    rep, ep_b, er_b = _report_row("before: frames only", data, *before.predict(data.q, data.session, data.target))
+    rows.append(rep)
+    if cal.networks_ is not None and cal.method != "dnn":
+        rep, _, _ = _report_row(f"{cal.method} skeleton alone{tag}", data, *cal.geometric_.pose(data.q, data.session, data.target))
+        rows.append(rep)
+    rep, ep_a, er_a = _report_row(f"after: {cal.method}{tag}", data, *cal.predict(data.q, data.session, data.target))
+    rows.append(rep)
+    return rows, where, {"ep_b": ep_b, "ep_a": ep_a, "er_b": er_b, "er_a": er_a, "tag": tag}
+
+
 def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: bool = False, title: str | None = None,
                  meta=None, iso9283: dict | None = None, iso9283_source: str = "", tolerance_mm: float | None = None, data_path=None, train: Measurements | None = None,
                  pdf: bool = False) -> Path:
@@ -446,7 +472,6 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     from armcal._io import atomic_path
     from armcal.calibrator import Calibrator, load
     from armcal.experiments.certificate import check_meta, data_sha256
-    from armcal.model.robot import load_robot
 
     if tolerance_mm is not None and not (math.isfinite(float(tolerance_mm)) and float(tolerance_mm) > 0):
         raise ArmcalError(f"the tolerance must be a positive number of mm, found {tolerance_mm!r}")
@@ -459,31 +484,18 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     if data.has_orientation != bool(cal.orientation_) and cal.orientation_:
         data_o = "position only" if not data.has_orientation else "orientation"
         raise ArmcalError(f"the model was calibrated with orientations but the data are {data_o}; evaluate on data of the same kind")
-    ind = independence(mj, data, data_path, train)
+    overlap = getattr(cal, "training_overlap", None)  # the training-pose fingerprints, where the model has them
+    ind = independence(mj, data, data_path, train, seen=overlap(data) if callable(overlap) else None)
     tag = " (in-sample)" if ind["status"] == "in-sample" else ""
     ident = None if cal.identification_ is None else cal.identification_.to_dict()
     model_robot = cal.geometric_.robot
-    if robot is not None:
-        nominal, where = load_robot(robot), f"the robot {robot}"
-    elif ident and any(p.get("group") == "kinematics" for p in ident.get("parameters", [])):
-        nominal, where = nominal_from_identification(model_robot, ident), "the model's nominal kinematics (from its identification report)"
-    else:
-        nominal, where = model_robot, "the model's kinematics"
-    before = Calibrator(nominal, method="frames").fit(data)
-    rows = []
-    rep, ep_b, er_b = _report_row("before: frames only", data, *before.predict(data.q, data.session, data.target))
-    rows.append(rep)
-    if cal.networks_ is not None and cal.method != "dnn":
-        rep, _, _ = _report_row(f"{cal.method} skeleton alone{tag}", data, *cal.geometric_.pose(data.q, data.session, data.target))
-        rows.append(rep)
-    rep, ep_a, er_a = _report_row(f"after: {cal.method}{tag}", data, *cal.predict(data.q, data.session, data.target))
-    rows.append(rep)
+    rows, where, errs = _error_rows(cal, data, robot, ident, tag)
     stored = mj.get("heldout") if isinstance(mj.get("heldout"), dict) else None
     iso_doc = _iso(iso9283, iso9283_source, tolerance_mm)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    images = _figures(out, cal, data, {"ep_b": ep_b, "ep_a": ep_a, "er_b": er_b, "er_a": er_a, "tag": tag}, tolerance_mm)
+    images = _figures(out, cal, data, errs, tolerance_mm)
     doc = {
         "title": title or f"armcal calibration report: {model_robot.name}",
         "heading": ("Calibration certificate" if certificate else "Calibration report") + f": {model_robot.name}",
@@ -492,7 +504,8 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
         "robot": model_robot.name,
         "certificate": certificate,
         "independence": ind,
-        "provenance": provenance_items(mj) if mj else [("armcal version of the model", __version__)],
+        "provenance": provenance_items(mj) if mj else [("armcal version", __version__)],
+        "provenance_raw": mj.get("provenance"),
         "data": data_summary(data),
         "data_sha256": None if data_path is None else data_sha256(data_path),
         "identification": ident,
@@ -502,7 +515,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
         "iso9283": iso_doc,
         "verdicts": None if tolerance_mm is None else _verdicts(float(tolerance_mm), ind, rows[-1], stored, iso9283),
         "before_note": f"Evaluation data ({ind['status']}). Before: {where} with only the base and tool frames registered on these data (a frames fit). After: the model. Position mm, orientation deg.",
-        "worst": worst_poses(data, ep_a, er_a),
+        "worst": worst_poses(data, errs["ep_a"], errs["er_a"]),
         "armcal_version": __version__,
     }
     page = out / "report.html"
