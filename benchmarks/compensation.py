@@ -22,6 +22,13 @@ What it does, for each calibration method:
 6. throughput on 10,000 targets (with start joints, and with the geometric IK) and the latency of
    one target.
 
+7. **served**: ``--served`` targets (default 1,000) from joints in the middle 80 % of every joint
+   range (margin 0.8) and away from singularities (σ_min/σ_max of the 6×6 Jacobian, orientation
+   rows × 1 m, at least 2e-2), compensated without start joints in the configuration of the
+   joints they came from; the compensated joints are played on the virtual arm's truth
+   (:func:`armcal.simulate.play`, noise-free) and where they land is compared with the target.
+   Every such target must be served (no refusal); figures: served, mean and max landed error.
+
 Target: achieved error (noise-free) within 1.2× the model's noise-free forward error.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
@@ -42,6 +49,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 from armcal.calibrator import Calibrator  # noqa: E402
 from armcal.compensate import compensate_poses, nominal_ik  # noqa: E402
+from armcal.geometry.ik import skeleton_jacobian  # noqa: E402
+from armcal.model.configuration import configuration_family, configuration_flags, configuration_names  # noqa: E402
 from armcal.data.targets import Targets  # noqa: E402
 from armcal.model.robot import load_robot  # noqa: E402
 from armcal.geometry.rotations import so3_log  # noqa: E402
@@ -88,6 +97,42 @@ def _latency(cal, truth, robot, seed: int, repeats: int = 20) -> float:
     return float(np.median(times))
 
 
+def served_joints(robot, n: int, rng: np.random.Generator, margin: float = 0.8, ratio: float = 2e-2) -> np.ndarray:
+    """(n, 6) joints (rad) in the middle ``margin`` of every joint range (limits ∩ ±180°) whose
+    6×6 Jacobian (orientation rows × 1000 mm) has σ_min/σ_max ≥ ``ratio``."""
+    lim = robot.limits()
+    lo, hi = np.maximum(lim[:, 0], -np.pi), np.minimum(lim[:, 1], np.pi)
+    mid, half = (lo + hi) / 2, margin * (hi - lo) / 2
+    out = []
+    while sum(len(x) for x in out) < n:
+        q = mid - half + 2 * half * rng.random((4 * n, 6))
+        _, J = skeleton_jacobian(torch.as_tensor(q), robot.dh_table(), robot.convention)
+        J[:, 3:] *= 1000.0
+        sv = torch.linalg.svdvals(J).numpy()
+        out.append(q[sv[:, -1] >= ratio * sv[:, 0]])
+    return np.concatenate(out)[:n]
+
+
+def served(cal, robot, truth, n: int, seed: int) -> dict:
+    """Closed loop: targets reachable inside the joint limits, compensated in the configuration of
+    the joints they came from, played on the truth; every one must be served."""
+    q_t = served_joints(robot, n, np.random.default_rng([seed, 55]))
+    P_d, R_d = true_pose(truth, q_t)
+    family = configuration_family(robot)
+    config = configuration_names(configuration_flags(q_t, robot, family), family)
+    res = compensate_poses(cal, Targets(position=P_d, rotation=R_d), frame="tracker", configuration=config)
+    ok = res.ok
+    landed = play(truth, res.q[ok], noise=False)
+    err = _errors(P_d[ok], R_d[ok], landed.position, landed.rotation)
+    kept = bool(np.all(res.configuration[ok] == config[ok]))
+    print(f"  served {int(ok.sum())} of {n} reachable targets (configuration kept: {kept}); {res.summary_line()}")
+    for st in sorted(set(res.status) - {"ok"}):
+        i = int(np.flatnonzero(res.status == st)[0])
+        print(f"    e.g. {st}: {res.reason[i]}  (q_t = {np.round(np.degrees(q_t[i]), 1).tolist()} deg)")
+    print(_line("served targets, landed (truth, noise-free)", err))
+    return {"n": n, "served": int(ok.sum()), "refused": res.summary()["refused"], "configuration_kept": kept, "landed": err, "seconds": res.seconds}
+
+
 def run(method: str, args, robot, meas, truth, test) -> dict:
     print(f"\n== {method} ==", flush=True)
     t0 = time.perf_counter()
@@ -95,6 +140,9 @@ def run(method: str, args, robot, meas, truth, test) -> dict:
     cal = Calibrator(robot, method=method, seed=args.seed, identification=ident).fit(meas)
     print(f"  calibrated on {meas.n} poses in {time.perf_counter() - t0:.1f} s; kept {cal.kept_}; joint errors {getattr(cal, 'joint_error_choice_', None)}", flush=True)
     out = {"method": method, "fit_seconds": cal.fit_seconds_}
+    out["served"] = served(cal, robot, truth, args.served, args.seed)
+    if args.served_only:
+        return out
 
     # (a) the model's own forward error on held-out poses
     P_pred, R_pred = cal.predict(test.q, test.session, test.target)
@@ -156,6 +204,8 @@ def main(argv=None) -> int:
     ap.add_argument("--speed-n", type=int, default=10000, help="targets of the throughput figure")
     ap.add_argument("--methods", nargs="+", default=["hybrid", "lm"])
     ap.add_argument("--joint-errors", default=None, help="identification joint_errors option (default: the calibrator's)")
+    ap.add_argument("--served", type=int, default=1000, help="reachable targets of the closed-loop 'served' check")
+    ap.add_argument("--served-only", action="store_true", help="calibrate, run the 'served' check, and stop")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")

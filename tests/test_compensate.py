@@ -388,7 +388,7 @@ def test_cli_compensate_poses_and_program(tmp_path, model_dir, hybrid_cal, robot
     targets = tmp_path / "targets.csv"
     write_poses(targets, P, R, extra=pd.DataFrame({"name": list("abcde")}))
     out = tmp_path / "q.csv"
-    assert armcal(["compensate", str(model_dir), str(targets), "--out", str(out)]) == 0
+    assert armcal(["compensate", str(model_dir), str(targets), "--out", str(out), "--frame", "tracker"]) == 0
     line = capsys.readouterr().out.strip()
     assert line.startswith("compensated 4 of 5 targets; refused: unreachable 1; worst residual") and str(out) in line
     df = pd.read_csv(out)
@@ -435,3 +435,177 @@ def test_several_sessions_need_a_session_label():
     np.testing.assert_allclose(res.q, q, atol=1e-6)
     wrong = compensate_poses(cal, Targets(position=P, rotation=R, q=q + 0.01, session=["s1"] * 4))
     assert not np.allclose(np.nan_to_num(wrong.q), q, atol=1e-3)  # the other tracker frame: other joints or refused
+
+
+# ----------------------------------------------------------------------------------------------
+# Configurations, home, frames, position-only orientation, target layouts
+
+
+def _wrapped(x):
+    return (np.asarray(x) + math.pi) % (2 * math.pi) - math.pi
+
+
+def test_staubli_configuration_flags_by_hand(robot):
+    from armcal.model.configuration import configuration_flags, configuration_names
+
+    # q2 = 0: upper arm vertical, the wrist centre lies at x₁ = a1 + d4·sin(q3) = 50 + 550·sin q3 along frame 1's x
+    q = np.radians([[0, 0, 90, 0, 90, 0], [0, 0, -90, 0, -30, 0], [180, 0, 90, 0, -10, 0], [30, 0, -3, 0, 20, 0]])
+    flags = configuration_flags(q, robot)
+    # x₁ = 600, 50 − 550 = −500, 600 (q1 turns frame 1 with the arm), 50 − 28.8 = 21.2 > 0
+    assert flags.tolist() == [[1, 1, 1], [-1, -1, -1], [1, 1, -1], [1, -1, 1]]
+    assert configuration_names(flags, "staubli").tolist() == [
+        "righty,epositive,wpositive", "lefty,enegative,wnegative", "righty,epositive,wnegative", "righty,enegative,wpositive"]
+    assert configuration_flags(q[0], robot).shape == (3,)  # any leading shape
+    assert configuration_flags(q.reshape(2, 2, 6), robot).shape == (2, 2, 3)
+
+
+def test_ur_configuration_flags_by_hand():
+    from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, parse_configuration
+
+    ur = load_robot("ur10")
+    assert configuration_family(ur) == "ur"
+    # home: upper arm up, forearm along −x (a3 < 0): wrist point p05 = (−688, −164, 739) mm, x₁ = +x: p05·x₁ < 0 → left;
+    # elbow −sin(90°)·(−1) > 0 → up; sin(−90°) < 0 → wrist down.
+    # second: q2 = −135°, q3 = −90°: upper arm up and along +x, forearm down along +x: p05·x₁ ≈ 838 ± 116 > 0 → right;
+    # −sin(−90°)·(+1) > 0 → up (elbow 560 mm high, above the shoulder–wrist line); sin 30° > 0 → wrist up
+    # third: q2 = 135°, q3 = 90°: upper arm down along +x to the elbow (433, −306), forearm up along +x to (838, 99):
+    # right; the elbow lies below the shoulder–wrist line, −sin 90°·(+1) < 0 → down
+    q = np.radians([[0, -90, 90, -90, -90, 0], [0, -135, -90, 0, 30, 0], [0, 135, 90, 0, 30, 0]])
+    names = configuration_names(configuration_flags(q, ur), "ur").tolist()
+    assert names == ["shoulder_left,elbow_up,wrist_down", "shoulder_right,elbow_up,wrist_up", "shoulder_right,elbow_down,wrist_up"]
+    assert parse_configuration("elbow_down shoulder_left", "ur").tolist() == [-1, -1, 0]
+    with pytest.raises(ArmcalError, match="righty"):
+        parse_configuration("righty,elbowup", "staubli")
+    with pytest.raises(ArmcalError, match="both"):
+        parse_configuration("righty,lefty", "staubli")
+
+
+def _config(q, robot):
+    from armcal.model.configuration import configuration_flags, configuration_names
+
+    return configuration_names(configuration_flags(q, robot), "staubli")
+
+
+def test_requested_configuration_is_kept(lm_cal, robot):
+    q = _joints(robot, 6, seed=20)
+    P, R = lm_cal.predict(q)
+    want = _config(q, robot)
+    res = compensate_poses(lm_cal, Targets(position=P, rotation=R), configuration=want)
+    assert res.ok.all(), res.reason
+    assert res.configuration.tolist() == want.tolist()
+    np.testing.assert_allclose(_wrapped(res.q - q), 0.0, atol=1e-6)  # the joints the poses came from, up to turns of 2π
+    # the same poses asked in the other wrist: either served in it, or refused; never another configuration with ok
+    other = np.array([w.replace("wpositive", "x").replace("wnegative", "wpositive").replace("x", "wnegative") for w in want], dtype=object)
+    res2 = compensate_poses(lm_cal, Targets(position=P, rotation=R), configuration=other)
+    assert res2.ok.any()
+    assert (res2.configuration[res2.ok] == other[res2.ok]).all()
+    # a configuration column in the targets does the same
+    res3 = compensate_poses(lm_cal, Targets(position=P, rotation=R, configuration=want))
+    np.testing.assert_allclose(res3.q, res.q, atol=1e-9)
+
+
+def test_nearest_to_home_with_turns_of_360(lm_cal, robot):
+    q = _joints(robot, 3, seed=21)
+    q[:, 5] = math.radians(120.0)  # joint 6 (±270°): 120° and −240° are the same joint position
+    P, R = lm_cal.predict(q)
+    want = _config(q, robot)
+    home = robot.home_joints()
+    near_0 = compensate_poses(lm_cal, Targets(position=P, rotation=R), configuration=want, home=home)
+    home2 = home.copy()
+    home2[5] = math.radians(-200.0)
+    near_m200 = compensate_poses(lm_cal, Targets(position=P, rotation=R), configuration=want, home=home2)
+    assert near_0.ok.all() and near_m200.ok.all()
+    np.testing.assert_allclose(np.degrees(near_0.q[:, 5]), 120.0, atol=1e-3)
+    np.testing.assert_allclose(np.degrees(near_m200.q[:, 5]), -240.0, atol=1e-3)
+    np.testing.assert_allclose(near_0.q[:, :5], near_m200.q[:, :5], atol=1e-6)
+
+
+def test_configuration_change_is_refused(lm_cal, robot):
+    q = _joints(robot, 2, seed=22)
+    q[:, 4] = np.where(np.abs(q[:, 4]) < 0.3, 0.6, q[:, 4])
+    P, R = lm_cal.predict(q)
+    want = _config(q, robot)
+    flipped = np.array([w.replace("wpositive", "x").replace("wnegative", "wpositive").replace("x", "wnegative") for w in want], dtype=object)
+    res = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q), configuration=flipped)  # the start is in the other wrist
+    assert set(res.status) == {"configuration_change"}
+    assert want[0] in res.reason[0] and flipped[0] in res.reason[0]
+    assert np.isnan(res.to_frame()["q1"]).all()
+
+
+def test_base_tracker_and_work_frames_agree(lm_cal, robot):
+    from armcal.compensate import work_object_matrix
+
+    q = _joints(robot, 4, seed=23)
+    want = _config(q, robot)
+    P_t, R_t = lm_cal.predict(q)
+    P_b, R_b = lm_cal.predict_base(q)
+    W = work_object_matrix("400,-100,250,10,-20,30")
+    np.testing.assert_allclose(W, work_object_matrix([400, -100, 250, 10, -20, 30]))
+    Wi = np.linalg.inv(W)
+    P_w, R_w = P_b @ Wi[:3, :3].T + Wi[:3, 3], Wi[:3, :3] @ R_b
+    res = {
+        "tracker": compensate_poses(lm_cal, Targets(position=P_t, rotation=R_t), frame="tracker", configuration=want),
+        "base": compensate_poses(lm_cal, Targets(position=P_b, rotation=R_b), frame="base", configuration=want),
+        "work": compensate_poses(lm_cal, Targets(position=P_w, rotation=R_w), frame="work", work_object=W, configuration=want),
+    }
+    for r in res.values():
+        assert r.ok.all()
+        np.testing.assert_allclose(r.q, res["tracker"].q, atol=1e-6)
+    np.testing.assert_allclose(_wrapped(res["base"].q - q), 0.0, atol=1e-6)
+    with pytest.raises(ArmcalError, match="work"):
+        compensate_poses(lm_cal, Targets(position=P_b, rotation=R_b), frame="work")
+    with pytest.raises(ArmcalError, match="frame"):
+        compensate_poses(lm_cal, Targets(position=P_b, rotation=R_b), frame="world")
+
+
+def test_position_only_orientation_source(lm_cal, robot):
+    q = _joints(robot, 4, seed=24)
+    P, _ = lm_cal.predict(q)
+    start = q.copy()
+    start[2:] = np.nan
+    want = _config(q, robot)
+    res = compensate_poses(lm_cal, Targets(position=P, q=start), configuration=want)
+    assert res.ok.all()
+    assert res.orientation_source.tolist() == ["start", "start", "nominal_ik", "nominal_ik"]
+    assert res.configuration.tolist() == want.tolist()
+    lim = robot.limits()
+    assert np.all((res.q >= lim[:, 0]) & (res.q <= lim[:, 1]))
+    P2, _ = lm_cal.predict(res.q)
+    assert np.linalg.norm(P2 - P, axis=1).max() < 1e-4
+    full = compensate_poses(lm_cal, Targets(position=P, rotation=lm_cal.predict(q)[1]))
+    assert set(full.orientation_source) == {"target"}
+
+
+def test_target_file_layout_and_cli_frames(tmp_path, lm_cal, robot, capsys):
+    from armcal.data.targets import read_target_file
+
+    q = _joints(robot, 3, seed=25)
+    P_b, R_b = lm_cal.predict_base(q)
+    from armcal.geometry.rotations import matrix_to_quat
+
+    quat = matrix_to_quat(torch.as_tensor(R_b)).numpy()
+    df = pd.DataFrame({"X_mm": P_b[:, 0], "Y_mm": P_b[:, 1], "Z_mm": P_b[:, 2], "w": quat[:, 0], "i": quat[:, 1], "j": quat[:, 2], "k": quat[:, 3],
+                       "configuration": _config(q, robot), "name": list("abc")})
+    f = tmp_path / "t.csv"
+    df.to_csv(f, sep=";", index=False)
+    layout = tmp_path / "layout.toml"
+    layout.write_text('name = "mine"\nseparator = ";"\n[joints]\ncolumns = ["j1", "j2", "j3", "j4", "j5", "j6"]\n[position]\ncolumns = ["X_mm", "Y_mm", "Z_mm"]\nunits = "mm"\n'
+                      '[orientation]\nform = "quaternion"\ncolumns = ["w", "i", "j", "k"]\n')
+    t = read_target_file(f, layout=layout)
+    np.testing.assert_allclose(t.position, P_b)
+    np.testing.assert_allclose(t.rotation, R_b, atol=1e-12)
+    assert t.q is None and t.configuration.tolist() == _config(q, robot).tolist() and list(t.extra.columns) == ["name"]
+    d = tmp_path / "model"
+    lm_cal.save(d)
+    out = tmp_path / "q.csv"
+    assert armcal(["compensate", str(d), str(f), "--layout", str(layout), "--out", str(out)]) == 0  # base frame by default
+    res = pd.read_csv(out)
+    assert (res["status"] == "ok").all() and res["configuration"].tolist() == _config(q, robot).tolist()
+    np.testing.assert_allclose(_wrapped(np.radians(res[[f"q{i}" for i in range(1, 7)]].to_numpy()) - q), 0.0, atol=1e-6)
+    capsys.readouterr()
+    # the native reader names --layout in its missing-column message, and --layout exists
+    bad = tmp_path / "bad.csv"
+    df.to_csv(bad, index=False)
+    assert armcal(["compensate", str(d), str(bad), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "--layout" in err and len(err.strip().splitlines()) == 1

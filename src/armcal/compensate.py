@@ -78,6 +78,7 @@ from armcal.errors import ArmcalError, DataError
 from armcal.geometry.ik import model_jacobian, skeleton_jacobian, solve_poses
 from armcal.geometry.kinematics import forward_kinematics
 from armcal.geometry.rotations import rotation_error
+from armcal.model.robot import Frame
 from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, matches_configuration, parse_configuration
 
 __all__ = [
@@ -1266,7 +1267,7 @@ def intended_poses(cal, q_program, *, nominal_robot=None, target=None) -> np.nda
     return forward_kinematics(torch.as_tensor(q), nominal.dh_table(), nominal.convention, tool=tools).numpy()
 
 
-def compensate_program(cal, q_program, *, nominal_robot=None, target=None, session=None, settings=None, **options) -> CompensationResult:
+def compensate_program(cal, q_program, *, nominal_robot=None, target=None, session=None, configuration=None, settings=None, **options) -> CompensationResult:
     """Joints that make the real arm reach what the nominal controller intends for a program.
 
     The intent of each row is :func:`intended_poses` — the nominal kinematics of the robot file in
@@ -1281,6 +1282,8 @@ def compensate_program(cal, q_program, *, nominal_robot=None, target=None, sessi
             built-in robot the model was calibrated from.
         target: the tool (one label or one per row; default the model's first target).
         session: labels written with the result (the base frame plays no part in the intent).
+        configuration: the configuration to keep (one text or one per row); default each program
+            row's own (a row whose program joints are in another is refused).
         settings, **options: solver settings as for :func:`compensate_poses` (``ik_seeds`` and
             ``seed`` play no part: every row starts from its program joints).
     Returns:
@@ -1297,7 +1300,8 @@ def compensate_program(cal, q_program, *, nominal_robot=None, target=None, sessi
         raise DataError("joint program: found non-finite joint angles; remove or fix those rows")
     tgt = geo.resolve_targets(_row_labels(target, next(iter(geo.tools)), n, "target"), n)
     sess = geo.resolve_sessions(_row_labels(session, next(iter(geo.bases)), n, "session"), n)
-    return _compensate(cal, T[:, :3, 3].copy(), T[:, :3, :3].copy(), q, sess, tgt, s, t0)
+    requested = _requested_flags(configuration, configuration_family(geo.robot), n)
+    return _compensate(cal, T[:, :3, 3].copy(), T[:, :3, :3].copy(), q, sess, tgt, s, t0, requested=requested)
 
 
 def write_compensation(result: CompensationResult, path, extra=None) -> None:

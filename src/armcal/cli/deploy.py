@@ -4,6 +4,8 @@ and :mod:`armcal.export` (parsing only; heavy imports happen inside the commands
 ::
 
     armcal compensate MODEL_DIR TARGETS --out FILE [--joints] [--joint-units deg|rad] [--session S]
+                      [--frame base|tracker|work] [--work-object x,y,z,rx,ry,rz|FILE.toml]
+                      [--configuration FLAGS] [--home q1,…,q6] [--layout L]
     armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|ur-kinematics|dh-table|all]
 
 ``compensate`` prints one summary line (met / refused by reason / worst residual); its exit status
@@ -18,6 +20,23 @@ from armcal.cli.options import check_out, force_opt, label_column
 __all__ = ["register", "cmd_compensate", "cmd_export"]
 
 
+def _home_rad(text):
+    """``--home q1,…,q6`` (deg) as rad, or None."""
+    if text is None:
+        return None
+    import math
+
+    from armcal.errors import DataError
+
+    try:
+        vals = [math.radians(float(v)) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if len(vals) != 6:
+        raise DataError(f"--home: expected six joint angles q1,…,q6 in deg, found {text!r}")
+    return vals
+
+
 def cmd_compensate(args) -> int:
     from armcal.calibrator import load
     from armcal.compensate import compensate_poses, compensate_program, write_compensation
@@ -27,20 +46,21 @@ def cmd_compensate(args) -> int:
     if args.joints:
         from armcal.data.tables import read_joint_file
 
-        q, extra = read_joint_file(args.targets, joint_units=args.joint_units)
+        q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout)
         target = args.target if args.target is not None else label_column(extra, "target")
         session = args.session if args.session is not None else label_column(extra, "session")
-        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session)
+        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration)
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
         from armcal.data.targets import read_target_file
 
-        targets = read_target_file(args.targets, joint_units=args.joint_units)
+        targets = read_target_file(args.targets, joint_units=args.joint_units, layout=args.layout)
         if args.target is not None:
             from dataclasses import replace
 
             targets = replace(targets, target=[args.target] * len(targets))
-        res = compensate_poses(cal, targets, session=args.session)
+        res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object,
+                               configuration=args.configuration, home=_home_rad(args.home))
         extra = targets.extra
     write_compensation(res, args.out, extra=extra)
     record_output(args.out, "compensation")
@@ -77,8 +97,13 @@ def register(sub) -> None:
     """Add ``compensate`` and ``export`` to the ``armcal`` sub-command parser ``sub``."""
     p = sub.add_parser("compensate", help="joint commands that make the real arm reach desired poses (or a nominal program's intent)")
     p.add_argument("model", help="model directory (armcal calibrate --out)")
-    p.add_argument("targets", help="desired poses x, y, z (mm) [qw, qx, qy, qz] [q1…q6 start joints] [session, target] in the tracker frame; with --joints a joint program q1…q6")
-    p.add_argument("--out", required=True, help="output file (.csv or .parquet): q1…q6 (deg), status, reason, residual_mm, residual_deg")
+    p.add_argument("targets", help="desired poses x, y, z (mm) [qw, qx, qy, qz] [q1…q6 start joints] [session, target, configuration] in --frame; with --joints a joint program q1…q6")
+    p.add_argument("--out", required=True, help="output file (.csv or .parquet): q1…q6 (deg), status, reason, solver_residual_mm, solver_residual_deg, configuration, orientation_source")
+    p.add_argument("--frame", choices=("base", "tracker", "work"), default="base", help="frame of the target poses: the robot base frame (default, as in a robot program), the tracker frame of the calibration data, or a work object (--work-object)")
+    p.add_argument("--work-object", default=None, help="with --frame work: the work object's pose in the base frame, x,y,z,rx,ry,rz (mm, deg; fixed-axis rpy) or a TOML file with xyz and rpy")
+    p.add_argument("--configuration", default=None, help="arm configuration to keep, e.g. righty,epositive,wpositive (Staubli) or shoulder_left,elbow_up,wrist_down (UR); a subset leaves flags free (default: the file's configuration column, else the start joints', else the solution nearest --home)")
+    p.add_argument("--home", default=None, help="q1,…,q6 (deg): without start joints the solution nearest to this pose is taken (default the robot file's home)")
+    p.add_argument("--layout", default=None, help="column layout of TARGETS (a built-in layout or a layout TOML, as for measurements; default the native format)")
     p.add_argument("--joints", action="store_true", help="TARGETS is a joint-space program for the nominal controller: compensate it")
     p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns read (default deg); the output is in deg")
     p.add_argument("--session", default=None, help="tracker session of every target (default: the file's session column, or the model's only one)")
