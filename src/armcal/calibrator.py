@@ -34,6 +34,7 @@ from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError, ModelFileError
 from armcal.model.geometric import GeometricModel
 from armcal.identification.identify import IdentificationOptions, IdentificationResult, ParameterInfo, Status, identify
+from armcal.data.checks import check_enough_poses
 from armcal.data.measurements import Measurements
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal._version import __version__
@@ -60,8 +61,40 @@ MIN_VALIDATION_POSES = 20
 Wilcoxon test has almost no power (its smallest one-sided p-value is 2⁻ⁿ, and a few lucky poses
 decide it), while the networks have thousands of weights: 8 validation poses kept networks that
 were worse than LM on 555 held-out Series C poses."""
-KEEP_P_VALUE = 0.05  # one-sided Wilcoxon signed-rank: skeleton errors greater than the networks'
+KEEP_P_VALUE = 0.01
+"""One-sided Wilcoxon signed-rank level (skeleton errors greater than the networks'). Stricter than
+0.05 because the costs are lopsided: a branch kept by chance makes the model worse than its
+skeleton on new poses (at 0.05, 400 Series C poses kept one that lost 2 µm held out), one dropped
+by chance costs a few µm, and the gains of full campaigns test at p far below 1e-6."""
 NETWORK_OUTLIER_SIGMA = 8.0  # rows beyond this many robust (MAD) sigmas of the skeleton residual
+
+
+def _wilcoxon_greater(e_ref: np.ndarray, e_new: np.ndarray) -> float:
+    """One-sided Wilcoxon signed-rank p-value that the paired errors ``e_ref`` exceed ``e_new``."""
+    from scipy.stats import wilcoxon
+
+    return float(wilcoxon(e_ref, e_new, alternative="greater").pvalue) if len(e_ref) and np.any(e_ref != e_new) else 1.0
+
+
+def _significant(e_ref: np.ndarray, e_new: np.ndarray) -> bool:
+    """``e_new`` (per-pose errors) is significantly lower than ``e_ref`` on enough poses."""
+    return len(e_ref) >= MIN_VALIDATION_POSES and _wilcoxon_greater(e_ref, e_new) < KEEP_P_VALUE
+
+
+_GENERIC_POSES = 128  # a campaign this large has enough poses for any method (60 unknowns at most)
+
+
+def _generic_unknowns(robot: Robot, kind: str, orientation: bool, joint_errors: str, labels: tuple) -> int:
+    """Parameters ``identify(kind)`` takes on a well-spread campaign of this robot: noise-free
+    nominal poses at _GENERIC_POSES seeded random joints within the limits, with the data's
+    sessions and targets."""
+    sessions, targets = labels
+    lim = np.asarray(robot.limits(), dtype=np.float64)
+    q = np.random.default_rng(0).uniform(lim[:, 0], lim[:, 1], size=(_GENERIC_POSES, robot.n_joints))
+    session, target = np.resize(np.asarray(sessions), _GENERIC_POSES), np.resize(np.asarray(targets), _GENERIC_POSES)
+    P, R = GeometricModel.nominal(robot, sessions, targets).pose(q, session, target)
+    meas = Measurements(q=q, position=P, rotation=R if orientation else None, session=session, target=target)
+    return identify(meas, robot, kind, {"joint_errors": joint_errors, "outliers": "keep", "accept_poor_fit": True}).n_identified
 
 
 def _split_rows(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -99,16 +132,13 @@ def _branch_tests(va, Ph, Rh) -> dict:
     """Per branch, whether the networks beat the skeleton on the validation poses: a one-sided
     Wilcoxon signed-rank test on the paired per-pose errors (skeleton > networks) at
     KEEP_P_VALUE, on at least MIN_VALIDATION_POSES poses, and a lower RMSE."""
-    from scipy.stats import wilcoxon
-
     pairs = {"position": (position_errors(va.P_meas, va.P_skel), position_errors(va.P_meas, Ph))}
     if va.R_meas is not None:
         pairs["orientation"] = (orientation_errors(va.R_meas, va.R_skel), orientation_errors(va.R_meas, Rh))
     out = {}
     for branch, (e_skel, e_net) in pairs.items():
         n = len(e_skel)
-        d = e_skel - e_net
-        p = float(wilcoxon(e_skel, e_net, alternative="greater").pvalue) if n and np.any(d != 0) else 1.0
+        p = _wilcoxon_greater(e_skel, e_net)
         better = float(np.sqrt(np.mean(e_net**2))) < float(np.sqrt(np.mean(e_skel**2))) if n else False
         kept = bool(better and n >= MIN_VALIDATION_POSES and p < KEEP_P_VALUE)
         why = "significant" if kept else (f"only {n} validation poses (needs {MIN_VALIDATION_POSES})" if n < MIN_VALIDATION_POSES else ("not better" if not better else f"p = {p:.3g} ≥ {KEEP_P_VALUE}"))
@@ -222,18 +252,20 @@ class Calibrator:
 
         A joint-error model is taken only if it is well conditioned (condition number below
         AUTO_MAX_CONDITION: harmonics fitted on a small arc of a joint extrapolate badly) and
-        lowers the validation position RMSE by at least AUTO_MIN_GAIN; else the plain DH model.
+        lowers the validation position RMSE by at least AUTO_MIN_GAIN, significantly (the test
+        that keeps a network branch: :func:`_significant`); else the plain DH model.
         """
-        fits = {}
+        fits, errors = {}, {}
         for kind in ("none", "all", "gravity"):
             if kind == "gravity" and fits.get("all", (None, None, 0))[2] <= AUTO_MAX_CONDITION:
                 break
             res = identify(train, robot, "lm", {**opts, "joint_errors": kind})
             rmse = _position_rmse(res.model, val)
             fits[kind] = (res, rmse, res.condition_number)
+            errors[kind] = position_errors(val.position, res.model.pose(val.q, val.session, val.target)[0])
         best = "none"
         for kind in ("all", "gravity"):
-            if kind in fits and fits[kind][2] <= AUTO_MAX_CONDITION and fits[kind][1] < (1.0 - AUTO_MIN_GAIN) * fits[best][1]:
+            if kind in fits and fits[kind][2] <= AUTO_MAX_CONDITION and fits[kind][1] < (1.0 - AUTO_MIN_GAIN) * fits[best][1] and _significant(errors[best], errors[kind]):
                 best = kind
         self.joint_error_choice_ = {k: {"validation_rmse_mm": v[1], "condition_number": v[2]} for k, v in fits.items()} | {"chosen": best}
         return fits[best][0].model, fits[best][0]
@@ -268,6 +300,12 @@ class Calibrator:
         self.train_config_ = None
         self.rejected_rows_ = []
         self.provenance_ = make_provenance(data, robot, source)
+        self._check_enough_poses(robot, data)
+        n_val = data.n - len(_split_rows(data.n, self.val_fraction, self.seed)[0])
+        if self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
+            self._skeleton_only(robot, data, n_val)
+            self.fit_seconds_ = time.perf_counter() - t0
+            return self
         if self.method in GEOMETRIC_METHODS:
             self.geometric_, self.identification_ = self._skeleton(robot, data)
             self.rejected_rows_ = list(self.identification_.outliers) if self.identification_ is not None else []
@@ -276,6 +314,27 @@ class Calibrator:
         self._fit_networks(robot, data)
         self.fit_seconds_ = time.perf_counter() - t0
         return self
+
+    def _check_enough_poses(self, robot: Robot, data: Measurements) -> None:
+        """One rule for every method (:func:`check_enough_poses`), on the unknowns the method's
+        model has on a well-spread campaign: the count does not shrink with the data (the
+        identifiable set of 4 poses is smaller than that of 40), so the advice is one number."""
+        kind = {"hybrid": "lm", "coupled": "lm"}.get(self.method, self.method) if self.prior == "lm" or self.method in GEOMETRIC_METHODS else self.prior
+        if kind in ("nominal", "dnn") or self.method == "dnn" or data.n >= _GENERIC_POSES:
+            return
+        opts, joint_errors = self._ident_options()
+        je = joint_errors if kind == "lm" and joint_errors not in (None, "auto") else "none"
+        check_enough_poses(data, _generic_unknowns(robot, kind, data.has_orientation, je, (tuple(data.sessions), tuple(data.targets))), f"the '{self.method}' calibration")
+
+    def _skeleton_only(self, robot: Robot, data: Measurements, n_val: int) -> None:
+        """Too few validation poses for any branch (or joint-error model) to be kept: no networks,
+        the LM skeleton on every pose, with no joint errors unless they were asked for."""
+        if self._ident_options()[1] in (None, "auto"):
+            self.joint_error_choice_ = {"chosen": "none", "reason": f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})"}
+        self._refit_skeleton(robot, data)
+        self.kept_ = {"position": "skeleton", "orientation": "skeleton" if data.has_orientation else None}
+        why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES}): networks not trained"
+        self.validation_ = {"n": int(n_val), "tests": {b: {"test": None, "p_value": None, "n": int(n_val), "kept": False, "reason": why} for b, v in self.kept_.items() if v}}
 
     def _fit_networks(self, robot: Robot, data: Measurements) -> None:
         """Skeleton on the training split, then the residual networks on the rows that are not
