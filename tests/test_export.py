@@ -309,3 +309,15 @@ def test_dh_table_export(tmp_path, ur_model, hybrid, capsys):
 
     note = accuracy_note(hybrid)
     assert "skeleton alone" in note and "full model" in note
+
+
+def test_network_features_equal_the_naive_encoding():
+    """The precomputed-index encoding of the fast path is the paper's encoding (naive twin)."""
+    from armcal.learning.encoding import encode_joints_naive
+    from armcal.learning.networks import ResidualNetworks
+
+    q = np.random.default_rng(11).uniform(-3, 3, (7, 6))
+    net = ResidualNetworks()
+    np.testing.assert_allclose(net.standardise(torch.as_tensor(q)).numpy(), encode_joints_naive(q), atol=1e-15)
+    assert set(net.state_dict()) == set(ResidualNetworks().to_arrays())
+    assert "_pair_i" not in net.state_dict()  # model files keep their keys

@@ -441,7 +441,7 @@ def export_torchscript(cal, path, *, target=None, session=None) -> Path:
     path = Path(path)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", category=DeprecationWarning)
-        scripted = torch.jit.script(module)
+        scripted = torch.jit.freeze(torch.jit.script(module))  # constants folded: same numbers, less per-call work
         with atomic_path(path) as tmp:
             torch.jit.save(scripted, str(tmp))
     return path

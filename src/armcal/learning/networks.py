@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from armcal.learning.encoding import encode_joints, encoded_size
+from armcal.learning.encoding import encoded_size
 from armcal.errors import DataError, ModelFileError
 from armcal.geometry.rotations import special_procrustes
 
@@ -153,6 +153,9 @@ class ResidualNetworks(nn.Module):
         self.register_buffer("x_std", torch.ones(n_features, dtype=torch.float64))
         self.register_buffer("p_mean", torch.zeros(3, dtype=torch.float64))
         self.register_buffer("p_std", torch.ones(3, dtype=torch.float64))
+        iu = torch.triu_indices(2 * self.n_joints, 2 * self.n_joints)  # the encoding's pair indices, once (not saved)
+        self.register_buffer("_pair_i", iu[0].clone(), persistent=False)
+        self.register_buffer("_pair_j", iu[1].clone(), persistent=False)
         self.position = PositionBranch(n_features, self.hidden_pos, self.dropout_pos)
         self.orientation = OrientationBranch(n_features, self.hidden_rot, self.dropout_rot) if orientation else None
 
@@ -183,7 +186,9 @@ class ResidualNetworks(nn.Module):
     def standardise(self, q: torch.Tensor) -> torch.Tensor:
         """(N, n_features) float64 standardised encoding of float64 joint angles q (N, n_joints) rad,
         unchecked (TorchScript-able; :meth:`features` is the checked entry point)."""
-        return (encode_joints(q) - self.x_mean) / self.x_std
+        sc = torch.stack([torch.sin(q), torch.cos(q)], dim=-1).flatten(-2)  # encode_joints, with its indices precomputed
+        enc = torch.cat([sc, sc.index_select(-1, self._pair_i) * sc.index_select(-1, self._pair_j)], dim=-1)
+        return (enc - self.x_mean) / self.x_std
 
     def position_from_features(self, x: torch.Tensor) -> torch.Tensor:
         """(N, 3) float64 ``ΔP`` in mm from standardised features."""
