@@ -1,0 +1,138 @@
+"""What makes a model safe on a real cell: provenance, honest small campaigns, position-only
+models, outliers, and the parameter report."""
+
+import json
+import warnings
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from armcal import Calibrator, load
+from armcal.calibrator import MIN_VALIDATION_POSES, robust_outliers
+from armcal.cli import main
+from armcal.data.modelstore import data_overlap_note
+from armcal.data.tables import write_measurements
+from armcal.errors import DataError
+from armcal.simulate import simulate
+
+FAST = {"max_epochs": 4, "patience": 2, "batch_size": 128}
+
+
+@pytest.fixture(scope="module")
+def campaign():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        meas, _ = simulate("staubli_tx2_90l", "realistic", 240, seed=3)
+    return meas.split((0.7, 0.3), seed=0)
+
+
+def run(capsys, *argv):
+    rc = main([str(a) for a in argv])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    return out
+
+
+def test_provenance_is_recorded_and_old_models_still_load(tmp_path, campaign):
+    train, test = campaign
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(train, source={"data_sha256": "ab" * 32, "command": "armcal calibrate x"})
+    cal.save(tmp_path / "m", provenance={"note": "bench"})
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    prov = meta["provenance"]
+    assert prov["n_poses"] == train.n and prov["data_sha256"] == "ab" * 32 and prov["command"] == "armcal calibrate x" and prov["note"] == "bench"
+    assert prov["date_utc"].endswith("Z") and prov["armcal_version"] and len(prov["robot_sha256"]) == 64
+    assert len(prov["training_poses"]) == train.n
+    again = load(tmp_path / "m")
+    assert again.training_overlap(train) == train.n and again.training_overlap(test) == 0
+    assert again.training_overlap(train.subset(np.arange(10))) == 10
+    assert data_overlap_note(again.provenance_, None, 30, 10) == "note: 10 of 30 poses are training poses (in-sample): the figures flatter the model"
+    assert "are the training data" in data_overlap_note(again.provenance_, "ab" * 32, 5, 0)
+    assert data_overlap_note(again.provenance_, "cd" * 32, 30, 0) is None
+    del meta["provenance"]
+    (tmp_path / "m" / "model.json").write_text(json.dumps(meta))
+    old = load(tmp_path / "m")
+    assert old.provenance_ is None and old.training_overlap(train) is None
+
+
+def test_evaluate_says_in_sample_and_writes_residuals(tmp_path, capsys, campaign):
+    train, test = campaign
+    write_measurements(train, tmp_path / "train.csv")
+    write_measurements(test, tmp_path / "test.csv")
+    run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--out", tmp_path / "m")
+    assert "in-sample" in run(capsys, "evaluate", tmp_path / "m", tmp_path / "train.csv")
+    out = run(capsys, "evaluate", tmp_path / "m", tmp_path / "test.csv", "--residuals", tmp_path / "r.csv")
+    assert "in-sample" not in out and "training poses" not in out
+    r = pd.read_csv(tmp_path / "r.csv")
+    assert list(r.columns) == ["row", "position_mm", "orientation_deg", "outlier"] and len(r) == test.n
+    prov = json.loads((tmp_path / "m" / "model.json").read_text())["provenance"]
+    assert prov["data_file"].endswith("train.csv") and prov["command"].startswith("armcal") and len(prov["data_sha256"]) == 64
+
+
+def test_position_only_models_report_and_write_no_orientation(tmp_path, capsys, campaign):
+    train, test = campaign
+    write_measurements(train.position_only(), tmp_path / "train.csv")
+    write_measurements(test, tmp_path / "test.csv")
+    run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--out", tmp_path / "m")
+    rep = json.loads(run(capsys, "evaluate", tmp_path / "m", tmp_path / "test.csv", "--json"))
+    assert rep["orientation_deg"] is None and rep["position_mm"]["rmse"] < 1.0
+    run(capsys, "predict", tmp_path / "m", tmp_path / "test.csv", "--out", tmp_path / "p.csv")
+    assert list(pd.read_csv(tmp_path / "p.csv").columns) == ["x", "y", "z"]
+    assert load(tmp_path / "m").position_only_
+
+
+@pytest.mark.parametrize("method", ["lm", "hybrid"])
+def test_too_few_poses_give_one_minimum_naming_the_method(campaign, method):
+    train, _ = campaign
+    messages = set()
+    for n in (3, 4, 5):
+        with pytest.raises(DataError, match=f"the '{method}' calibration") as exc:
+            Calibrator("staubli_tx2_90l", method=method).fit(train.subset(np.arange(n)))
+        messages.add(str(exc.value).split("measure at least ")[1].split(" ")[0])
+    assert len(messages) == 1
+
+
+def test_small_campaigns_fall_back_to_the_lm_skeleton(campaign):
+    train, test = campaign
+    small = train.subset(np.arange(60))  # 9 validation poses
+    hybrid = Calibrator("staubli_tx2_90l", params=FAST).fit(small)
+    lm = Calibrator("staubli_tx2_90l", method="lm").fit(small)
+    assert hybrid.kept_ == {"position": "skeleton", "orientation": "skeleton"}
+    t = hybrid.validation_["tests"]["position"]
+    assert t["n"] < MIN_VALIDATION_POSES and not t["kept"]
+    assert hybrid.score(test)["position_mm"]["rmse"] == pytest.approx(lm.score(test)["position_mm"]["rmse"], rel=1e-9)
+
+
+def test_branch_tests_carry_p_value_and_n(campaign):
+    train, _ = campaign
+    cal = Calibrator("staubli_tx2_90l", params=FAST, identification={"joint_errors": "none"}, val_fraction=0.2).fit(train)
+    for branch in ("position", "orientation"):
+        t = cal.validation_["tests"][branch]
+        assert t["n"] == cal.validation_["n"] >= MIN_VALIDATION_POSES and 0.0 <= t["p_value"] <= 1.0
+        assert (cal.kept_[branch] == "network") == t["kept"]
+
+
+def test_gross_outliers_are_dropped_from_the_network_stage(campaign):
+    train, _ = campaign
+    bad = train.subset(np.arange(train.n))
+    bad.position = bad.position.copy()
+    rows = [5, 50, 100]
+    bad.position[rows] += np.array([3.0, -2.0, 1.0])
+    cal = Calibrator("staubli_tx2_90l", params=FAST, identification={"joint_errors": "none"}, val_fraction=0.2).fit(bad)
+    assert set(rows) <= set(cal.rejected_rows_)
+
+
+def test_robust_outliers_flags_far_rows_only():
+    e = np.r_[np.random.default_rng(0).normal(1.0, 0.1, 200), 5.0]
+    flag = robust_outliers(e)
+    assert flag[-1] and flag.sum() == 1
+
+
+def test_calibrate_prints_parameters_with_stds_and_groups_joint_terms(tmp_path, capsys, campaign):
+    train, _ = campaign
+    write_measurements(train, tmp_path / "train.csv")
+    out = run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--joint-errors", "all", "--out", tmp_path / "m")
+    assert "base[default].tx" in out and "std" in out
+    assert "joint-error terms (not identifiable from these data)" in out and not any(line.startswith("held fixed: δq") for line in out.splitlines())
+    doc = json.loads(run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--json", "--out", tmp_path / "m2"))
+    assert doc["parameters"] and all(p["std"] is None or p["std"] >= 0 for p in doc["parameters"])
