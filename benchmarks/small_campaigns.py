@@ -42,7 +42,7 @@ def run(sizes, seeds) -> list[dict]:
                     t = (cal.validation_ or {}).get("tests", {}).get("position", {})
                     row["kept"] = cal.kept_.get("position")
                     row["val_n"], row["p"] = t.get("n"), t.get("p_value")
-            print(f"n={n:4d} seed={seed} lm {row['lm']:.4f} hybrid {row['hybrid']:.4f} kept {row['kept']} (val n={row['val_n']}, p={row['p']:.3g})", flush=True)
+            print(f"n={n:4d} seed={seed} lm {row['lm']:.4f} hybrid {row['hybrid']:.4f} kept {row['kept']} (val n={row['val_n']}, p={'—' if row['p'] is None else format(row['p'], '.3g')})", flush=True)
             rows.append(row)
     return rows
 

@@ -30,7 +30,7 @@ from armcal._io import atomic_dir
 from armcal.errors import ModelFileError, RobotFileError
 from armcal.model.robot import parse_robot, robot_to_toml
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note", "rejected_rows_items"]
 
 FORMAT = "armcal-model"
 FORMAT_VERSION = 1
@@ -77,6 +77,16 @@ def data_overlap_note(provenance: dict | None, data_sha256: str | None, n_scored
     if n_training:
         return f"note: {n_training} of {n_scored} poses are training poses (in-sample): the figures flatter the model"
     return None
+
+
+def rejected_rows_items(meta: dict) -> list[tuple[str, str]]:
+    """(label, value) rows for a report: the calibration-data rows (1-based) rejected as outliers
+    (by the LM, or beyond 8 robust sigmas of the skeleton residual in the network stage); none
+    for a model written before armcal recorded them."""
+    rows = meta.get("rejected_rows")
+    if rows is None:
+        return []
+    return [("rejected outlier rows", f"{len(rows)}" + (f": {' '.join(str(int(i) + 1) for i in rows[:50])}{' …' if len(rows) > 50 else ''}" if rows else ""))]
 
 
 def _major_minor(v: str) -> tuple:
