@@ -116,6 +116,7 @@ JACOBIANS = ("auto", "model", "skeleton")
 
 _LIMIT_TOL = 1e-9  # rad
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
+_IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
 _CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 
 
@@ -788,7 +789,7 @@ def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: Com
             rows.append(i)
             configs.append(c)
     rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
-    home_w = _wrap_into_limits(home[None], robot.limits(), home[None])[0]
+    home_w = _wrap_into_limits(home[rows], robot.limits(), home[rows])
     if n_seeds is None:  # the given (S, 6) seeds for every job
         given = np.asarray(s.ik_seeds, dtype=np.float64)
         starts = np.broadcast_to(given[None], (len(rows), *given.shape)).copy()
@@ -804,7 +805,7 @@ def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: Com
             idx = np.asarray(idx).reshape(sel.size, k)
             starts[sel] = q_tab[pool[idx[:, np.arange(n_seeds) % k]]]
     if not orientation:
-        starts = np.concatenate([np.broadcast_to(home_w, (len(rows), 1, 6)), starts], axis=1)
+        starts = np.concatenate([home_w[:, None, :], starts], axis=1)
     return _Jobs(rows, configs, starts)
 
 
@@ -824,6 +825,7 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     """
     n = len(T_des)
     lim = robot.limits()
+    home = np.broadcast_to(np.asarray(home, dtype=np.float64), (n, 6))
     if family is None:  # no named flags: the nearest in-limit solution of the plain geometric IK
         requested = np.zeros((n, 3), dtype=np.int8)
     Tn = np.asarray(T_des, dtype=np.float64).copy()
@@ -844,20 +846,21 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
         k += len(ks)
         jf, kf = np.repeat(todo, len(ks)), np.tile(np.asarray(ks), todo.size)
         a = _solve_ik_pairs(robot, T_t, tool_t, jobs.starts, jf, kf, orientation=orientation, max_iterations=100,
-                            tol_mm=1e-6, tol_deg=1e-6, orientation_weight=float(s.orientation_weight))
-        qk = _wrap_into_limits(a.q, lim, np.broadcast_to(home, a.q.shape))
+                            tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG, orientation_weight=float(s.orientation_weight))
+        ref = home[jobs.rows[jf]]
+        qk = _wrap_into_limits(a.q, lim, ref)
         inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
         same = np.ones(len(jf), dtype=bool) if family is None else np.all(configuration_flags(qk, robot, family) == jobs.config[jf], axis=1)
         np.minimum.at(closest, jf, a.position_mm)
         good = a.converged & same
         for j in np.flatnonzero(good & inside):
-            if not np.isfinite(found[jf[j]]).all() or np.linalg.norm(qk[j] - home) < np.linalg.norm(found[jf[j]] - home):
+            if not np.isfinite(found[jf[j]]).all() or np.linalg.norm(qk[j] - ref[j]) < np.linalg.norm(found[jf[j]] - ref[j]):
                 found[jf[j]] = qk[j]
         in_config_outside[jf[good & ~inside]] = True
         done = np.isfinite(found[:, 0]) | (in_config_outside if family is not None else False)
         todo = todo[~done[todo]]
     q = np.full((n, 6), np.nan)
-    dist = np.where(np.isfinite(found[:, 0]), np.linalg.norm(np.nan_to_num(found) - home, axis=1), np.inf)
+    dist = np.where(np.isfinite(found[:, 0]), np.linalg.norm(np.nan_to_num(found) - home[jobs.rows], axis=1), np.inf)
     for j in np.argsort(dist):
         if np.isfinite(dist[j]) and not np.isfinite(q[jobs.rows[j], 0]):
             q[jobs.rows[j]] = found[j]
@@ -975,7 +978,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     robot = cal.geometric_.robot
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
-    moved = np.degrees(np.abs(q - q_start[r]))
+    moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
     flipped = configuration_sign(q_start[r], dh, conv) != configuration_sign(q, dh, conv)
     outside = np.any((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL), axis=1)
     far_off = (e_mm > s.unreachable_mm) | (np.nan_to_num(e_deg) > s.unreachable_deg)
@@ -1078,6 +1081,41 @@ def _pos_r95(cal, q: np.ndarray, tgt: np.ndarray, ok: np.ndarray) -> np.ndarray 
     return out
 
 
+_RETRIED = (Status.NOT_CONVERGED.value, Status.UNREACHABLE.value, Status.BRANCH_CHANGE.value)
+
+
+def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol: _Solved, rows: np.ndarray, verdicts: _Verdicts, s: CompensationSettings) -> None:
+    """Second chance for solved rows refused as not converged or stalled (and, for rows whose start
+    came from the geometric IK, moved too far): start again from the skeleton's geometric IK in
+    the requested configuration nearest to the first start, with the model's own Jacobian. Every rule is checked again — moves and flips from the given start
+    joints where the row has some — and a row that passes is served; the others keep their first
+    refusal. Rows with given start joints of a robot without configuration flags are not retried
+    (nothing would keep them on the start's branch)."""
+    stuck = np.isin(verdicts.status[rows], _RETRIED[:2])  # given start joints: a move too far from them stays refused
+    r = rows[np.where(given[rows], stuck & (family is not None), np.isin(verdicts.status[rows], _RETRIED))]
+    if not r.size:
+        return
+    robot = cal.geometric_.robot
+    q_ik, _, _ = _configured_ik(robot, family, T_des[r], R_des is not None, tools[torch.as_tensor(r)], req[r], q_start[r], s)
+    r, q_ik = r[np.isfinite(q_ik[:, 0])], q_ik[np.isfinite(q_ik[:, 0])]
+    if not r.size:
+        return
+    start2 = q_start.copy()
+    start2[r] = q_ik
+    s2 = replace(s, jacobian="model")
+    sol2 = _solve_rows(cal, P_des, R_des, start2, tgt, tools, r, s2)
+    sol2.q[r] = _wrap_into_limits(sol2.q[r], robot.limits(), start2[r])
+    v2 = _Verdicts(len(q_start))
+    judge = np.where(given[:, None], q_start, start2)  # moves and flips counted from the given start joints where there are some
+    _apply_rules(_refusal_rules(cal, judge, tgt, sol2, r, s2, req, family), r, v2)
+    won = r[v2.status[r] == Status.OK.value]
+    for name in ("q", "e_mm", "e_deg", "iterations", "converged"):
+        getattr(sol, name)[won] = getattr(sol2, name)[won]
+    sol.n_exact += len(won)
+    q_start[won] = judge[won]
+    verdicts.status[won], verdicts.reason[won] = Status.OK.value, ""
+
+
 def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
     """The shared back end: desired poses in the base frame (P_des (N, 3) mm, R_des (N, 3, 3) or
     None), start joints (N, 6) rad or None (→ geometric IK of the skeleton in the requested
@@ -1105,7 +1143,9 @@ def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, 
     solve_rows = verdicts.pending()
     sol = _solve_rows(cal, P_des, R_des, q_start, tgt, tools, solve_rows, s)
     if solve_rows.size:
+        sol.q[solve_rows] = _wrap_into_limits(sol.q[solve_rows], robot.limits(), q_start[solve_rows])  # a turn of 2π is the same joint position
         _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family), solve_rows, verdicts)
+        _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol, solve_rows, verdicts, s)
     shown = np.all(np.isfinite(sol.q), axis=1)
     config = np.full(n, "", dtype=object)
     if family is not None and shown.any():
