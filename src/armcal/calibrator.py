@@ -14,8 +14,12 @@ Methods:
 
 The networks correct the pose in the robot base frame: ``P = P_t + ΔP``, ``R = ΔR·R_t``; the session's
 base frame maps the result into the tracker frame. On validation data each branch is kept only if it
-beats the skeleton alone (``kept_`` says which), so the networks never make a model worse than its
-skeleton on the validation split.
+beats the skeleton alone significantly: a one-sided Wilcoxon signed-rank test on the paired per-pose
+errors at p < KEEP_P_VALUE, on at least MIN_VALIDATION_POSES poses (``kept_`` says which branch,
+``validation_["tests"]`` the p-value and n). With fewer validation poses no network is trained and
+the model is the LM skeleton identified on every pose. Rows the LM flags as outliers, and rows beyond
+NETWORK_OUTLIER_SIGMA robust sigmas of the skeleton residual, are left out of the network stage
+(``rejected_rows_``). ``provenance_`` records what the model was fitted on.
 """
 
 from __future__ import annotations
@@ -192,7 +196,8 @@ class Calibrator:
     the loaded skeleton), ``nominal_robot_`` (the robot file the calibration started from; None
     only for a model directory written before armcal saved it and of no built-in robot),
     ``networks_`` (None for geometric methods), ``kept_``, ``history_``, ``validation_``,
-    ``fit_seconds_``.
+    ``fit_seconds_``, ``rejected_rows_`` (row indices of the fit data left out as outliers),
+    ``provenance_`` (None for a model directory written before armcal recorded it).
     """
 
     def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1):
@@ -353,7 +358,10 @@ class Calibrator:
             Pt, Rt = self._skeleton_base(part.q, part.target)
             sets.append(ResidualSet(part.q, Pt, Rt if part.has_orientation else None, P, R))
         lm_out = set(self.identification_.outliers) if self.identification_ is not None else set()
-        keep_a, keep_v = _inliers(sets[0], lm_out), _inliers(sets[1], set())
+        if self._ident_options()[0].get("outliers") == "keep":  # the user keeps every row: so do the networks
+            keep_a, keep_v = np.ones(train.n, dtype=bool), np.ones(val.n, dtype=bool)
+        else:
+            keep_a, keep_v = _inliers(sets[0], lm_out), _inliers(sets[1], set())
         self.rejected_rows_ = sorted(int(rows_train[i]) for i in np.flatnonzero(~keep_a)) + sorted(int(rows_val[i]) for i in np.flatnonzero(~keep_v))
         tr, va = _subset(sets[0], keep_a), _subset(sets[1], keep_v)
         mode = "coupled" if self.method == "coupled" else "decoupled"
