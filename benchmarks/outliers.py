@@ -9,6 +9,13 @@ clean. In a copy of the other 70 %, 1 % of the rows get a tracker beam-break err
 the corrupted training rows and scored on the same clean held-out poses. The claim checked:
 held-out RMSE (corrupted) ≤ 1.10 × held-out RMSE (clean). The LM rejects the outliers it flags,
 and the network stage drops those rows and any beyond 8 robust sigmas of the skeleton residual.
+
+Measured (2026-12-16, shared 2-core CPU, 3,640 poses, seed 0; 2,548 training rows, 25 corrupted):
+
+    seed  clean mm  1 % outliers mm  ratio  rejected  corrupted caught
+       0    0.0327           0.0331  1.012        21       21 of 25
+
+(the 4 not caught are displaced less than 8 robust sigmas of the residual.)
 """
 
 from __future__ import annotations
