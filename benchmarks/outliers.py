@@ -15,7 +15,8 @@ Measured (2026-12-16, shared 2-core CPU, 3,640 poses, seed 0; 2,548 training row
     seed  clean mm  1 % outliers mm  ratio  rejected  corrupted caught
        0    0.0327           0.0331  1.012        21       21 of 25
 
-(the 4 not caught are displaced less than 8 robust sigmas of the residual.)
+(all 21 flagged by the LM, displaced 1.29 mm and more; the 4 kept were displaced 0.56–0.88 mm,
+within 8 robust sigmas of the skeleton residual, and cost 1 % of held-out RMSE.)
 """
 
 from __future__ import annotations
