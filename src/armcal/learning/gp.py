@@ -34,6 +34,7 @@ import numpy as np
 import torch
 from scipy import optimize
 
+from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.encoding import encode_joints
 
@@ -268,13 +269,16 @@ class ResidualGP:
         coverage: the probability the radii are calibrated to (0.95).
         n_restarts: extra optimiser restarts of the exact marginal likelihood (seeded).
         seed: seeds the restarts, the inducing points and the folds; same seed, same model.
+        num_threads: torch and BLAS threads while fitting (None: leave them). One is the default:
+            on a shared, loaded 2-core machine two BLAS threads made the exact fit many times slower.
 
     Fitted attributes: ``position_`` / ``orientation_`` (:class:`_OutputGP`, orientation None
     when no ``dpsi`` was given), ``r95_scale_`` (``{"position", "orientation"}`` CV factors),
     ``raw_quantile_`` (ρ₉₅ per part, target units), ``n_train_``, ``sparse_``.
     """
 
-    def __init__(self, *, features="sincos", sparse_above=SPARSE_ABOVE, n_inducing=N_INDUCING, cv_folds=5, coverage=0.95, n_restarts=0, seed=0):
+    def __init__(self, *, features="sincos", sparse_above=SPARSE_ABOVE, n_inducing=N_INDUCING, cv_folds=5, coverage=0.95, n_restarts=0, seed=0, num_threads=1):
+        self.num_threads = num_threads
         self.features = features
         self.sparse_above = sparse_above
         self.n_inducing = n_inducing
@@ -290,6 +294,10 @@ class ResidualGP:
             raise ArmcalError(f"unknown GP features {self.features!r}: expected one of {', '.join(FEATURES)}")
         if not 0.0 < float(self.coverage) < 1.0:
             raise ArmcalError(f"coverage must be in (0, 1), found {self.coverage}")
+        with limit_threads(self.num_threads, blas=True):
+            return self._fit(q, dP, dpsi)
+
+    def _fit(self, q, dP, dpsi) -> "ResidualGP":
         X = joint_features(q, self.features)
         targets = {"position": dP, "orientation": dpsi}
         for name, Y in targets.items():
@@ -388,7 +396,7 @@ class ResidualGP:
         parts = {}
         for name, part in (("position", self.position_), ("orientation", self.orientation_)):
             parts[name] = None if part is None else part.to_state()[0]
-        settings = {k: getattr(self, k) for k in ("features", "sparse_above", "n_inducing", "cv_folds", "coverage", "n_restarts", "seed")}
+        settings = {k: getattr(self, k) for k in ("features", "sparse_above", "n_inducing", "cv_folds", "coverage", "n_restarts", "seed", "num_threads")}
         return {"kind": "armcal-residual-gp", "version": 1, "settings": settings, "parts": parts, "n_train": self.n_train_, "sparse": self.sparse_, "raw_quantile": self.raw_quantile_, "r95_scale": self.r95_scale_}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
