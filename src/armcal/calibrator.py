@@ -43,7 +43,7 @@ from armcal.data.measurements import Measurements
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal._version import __version__
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
-from armcal.data.modelstore import read_model_dir, read_nominal_robot, write_model_dir
+from armcal.data.modelstore import read_model_dir, read_nominal_robot, robot_sha256, write_model_dir
 from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
 from armcal.learning.forward import HybridForward, JointRegion
 
@@ -160,7 +160,8 @@ def pose_fingerprints(q: np.ndarray) -> list[str]:
 def make_provenance(data: Measurements, robot: Robot, source: dict | None = None) -> dict:
     """What a model was fitted on: the caller's ``source`` entries (data file, its SHA-256, the
     command line, the robot file's SHA-256) and the pose count, UTC date, armcal version, the
-    hash of the robot's TOML text (unless given) and the training-pose fingerprints."""
+    hash of the robot as TOML text (unless given: :meth:`Calibrator.fit` gives the robot file's or
+    the built-in's) and the training-pose fingerprints."""
     prov = {
         "data_file": data.source,
         "n_poses": int(data.n),
@@ -304,7 +305,7 @@ class Calibrator:
         self.validation_ = None
         self.train_config_ = None
         self.rejected_rows_ = []
-        self.provenance_ = make_provenance(data, robot, source)
+        self.provenance_ = make_provenance(data, robot, {"robot_sha256": robot_sha256(self.robot)} | (source or {}) if robot_sha256(self.robot) else source)
         self._check_enough_poses(robot, data)
         n_val = data.n - len(_split_rows(data.n, self.val_fraction, self.seed)[0])
         if self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
