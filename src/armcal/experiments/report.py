@@ -45,6 +45,7 @@ import numpy as np
 
 from armcal.errors import ArmcalError
 from armcal.data.measurements import Measurements
+from armcal.data.modelstore import rejected_rows_items
 from armcal.experiments.certificate import format_value, independence, print_pdf, provenance_items, read_meta, verdict
 
 __all__ = ["nominal_from_identification", "data_summary", "worst_poses", "build_report", "render_html", "iso_tables"]
@@ -504,7 +505,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
         "robot": model_robot.name,
         "certificate": certificate,
         "independence": ind,
-        "provenance": provenance_items(mj) if mj else [("armcal version", __version__)],
+        "provenance": (provenance_items(mj) if mj else [("armcal version", __version__)]) + rejected_rows_items(mj or {}),
         "provenance_raw": mj.get("provenance"),
         "data": data_summary(data),
         "data_sha256": None if data_path is None else data_sha256(data_path),
