@@ -609,3 +609,14 @@ def test_target_file_layout_and_cli_frames(tmp_path, lm_cal, robot, capsys):
     assert armcal(["compensate", str(d), str(bad), "--out", str(tmp_path / "o.csv")]) == 2
     err = capsys.readouterr().err
     assert "--layout" in err and len(err.strip().splitlines()) == 1
+
+
+def test_pos_r95_column_only_where_the_model_gives_one(lm_cal, robot, monkeypatch):
+    q = _joints(robot, 2, seed=26)
+    P, R = lm_cal.predict(q)
+    plain = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q)).to_frame()
+    assert "pos_r95_mm" not in plain.columns and "solver_residual_mm" in plain.columns
+    monkeypatch.setattr(lm_cal, "pose_uncertainty", lambda qq, target=None: {"pos_r95_mm": np.full(len(qq), 0.25)}, raising=False)
+    df = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q)).to_frame()
+    assert df["pos_r95_mm"].tolist() == [0.25, 0.25]
+    assert list(df.columns).index("pos_r95_mm") == list(df.columns).index("solver_residual_deg") + 1
