@@ -338,18 +338,24 @@ class Calibrator:
         if self._ident_options()[1] in (None, "auto"):
             self.joint_error_choice_ = {"chosen": "none", "reason": f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})"}
         self._refit_skeleton(robot, data)
+        self.train_config_ = self._train_config()
         self.kept_ = {"position": "skeleton", "orientation": "skeleton" if data.has_orientation else None}
         why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES}): networks not trained"
         self.validation_ = {"n": int(n_val), "tests": {b: {"test": None, "p_value": None, "n": int(n_val), "kept": False, "reason": why} for b, v in self.kept_.items() if v}}
 
+    def _train_config(self):
+        """The training settings of this fit: the preset with the user's parameters and the fit's seed."""
+        from armcal.learning.training import resolve_config
+
+        cfg = resolve_config(self.preset, self.params)
+        return type(cfg).from_dict({"seed": int(self.seed)}, base=cfg)
+
     def _fit_networks(self, robot: Robot, data: Measurements) -> None:
         """Skeleton on the training split, then the residual networks on the rows that are not
         outliers, then the keep-the-better test of each branch on the validation split."""
-        from armcal.learning.training import ResidualSet, resolve_config, train_residual_networks
+        from armcal.learning.training import ResidualSet, train_residual_networks
 
-        cfg = resolve_config(self.preset, self.params)
-        cfg = type(cfg).from_dict({"seed": int(self.seed)}, base=cfg)
-        self.train_config_ = cfg
+        cfg = self.train_config_ = self._train_config()
         train, val = data.split((1.0 - self.val_fraction, self.val_fraction), seed=self.seed)
         rows_train, rows_val = _split_rows(data.n, self.val_fraction, self.seed)
         self.geometric_, self.identification_ = self._skeleton(robot, train, val)
@@ -516,7 +522,8 @@ class Calibrator:
             "kept": self.kept_,
             "joint_region": None if self.region_ is None else self.region_.to_dict(),
             "joint_error_choice": self.joint_error_choice_,
-            "training": None if self.history_ is None else {"config": self.train_config_.to_dict(), "history": self.history_},
+            # the settings asked for, also when too few validation poses left the networks untrained (history None)
+            "training": None if self.train_config_ is None else {"config": self.train_config_.to_dict(), "history": self.history_},
             "validation": self.validation_,
             "fit_seconds": self.fit_seconds_,
             "position_only": not self.orientation_,
