@@ -48,13 +48,14 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # --force below replaces only the demo's own earlier outputs (armcal records what it wrote), so make demo runs again
     t0 = time.perf_counter()
 
     from armcal.data.tables import read_measurements, write_measurements
     from armcal.simulate import load_truth, noise_floor, truth_path_for
 
     campaign = out / "campaign.csv"
-    _run(["simulate", "--robot", "staubli_tx2_90l", "--protocol", "realistic", "--n", str(args.n), "--seed", str(args.seed), "--out", str(campaign)])
+    _run(["simulate", "--robot", "staubli_tx2_90l", "--protocol", "realistic", "--n", str(args.n), "--seed", str(args.seed), "--out", str(campaign), "--force"])
     meas = read_measurements(campaign)
     train, test = meas.split((0.85, 0.15), seed=args.seed)
     write_measurements(train, out / "train.csv")
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
     for m in METHODS:
         model = out / f"model-{m}"
         extra = ["--seed", str(args.seed)]
-        summary = json.loads(_run(["calibrate", str(out / "train.csv"), "--robot", "staubli_tx2_90l", "--method", m, "--out", str(model), "--json", *extra], quiet=True))
+        summary = json.loads(_run(["calibrate", str(out / "train.csv"), "--robot", "staubli_tx2_90l", "--method", m, "--out", str(model), "--json", "--force", *extra], quiet=True))
         rep = json.loads(_run(["evaluate", str(model), str(out / "test.csv"), "--json"], quiet=True))
         rep["train_seconds"] = summary["fit_seconds"]
         rep["kept"] = summary.get("kept")
