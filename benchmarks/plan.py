@@ -59,15 +59,15 @@ PROBE_MM = (0.0, 0.0, 125.0)  # the middle of the virtual arm's 100-150 mm probe
 N_TEST = 1000
 
 
-def _fit_score(robot, method, meas, test) -> tuple[float, float]:
+def _fit_score(robot, kwargs, meas, test) -> tuple[float, float]:
     """(test position RMSE mm, fit seconds), NaN where the method refuses the campaign."""
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            cal = Calibrator(robot, **({} if method == "default" else {"method": method})).fit(meas)
+            cal = Calibrator(robot, **kwargs).fit(meas)
     except ArmcalError as exc:
-        print(f"  {method} refused {meas.n} poses: {exc}", file=sys.stderr)
+        print(f"  {kwargs} refused {meas.n} poses: {exc}", file=sys.stderr)
         return float("nan"), time.perf_counter() - t0
     return float(cal.score(test)["position_mm"]["rmse"]), time.perf_counter() - t0
 
@@ -80,50 +80,68 @@ def _cell(values) -> str:
     return f"{v.mean():7.4f} ± {v.std():.4f} ({v.min():.3f}–{v.max():.3f})"
 
 
+def _designs(robot, sizes, criteria, joint_errors, pool) -> dict:
+    """{(n, label): Plan} planned on the nominal robot, once for all seeds."""
+    plans = {}
+    for n in sizes:
+        for crit in criteria:
+            t0 = time.perf_counter()
+            p = plan_poses(robot, n, {"tool_mm": PROBE_MM, "pool": pool, "seed": 0, "criterion": crit, "joint_errors": joint_errors})
+            plans[(n, crit.upper())] = p
+            print(f"planned {n:>4} poses {crit.upper()}-optimal (joint errors {joint_errors}) in {time.perf_counter() - t0:5.1f} s: log det {p.planned.log_det:7.3f} "
+                  f"(random {p.random.log_det:7.3f}), trace(M⁻¹W) {p.planned.i_optimality:.4f} ({p.random.i_optimality:.4f}), cond {p.planned.condition_number:.2f} ({p.random.condition_number:.2f})", flush=True)
+    return plans
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="25,60,150", help="campaign sizes (poses)")
     ap.add_argument("--seeds", type=int, default=5, help="virtual arms (seeds 0…seeds-1)")
     ap.add_argument("--pool", type=int, default=3000, help="random candidates of the planner")
+    ap.add_argument("--criteria", default="i,d", help="design criteria to compare (i, d)")
+    ap.add_argument("--lm-joint-errors", default="none", help="joint errors LM identifies (Calibrator identification={'joint_errors': …})")
+    ap.add_argument("--plan-joint-errors", default=None, help="joint errors the plan is made for (default: those LM identifies)")
+    ap.add_argument("--default-sizes", default=None, help="sizes at which the default method is also fitted (default: all)")
     ap.add_argument("--no-default", action="store_true", help="LM only (the default method trains networks: slower)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     sizes = [int(x) for x in args.sizes.split(",")]
-    methods = ["lm"] if args.no_default else ["lm", "default"]
+    dsizes = [] if args.no_default else (sizes if args.default_sizes is None else [int(x) for x in args.default_sizes.split(",")])
+    lm = f"lm+{args.lm_joint_errors}" if args.lm_joint_errors != "none" else "lm"
+    methods = {lm: {"method": "lm", **({"identification": {"joint_errors": args.lm_joint_errors}} if args.lm_joint_errors != "none" else {})}, "default": {}}
     robot = load_robot("staubli_tx2_90l")
     t_all = time.perf_counter()
-    plans = {}
-    for n in sizes:
-        t0 = time.perf_counter()
-        plans[n] = plan_poses(robot, n, {"tool_mm": PROBE_MM, "pool": args.pool, "seed": 0})
-        p = plans[n]
-        print(f"planned {n:>4} poses in {time.perf_counter() - t0:5.1f} s: log det {p.planned.log_det:7.3f} (random {p.random.log_det:7.3f}), "
-              f"σ_min {p.planned.sigma_min:.4f} ({p.random.sigma_min:.4f}), cond {p.planned.condition_number:.2f} ({p.random.condition_number:.2f})")
-    res = {(n, kind, m): [] for n in sizes for kind in ("planned", "random") for m in methods}
+    plans = _designs(robot, sizes, args.criteria.split(","), args.plan_joint_errors or args.lm_joint_errors, args.pool)
+    kinds = [label for (_, label) in plans if _ == sizes[0]] + ["random"]
+    res = {(n, kind, m): [] for n in sizes for kind in kinds for m in methods}
     secs = {key: [] for key in res}
     for seed in range(args.seeds):
         _, truth = simulate(robot, "realistic", 1, seed=seed)
         rng = np.random.default_rng([seed, 7])
         test = play(truth, sample_joints(robot, N_TEST, rng), seed=10_000 + seed)
         for n in sizes:
-            sets = {"planned": plans[n].q, "random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))}
+            sets = {kind: plans[(n, kind)].q for kind in kinds[:-1]} | {"random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))}
             for k, (kind, q) in enumerate(sets.items()):
-                meas = play(truth, q, seed=1000 * seed + 10 * n + k)
-                for m in methods:
-                    r, s = _fit_score(robot, m, meas, test)
+                meas = play(truth, q, seed=1000 * seed + 10 * n + (1 if kind == "random" else 0))  # the random sets' noise as before
+                for m, kw in methods.items():
+                    if m == "default" and n not in dsizes:
+                        continue
+                    r, s = _fit_score(robot, kw, meas, test)
                     res[(n, kind, m)].append(r)
                     secs[(n, kind, m)].append(s)
-        print(f"seed {seed} done ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr)
+        print(f"seed {seed} done ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr, flush=True)
 
+    shown = [m for m in methods if m != "default" or dsizes]
     print(f"\nStaubli TX2-90L, realistic virtual arm, test position RMSE (mm) on {N_TEST} random poses; {args.seeds} seeds: mean ± std (min–max), mean fit time")
-    head = f"{'poses':>5} {'set':<8}" + "".join(f"{m + ' RMSE mm':>30}{'fit s':>7}" for m in methods)
-    print(head)
+    print(f"{'poses':>5} {'set':<8}" + "".join(f"{m + ' RMSE mm':>30}{'fit s':>7}" for m in shown))
     for n in sizes:
-        for kind in ("planned", "random"):
-            print(f"{n:>5} {kind:<8}" + "".join(f"{_cell(res[(n, kind, m)]):>30}{np.mean(secs[(n, kind, m)]):7.1f}" for m in methods))
+        for kind in kinds:
+            print(f"{n:>5} {kind:<8}" + "".join(f"{_cell(res[(n, kind, m)]):>30}{np.mean(secs[(n, kind, m)]) if secs[(n, kind, m)] else float('nan'):7.1f}" for m in shown))
     if 25 in sizes and 150 in sizes:
-        p25, r25, r150 = (np.nanmean(res[key]) for key in ((25, "planned", "lm"), (25, "random", "lm"), (150, "random", "lm")))
-        print(f"\nLM: 25 planned / 150 random = {p25 / r150:.3f} (target ≤ 1.05); 25 planned / 25 random = {p25 / r25:.3f} (target ≤ 0.90)")
+        r25, r150 = (np.nanmean(res[(n, "random", lm)]) for n in (25, 150))
+        for kind in kinds[:-1]:
+            p25 = np.nanmean(res[(25, kind, lm)])
+            print(f"{lm}, {kind}: 25 planned / 150 random = {p25 / r150:.3f} (target ≤ 1.05); 25 planned / 25 random = {p25 / r25:.3f} (target ≤ 0.90)")
     print(f"total wall time {time.perf_counter() - t_all:.0f} s")
     return 0
 

@@ -172,3 +172,64 @@ def test_cli_bad_input_is_one_line_exit_2_and_nothing_written(capsys, tmp_path, 
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
     assert not out.exists()
+
+
+def test_woodbury_rank_k_update_agrees_with_a_naive_inverse(blocks):
+    rng = np.random.default_rng(4)
+    M = d._information(blocks, rng.choice(len(blocks), 20, replace=False)) + d.RIDGE * np.eye(blocks.shape[-1])
+    Minv = np.linalg.inv(M)
+    b = blocks[7]
+    np.testing.assert_allclose(d.woodbury(Minv, b), np.linalg.inv(M + b.T @ b), rtol=1e-8, atol=1e-10)
+    M2 = M + b.T @ b
+    np.testing.assert_allclose(d.woodbury(np.linalg.inv(M2), b, -1.0), Minv, rtol=1e-7, atol=1e-9)  # removing it again
+
+
+def test_i_gain_is_the_rank_k_update_of_the_i_criterion(blocks):
+    """The fast I-gain against its naive twin: trace(M⁻¹W) − trace((M + AᵀA)⁻¹W) by explicit inverses."""
+    rng = np.random.default_rng(5)
+    W = d.use_information(blocks)
+    M = d._information(blocks, rng.choice(len(blocks), 20, replace=False)) + d.RIDGE * np.eye(blocks.shape[-1])
+    g = d._i_gains(blocks[:10], M, W)
+    naive = [np.trace(np.linalg.inv(M) @ W) - np.trace(np.linalg.inv(M + b.T @ b) @ W) for b in blocks[:10]]
+    np.testing.assert_allclose(g, naive, rtol=1e-8)
+    assert np.all(g > 0)  # a pose never makes prediction worse
+    assert d.i_value(M, W) == pytest.approx(np.trace(np.linalg.inv(M) @ W), rel=1e-10)
+
+
+def test_use_information_is_the_mean_position_information(blocks):
+    W = d.use_information(blocks)
+    naive = sum(b[:3].T @ b[:3] for b in blocks) / len(blocks)
+    np.testing.assert_allclose(W, naive, rtol=1e-12, atol=1e-12)
+
+
+def test_exchange_never_raises_the_i_criterion(blocks):
+    rng = np.random.default_rng(6)
+    W = d.use_information(blocks)
+    start = [int(i) for i in rng.choice(len(blocks), 12, replace=False)]
+    chosen, history = d.exchange(blocks, start, None, max_passes=4, criterion="i", W=W)
+    assert all(b <= a * (1 + 1e-9) for a, b in zip(history, history[1:]))
+    assert history[-1] < history[0]  # a random start is improvable
+    assert len(set(chosen)) == 12
+    M = d.RIDGE * np.eye(blocks.shape[-1]) + d._information(blocks, chosen)
+    assert d.i_value(M, W) == pytest.approx(history[-1], rel=1e-9)
+    greedy = d.greedy(blocks, 12, criterion="i", W=W)
+    _, h2 = d.exchange(blocks, greedy, None, max_passes=4, criterion="i", W=W)
+    assert h2[-1] <= h2[0] * (1 + 1e-12) and h2[0] < history[0]
+
+
+def test_each_criterion_wins_its_own_measure(robot):
+    pi = d.plan_poses(robot, 15, {**SMALL, "criterion": "i"})
+    pd_ = d.plan_poses(robot, 15, {**SMALL, "criterion": "d"})
+    assert pi.criterion == "i" and pd_.criterion == "d"
+    assert pi.planned.i_optimality < pd_.planned.i_optimality < pi.random.i_optimality
+    assert pd_.planned.log_det > pi.planned.log_det
+    assert pi.history == sorted(pi.history, reverse=True)  # trace(M⁻¹W), non-increasing
+
+
+def test_cli_criterion_d_and_bad_criterion(capsys, tmp_path):
+    out = tmp_path / "poses.csv"
+    assert main(["plan", "--robot", ROBOT, "--n", "12", "--pool", "300", "--passes", "2", "--criterion", "d", "--out", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["criterion"] == "d" and doc["log_det_history"] == sorted(doc["log_det_history"])
+    with pytest.raises(ArmcalError, match="criterion must be one of"):
+        d.PlanSettings(criterion="a")

@@ -1,4 +1,4 @@
-"""``armcal plan``: the joint configurations to measure for the best-conditioned identification
+"""``armcal plan``: the joint configurations to measure for the most accurate identification
 (parsing and printing only; the design is :func:`armcal.identification.design.plan_poses`)."""
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ def _numbers(count: int, what: str):
 
 def _settings(args) -> dict:
     return {
+        "criterion": args.criterion,
         "position_only": args.position_only,
         "joint_errors": args.joint_errors,
         "margin_deg": args.margin_deg,
@@ -51,9 +52,10 @@ def _table(plan, robot_name: str, mode: str) -> str:
         ("det^(1/p) (M/n)", "d_optimality", "{:.4f}"),
         ("smallest singular value", "sigma_min", "{:.4f}"),
         ("condition number", "condition_number", "{:.2f}"),
+        ("mean pred. variance /σ²", "i_optimality", "{:.4f}"),
     )
     n_ex = len(plan.existing)
-    head = f"{len(plan.q)} poses planned for {robot_name} ({mode}; {len(plan.parameters)} parameters identified, {len(plan.held)} held fixed"
+    head = f"{len(plan.q)} poses planned for {robot_name} ({mode}, {plan.criterion.upper()}-optimal; {len(plan.parameters)} parameters identified, {len(plan.held)} held fixed"
     head += f"; {plan.n_admissible} of {plan.n_candidates} candidates admissible" + (f"; {n_ex} existing poses fixed" if n_ex else "") + ")"
     lines = [head, f"{'':<26}{'planned':>12}{'random':>12}"]
     for label, key, fmt in rows:
@@ -85,9 +87,10 @@ def cmd_plan(args) -> int:
     mode = "position only" if args.position_only else "full pose"
     if args.json:
         doc = {
-            "robot": robot.name, "mode": mode, "out": str(args.out), "n_new": len(plan.q), "n_existing": len(plan.existing),
+            "robot": robot.name, "mode": mode, "criterion": plan.criterion, "out": str(args.out), "n_new": len(plan.q), "n_existing": len(plan.existing),
             "parameters": plan.parameters, "held": plan.held, "n_candidates": plan.n_candidates, "n_admissible": plan.n_admissible,
-            "planned": plan.planned.to_dict(), "random": plan.random.to_dict(), "log_det_history": plan.history,
+            "planned": plan.planned.to_dict(), "random": plan.random.to_dict(), "criterion_history": plan.history,
+            **({"log_det_history": plan.history} if plan.criterion == "d" else {}),
         }
         print(json.dumps(doc))
     else:
@@ -97,12 +100,18 @@ def cmd_plan(args) -> int:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("plan", help="choose the joint configurations to measure (D-optimal design for the identification)")
+    p = sub.add_parser("plan", help="choose the joint configurations to measure (I- or D-optimal design for the identification)")
     p.add_argument("--robot", required=True, help="nominal robot: built-in name, robot file or model directory (its base and tool frames)")
     p.add_argument("--n", type=positive_int, help="number of poses of a new campaign")
     p.add_argument("--add", type=positive_int, help="with --existing: number of poses to add to a measured campaign")
     p.add_argument("--existing", help="joint or measurement file of the poses already measured (fixed in the design)")
     p.add_argument("--candidates", help="joint file of configurations to choose from (e.g. known collision-free); default: a random pool")
+    p.add_argument(
+        "--criterion",
+        choices=("i", "d"),
+        default="i",
+        help="i: lowest mean position prediction variance over the admissible poses (the expected test RMSE; default); d: largest log det of the information",
+    )
     p.add_argument("--position-only", action="store_true", help="plan for a position-only campaign (3 equations a pose)")
     p.add_argument("--joint-errors", choices=("none", "harmonics", "gravity", "all"), default="none", help="joint-error model identified with the DH parameters (as calibrate --joint-errors)")
     p.add_argument("--tool", type=_numbers(3, "x,y,z in mm"), help="target position in the flange frame, x,y,z mm (default: the robot file's tool)")

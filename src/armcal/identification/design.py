@@ -10,15 +10,26 @@ fixed on the whole candidate pool (its greedy Gram–Schmidt choice on the unit-
 over the pool, so that one pose contributes a block ``A_i`` (3 or 6 rows, ``p`` columns) of
 order one to the information matrix ``M = Σ_i A_iᵀ A_i``.
 
-The design maximises ``log det M`` (D-optimality, invariant to any fixed column scaling):
+Two criteria (:data:`CRITERIA`), both invariant to any fixed column scaling:
+
+* ``"i"`` (I-optimality, the default): minimise ``trace(M⁻¹ W)``, with ``W`` the mean
+  *position* information ``E_u[A_u,posᵀ A_u,pos]`` of the use region (the admissible pool: the
+  distribution of poses the robot will work in). Under white measurement noise σ², ``σ² ·
+  trace(M⁻¹ W)`` is the mean squared position prediction error of the identified model over the
+  use region: the expected *test RMSE²* of the calibration, which is what a campaign is for.
+* ``"d"`` (D-optimality): maximise ``log det M`` (the volume of the parameter confidence
+  ellipsoid); it weighs every parameter direction alike, whether or not it moves the target.
+
+Both run the same two steps:
 
 1. **greedy** — start from the fixed poses (an existing campaign) plus a tiny ridge ``εI`` and add,
-   one at a time, the candidate with the largest gain ``log det(I_k + A_j M⁻¹ A_jᵀ)`` (the rank-k
-   update of ``log det M``);
+   one at a time, the candidate with the largest gain: ``log det(I_k + A_j M⁻¹ A_jᵀ)`` (D) or the
+   drop ``trace(S_j⁻¹ A_j M⁻¹ W M⁻¹ A_jᵀ)``, ``S_j = I_k + A_j M⁻¹ A_jᵀ`` (I), both the rank-k
+   (Woodbury) update ``(M + AᵀA)⁻¹ = M⁻¹ − M⁻¹Aᵀ S⁻¹ A M⁻¹`` of the criterion;
 2. **exchange** — the modified Fedorov exchange (Cook & Nachtsheim 1980, a DETMAX-style single
-   swap): for each chosen pose in turn, replace it by the candidate that most increases
-   ``log det M`` with that pose removed, if that beats the current design; passes repeat until a
-   pass changes nothing or the pass limit is reached. ``log det M`` never decreases.
+   swap): for each chosen pose in turn, replace it by the candidate that most improves the
+   criterion with that pose removed, if that beats the current design; passes repeat until a
+   pass changes nothing or the pass limit is reached. The criterion never gets worse.
 
 The observability indices reported (:class:`Observability`) are those of the literature
 (Sun & Hollerbach 2008): ``log det`` and ``det^(1/p)`` of the per-pose information ``M / n``,
@@ -46,12 +57,18 @@ from armcal.model.geometric import GeometricModel
 from armcal.model.joint_errors import JOINT_ERROR_KINDS, JointErrorModel
 from armcal.model.robot import Robot
 
-__all__ = ["PlanSettings", "Observability", "Plan", "plan_poses", "candidate_pool", "admissible", "design_blocks", "greedy_d_optimal", "exchange", "observability", "log_det"]
+__all__ = [
+    "CRITERIA", "PlanSettings", "Observability", "Plan", "plan_poses", "candidate_pool", "admissible", "design_blocks",
+    "use_information", "greedy", "greedy_d_optimal", "exchange", "observability", "log_det", "i_value", "woodbury",
+]
 
 RIDGE = 1e-6
 """``ε`` of the greedy start ``M = εI`` (per-pose blocks are of order one): lets the first poses be
 compared before ``M`` has full rank, far below what any pose adds."""
-_GAIN_TOL = 1e-9  # an exchange must raise log det by more than this (rounding is no gain)
+_GAIN_TOL = 1e-9  # an exchange must improve log det (D) or log trace(M⁻¹W) (I) by more than this (rounding is no gain)
+CRITERIA = ("i", "d")
+"""Design criteria of :func:`plan_poses`: ``"i"`` mean position prediction variance over the use
+region (the default), ``"d"`` log det of the information."""
 
 
 def _is_number(v) -> bool:
@@ -72,6 +89,8 @@ class PlanSettings:
     """Settings of :func:`plan_poses`; validated on construction, :meth:`from_dict` rejects unknown keys.
 
     Attributes:
+        criterion: ``"i"`` (mean position prediction variance over the admissible pool) or
+            ``"d"`` (log det of the information); see :data:`CRITERIA`.
         position_only: plan for a position-only campaign (3 equations a pose, no tool orientation).
         joint_errors: the joint-error model identified with the DH parameters (``calibrate
             --joint-errors``): one of :data:`~armcal.model.joint_errors.JOINT_ERROR_KINDS`.
@@ -87,6 +106,7 @@ class PlanSettings:
         orientation_weight: ω (mm²/rad²) of the orientation rows (identify's default start).
     """
 
+    criterion: str = "i"  # the expected test RMSE² of the calibration; "d" the parameter volume
     position_only: bool = False
     joint_errors: str = "none"
     margin_deg: float = 5.0  # clear of the limit switches, and of the limits' soft zone
@@ -101,6 +121,8 @@ class PlanSettings:
     orientation_weight: float = DEFAULT_ORIENTATION_WEIGHT
 
     def __post_init__(self):
+        if self.criterion not in CRITERIA:
+            raise ArmcalError(f"criterion must be one of {', '.join(CRITERIA)}, found {self.criterion!r}")
         if self.joint_errors not in JOINT_ERROR_KINDS:
             raise ArmcalError(f"joint_errors must be one of {', '.join(JOINT_ERROR_KINDS)}, found {self.joint_errors!r}")
         if not _is_number(self.margin_deg) or not 0 <= self.margin_deg < 90:
@@ -218,13 +240,39 @@ def _identifiable(blocks: np.ndarray, names: list[str]) -> tuple[list[int], dict
 
 
 # ----------------------------------------------------------------------------------------------
-# D-optimal design
+# The criteria and their rank-k updates
 
 
 def log_det(M: np.ndarray) -> float:
     """``log det M`` of a symmetric matrix (−inf when it is not positive definite)."""
     sign, val = np.linalg.slogdet(M)
     return float(val) if sign > 0 else -math.inf
+
+
+def i_value(M: np.ndarray, W: np.ndarray) -> float:
+    """``trace(M⁻¹ W)``: the mean prediction variance (units of σ²) over the use region whose
+    information is ``W`` (inf when ``M`` is not positive definite)."""
+    try:
+        L = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return math.inf
+    X = np.linalg.solve(L, W)  # trace(M⁻¹W) = trace(L⁻¹ W L⁻ᵀ)
+    return float(np.trace(np.linalg.solve(L, X.T)))
+
+
+def woodbury(Minv: np.ndarray, A: np.ndarray, sign: float = 1.0) -> np.ndarray:
+    """``(M + sign · AᵀA)⁻¹`` from ``M⁻¹`` (P, P) and one block ``A`` (k, P), by the rank-k update
+    ``M⁻¹ − sign · M⁻¹Aᵀ (I_k + sign · A M⁻¹ Aᵀ)⁻¹ A M⁻¹`` (sign −1: remove a pose)."""
+    B = A @ Minv
+    S = np.eye(len(A)) + sign * B @ A.T
+    return Minv - sign * B.T @ np.linalg.solve(S, B)
+
+
+def use_information(blocks: np.ndarray, position_rows: int = 3) -> np.ndarray:
+    """(P, P) ``W = mean_u A_u,posᵀ A_u,pos``: the position information of a sample (N, k, P) of the
+    use region (the first 3 rows of each block are the position rows)."""
+    Ap = blocks[:, :position_rows].reshape(-1, blocks.shape[-1])
+    return Ap.T @ Ap / len(blocks)
 
 
 def _information(A: np.ndarray, rows) -> np.ndarray:
@@ -243,20 +291,78 @@ def _gains(A: np.ndarray, M: np.ndarray) -> np.ndarray:
     return np.where(sign > 0, val, -np.inf)
 
 
-def greedy_d_optimal(A: np.ndarray, n: int, fixed: np.ndarray | None = None) -> list[int]:
-    """Greedy D-optimal choice of ``n`` rows of the candidate blocks ``A`` (N, k, P).
+def _i_gains(A: np.ndarray, M: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """(N,) ``trace(M⁻¹W) − trace((M + A_jᵀA_j)⁻¹W) = trace(S_j⁻¹ B_j W B_jᵀ)``, ``B_j = A_j M⁻¹``,
+    ``S_j = I_k + B_j A_jᵀ``: how much adding each pose lowers the I-criterion (Woodbury)."""
+    Minv = np.linalg.inv(M)
+    N, k, P = A.shape
+    B = (A.reshape(N * k, P) @ Minv).reshape(N, k, P)
+    C = (B.reshape(N * k, P) @ W).reshape(N, k, P) @ B.transpose(0, 2, 1)  # B W Bᵀ (N, k, k)
+    S = B @ A.transpose(0, 2, 1) + np.eye(k)
+    try:
+        return np.einsum("nii->n", np.linalg.solve(S, C))
+    except np.linalg.LinAlgError:  # S is I + PSD: singular only through rounding
+        return np.full(N, -np.inf)
 
-    ``fixed``: (F, k, P) blocks already in the design (an existing campaign), or None.
-    Returns the chosen candidate indices in the order they were added.
+
+class _Criterion:
+    """One criterion as "higher is better": ``value(M)`` and the gain of adding each candidate to ``M``.
+
+    D: ``log det M`` and :func:`_gains`. I: ``−log trace(M⁻¹W)`` (the log keeps the exchange
+    tolerance relative) and ``log t − log(t − g)`` with ``g`` from :func:`_i_gains`.
     """
-    P = A.shape[-1]
+
+    def __init__(self, kind: str, W: np.ndarray | None = None):
+        if kind not in CRITERIA:
+            raise ArmcalError(f"criterion must be one of {', '.join(CRITERIA)}, found {kind!r}")
+        if kind == "i" and W is None:
+            raise ArmcalError("the I-criterion needs W, the information of the use region (use_information)")
+        self.kind, self.W = kind, W
+
+    def value(self, M: np.ndarray) -> float:
+        if self.kind == "d":
+            return log_det(M)
+        t = i_value(M, self.W)
+        return -math.log(t) if 0 < t < math.inf else -math.inf
+
+    def gains(self, A: np.ndarray, M: np.ndarray) -> np.ndarray:
+        if self.kind == "d":
+            return _gains(A, M)
+        t = i_value(M, self.W)
+        g = _i_gains(A, M, self.W)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(g < t, np.log(t) - np.log(np.maximum(t - g, 1e-300)), np.inf)
+
+    def reported(self, value: float) -> float:
+        """The criterion in its own units: log det M (D) or trace(M⁻¹W) (I)."""
+        return value if self.kind == "d" else (math.exp(-value) if value > -math.inf else math.inf)
+
+
+def _start(P: int, fixed: np.ndarray | None) -> np.ndarray:
     M = RIDGE * np.eye(P)
     if fixed is not None and len(fixed):
         M = M + _information(fixed, range(len(fixed)))
+    return M
+
+
+def greedy(A: np.ndarray, n: int, fixed: np.ndarray | None = None, criterion: str = "d", W: np.ndarray | None = None) -> list[int]:
+    """Greedy choice of ``n`` rows of the candidate blocks ``A`` (N, k, P) for a criterion.
+
+    Args:
+        A: (N, k, P) candidate blocks.
+        n: poses to choose.
+        fixed: (F, k, P) blocks already in the design (an existing campaign), or None.
+        criterion: ``"d"`` or ``"i"`` (:data:`CRITERIA`).
+        W: (P, P) use-region information (:func:`use_information`), for ``"i"``.
+    Returns:
+        The chosen candidate indices in the order they were added.
+    """
+    crit = _Criterion(criterion, W)
+    M = _start(A.shape[-1], fixed)
     chosen: list[int] = []
     free = np.ones(len(A), dtype=bool)
     for _ in range(n):
-        g = _gains(A, M)
+        g = crit.gains(A, M)
         g[~free] = -np.inf
         j = int(np.argmax(g))
         chosen.append(j)
@@ -265,7 +371,12 @@ def greedy_d_optimal(A: np.ndarray, n: int, fixed: np.ndarray | None = None) -> 
     return chosen
 
 
-def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, max_passes: int = 10) -> tuple[list[int], list[float]]:
+def greedy_d_optimal(A: np.ndarray, n: int, fixed: np.ndarray | None = None) -> list[int]:
+    """:func:`greedy` with the D-criterion."""
+    return greedy(A, n, fixed, "d")
+
+
+def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, max_passes: int = 10, criterion: str = "d", W: np.ndarray | None = None) -> tuple[list[int], list[float]]:
     """Modified Fedorov exchange of the chosen candidates against the rest of the pool.
 
     Args:
@@ -273,33 +384,33 @@ def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, 
         chosen: indices of the design to improve (the fixed poses are never exchanged).
         fixed: (F, k, P) blocks of fixed poses, or None.
         max_passes: most passes over the design.
+        criterion: ``"d"`` or ``"i"``; W: the use-region information for ``"i"``.
     Returns:
-        ``(chosen, history)``: the improved indices and ``log det M`` before and after each pass
-        (non-decreasing).
+        ``(chosen, history)``: the improved indices and the criterion before and after each pass:
+        ``log det M`` (D, non-decreasing) or ``trace(M⁻¹W)`` (I, non-increasing).
     """
+    crit = _Criterion(criterion, W)
     chosen = list(chosen)
-    P = A.shape[-1]
-    base = RIDGE * np.eye(P)
-    if fixed is not None and len(fixed):
-        base = base + _information(fixed, range(len(fixed)))
-    M = base + _information(A, chosen)
-    history = [log_det(M)]
+    M = _start(A.shape[-1], fixed) + _information(A, chosen)
+    current = crit.value(M)
+    history = [crit.reported(current)]
     for _ in range(max_passes):
         swapped = False
         for pos in range(len(chosen)):
             i = chosen[pos]
             M_out = M - A[i].T @ A[i]
-            ld_out = log_det(M_out)
-            if ld_out == -math.inf:
+            v_out = crit.value(M_out)
+            if v_out == -math.inf:
                 continue
-            g = _gains(A, M_out)
+            g = crit.gains(A, M_out)
             g[chosen] = -np.inf
             j = int(np.argmax(g))
-            if ld_out + g[j] > log_det(M) + _GAIN_TOL:
+            if v_out + g[j] > current + _GAIN_TOL:
                 chosen[pos] = j
                 M = M_out + A[j].T @ A[j]
+                current = crit.value(M)
                 swapped = True
-        history.append(log_det(M))
+        history.append(crit.reported(current))
         if not swapped:
             break
     return chosen, history
@@ -318,6 +429,9 @@ class Observability:
         d_optimality: ``det(SᵀS / n)^(1/p)``.
         sigma_min: smallest singular value of ``S / √n``.
         condition_number: of ``S`` with unit columns (as :func:`identify` reports it).
+        i_optimality: ``trace(M⁻¹ W)`` of the whole design (``M = SᵀS``): the mean squared
+            position prediction error over the use region in units of the noise variance σ², so
+            ``σ · √i_optimality`` is the RMSE that white noise alone leaves (NaN without ``W``).
     """
 
     n_poses: int
@@ -325,13 +439,15 @@ class Observability:
     d_optimality: float
     sigma_min: float
     condition_number: float
+    i_optimality: float = math.nan
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
-def observability(blocks: np.ndarray) -> Observability:
-    """:class:`Observability` of the design whose (n, k, P) scaled blocks are ``blocks``."""
+def observability(blocks: np.ndarray, W: np.ndarray | None = None) -> Observability:
+    """:class:`Observability` of the design whose (n, k, P) scaled blocks are ``blocks``; ``W`` the
+    use-region information (:func:`use_information`) for ``i_optimality``."""
     n, P = len(blocks), blocks.shape[-1]
     S = blocks.reshape(-1, P)
     ld = log_det(S.T @ S / n)
@@ -339,7 +455,8 @@ def observability(blocks: np.ndarray) -> Observability:
     norms = np.linalg.norm(S, axis=0)
     u = np.linalg.svd(S / np.where(norms > 0, norms, 1.0), compute_uv=False)
     cond = float(u[0] / u[-1]) if u[-1] > 0 else math.inf
-    return Observability(n_poses=n, log_det=ld, d_optimality=math.exp(ld / P) if ld > -math.inf else 0.0, sigma_min=float(s[-1]), condition_number=cond)
+    iv = math.nan if W is None else i_value(S.T @ S, W)
+    return Observability(n_poses=n, log_det=ld, d_optimality=math.exp(ld / P) if ld > -math.inf else 0.0, sigma_min=float(s[-1]), condition_number=cond, i_optimality=iv)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -358,7 +475,9 @@ class Plan:
         n_candidates: configurations offered; n_admissible: those passing the constraints.
         planned, random: observability of the planned design and of a random one of the same
             size from the same admissible pool (both with the existing poses).
-        history: ``log det M`` after greedy and after each exchange pass.
+        history: the criterion (``log det M`` for D, ``trace(M⁻¹W)`` for I) after greedy and
+            after each exchange pass.
+        criterion: the criterion the design optimised (:data:`CRITERIA`).
     """
 
     q: np.ndarray
@@ -371,6 +490,7 @@ class Plan:
     random: Observability
     history: list[float] = field(default_factory=list)
     random_q: np.ndarray | None = None
+    criterion: str = "d"
 
 
 def _pool(robot: Robot, settings: PlanSettings, candidates, rng) -> tuple[np.ndarray, int]:
@@ -393,7 +513,7 @@ def _check_existing(robot: Robot, existing) -> np.ndarray:
 
 
 def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None, *, candidates=None, existing=None) -> Plan:
-    """Choose ``n`` configurations that make the identification of ``robot`` best conditioned.
+    """Choose ``n`` configurations for the most accurate identification of ``robot`` (``settings.criterion``).
 
     Args:
         robot: the nominal robot (its base and tool frames, or ``settings.tool_mm``).
@@ -424,8 +544,9 @@ def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None
     scale = np.sqrt((blocks**2).sum(axis=(0, 1)) / len(blocks))  # RMS of each column per pose
     blocks = blocks / scale
     A, F = blocks[: len(pool)], blocks[len(pool) :]
-    chosen = greedy_d_optimal(A, n, F)
-    chosen, history = exchange(A, chosen, F, s.max_passes)
+    W = use_information(A)  # the admissible pool is the sample of the use region
+    chosen = greedy(A, n, F, s.criterion, W)
+    chosen, history = exchange(A, chosen, F, s.max_passes, s.criterion, W)
     rand = rng.choice(len(pool), size=n, replace=False)
     return Plan(
         q=pool[chosen],
@@ -434,8 +555,9 @@ def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None
         held={names[j]: r for j, r in sorted(reasons.items())},
         n_candidates=offered,
         n_admissible=len(pool),
-        planned=observability(np.concatenate([A[chosen], F])),
-        random=observability(np.concatenate([A[rand], F])),
+        planned=observability(np.concatenate([A[chosen], F]), W),
+        random=observability(np.concatenate([A[rand], F]), W),
         history=history,
         random_q=pool[rand],
+        criterion=s.criterion,
     )
