@@ -75,8 +75,9 @@ from armcal.calibrator import Calibrator, load
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET
 from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
-from armcal.geometry.ik import model_jacobian, skeleton_jacobian, solve_poses
-from armcal.geometry.kinematics import forward_kinematics
+from armcal._threads import limit_threads
+from armcal.geometry.ik import geometric_jacobian, model_jacobian, skeleton_jacobian, solve_poses
+from armcal.geometry.kinematics import chain_frames, forward_kinematics, link_constants
 from armcal.geometry.rotations import rotation_error
 from armcal.model.robot import Frame
 from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, matches_configuration, parse_configuration
@@ -423,11 +424,18 @@ class _IKAttempts:
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
+    links = link_constants(dh, conv)  # the q-independent part of each link, once per solve
     idx = torch.as_tensor(rows_f)
     start = np.ascontiguousarray(starts[rows_f, k_f])
+
+    def jacobian(q, i):  # skeleton_jacobian with the link constants kept
+        frames = chain_frames(q, dh, links, conv)
+        T = frames[-1] @ tool_t[idx[i]]
+        return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
+
     sol = solve_poses(
-        lambda q, i: forward_kinematics(q, dh, conv, tool=tool_t[idx[i]]),
-        lambda q, i: skeleton_jacobian(q, dh, conv, tool_t[idx[i]])[1],
+        lambda q, i: chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]],  # forward_kinematics with a tool
+        jacobian,
         None,
         torch.as_tensor(start),
         T_des[:, :3, 3][idx],
@@ -756,6 +764,52 @@ def _desired_poses(P_des: np.ndarray, R_des: np.ndarray | None) -> np.ndarray:
     return T_des
 
 
+class _SeedTable:
+    """The configured IK's seed table of one skeleton: _CONFIG_TABLE seeded random in-limit joints
+    (rad), their configuration flags, flange-pose features and, per full configuration, the rows
+    of that configuration with their k-d tree (built on first use). Constant per model, so kept
+    (:func:`_seed_table`): rebuilding it cost ~0.1 s per call, most of the time of one target."""
+
+    def __init__(self, robot, family, orientation: bool, seed: int):
+        from scipy.spatial import cKDTree
+
+        self._tree = cKDTree
+        self.q = _random_joints(robot, _CONFIG_TABLE, seed)
+        self.flags = configuration_flags(self.q, robot, family)
+        F = forward_kinematics(torch.as_tensor(self.q), robot.dh_table(), robot.convention).numpy()
+        self.length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
+        self.features = _pose_features(F, orientation, self.length)
+        self._pools: dict = {}
+
+    def pool(self, config: np.ndarray):
+        """(rows of the table in the full configuration ``config`` (3,) — every row when none is —,
+        their k-d tree)."""
+        key = tuple(int(v) for v in config)
+        if key not in self._pools:
+            pool = np.flatnonzero(np.all(self.flags == np.asarray(config), axis=1))
+            if not pool.size:
+                pool = np.arange(len(self.q))
+            self._pools[key] = (pool, self._tree(self.features[pool]))
+        return self._pools[key]
+
+
+_SEED_TABLES: dict = {}  # key → _SeedTable; a few models per process at most
+_SEED_TABLES_MAX = 8
+
+
+def _seed_table(robot, family, orientation: bool, seed: int) -> _SeedTable:
+    """The :class:`_SeedTable` of this skeleton (DH table, convention, limits), configuration
+    family, orientation mode and seed: built once, then reused."""
+    dh = robot.dh_table().numpy()
+    key = (dh.tobytes(), dh.shape, robot.convention, np.asarray(robot.limits(), dtype=np.float64).tobytes(), family, bool(orientation), int(seed))
+    table = _SEED_TABLES.get(key)
+    if table is None:
+        if len(_SEED_TABLES) >= _SEED_TABLES_MAX:
+            _SEED_TABLES.pop(next(iter(_SEED_TABLES)))
+        table = _SEED_TABLES[key] = _SeedTable(robot, family, orientation, seed)
+    return table
+
+
 @dataclass
 class _Jobs:
     """IK jobs of :func:`_configured_ik`: one (row, full configuration) pair each."""
@@ -775,14 +829,10 @@ def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: Com
     """Every (row, full configuration) job with its seeds: the ``ik_seeds`` table poses nearest
     to the row's desired flange pose among the table's joints *of that configuration*; for
     position-only rows the home pose first (the position solve then moves the arm least from it)."""
-    from scipy.spatial import cKDTree
-
     n_seeds = int(s.ik_seeds) if _is_count(s.ik_seeds) else None
-    q_tab = _random_joints(robot, _CONFIG_TABLE, s.seed)
-    f_tab = configuration_flags(q_tab, robot, family)
-    F_tab = forward_kinematics(torch.as_tensor(q_tab), robot.dh_table(), robot.convention).numpy()
-    length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
-    feat_tab, feat = _pose_features(F_tab, orientation, length), _pose_features(T_flange, orientation, length)
+    table = _seed_table(robot, family, orientation, s.seed)
+    q_tab = table.q
+    feat = _pose_features(T_flange, orientation, table.length)
     rows, configs = [], []
     for i, req in enumerate(requested):
         for c in _full_configurations(req):
@@ -797,11 +847,9 @@ def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: Com
         starts = np.zeros((len(rows), n_seeds, 6))
         for c in np.unique(configs, axis=0):
             sel = np.flatnonzero(np.all(configs == c, axis=1))
-            pool = np.flatnonzero(np.all(f_tab == c, axis=1))
-            if not pool.size:
-                pool = np.arange(len(q_tab))
+            pool, tree = table.pool(c)
             k = min(n_seeds, pool.size)
-            _, idx = cKDTree(feat_tab[pool]).query(feat[rows[sel]], k=k)
+            _, idx = tree.query(feat[rows[sel]], k=k)
             idx = np.asarray(idx).reshape(sel.size, k)
             starts[sel] = q_tab[pool[idx[:, np.arange(n_seeds) % k]]]
     if not orientation:
@@ -1116,7 +1164,16 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     verdicts.status[won], verdicts.reason[won] = Status.OK.value, ""
 
 
-def _compensate(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
+_THREADS = 1  # torch threads of a compensation: its ops are small; two threads ran it ~7x slower on the loaded 2-core machine
+
+
+def _compensate(cal, *args, **kwargs) -> CompensationResult:
+    """:func:`_compensate_on` on _THREADS torch threads."""
+    with limit_threads(_THREADS):
+        return _compensate_on(cal, *args, **kwargs)
+
+
+def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
     """The shared back end: desired poses in the base frame (P_des (N, 3) mm, R_des (N, 3, 3) or
     None), start joints (N, 6) rad or None (→ geometric IK of the skeleton in the requested
     configuration nearest to home), requested flags (N, 3) (0 = free; rows with start joints and
