@@ -1,39 +1,65 @@
-"""Planned (D-optimal, ``armcal plan``) against random calibration poses on the virtual TX2-90L.
+"""Planned (I- or D-optimal, ``armcal plan``) against random calibration poses on the virtual TX2-90L.
 
-Run (about 4–6 minutes on a busy 2-core CPU; ``--no-default`` skips the slow default method)::
+Run (LM only about 1 minute for ``--lm-joint-errors none``, 3–4 minutes for ``harmonics``, on a
+busy 2-core CPU; the 150-pose I-optimal plans with joint errors take most of it)::
 
-    .venv/bin/python benchmarks/plan.py [--sizes 25,60,150] [--seeds 5] [--pool 3000] [--no-default]
+    .venv/bin/python benchmarks/plan.py [--sizes 25,60,150] [--seeds 5] [--criteria i,d]
+        [--lm-joint-errors none|harmonics|gravity|all] [--plan-joint-errors KIND] [--default-sizes 25] [--no-default]
 
 What it does:
 
-1. plans ``n`` poses for each size with :func:`armcal.identification.design.plan_poses` on the
-   *nominal* TX2-90L (full pose, a probe 125 mm out along the flange z axis, the pool seeded 0):
-   the plan knows nothing of the arm it will be played on, as in a real cell;
+1. plans ``n`` poses for each size and criterion with :func:`armcal.identification.design.plan_poses`
+   on the *nominal* TX2-90L (full pose, a probe 125 mm out along the flange z axis, the pool
+   seeded 0, for the joint errors ``--plan-joint-errors``, by default those LM fits): the plan
+   knows nothing of the arm it will be played on, as in a real cell;
 2. for each seed, builds the realistic virtual arm (``simulate(robot, "realistic", …)``: DH errors,
    beta, random base and tool, compliance, gear errors, tracker noise) and measures on it, with
    :func:`armcal.simulate.play`, the planned poses and a random set of the same size
    (:func:`armcal.simulate.sample_joints`, seeded per seed and size);
-3. calibrates each campaign with LM (``Calibrator(robot, method="lm")``) and with the default
-   method (``Calibrator(robot)``), and scores both on 1,000 random test poses of the same arm.
+3. calibrates each campaign with LM (``Calibrator(robot, method="lm", identification={"joint_errors":
+   …})``) and with the default method (``Calibrator(robot)``), and scores both on 1,000 random test
+   poses of the same arm (the full joint range; the plans keep 5° off the limits).
 
 Reported: test position RMSE (mm), mean ± standard deviation over the seeds, min–max, and the mean
 fit wall time (s). Targets (from the issue): 25 planned poses give LM within 5 % of 150 random
 ones; 25 planned poses beat the mean of the random 25-pose sets by 10 %.
 
-Measured (this machine, 2 shared cores, 153 s in all; planning 7 / 12 / 32 s for 25 / 60 / 150)::
+The issue's LM figures (60 random ≈ 150 random ≈ 0.076 mm, 25 random 0.08–0.10 mm) are those of LM
+*with the gear harmonics* (``--lm-joint-errors harmonics``: 25 / 60 / 150 random give 0.103 /
+0.079 / 0.071 mm here, seed 0 at 150 poses 0.0759); plain LM is at ≈ 0.17 mm, the unmodelled gear
+and compliance error, and LM with harmonics and gravity (``all``) at 0.045 / 0.033 / 0.030 mm.
 
-    poses set          lm RMSE mm (5 seeds)          default RMSE mm
-       25 planned  0.1854 ± 0.0275 (0.142–0.223)  0.0580 ± 0.0097 (0.045–0.071)
-       25 random   0.2048 ± 0.0318 (0.153–0.247)  0.0553 ± 0.0088 (0.048–0.072)
-       60 planned  0.1778 ± 0.0281 (0.137–0.217)  0.0343 ± 0.0041 (0.029–0.040)
-       60 random   0.1767 ± 0.0278 (0.133–0.217)  0.0343 ± 0.0035 (0.028–0.038)
-      150 planned  0.1746 ± 0.0267 (0.135–0.211)  0.0306 ± 0.0038 (0.026–0.035)
-      150 random   0.1719 ± 0.0269 (0.130–0.208)  0.0302 ± 0.0035 (0.026–0.034)
+Measured (2026-12, this machine, 2 shared cores; 5 seeds; RMSE mm mean ± std)::
 
-LM: 25 planned / 150 random = 1.078 (target ≤ 1.05, missed); 25 planned / 25 random = 0.905
-(target ≤ 0.90, just missed). LM here is geometric only, so its floor (≈ 0.17 mm) is the
-unmodelled gear and compliance error, which D-optimality (parameter variance under white noise)
-does not address; the default method models those and is at the noise level from 60 poses on.
+    LM (no joint errors), plans for the same parameters
+    poses  I-optimal          D-optimal          random
+       25  0.1843 ± 0.0295    0.1854 ± 0.0275    0.2048 ± 0.0318
+       60  0.1770 ± 0.0291    0.1778 ± 0.0281    0.1767 ± 0.0278
+      150  0.1719 ± 0.0265    0.1746 ± 0.0267    0.1719 ± 0.0269
+    I: 25 planned / 150 random = 1.072 (target ≤ 1.05, missed); / 25 random = 0.900 (target ≤ 0.90, at it)
+
+    LM + harmonics, plans for the harmonics too (what LM fits)
+       25  0.0842 ± 0.0061    0.0870 ± 0.0065    0.1027 ± 0.0059
+       60  0.0721 ± 0.0040    0.0768 ± 0.0037    0.0793 ± 0.0065
+      150  0.0706 ± 0.0041    0.0739 ± 0.0044    0.0714 ± 0.0037
+    I: 1.179 / 0.820; D: 1.217 / 0.847
+
+    LM + harmonics, plans for the DH parameters only (--plan-joint-errors none): a loser
+       25  0.0942 ± 0.0085    0.0968 ± 0.0070
+      150  0.0704 ± 0.0043    0.0781 ± 0.0048
+    I: 1.319 / 0.918
+
+    LM + harmonics, I-optimal plans for harmonics + gravity (--plan-joint-errors all: the
+    τ → ∞ limit of DuMouchel & Jones' model-robust design, the compliance LM does not fit
+    counted as potential terms)
+       25  0.0775 ± 0.0063                       0.1027 ± 0.0059
+      150  0.0706 ± 0.0037                       0.0714 ± 0.0037
+    I: 25 planned / 150 random = 1.085 (target ≤ 1.05, missed); / 25 random = 0.754 (met)
+    default method at 25 poses on those plans: 0.1806 ± 0.0286 vs random 0.2048 ± 0.0318 (with 25
+    poses it has too few validation poses and falls back to the LM skeleton without joint errors)
+
+The first target (25 planned within 5 % of 150 random) is missed in every variant: 150 random poses
+also average the model error that no 25-pose design can, where the fitted model lacks terms.
 """
 
 from __future__ import annotations
