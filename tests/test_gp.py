@@ -1,16 +1,18 @@
 """The GP residual model: shapes and units, seeding, the 95 % radius (exact quantile, coverage,
-growth away from the data), the sparse path against the exact one, and state round-trips."""
+growth away from the data), the CV shortcut against refitting, GPyTorch's marginal likelihood
+against scikit-learn's, the large-set subset path against the all-poses one, and state round-trips."""
 
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
 from scipy.stats import chi, norm
 
 from armcal.errors import ArmcalError, DataError
-from armcal.learning.gp import ResidualGP, _OutputGP, gaussian_norm_quantile, joint_features
+from armcal.learning.gp import ResidualGP, _OutputGP, fit_hyperparameters, gaussian_norm_quantile, gaussian_norm_quantiles, gaussian_norm_cdf, joint_features
 
 NOISE_MM = 0.03
 
@@ -42,6 +44,9 @@ def test_norm_quantile_matches_known_distributions():
     assert gaussian_norm_quantile([1.0, 1.0, 1.0]) > 1.96 * 1.4  # a 3-D radius, not 1.96 σ
     with pytest.raises(ArmcalError):
         gaussian_norm_quantile([1.0, -1.0, 1.0])
+    lam = np.random.default_rng(1).uniform(0.0, 3.0, (20, 3))
+    r = gaussian_norm_quantiles(lam, 0.9)
+    np.testing.assert_allclose([gaussian_norm_cdf(ri, li) for ri, li in zip(r, lam)], 0.9, atol=1e-10)
 
 
 def test_shapes_and_units(fitted):
@@ -103,22 +108,50 @@ def test_exact_posterior_matches_scikit_learn():
     ours = _OutputGP(X, dP, np.log(ls), np.log(0.7), np.log(0.05))
     mean, var = ours.predict(Xt)
     np.testing.assert_allclose(mean, mean_sk, rtol=1e-6, atol=1e-9)
-    np.testing.assert_allclose(np.sqrt(var)[:, None] * ours.y_std, std_sk, rtol=1e-5)
+    np.testing.assert_allclose(np.sqrt(var), std_sk, rtol=1e-5)  # noise included, as sklearn's WhiteKernel
 
 
-def test_sparse_agrees_with_exact():
+def test_gpytorch_marginal_likelihood_reaches_scikit_learns_optimum():
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+    q, dP = _data(100, 13)
+    X, y = joint_features(q), dP[:, 0]
+    log_ls, log_sf2, log_sn2 = fit_hyperparameters(X, ((y - y.mean()) / y.std())[:, None])
+    kernel = ConstantKernel(1.0, (1e-3, 1e3)) * RBF(np.ones(12), (1e-2, 1e3)) + WhiteKernel(0.1, (1e-6, 1.0))
+    with warnings.catch_warnings():  # ARD switching a feature off sits at the length-scale bound
+        warnings.simplefilter("ignore")
+        sk = GaussianProcessRegressor(kernel, normalize_y=True, random_state=0).fit(X, y)
+    ours = sk.log_marginal_likelihood(np.concatenate([log_sf2, log_ls[0], log_sn2]))
+    assert ours >= sk.log_marginal_likelihood_value_ - 1e-2
+
+
+def test_cv_shortcut_matches_refitting_without_each_fold():
+    q, dP = _data(60, 14)
+    X = joint_features(q)
+    part = _OutputGP(X, dP, np.log(np.linspace(0.8, 2.0, 12)), np.log(0.9), np.log(0.03))
+    folds = np.arange(60) % 4
+    mean, var = part.cv_predict(folds)
+    Yn = (dP - part.y_mean) / part.y_std
+    for f in range(4):  # naive twin: the posterior of the other folds, the same target scaling
+        tr, te = folds != f, folds == f
+        naive = _OutputGP(X[tr], Yn[tr], part.log_ls, part.log_sf2, part.log_sn2)
+        naive.y_mean, naive.y_std = np.zeros(3), np.ones(3)
+        naive._build()
+        m, v = naive.predict(X[te])
+        np.testing.assert_allclose(mean[te], m * part.y_std + part.y_mean, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(var[te], v * part.y_std**2, rtol=1e-7)
+
+
+def test_subset_hyperparameters_for_large_sets():
     q, dP = _data(150, 8)
-    X, Xt = joint_features(q), joint_features(_data(30, 9)[0])
-    hyper = (np.log(np.full(12, 1.5)), np.log(0.8), np.log(0.02))
-    exact, full = _OutputGP(X, dP, *hyper), _OutputGP(X, dP, *hyper, Z=X)  # every pose inducing: the same GP
-    for a, b in zip(exact.predict(Xt), full.predict(Xt)):
-        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     qt, dPt = _data(200, 10)
-    e_exact = np.linalg.norm(dPt - ResidualGP(seed=0, cv_folds=0).fit(q, dP).predict(qt)[0], axis=1)
-    sparse = ResidualGP(seed=0, cv_folds=0, sparse_above=0, n_inducing=100).fit(q, dP)
-    assert sparse.sparse_
-    e_sparse = np.linalg.norm(dPt - sparse.predict(qt)[0], axis=1)
-    assert e_sparse.mean() <= 1.15 * e_exact.mean()
+    full = ResidualGP(seed=0, cv_folds=0).fit(q, dP)
+    sub = ResidualGP(seed=0, cv_folds=0, max_exact=100).fit(q, dP)
+    assert full.n_hyper_ == 150 and sub.n_hyper_ == 100 and sub.position_.X.shape[0] == 150  # the posterior keeps every pose
+    e_full = np.linalg.norm(dPt - full.predict(qt)[0], axis=1)
+    e_sub = np.linalg.norm(dPt - sub.predict(qt)[0], axis=1)
+    assert e_sub.mean() <= 1.15 * e_full.mean()
 
 
 def test_bad_input_is_refused():
@@ -127,6 +160,8 @@ def test_bad_input_is_refused():
         ResidualGP().fit(q, dP[:, :2])
     with pytest.raises(ArmcalError):
         ResidualGP(features="fourier").fit(q, dP)
+    with pytest.raises(ArmcalError):
+        ResidualGP(kernels="tied").fit(q, dP)
     with pytest.raises(ArmcalError):
         ResidualGP().predict(q)
 

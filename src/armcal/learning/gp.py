@@ -4,25 +4,29 @@ The model corrects a skeleton's pose in the robot base frame, like the residual 
 ``P = P_t + ΔP`` (mm) and ``R = Exp(δψ)·R_t`` with ``δψ = Log(R_meas·R_tᵀ)`` (rad), so its training
 targets are ``dP = P_meas − P_t`` and ``dpsi = rotation_error(R_meas, R_t)``.
 
-Each of the two parts (position, orientation) is one GP with three outputs that share one kernel
-on the joint features (``[sin q, cos q]`` by default)::
+Every output (three position, three orientation components) is its own GP on the joint features
+(``[sin q, cos q]`` by default), with its own hyper-parameters::
 
-    k(x, x') = s² · exp(−½ Σ_d ((x_d − x'_d) / ℓ_d)²)  +  σ² · [x = x']
+    k_j(x, x') = s_j² · exp(−½ Σ_d ((x_d − x'_d) / ℓ_jd)²)  +  σ_j² · [x = x']
 
-one length scale ℓ_d per feature (ARD), the signal s² and the noise σ² by marginal likelihood, on
-targets standardised per output (scikit-learn's ``normalize_y``). Up to ``sparse_above`` poses the
-hyper-parameters come from scikit-learn's exact ``GaussianProcessRegressor``; above, from the
-collapsed variational bound of a sparse GP on ``n_inducing`` inducing points (Titsias 2009,
-"SGPR"), started from an exact fit on a subset. Both paths predict with the same float64 code
-(:class:`_OutputGP`), which the tests compare with scikit-learn's own ``predict``.
+one length scale ℓ_jd per feature (ARD), on targets standardised per output (scikit-learn's
+``normalize_y``). The hyper-parameters maximise GPyTorch's exact marginal likelihood
+(``ExactGP`` + ``ScaleKernel(RBFKernel(ard_num_dims))`` + ``GaussianLikelihood``, a batch of
+independent outputs, float64, Cholesky, L-BFGS) on all training poses up to ``max_exact``;
+above that on a seeded random subset of ``max_exact`` poses (O(n³) per step), after which the
+exact posterior is conditioned on all poses (one Cholesky, :class:`_OutputGP`). The float64
+posterior is tested against both GPyTorch's and scikit-learn's predictions.
 
-**The 95 % radius.** With a shared kernel the predictive error of one pose is
-``N(0, v(x)·diag(y_std²))``, ``v(x)`` the standardised predictive variance *including* the noise σ²
-(a held-out error contains the tracker's noise). The radius that holds 95 % of that Gaussian is
-``√v(x) · ρ₉₅`` where ρ₉₅ is the exact 95 % quantile of ``‖N(0, diag(y_std²))‖``
-(:func:`gaussian_norm_quantile`, not 1.96 σ: a 3-D norm). That raw radius is then scaled by one
-factor per part, chosen by K-fold cross-validation on the training poses (hyper-parameters fixed,
-posterior refitted without each fold) so that 95 % of the folds' errors fall inside.
+**The 95 % radius.** The predictive error of one pose is ``N(0, diag(v_j(x)))``, ``v_j`` the
+predictive variance of output j *including* its noise σ_j² (a held-out error contains the
+tracker's noise). The raw radius is the exact 95 % quantile of ``‖N(0, diag(v(x)))‖``
+(:func:`gaussian_norm_quantile`, not 1.96 σ: a 3-D norm), found for a whole batch by
+interpolating the quantile of the normalised variance shape. That raw radius is then scaled by
+one factor per part, chosen by K-fold cross-validation on the training poses so that 95 % of the
+folds' errors fall inside: hyper-parameters fixed, the posterior refitted without each fold —
+computed exactly from the full inverse kernel matrix (the held-out fold's predictive mean and
+covariance given the rest are ``y_I − C⁻¹ [K⁻¹y]_I`` and ``C⁻¹``, ``C = [K⁻¹]_II``; tested
+against refitting).
 """
 
 from __future__ import annotations
@@ -32,19 +36,21 @@ import warnings
 
 import numpy as np
 import torch
-from scipy import optimize
 
 from armcal._threads import limit_threads
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.encoding import encode_joints
 
-__all__ = ["ResidualGP", "gaussian_norm_quantile", "gaussian_norm_cdf", "joint_features", "FEATURES"]
+__all__ = ["ResidualGP", "gaussian_norm_quantile", "gaussian_norm_quantiles", "gaussian_norm_cdf", "joint_features", "fit_hyperparameters", "FEATURES", "KERNELS"]
 
 FEATURES = ("sincos", "encoded")
-SPARSE_ABOVE = 2500  # exact GP up to this many poses: measured on 2 cores, see benchmarks/residual_models.py
-N_INDUCING = 400  # inducing points of the sparse path: within 1 % of the exact GP's error on Series C
-EXACT_SUBSET = 500  # poses of the exact fit that starts the sparse path's hyper-parameters (O(n³): kept small)
+KERNELS = ("shared", "independent")
+# Marginal likelihood on all poses up to this many (one L-BFGS step costs a batch of O(n³)
+# Cholesky factorisations); above, on a seeded subset of this many, then the exact posterior on all.
+MAX_EXACT = 3000
+MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
+BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
 
 def joint_features(q, kind: str = "sincos") -> np.ndarray:
@@ -60,6 +66,7 @@ def joint_features(q, kind: str = "sincos") -> np.ndarray:
     raise ArmcalError(f"unknown GP features {kind!r}: expected one of {', '.join(FEATURES)}")
 
 
+# ------------------------------------------------------------------------------------------------
 def _sphere_rule(n_theta: int = 48, n_phi: int = 96) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors (M, 3) and weights (M,) integrating smooth functions over the unit sphere
     (Gauss–Legendre in cos θ × the trapezoid rule in φ); the weights sum to 4π."""
@@ -70,6 +77,15 @@ def _sphere_rule(n_theta: int = 48, n_phi: int = 96) -> tuple[np.ndarray, np.nda
     return u.reshape(-1, 3), np.repeat(w * (2 * np.pi / n_phi), n_phi)
 
 
+def _chi3_cdf_pdf(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """CDF and density of χ²₃ at x ≥ 0 (closed form)."""
+    from scipy.special import erf
+
+    s = np.sqrt(x)
+    pdf = s * np.exp(-0.5 * x) / math.sqrt(2 * math.pi)
+    return erf(s / math.sqrt(2.0)) - 2.0 * pdf, pdf
+
+
 def gaussian_norm_cdf(r, variances) -> np.ndarray:
     """``P(‖e‖ ≤ r)`` for ``e ~ N(0, diag(variances))`` in 3-D, exact up to quadrature.
 
@@ -77,183 +93,249 @@ def gaussian_norm_cdf(r, variances) -> np.ndarray:
     ``‖e‖ = t·√b(v)``, ``b(v) = Σ λ_i v_i²``, and ``P = (1/4π) ∮ F_χ₃(r / √b(v)) dΩ``: a bounded,
     smooth integrand for any λ ≥ 0. ``r`` any shape (same unit as √variances), variances (3,).
     """
-    from scipy.stats import chi2
-
     lam = np.asarray(variances, dtype=np.float64)
     u, w = _sphere_rule()
     b = np.maximum((u**2) @ lam, 1e-300)
     r2 = np.asarray(r, dtype=np.float64)[..., None] ** 2
-    return (w * chi2.cdf(r2 / b, 3)).sum(-1) / (4 * np.pi)
+    return (w * _chi3_cdf_pdf(r2 / b)[0]).sum(-1) / (4 * np.pi)
+
+
+def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np.ndarray:
+    """Per row, the radius r with ``P(‖e‖ ≤ r) = p`` for ``e ~ N(0, diag(variances[i]))`` in 3-D.
+
+    Args:
+        variances: (N, 3) non-negative variances of the independent components (any unit²).
+        p: probability in (0, 1).
+    Returns:
+        (N,) radii in the unit of √variances (isotropic: ``σ·χ₃⁻¹(p)``, 2.796 σ at 95 %).
+
+    Newton's method on the quadrature CDF of :func:`gaussian_norm_cdf`, started at the lower
+    bound ``z_{(1+p)/2}·σ_max`` (the norm exceeds its largest component) and clipped to the upper
+    bound ``χ₃⁻¹(p)·σ_max`` (the isotropic Gaussian of the largest variance); the CDF is concave
+    there, so the iterates rise monotonically to the root.
+    """
+    from scipy.stats import chi, norm
+
+    lam = np.asarray(variances, dtype=np.float64)
+    if lam.ndim != 2 or lam.shape[1] != 3 or np.any(lam < 0) or not np.all(np.isfinite(lam)):
+        raise ArmcalError(f"variances: expected (N, 3) finite non-negative values, found shape {lam.shape}")
+    if not 0.0 < p < 1.0:
+        raise ArmcalError(f"p must be in (0, 1), found {p}")
+    scale = lam.max(axis=1)
+    out = np.zeros(len(lam))
+    ok = scale > 0
+    shape = lam[ok] / scale[ok, None]
+    lo, hi = norm.ppf(0.5 * (1.0 + p)), chi(3).ppf(p)
+    u, w = _sphere_rule()
+    radii = np.empty(len(shape))
+    for s in range(0, len(shape), chunk):
+        b = np.maximum(shape[s : s + chunk] @ (u**2).T, 1e-300)  # (n, M)
+        r = np.full(len(b), lo)
+        for _ in range(60):
+            F, f = _chi3_cdf_pdf(r[:, None] ** 2 / b)
+            cdf = (w * F).sum(-1) / (4 * np.pi)
+            dens = (w * f * 2.0 * r[:, None] / b).sum(-1) / (4 * np.pi)
+            step = (p - cdf) / np.maximum(dens, 1e-300)
+            r = np.clip(r + step, lo, hi)
+            if np.all(np.abs(step) <= 1e-13 * r):
+                break
+        radii[s : s + chunk] = r
+    out[ok] = radii * np.sqrt(scale[ok])
+    return out
 
 
 def gaussian_norm_quantile(variances, p: float = 0.95) -> float:
-    """The radius r with ``P(‖e‖ ≤ r) = p`` for ``e ~ N(0, diag(variances))`` in 3-D.
-
-    Args:
-        variances: (3,) non-negative variances of the independent components (any unit²).
-        p: probability in (0, 1).
-    Returns:
-        r in the unit of √variances. Isotropic: ``σ·χ₃⁻¹(p)`` (2.796 σ at 95 %, not 1.96 σ).
-    """
+    """The radius r with ``P(‖e‖ ≤ r) = p`` for ``e ~ N(0, diag(variances))`` in 3-D (one row of
+    :func:`gaussian_norm_quantiles`). variances (3,), any unit²; r in the unit of √variances."""
     lam = np.asarray(variances, dtype=np.float64).ravel()
-    if lam.shape != (3,) or np.any(lam < 0) or not np.all(np.isfinite(lam)):
+    if lam.shape != (3,):
         raise ArmcalError(f"variances: expected 3 finite non-negative values, found {lam}")
-    if not 0.0 < p < 1.0:
-        raise ArmcalError(f"p must be in (0, 1), found {p}")
-    scale = lam.max()
-    if scale == 0.0:
-        return 0.0
-    lam = lam / scale
-    hi = math.sqrt(lam.sum()) * 6.0
-    x = optimize.brentq(lambda r: float(gaussian_norm_cdf(r, lam)) - p, 0.0, hi, xtol=1e-12)
-    return float(x * math.sqrt(scale))
+    return float(gaussian_norm_quantiles(lam[None, :], p)[0])
 
 
 # ------------------------------------------------------------------------------------------------
-class _OutputGP:
-    """A fitted multi-output GP with a shared ARD-RBF kernel: the float64 posterior both paths use.
+def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: torch.Tensor) -> torch.Tensor:
+    """ARD-RBF kernel matrix (N, M) of one output: ``s²·exp(−½‖(a − b)/ℓ‖²)``."""
+    ls = torch.exp(log_ls)
+    a, b = A / ls, B / ls
+    d2 = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
+    return torch.exp(log_sf2) * torch.exp(-0.5 * d2.clamp_min(0.0))
 
-    ``Z`` is None for the exact GP (conditioned on all of ``X``), else the inducing inputs of the
-    sparse GP (Titsias' optimal variational posterior). Targets ``Y`` are in their own units;
-    the kernel works on ``(Y − y_mean) / y_std``.
+
+class _OutputGP:
+    """The exact float64 posterior of p independent GPs on the same inputs (one per target column).
+
+    Targets ``Y`` (N, p) are in their own units; output j's kernel works on
+    ``(Y_j − y_mean_j) / y_std_j`` with hyper-parameters ``log_ls[j]`` (F,), ``log_sf2[j]``,
+    ``log_sn2[j]`` (standardised units).
     """
 
-    def __init__(self, X, Y, log_ls, log_sf2, log_sn2, Z=None):
+    def __init__(self, X, Y, log_ls, log_sf2, log_sn2):
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
+        p = self.Y.shape[1]
         self.y_mean = self.Y.mean(axis=0)
         std = self.Y.std(axis=0)
         self.y_std = np.where(std > 0, std, 1.0)
-        self.log_ls = np.asarray(log_ls, dtype=np.float64)
-        self.log_sf2 = float(log_sf2)
-        self.log_sn2 = float(log_sn2)
-        self.Z = None if Z is None else np.asarray(Z, dtype=np.float64)
+        self.log_ls = np.broadcast_to(np.asarray(log_ls, dtype=np.float64), (p, self.X.shape[1])).copy()
+        self.log_sf2 = np.broadcast_to(np.asarray(log_sf2, dtype=np.float64), (p,)).copy()
+        self.log_sn2 = np.broadcast_to(np.asarray(log_sn2, dtype=np.float64), (p,)).copy()
         self._build()
 
     @staticmethod
-    def kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: torch.Tensor) -> torch.Tensor:
-        ls = torch.exp(log_ls)
-        a, b = A / ls, B / ls
-        d2 = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
-        return torch.exp(log_sf2) * torch.exp(-0.5 * d2.clamp_min(0.0))
-
-    def _t(self, x):
+    def _t(x):
         return torch.as_tensor(x, dtype=torch.float64)
 
+    def _gram(self, j: int) -> torch.Tensor:
+        X = self._t(self.X)
+        K = _kernel(X, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]))
+        return K + (math.exp(self.log_sn2[j]) + JITTER) * torch.eye(len(X), dtype=torch.float64)
+
     def _build(self):
-        X, Yn = self._t(self.X), self._t((self.Y - self.y_mean) / self.y_std)
-        ls, sf2, sn2 = self._t(self.log_ls), self._t(self.log_sf2), math.exp(self.log_sn2)
-        if self.Z is None:
-            K = self.kernel(X, X, ls, sf2) + (sn2 + JITTER) * torch.eye(len(X), dtype=torch.float64)
-            self._L = torch.linalg.cholesky(K)
-            self._alpha = torch.cholesky_solve(Yn, self._L)
-            return
-        Z = self._t(self.Z)
-        Kuu = self.kernel(Z, Z, ls, sf2) + JITTER * math.exp(self.log_sf2) * torch.eye(len(Z), dtype=torch.float64)
-        self._L = torch.linalg.cholesky(Kuu)
-        A = torch.linalg.solve_triangular(self._L, self.kernel(Z, X, ls, sf2), upper=False) / math.sqrt(sn2)
-        B = torch.eye(len(Z), dtype=torch.float64) + A @ A.T
-        self._LB = torch.linalg.cholesky(B)
-        c = torch.linalg.solve_triangular(self._LB, A @ Yn, upper=False) / math.sqrt(sn2)
-        self._w = torch.linalg.solve_triangular(self._LB.T, c, upper=True)  # L_B⁻ᵀ c
+        Yn = self._t((self.Y - self.y_mean) / self.y_std)
+        self._L, self._alpha = [], []
+        for j in range(self.Y.shape[1]):
+            L = torch.linalg.cholesky(self._gram(j))
+            self._L.append(L)
+            self._alpha.append(torch.cholesky_solve(Yn[:, j : j + 1], L)[:, 0])
 
     def predict(self, Xs) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (N, p) in target units and the standardised predictive variance v (N,), noise included."""
-        Xs = self._t(Xs)
-        ls, sf2 = self._t(self.log_ls), self._t(self.log_sf2)
-        sn2 = math.exp(self.log_sn2)
-        if self.Z is None:
-            Ks = self.kernel(Xs, self._t(self.X), ls, sf2)
-            mean = Ks @ self._alpha
-            V = torch.linalg.solve_triangular(self._L, Ks.T, upper=False)
-            var = math.exp(self.log_sf2) - (V * V).sum(0)
-        else:
-            V = torch.linalg.solve_triangular(self._L, self.kernel(self._t(self.Z), Xs, ls, sf2), upper=False)
-            mean = V.T @ self._w
-            W = torch.linalg.solve_triangular(self._LB, V, upper=False)
-            var = math.exp(self.log_sf2) - (V * V).sum(0) + (W * W).sum(0)
-        var = var.clamp_min(0.0) + sn2
-        return mean.numpy() * self.y_std + self.y_mean, var.numpy()
+        """Mean (N, p) and predictive variance (N, p) of the measured target, noise included,
+        both in target units (unit and unit²)."""
+        Xs, X = self._t(Xs), self._t(self.X)
+        mean, var = [], []
+        for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
+            Ks = _kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]))
+            V = torch.linalg.solve_triangular(L, Ks.T, upper=False)
+            mean.append(Ks @ alpha)
+            var.append((math.exp(self.log_sf2[j]) - (V * V).sum(0)).clamp_min(0.0) + math.exp(self.log_sn2[j]))
+        return torch.stack(mean, 1).numpy() * self.y_std + self.y_mean, torch.stack(var, 1).numpy() * self.y_std**2
 
     def mean_torch(self, Xs: torch.Tensor) -> torch.Tensor:
         """Differentiable predictive mean (N, p) in target units for features Xs (N, F) float64."""
-        ls, sf2 = self._t(self.log_ls), self._t(self.log_sf2)
-        if self.Z is None:
-            mean = self.kernel(Xs, self._t(self.X), ls, sf2) @ self._alpha
-        else:
-            V = torch.linalg.solve_triangular(self._L, self.kernel(self._t(self.Z), Xs, ls, sf2), upper=False)
-            mean = V.T @ self._w
-        return mean * self._t(self.y_std) + self._t(self.y_mean)
+        X = self._t(self.X)
+        cols = [_kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j])) @ a for j, a in enumerate(self._alpha)]
+        return torch.stack(cols, 1) * self._t(self.y_std) + self._t(self.y_mean)
+
+    def cv_predict(self, folds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """K-fold held-out mean and variance (N, p), target units: each fold predicted from the
+        posterior conditioned on the other folds, hyper-parameters and target scaling fixed.
+
+        Exact and without refitting: with ``K⁻¹`` the inverse (noisy) Gram matrix and
+        ``C = [K⁻¹]_II`` its block on fold I, the held-out residual is ``C⁻¹ [K⁻¹ y]_I`` and the
+        predictive covariance ``C⁻¹`` (Rasmussen & Williams 2006, §5.4.2, for blocks).
+        """
+        mean, var = np.empty_like(self.Y), np.empty_like(self.Y)
+        Yn = (self.Y - self.y_mean) / self.y_std
+        for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
+            Kinv = torch.cholesky_inverse(L)
+            for f in np.unique(folds):
+                idx = torch.as_tensor(np.flatnonzero(folds == f))
+                Ci = torch.linalg.inv(Kinv[idx][:, idx])
+                mean[idx.numpy(), j] = Yn[idx.numpy(), j] - (Ci @ alpha[idx]).numpy()
+                var[idx.numpy(), j] = torch.diagonal(Ci).numpy()
+            del Kinv
+        return mean * self.y_std + self.y_mean, var * self.y_std**2
 
     def refit(self, X, Y) -> "_OutputGP":
-        """The same hyper-parameters (and inducing inputs) conditioned on other data."""
-        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2, self.Z)
+        """The same hyper-parameters conditioned on other data (the target scaling re-estimated)."""
+        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2)
 
     def to_state(self) -> tuple[dict, dict]:
-        meta = {"log_length_scales": self.log_ls.tolist(), "log_signal_var": self.log_sf2, "log_noise_var": self.log_sn2, "sparse": self.Z is not None}
-        arrays = {"X": self.X, "Y": self.Y} | ({} if self.Z is None else {"Z": self.Z})
-        return meta, arrays
+        meta = {"log_length_scales": self.log_ls.tolist(), "log_signal_var": self.log_sf2.tolist(), "log_noise_var": self.log_sn2.tolist()}
+        return meta, {"X": self.X, "Y": self.Y}
 
     @classmethod
     def from_state(cls, meta: dict, arrays: dict) -> "_OutputGP":
-        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"], arrays.get("Z") if meta["sparse"] else None)
+        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"])
 
 
-def _fit_exact(X: np.ndarray, Y: np.ndarray, seed: int, n_restarts: int) -> tuple[np.ndarray, float, float]:
-    """ARD-RBF + white-noise hyper-parameters (log ℓ, log s², log σ², standardised units) by
-    scikit-learn's exact marginal likelihood (``normalize_y=True``, three outputs, one fit)."""
-    from sklearn.gaussian_process import GaussianProcessRegressor
-    from sklearn.exceptions import ConvergenceWarning
-    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+# ------------------------------------------------------------------------------------------------
+def _batch_gp_class():
+    """GPyTorch's exact GP with a zero mean and a batch of independent ARD-RBF kernels (built
+    lazily: gpytorch is imported only when a GP is fitted)."""
+    import gpytorch
 
-    d = X.shape[1]
-    kernel = ConstantKernel(1.0, (1e-3, 1e3)) * RBF(np.ones(d), (1e-2, 1e3)) + WhiteKernel(0.1, (1e-6, 1.0))
-    gp = GaussianProcessRegressor(kernel, normalize_y=True, n_restarts_optimizer=n_restarts, random_state=seed)
-    with warnings.catch_warnings():  # a length scale at its upper bound is ARD switching a feature off
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        gp.fit(X, Y)
-    k = gp.kernel_
-    return np.log(np.atleast_1d(k.k1.k2.length_scale)), math.log(k.k1.k1.constant_value), math.log(k.k2.noise_level)
+    class BatchGP(gpytorch.models.ExactGP):
+        def __init__(self, X, Y, likelihood, batch):
+            super().__init__(X, Y, likelihood)
+            d = X.shape[-1]
+            lo, hi = BOUNDS["length_scale"]
+            rbf = gpytorch.kernels.RBFKernel(ard_num_dims=d, batch_shape=batch, lengthscale_constraint=gpytorch.constraints.Interval(lo, hi))
+            lo, hi = BOUNDS["signal_var"]
+            self.covar_module = gpytorch.kernels.ScaleKernel(rbf, batch_shape=batch, outputscale_constraint=gpytorch.constraints.Interval(lo, hi))
+            self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
 
+        def forward(self, x):
+            return gpytorch.distributions.MultivariateNormal(self.mean_module(x), self.covar_module(x))
 
-def _sgpr_bound(X, Yn, Z, log_ls, log_sf2, log_sn2) -> torch.Tensor:
-    """Titsias' collapsed evidence lower bound (summed over the outputs), differentiable."""
-    n, p = Yn.shape
-    sn2 = torch.exp(log_sn2)
-    Kuu = _OutputGP.kernel(Z, Z, log_ls, log_sf2) + JITTER * torch.exp(log_sf2) * torch.eye(len(Z), dtype=X.dtype)
-    L = torch.linalg.cholesky(Kuu)
-    A = torch.linalg.solve_triangular(L, _OutputGP.kernel(Z, X, log_ls, log_sf2), upper=False) / torch.sqrt(sn2)
-    LB = torch.linalg.cholesky(torch.eye(len(Z), dtype=X.dtype) + A @ A.T)
-    c = torch.linalg.solve_triangular(LB, A @ Yn, upper=False) / torch.sqrt(sn2)
-    fit = -0.5 * (Yn * Yn).sum() / sn2 + 0.5 * (c * c).sum()
-    logdet = -p * torch.log(torch.diagonal(LB)).sum() - 0.5 * n * p * log_sn2
-    trace = -0.5 * p * (n * torch.exp(log_sf2) / sn2 - (A * A).sum())
-    return fit + logdet + trace - 0.5 * n * p * math.log(2 * math.pi)
+    return BatchGP
 
 
-def _fit_sparse(X, Y, n_inducing, seed, n_restarts, max_iter=60) -> tuple[np.ndarray, float, float, np.ndarray]:
-    """Hyper-parameters of the sparse GP: inducing inputs a seeded random subset of X, started from
-    an exact fit on EXACT_SUBSET poses, then L-BFGS on the collapsed bound over all poses."""
-    rng = np.random.default_rng(seed)
-    Z = X[np.sort(rng.choice(len(X), size=min(n_inducing, len(X)), replace=False))]
-    sub = np.sort(rng.choice(len(X), size=min(EXACT_SUBSET, len(X)), replace=False))
-    log_ls, log_sf2, log_sn2 = _fit_exact(X[sub], Y[sub], seed, n_restarts)
-    std = Y.std(axis=0)
-    Yn = torch.as_tensor((Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
-    Xt, Zt = torch.as_tensor(X), torch.as_tensor(Z)
-    theta = torch.tensor(np.concatenate([log_ls, [log_sf2, log_sn2]]), dtype=torch.float64, requires_grad=True)
-    opt = torch.optim.LBFGS([theta], lr=1.0, max_iter=max_iter, line_search_fn="strong_wolfe")
+def _gpytorch_model(X: np.ndarray, Yn: np.ndarray, shared: bool = False):
+    """A float64 :class:`BatchGP` on features X (N, F) and standardised targets Yn (N, p), one
+    batch member per column (``shared``: all with the same hyper-parameters), started at
+    scikit-learn's defaults (ℓ = 1, s² = 1, σ² = 0.1)."""
+    import gpytorch
+
+    p = Yn.shape[1]
+    batch = torch.Size([]) if shared else torch.Size([p])
+    Xb = torch.as_tensor(X, dtype=torch.float64).expand(p, *X.shape)
+    Yb = torch.as_tensor(Yn.T.copy(), dtype=torch.float64)
+    lo, hi = BOUNDS["noise_var"]
+    likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch, noise_constraint=gpytorch.constraints.Interval(lo, hi))
+    model = _batch_gp_class()(Xb, Yb, likelihood, batch).double()
+    model.covar_module.base_kernel.lengthscale = torch.ones(*batch, 1, X.shape[1], dtype=torch.float64)
+    model.covar_module.outputscale = torch.ones(batch, dtype=torch.float64)
+    likelihood.noise = torch.full((*batch, 1), 0.1, dtype=torch.float64)
+    return model, Xb, Yb
+
+
+def _exact_settings():
+    """GPyTorch settings of an exact, Cholesky-based marginal likelihood (no CG / Lanczos)."""
+    import contextlib
+
+    import gpytorch
+
+    stack = contextlib.ExitStack()
+    stack.enter_context(gpytorch.settings.max_cholesky_size(10**7))
+    stack.enter_context(gpytorch.settings.fast_computations(covar_root_decomposition=False, log_prob=False, solves=False))
+    stack.enter_context(gpytorch.settings.cholesky_jitter(double_value=JITTER))
+    return stack
+
+
+def fit_hyperparameters(X, Yn, *, shared: bool = False, max_iter: int = MAX_ITER) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """ARD-RBF + noise hyper-parameters of independent GPs, one per column of Yn, by GPyTorch's
+    exact marginal likelihood (L-BFGS, strong-Wolfe line search, Cholesky, float64).
+
+    Args:
+        X: (N, F) features; Yn: (N, p) standardised targets (zero mean, unit std per column).
+        shared: one set of hyper-parameters for all columns (their likelihoods summed), as
+            scikit-learn fits a multi-output target; else one set per column.
+        max_iter: L-BFGS iterations.
+    Returns:
+        ``(log ℓ (p, F), log s² (p,), log σ² (p,))`` in standardised units, within :data:`BOUNDS`.
+    """
+    import gpytorch
+
+    model, Xb, Yb = _gpytorch_model(np.asarray(X, dtype=np.float64), np.asarray(Yn, dtype=np.float64), shared)
+    model.train()
+    mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
+    opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=int(max_iter), line_search_fn="strong_wolfe", tolerance_grad=1e-6, tolerance_change=1e-10)
 
     def closure():
         opt.zero_grad()
-        th = theta.clamp(min=math.log(1e-6), max=math.log(1e3))
-        loss = -_sgpr_bound(Xt, Yn, Zt, th[:-2], th[-2], th[-1]) / len(X)
+        loss = -mll(model(Xb), Yb).sum()  # the batch members are independent: one sum, p optima
         loss.backward()
         return loss
 
-    opt.step(closure)
-    th = theta.detach().clamp(min=math.log(1e-6), max=math.log(1e3)).numpy()
-    return th[:-2], float(th[-2]), float(th[-1]), Z
+    with _exact_settings(), warnings.catch_warnings():
+        warnings.simplefilter("ignore", gpytorch.utils.warnings.NumericalWarning)
+        opt.step(closure)
+    k, p = model.covar_module, Yb.shape[0]
+    ls = k.base_kernel.lengthscale.detach().reshape(-1, Xb.shape[-1]).expand(p, -1)
+    sf2, sn2 = k.outputscale.detach().reshape(-1).expand(p), model.likelihood.noise.detach().reshape(-1).expand(p)
+    return torch.log(ls).numpy().copy(), torch.log(sf2).numpy().copy(), torch.log(sn2).numpy().copy()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -262,86 +344,97 @@ class ResidualGP:
 
     Args:
         features: joint features, one of :data:`FEATURES` (``"sincos"``: ``[sin q, cos q]``).
-        sparse_above: exact GP up to this many poses, sparse (SGPR) above.
-        n_inducing: inducing points of the sparse path.
+        kernels: ``"independent"``: hyper-parameters per output; ``"shared"``: one set per part
+            (position, orientation) for its three outputs.
+        max_exact: hyper-parameters by the marginal likelihood on all poses up to this many;
+            above, on a seeded random subset of this many (the posterior always uses all poses).
+        max_iter: L-BFGS iterations on the marginal likelihood.
         cv_folds: folds of the cross-validation that calibrates the 95 % radii (0: no calibration,
             the raw Gaussian radius).
         coverage: the probability the radii are calibrated to (0.95).
-        n_restarts: extra optimiser restarts of the exact marginal likelihood (seeded).
-        seed: seeds the restarts, the inducing points and the folds; same seed, same model.
+        seed: seeds the hyper-parameter subset and the folds; same seed, same model.
         num_threads: torch and BLAS threads while fitting (None: leave them). One is the default:
             on a shared, loaded 2-core machine two BLAS threads made the exact fit many times slower.
 
     Fitted attributes: ``position_`` / ``orientation_`` (:class:`_OutputGP`, orientation None
     when no ``dpsi`` was given), ``r95_scale_`` (``{"position", "orientation"}`` CV factors),
-    ``raw_quantile_`` (ρ₉₅ per part, target units), ``n_train_``, ``sparse_``.
+    ``n_train_``, ``n_hyper_`` (poses the marginal likelihood saw), ``fit_seconds_``.
     """
 
-    def __init__(self, *, features="sincos", sparse_above=SPARSE_ABOVE, n_inducing=N_INDUCING, cv_folds=5, coverage=0.95, n_restarts=0, seed=0, num_threads=1):
-        self.num_threads = num_threads
+    def __init__(self, *, features="sincos", kernels="shared", max_exact=MAX_EXACT, max_iter=MAX_ITER, cv_folds=5, coverage=0.95, seed=0, num_threads=1):
         self.features = features
-        self.sparse_above = sparse_above
-        self.n_inducing = n_inducing
+        self.kernels = kernels
+        self.max_exact = max_exact
+        self.max_iter = max_iter
         self.cv_folds = cv_folds
         self.coverage = coverage
-        self.n_restarts = n_restarts
         self.seed = seed
+        self.num_threads = num_threads
 
-    def fit(self, q, dP, dpsi=None) -> "ResidualGP":
-        """Fit to joint angles q (N, 6) rad, position residuals dP (N, 3) mm and, optionally,
-        orientation residuals dpsi (N, 3) rad (rotation vectors, ``R_meas = Exp(dpsi)·R_t``)."""
+    def fit(self, q, dP_mm, dpsi_rad=None) -> "ResidualGP":
+        """Fit to joint angles q (N, 6) rad, position residuals dP_mm (N, 3) mm and, optionally,
+        orientation residuals dpsi_rad (N, 3) rad (rotation vectors, ``R_meas = Exp(dpsi)·R_t``)."""
+        import time
+
         if self.features not in FEATURES:
             raise ArmcalError(f"unknown GP features {self.features!r}: expected one of {', '.join(FEATURES)}")
+        if self.kernels not in KERNELS:
+            raise ArmcalError(f"unknown GP kernels {self.kernels!r}: expected one of {', '.join(KERNELS)}")
         if not 0.0 < float(self.coverage) < 1.0:
             raise ArmcalError(f"coverage must be in (0, 1), found {self.coverage}")
+        if int(self.max_exact) < 10 or int(self.max_iter) < 1:
+            raise ArmcalError(f"max_exact must be >= 10 and max_iter >= 1, found {self.max_exact} and {self.max_iter}")
+        t0 = time.perf_counter()
         with limit_threads(self.num_threads, blas=True):
-            return self._fit(q, dP, dpsi)
-
-    def _fit(self, q, dP, dpsi) -> "ResidualGP":
-        X = joint_features(q, self.features)
-        targets = {"position": dP, "orientation": dpsi}
-        for name, Y in targets.items():
-            if Y is not None and np.shape(Y) != (len(X), 3):
-                raise DataError(f"{name} residuals: expected shape ({len(X)}, 3), found {np.shape(Y)}")
-        if len(X) < 10:
-            raise DataError(f"a GP residual model needs at least 10 poses, found {len(X)}")
-        self.n_train_ = len(X)
-        self.sparse_ = len(X) > int(self.sparse_above)
-        self.position_ = self._fit_part(X, np.asarray(dP, dtype=np.float64))
-        self.orientation_ = None if dpsi is None else self._fit_part(X, np.asarray(dpsi, dtype=np.float64))
-        self.raw_quantile_, self.r95_scale_ = {}, {}
-        for name, part in (("position", self.position_), ("orientation", self.orientation_)):
-            if part is not None:
-                self.raw_quantile_[name] = gaussian_norm_quantile(part.y_std**2, self.coverage)
-                self.r95_scale_[name] = self._cv_scale(part, X)
+            self._fit(q, dP_mm, dpsi_rad)
+        self.fit_seconds_ = time.perf_counter() - t0
         return self
 
-    def _fit_part(self, X, Y) -> _OutputGP:
-        if self.sparse_:
-            log_ls, log_sf2, log_sn2, Z = _fit_sparse(X, Y, int(self.n_inducing), int(self.seed), int(self.n_restarts))
-            return _OutputGP(X, Y, log_ls, log_sf2, log_sn2, Z)
-        return _OutputGP(X, Y, *_fit_exact(X, Y, int(self.seed), int(self.n_restarts)))
+    def _fit(self, q, dP, dpsi) -> None:
+        X = joint_features(q, self.features)
+        parts = {"position": dP, "orientation": dpsi}
+        for name, Y in parts.items():
+            if Y is not None and np.shape(Y) != (len(X), 3):
+                raise DataError(f"{name} residuals: expected shape ({len(X)}, 3), found {np.shape(Y)}")
+            if Y is not None and not np.all(np.isfinite(Y)):
+                raise DataError(f"{name} residuals hold NaN or infinite values; drop or fix those rows")
+        if len(X) < 10:
+            raise DataError(f"a GP residual model needs at least 10 poses, found {len(X)}")
+        Y = np.concatenate([np.asarray(v, dtype=np.float64) for v in parts.values() if v is not None], axis=1)
+        self.n_train_ = len(X)
+        sub = np.arange(len(X))
+        if len(X) > int(self.max_exact):
+            sub = np.sort(np.random.default_rng(self.seed).choice(len(X), size=int(self.max_exact), replace=False))
+        self.n_hyper_ = len(sub)
+        std = Y[sub].std(axis=0)
+        Yn = (Y[sub] - Y[sub].mean(axis=0)) / np.where(std > 0, std, 1.0)
+        if self.kernels == "independent":  # all outputs in one batch
+            log_ls, log_sf2, log_sn2 = fit_hyperparameters(X[sub], Yn, max_iter=int(self.max_iter))
+        else:  # one shared set per part
+            hyper = [fit_hyperparameters(X[sub], Yn[:, c : c + 3], shared=True, max_iter=int(self.max_iter)) for c in range(0, Y.shape[1], 3)]
+            log_ls, log_sf2, log_sn2 = (np.concatenate(h) for h in zip(*hyper))
+        self.position_ = _OutputGP(X, Y[:, :3], log_ls[:3], log_sf2[:3], log_sn2[:3])
+        self.orientation_ = None if dpsi is None else _OutputGP(X, Y[:, 3:], log_ls[3:], log_sf2[3:], log_sn2[3:])
+        self.r95_scale_ = {name: self._cv_scale(part) for name, part in self._parts() if part is not None}
 
-    def _cv_scale(self, part: _OutputGP, X) -> float:
+    def _parts(self):
+        return (("position", self.position_), ("orientation", self.orientation_))
+
+    def _cv_scale(self, part: _OutputGP) -> float:
         """The factor on the raw radius that makes ``coverage`` of the K-fold held-out errors fall
         inside (hyper-parameters fixed, posterior refitted without each fold); 1 if cv_folds < 2."""
         k = int(self.cv_folds)
         if k < 2:
             return 1.0
-        folds = np.random.default_rng(self.seed).permutation(len(X)) % k
-        ratios = np.empty(len(X))
-        for f in range(k):
-            test = folds == f
-            sub = part.refit(X[~test], part.Y[~test])
-            mean, var = sub.predict(X[test])
-            raw = np.sqrt(var) * gaussian_norm_quantile(sub.y_std**2, self.coverage)
-            ratios[test] = np.linalg.norm(part.Y[test] - mean, axis=1) / raw
-        return float(np.quantile(ratios, self.coverage))
+        folds = np.random.default_rng(self.seed).permutation(part.X.shape[0]) % k
+        mean, var = part.cv_predict(folds)
+        raw = gaussian_norm_quantiles(var, self.coverage)
+        return float(np.quantile(np.linalg.norm(part.Y - mean, axis=1) / raw, self.coverage))
 
     # --------------------------------------------------------------------------------------------
     def _fitted(self):
         if not hasattr(self, "position_"):
-            raise ArmcalError("this ResidualGP is not fitted yet: call fit(q, dP, dpsi)")
+            raise ArmcalError("this ResidualGP is not fitted yet: call fit(q, dP_mm, dpsi_rad)")
 
     def predict(self, q, return_std: bool = False):
         """Predicted residuals for joint angles q (N, 6) rad.
@@ -354,24 +447,17 @@ class ResidualGP:
         self._fitted()
         X = joint_features(q, self.features)
         out, std = [], []
-        for part in (self.position_, self.orientation_):
-            if part is None:
-                out.append(None)
-                std.append(None)
-                continue
-            mean, var = part.predict(X)
+        for _, part in self._parts():
+            mean, var = (None, None) if part is None else part.predict(X)
             out.append(mean)
-            std.append(np.sqrt(var)[:, None] * part.y_std[None, :])
+            std.append(None if var is None else np.sqrt(var))
         return (out[0], out[1], std[0], std[1]) if return_std else (out[0], out[1])
 
     def predict_torch(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Differentiable mean residuals ``(dP (N, 3) mm, dpsi (N, 3) rad or None)`` for joint
         angles q (N, 6) rad, a float64 tensor (for ``Calibrator.forward_base``)."""
         self._fitted()
-        if self.features == "sincos":
-            X = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
-        else:
-            X = encode_joints(q)
+        X = torch.cat([torch.sin(q), torch.cos(q)], dim=-1) if self.features == "sincos" else encode_joints(q)
         return self.position_.mean_torch(X), None if self.orientation_ is None else self.orientation_.mean_torch(X)
 
     def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
@@ -381,44 +467,48 @@ class ResidualGP:
         self._fitted()
         X = joint_features(q, self.features)
         out = []
-        for name, part, unit in (("position", self.position_, 1.0), ("orientation", self.orientation_, 180.0 / math.pi)):
+        for (name, part), unit in zip(self._parts(), (1.0, 180.0 / math.pi)):
             if part is None:
                 out.append(None)
                 continue
             _, var = part.predict(X)
-            out.append(np.sqrt(var) * self.raw_quantile_[name] * self.r95_scale_[name] * unit)
+            out.append(gaussian_norm_quantiles(var, self.coverage) * self.r95_scale_[name] * unit)
         return out[0], out[1]
 
     # --------------------------------------------------------------------------------------------
+    _SETTINGS = ("features", "kernels", "max_exact", "max_iter", "cv_folds", "coverage", "seed", "num_threads")
+
     def to_dict(self) -> dict:
         """JSON-able settings and hyper-parameters; the arrays go in :meth:`to_arrays` (npz)."""
         self._fitted()
-        parts = {}
-        for name, part in (("position", self.position_), ("orientation", self.orientation_)):
-            parts[name] = None if part is None else part.to_state()[0]
-        settings = {k: getattr(self, k) for k in ("features", "sparse_above", "n_inducing", "cv_folds", "coverage", "n_restarts", "seed", "num_threads")}
-        return {"kind": "armcal-residual-gp", "version": 1, "settings": settings, "parts": parts, "n_train": self.n_train_, "sparse": self.sparse_, "raw_quantile": self.raw_quantile_, "r95_scale": self.r95_scale_}
+        parts = {name: None if part is None else part.to_state()[0] for name, part in self._parts()}
+        settings = {k: getattr(self, k) for k in self._SETTINGS}
+        return {"kind": "armcal-residual-gp", "version": 2, "settings": settings, "parts": parts, "n_train": self.n_train_, "n_hyper": self.n_hyper_, "r95_scale": self.r95_scale_}
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        """float64 arrays (training inputs, targets, inducing inputs), names prefixed ``gp_<part>_``."""
+        """float64 arrays (training inputs and targets), names prefixed ``gp_<part>_``."""
         self._fitted()
         arrays = {}
-        for name, part in (("position", self.position_), ("orientation", self.orientation_)):
+        for name, part in self._parts():
             if part is not None:
                 arrays |= {f"gp_{name}_{k}": v for k, v in part.to_state()[1].items()}
         return arrays
 
     @classmethod
     def from_dict(cls, d: dict, arrays: dict) -> "ResidualGP":
-        """The fitted model :meth:`to_dict` and :meth:`to_arrays` describe (the posterior is rebuilt)."""
-        if d.get("kind") != "armcal-residual-gp":
-            raise ArmcalError(f"not a residual GP state (kind {d.get('kind')!r})")
-        gp = cls(**d["settings"])
-        gp.n_train_, gp.sparse_ = int(d["n_train"]), bool(d["sparse"])
-        gp.raw_quantile_, gp.r95_scale_ = dict(d["raw_quantile"]), dict(d["r95_scale"])
+        """The fitted model :meth:`to_dict` and :meth:`to_arrays` describe (the posterior is rebuilt).
+        Version-1 states of the exact path (one kernel shared by the three outputs) load as three
+        equal kernels, the same posterior; those of the retired sparse path are refused."""
+        if d.get("kind") != "armcal-residual-gp" or d.get("version") not in (1, 2):
+            raise ArmcalError(f"not a residual GP state (kind {d.get('kind')!r}, version {d.get('version')!r})")
+        if d["version"] == 1 and d.get("sparse"):
+            raise ArmcalError("this residual GP state uses the retired sparse (SGPR) path: refit the model")
+        gp = cls(**({"kernels": "shared"} | {k: v for k, v in d["settings"].items() if k in cls._SETTINGS}))
+        gp.n_train_ = int(d["n_train"])
+        gp.n_hyper_ = int(d.get("n_hyper", d["n_train"]))
+        gp.r95_scale_ = dict(d["r95_scale"])
         for name in ("position", "orientation"):
-            meta = d["parts"].get(name)
-            part = None
+            meta, part = d["parts"].get(name), None
             if meta is not None:
                 pre = f"gp_{name}_"
                 part = _OutputGP.from_state(meta, {k[len(pre) :]: np.asarray(v, dtype=np.float64) for k, v in arrays.items() if k.startswith(pre)})
