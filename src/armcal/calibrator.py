@@ -11,6 +11,17 @@ Methods:
 * ``coupled`` — the same networks trained at once on the element-wise L1 pose loss (ablation).
 * ``dnn`` — the same networks with no physical prior, predicting the measured pose from the joint
   encoding alone (ablation; one tracker session).
+* ``gp`` — the LM skeleton identified on every pose plus a Gaussian-process residual model
+  (:class:`~armcal.learning.gp.ResidualGP`) on its base-frame residuals, ``P = P_t + ΔP``,
+  ``R = Exp(δψ)·R_t``; its calibrated 95 % radius is the model's uncertainty.
+
+**Uncertainty.** :meth:`Calibrator.pose_uncertainty` gives, per pose, the radius within which the
+measured position (orientation) lies with 95 % probability. For ``gp`` it is the GP's own radius.
+For the other methods, asked for with ``uncertainty=True`` (``armcal calibrate`` always asks), a
+``ResidualGP`` is fitted on the final model's residuals on poses it did not train on — the
+validation split where networks were kept; every pose for the geometric models and a skeleton
+identified on every pose, whose few parameters leave their residuals nearly honest — and only
+its variance is used (its mean is not applied). Its variance grows away from those poses.
 
 The networks correct the pose in the robot base frame: ``P = P_t + ΔP``, ``R = ΔR·R_t``; the session's
 base frame maps the result into the tracker frame. On validation data each branch is kept only if it
@@ -43,13 +54,28 @@ from armcal.data.measurements import Measurements
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal._version import __version__
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
-from armcal.data.modelstore import read_model_dir, read_nominal_robot, robot_sha256, write_model_dir
+from armcal.data.modelstore import UNCERTAINTY_FILE, read_model_dir, read_nominal_robot, read_uncertainty_arrays, robot_sha256, write_model_dir
 from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
 from armcal.learning.forward import HybridForward, JointRegion
+from armcal.learning.gp import ResidualGP
+from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
 
-__all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS"]
+__all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS", "NoUncertaintyError"]
 
 _CHUNK = 16384
+_GP_CHUNK = 2048  # the gp method's prediction holds a (chunk × training poses) kernel: ~50 MB at 3,000 poses
+UNCERTAINTY_MAX_POSES = 300
+"""The uncertainty model of a non-gp method is fitted on at most this many (seeded, random) honest
+poses: the exact GP's marginal-likelihood fit grows as n³ and took ~5 s at 300 poses, ~10 s at 500
+and ~20 s at 600 on the shared 2-core machine (position and orientation together), against a
+24 s hybrid fit; 300 poses still place the radius within a few per cent of its coverage."""
+UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its K-fold calibration needs some)
+
+
+class NoUncertaintyError(ArmcalError):
+    """The model has no uncertainty model (a model directory written before armcal stored one,
+    or one calibrated without it)."""
+_SMALL_BATCH = 16  # up to this many poses the per-op overhead of torch dominates: HybridForward.forward_numpy
 AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
 
@@ -175,6 +201,26 @@ def make_provenance(data: Measurements, robot: Robot, source: dict | None = None
     return prov
 
 
+class _GPForward(torch.nn.Module):
+    """The ``gp`` method's forward pass: the skeleton's pose (:class:`HybridForward` without
+    networks) corrected by the GP's mean residual, ``P = P_t + ΔP`` (mm), ``R = Exp(δψ)·R_t``,
+    then optionally the session's base frame; differentiable in q (float64). Not TorchScript-able."""
+
+    def __init__(self, skeleton: HybridForward, gp: ResidualGP):
+        super().__init__()
+        self.skeleton = skeleton
+        self.gp = gp
+
+    def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
+        P, R = self.skeleton.skeleton_pose(q, tool)
+        dP, dpsi = self.gp.predict_torch(q)
+        P = P + dP.to(P.dtype)
+        if dpsi is not None:
+            R = so3_exp(dpsi.to(R.dtype)) @ R
+        T = make_pose(R, P)
+        return T if base is None else base @ T
+
+
 class Calibrator:
     """Calibrate a robot from a measurement campaign.
 
@@ -191,6 +237,11 @@ class Calibrator:
         progress: optional ``callable(stage, epoch, max_epochs)``.
         num_threads: torch threads for prediction (None: torch's setting). One is the fastest
             for these small batched operations on a shared CPU and never oversubscribes it.
+        uncertainty: fit an uncertainty model for :meth:`pose_uncertainty` (the ``gp`` method
+            always has its own); off by default in the library, where a fit should stay as fast
+            as it was; ``armcal calibrate`` turns it on.
+        gp: dict of :class:`~armcal.learning.gp.ResidualGP` settings (e.g. ``{"cv_folds": 3}``)
+            for the ``gp`` method's GP and for the uncertainty model; the seed is the fit's.
 
     Fitted attributes (the same after :func:`load`): ``geometric_`` (the skeleton),
     ``identification_`` (the :class:`IdentificationResult` or None; after a load its ``model`` is
@@ -198,10 +249,15 @@ class Calibrator:
     only for a model directory written before armcal saved it and of no built-in robot),
     ``networks_`` (None for geometric methods), ``kept_``, ``history_``, ``validation_``,
     ``fit_seconds_``, ``rejected_rows_`` (row indices of the fit data left out as outliers),
-    ``provenance_`` (None for a model directory written before armcal recorded it).
+    ``provenance_`` (None for a model directory written before armcal recorded it),
+    ``gp_`` (the ``gp`` method's :class:`ResidualGP`, else None), ``uncertainty_`` (the
+    :class:`ResidualGP` behind :meth:`pose_uncertainty`, or None) and ``uncertainty_info_``
+    (what it was fitted on, or why there is none).
     """
 
-    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1):
+    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1, uncertainty=False, gp=None):
+        self.uncertainty = uncertainty
+        self.gp = gp
         self.robot = robot
         self.method = method
         self.prior = prior
@@ -238,10 +294,11 @@ class Calibrator:
             eye = np.eye(4)
             return GeometricModel(robot, {s: eye.copy() for s in meas.sessions[:1]}, {t: eye.copy() for t in meas.targets[:1]}), None
         opts, joint_errors = self._ident_options()
-        if self.method in GEOMETRIC_METHODS:
+        if self.method in GEOMETRIC_METHODS or self.method == "gp":
             if joint_errors == "auto":
                 raise ArmcalError("joint_errors 'auto' chooses on a validation split: use it with --method hybrid, or give none, harmonics, gravity or all")
-            res = identify(meas, robot, self.method, opts if joint_errors is None else {**opts, "joint_errors": joint_errors})
+            kind = "lm" if self.method == "gp" else self.method
+            res = identify(meas, robot, kind, opts if joint_errors is None else {**opts, "joint_errors": joint_errors})
             return res.model, res
         if self.prior == "nominal":
             return GeometricModel.nominal(robot, meas.sessions, meas.targets), None
@@ -305,27 +362,93 @@ class Calibrator:
         self.validation_ = None
         self.train_config_ = None
         self.rejected_rows_ = []
+        self.gp_ = None
+        self.uncertainty_ = None
+        self.uncertainty_info_ = None
+        self._honest_rows = None  # rows of data the final model did not train on (the validation split), or None: every inlier row
         self.provenance_ = make_provenance(data, robot, {"robot_sha256": robot_sha256(self.robot)} | (source or {}) if robot_sha256(self.robot) else source)
         self._check_enough_poses(robot, data)
         n_val = data.n - len(_split_rows(data.n, self.val_fraction, self.seed)[0])
-        if self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
+        if self.method == "gp":
+            self._fit_gp(robot, data)
+        elif self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
             self._skeleton_only(robot, data, n_val)
-            self.fit_seconds_ = time.perf_counter() - t0
-            return self
-        if self.method in GEOMETRIC_METHODS:
+        elif self.method in GEOMETRIC_METHODS:
             self.geometric_, self.identification_ = self._skeleton(robot, data)
             self.rejected_rows_ = list(self.identification_.outliers) if self.identification_ is not None else []
-            self.fit_seconds_ = time.perf_counter() - t0
-            return self
-        self._fit_networks(robot, data)
+        else:
+            self._fit_networks(robot, data)
+        if self.uncertainty and self.method != "gp":
+            self._fit_uncertainty(data)
         self.fit_seconds_ = time.perf_counter() - t0
         return self
+
+    def _gp_model(self) -> ResidualGP:
+        """A new :class:`ResidualGP` with the user's settings (``gp=``) and the fit's seed."""
+        settings = dict(self.gp or {})
+        settings.setdefault("seed", int(self.seed))
+        try:
+            return ResidualGP(**settings)
+        except TypeError as exc:
+            raise ArmcalError(f"gp settings: {exc}") from None
+
+    def _base_residuals(self, data: Measurements, P: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Base-frame residuals of predictions (P (N, 3) mm, R (N, 3, 3)) against ``data``:
+        ``dP = P_meas_base − P`` (mm) and ``dpsi = rotation_error(R_meas_base, R)`` (rad, None
+        on position-only data)."""
+        if self.method == "dnn":
+            P_mb, R_mb = data.position, data.rotation
+        else:
+            P_mb, R_mb = self.geometric_.to_base(data.position, data.rotation, data.session)
+        dpsi = None
+        if data.has_orientation and R_mb is not None:
+            dpsi = rotation_error(torch.as_tensor(R_mb, dtype=torch.float64), torch.as_tensor(R, dtype=torch.float64)).numpy()
+        return P_mb - P, dpsi
+
+    def _fit_gp(self, robot: Robot, data: Measurements) -> None:
+        """The gp method: the LM skeleton on every pose, then the GP on its base-frame residuals
+        of the rows that are not outliers (LM-flagged, or beyond NETWORK_OUTLIER_SIGMA robust
+        sigmas of the skeleton's position residual)."""
+        self.geometric_, self.identification_ = self._skeleton(robot, data)
+        Pt, Rt = self._skeleton_base(data.q, data.target)
+        dP, dpsi = self._base_residuals(data, Pt, Rt)
+        keep = ~robust_outliers(np.linalg.norm(dP, axis=-1))
+        if self._ident_options()[0].get("outliers") == "keep":
+            keep[:] = True
+        else:
+            keep[list(self.identification_.outliers)] = False
+        self.rejected_rows_ = [int(i) for i in np.flatnonzero(~keep)]
+        self.kept_ = {"position": "gp", "orientation": "gp" if data.has_orientation else None}
+        self.gp_ = self._gp_model().fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
+        self.uncertainty_ = self.gp_
+        self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
+
+    def _fit_uncertainty(self, data: Measurements) -> None:
+        """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's
+        base-frame residuals on poses it did not train on (``_honest_rows``: the validation split
+        where networks were kept), else on every row that is not an outlier; at most
+        UNCERTAINTY_MAX_POSES of them (seeded). Only its variance is used."""
+        if self._honest_rows is not None:
+            rows, where = np.asarray(self._honest_rows, dtype=int), "validation split (not trained on)"
+        else:
+            out = set(self.rejected_rows_ or [])
+            rows, where = np.array([i for i in range(data.n) if i not in out], dtype=int), "every training pose (a model of few parameters)"
+        if len(rows) < UNCERTAINTY_MIN_POSES:
+            self.uncertainty_info_ = {"model": None, "reason": f"only {len(rows)} poses the model did not train on (needs {UNCERTAINTY_MIN_POSES})"}
+            return
+        if len(rows) > UNCERTAINTY_MAX_POSES:
+            rows = np.sort(np.random.default_rng(self.seed).choice(rows, size=UNCERTAINTY_MAX_POSES, replace=False))
+        part = data.subset(rows)
+        P, R = self._predict(part.q, part.target)
+        dP, dpsi = self._base_residuals(part, P, R)
+        self.uncertainty_ = self._gp_model().fit(part.q, dP, dpsi if self.orientation_ else None)
+        self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": where, "n_poses": int(len(rows)), "mean_applied": False}
 
     def _check_enough_poses(self, robot: Robot, data: Measurements) -> None:
         """One rule for every method (:func:`check_enough_poses`), on the unknowns the method's
         model has on a well-spread campaign: the count does not shrink with the data (the
         identifiable set of 4 poses is smaller than that of 40), so the advice is one number."""
-        kind = {"hybrid": "lm", "coupled": "lm"}.get(self.method, self.method) if self.prior == "lm" or self.method in GEOMETRIC_METHODS else self.prior
+        kind = {"hybrid": "lm", "coupled": "lm", "gp": "lm"}.get(self.method, self.method) if self.prior == "lm" or self.method in GEOMETRIC_METHODS else self.prior
         if kind in ("nominal", "dnn") or self.method == "dnn" or data.n >= _GENERIC_POSES:
             return
         opts, joint_errors = self._ident_options()
@@ -371,6 +494,7 @@ class Calibrator:
             keep_a, keep_v = _inliers(sets[0], lm_out), _inliers(sets[1], set())
         self.rejected_rows_ = sorted(int(rows_train[i]) for i in np.flatnonzero(~keep_a)) + sorted(int(rows_val[i]) for i in np.flatnonzero(~keep_v))
         tr, va = _subset(sets[0], keep_a), _subset(sets[1], keep_v)
+        self._honest_rows = rows_val[keep_v]
         mode = "coupled" if self.method == "coupled" else "decoupled"
         self.networks_, self.history_ = train_residual_networks(tr, va, config=cfg, mode=mode, progress=self.progress)
         self.kept_ = {"position": "network", "orientation": "network" if data.has_orientation else None}
@@ -394,6 +518,7 @@ class Calibrator:
         res = identify(data, robot, "lm", {**opts, "joint_errors": chosen})
         self.geometric_, self.identification_ = res.model, res
         self.rejected_rows_ = list(res.outliers)
+        self._honest_rows = None  # identified on every pose: its few parameters leave the residuals nearly honest
 
     # ------------------------------------------------------------------------------------------
     def _fitted(self):
@@ -402,12 +527,14 @@ class Calibrator:
 
     def _forward(self) -> HybridForward:
         """The forward model of the fitted state, rebuilt when that state was replaced."""
-        held = (self.geometric_, self.geometric_.robot, self.geometric_.joints, self.networks_, self.region_)
+        held = (self.geometric_, self.geometric_.robot, self.geometric_.joints, self.networks_, self.region_, getattr(self, "gp_", None))
         state = (held, tuple(sorted((self.kept_ or {}).items())), self.method)
         cached = self.__dict__.get("_forward_cache")
         if cached is None or any(a is not b for a, b in zip(cached[0][0], held)) or cached[0][1:] != state[1:]:
             skeleton = self.method != "dnn"
             module = HybridForward(self.geometric_.robot if skeleton else None, self.geometric_.joints, self.networks_, self.kept_, self.region_)
+            if self.method == "gp":
+                module = _GPForward(module, self.gp_)
             cached = self._forward_cache = (state, module)
         return cached[1]
 
@@ -425,9 +552,14 @@ class Calibrator:
         model = self._forward()
         tools = self.geometric_.tool_matrices(target, n)
         bases = self.geometric_.base_matrices(session, n) if tracker else None
+        if n <= _SMALL_BATCH:  # a few poses: the NumPy twin of the same forward pass (None where it does not apply)
+            T = model.forward_numpy(q, tools.numpy(), None if bases is None else bases.numpy())
+            if T is not None:
+                return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
         qt = torch.as_tensor(q)
+        c = _GP_CHUNK if self.method == "gp" else _CHUNK
         with limit_threads(self.num_threads), torch.inference_mode():
-            parts = [model(qt[i : i + _CHUNK], tools[i : i + _CHUNK], None if bases is None else bases[i : i + _CHUNK]) for i in range(0, n, _CHUNK)]
+            parts = [model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]) for i in range(0, n, c)]
         T = (parts[0] if len(parts) == 1 else torch.cat(parts)).numpy()
         return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
 
@@ -454,7 +586,54 @@ class Calibrator:
         ``orientation_deg`` is None on position-only data and for a position-only model (its
         tool orientation was never identified)."""
         P, R = self.predict(data.q, data.session, data.target)
-        return error_report(data.position, data.rotation, P, R if data.has_orientation and self.orientation_ else None)
+        rep = error_report(data.position, data.rotation, P, R if data.has_orientation and self.orientation_ else None)
+        if self.has_uncertainty:
+            self._add_coverage(rep, data, P, R)
+        return rep
+
+    def _add_coverage(self, rep: dict, data: Measurements, P: np.ndarray, R: np.ndarray) -> None:
+        """Add ``coverage95`` (the share of poses whose error is within their 95 % radius) to the
+        position and (where scored) orientation entries of a :meth:`score` report."""
+        u = self.pose_uncertainty(data.q, data.session, data.target)
+        rep["position_mm"]["coverage95"] = float(np.mean(position_errors(data.position, P) <= u["pos_r95_mm"])) if data.n else float("nan")
+        if rep.get("orientation_deg") is not None and u["rot_r95_deg"] is not None:
+            rep["orientation_deg"]["coverage95"] = float(np.mean(orientation_errors(data.rotation, R) <= u["rot_r95_deg"])) if data.n else float("nan")
+
+    @property
+    def has_uncertainty(self) -> bool:
+        """True when :meth:`pose_uncertainty` can answer (the model has an uncertainty model)."""
+        self._fitted()
+        return getattr(self, "uncertainty_", None) is not None
+
+    def pose_uncertainty(self, q, session=None, target=None) -> dict:
+        """The model's 95 % uncertainty radii at joint angles q (N, 6) rad.
+
+        Returns:
+            ``{"pos_r95_mm": (N,), "rot_r95_deg": (N,) or None}``: the radius within which the
+            measured position (mm) and orientation (deg; None for a position-only model) of each
+            pose lie with 95 % probability once the model's prediction is applied. For ``gp`` it
+            is the GP's calibrated radius; for the other methods, whose uncertainty GP's mean is
+            not applied, ``‖GP mean‖ + radius`` (the triangle inequality: a slightly
+            conservative bound on the error around the model's prediction). It depends on
+            the joints only (``session`` and ``target`` are accepted for symmetry with
+            :meth:`predict`), and grows away from the poses the uncertainty model was fitted on.
+        Raises:
+            NoUncertaintyError: the model has none (``uncertainty_info_`` says why).
+        """
+        self._fitted()
+        if getattr(self, "uncertainty_", None) is None:
+            why = (getattr(self, "uncertainty_info_", None) or {}).get("reason") or "it was calibrated without one (Calibrator(uncertainty=True) or armcal calibrate)"
+            raise NoUncertaintyError(f"this model has no uncertainty model: {why}; recalibrate to get pos_r95_mm")
+        q = self._joints(q)
+        if len(q) == 0:
+            return {"pos_r95_mm": np.zeros(0), "rot_r95_deg": None if not self.orientation_ else np.zeros(0)}
+        with limit_threads(self.num_threads):
+            r_pos, r_rot = self.uncertainty_.radius95(q)
+            if self.method != "gp":  # the GP's mean is the model's remaining bias, not applied: the radius must hold it too
+                dP, dpsi = self.uncertainty_.predict(q)
+                r_pos = r_pos + np.linalg.norm(dP, axis=-1)
+                r_rot = None if r_rot is None or dpsi is None else r_rot + np.degrees(np.linalg.norm(dpsi, axis=-1))
+        return {"pos_r95_mm": np.asarray(r_pos, dtype=np.float64), "rot_r95_deg": None if r_rot is None or not self.orientation_ else np.asarray(r_rot, dtype=np.float64)}
 
     @property
     def position_only_(self) -> bool:
@@ -529,12 +708,22 @@ class Calibrator:
             "position_only": not self.orientation_,
             "rejected_rows": [int(i) for i in getattr(self, "rejected_rows_", None) or []],
             "provenance": (getattr(self, "provenance_", None) or {}) | (provenance or {}) or None,
+            "uncertainty": self._uncertainty_meta(),
         }
         if heldout is not None:
             meta["heldout"] = heldout
         robot = self.geometric_.identified_robot()
         arrays = None if self.networks_ is None else self.networks_.to_arrays()
-        return write_model_dir(path, robot, meta, arrays, nominal_robot=self.nominal_robot_)
+        gp_arrays = None if getattr(self, "uncertainty_", None) is None else self.uncertainty_.to_arrays()
+        return write_model_dir(path, robot, meta, arrays, nominal_robot=self.nominal_robot_, uncertainty_arrays=gp_arrays)
+
+    def _uncertainty_meta(self) -> dict | None:
+        """``model.json``'s ``uncertainty`` entry: what the uncertainty model was fitted on and
+        its state (:meth:`ResidualGP.to_dict`; arrays in ``uncertainty.npz``), or why there is none."""
+        info = dict(getattr(self, "uncertainty_info_", None) or {})
+        if getattr(self, "uncertainty_", None) is None:
+            return info or None
+        return info | {"gp": self.uncertainty_.to_dict(), "file": UNCERTAINTY_FILE}
 
 
 def _identification_from_dict(d: dict | None, model: GeometricModel) -> IdentificationResult | None:
@@ -546,6 +735,23 @@ def _identification_from_dict(d: dict | None, model: GeometricModel) -> Identifi
     kw["status"] = Status(kw["status"])
     kw["parameters"] = [ParameterInfo(**p) for p in kw.get("parameters", [])]
     return IdentificationResult(model=model, **kw)
+
+
+def _load_uncertainty(cal: Calibrator, path, meta: dict) -> None:
+    """Set ``uncertainty_`` / ``uncertainty_info_`` (and the gp method's ``gp_``) from a model
+    directory; a directory written before armcal stored an uncertainty model has none."""
+    entry = meta.get("uncertainty")
+    cal.gp_ = cal.uncertainty_ = None
+    if entry is None:
+        cal.uncertainty_info_ = {"model": None, "reason": "the model directory was written before armcal stored an uncertainty model"}
+    else:
+        cal.uncertainty_info_ = {k: v for k, v in entry.items() if k not in ("gp", "file")}
+        if entry.get("gp"):
+            cal.uncertainty_ = ResidualGP.from_dict(entry["gp"], read_uncertainty_arrays(path))
+    if cal.method == "gp":
+        if cal.uncertainty_ is None:
+            raise ModelFileError(f"{path}: a gp model needs its GP (model.json 'uncertainty' and {UNCERTAINTY_FILE}), which is missing; recalibrate")
+        cal.gp_ = cal.uncertainty_
 
 
 def load(path) -> Calibrator:
@@ -571,6 +777,7 @@ def load(path) -> Calibrator:
         cal.provenance_ = meta.get("provenance")  # None for a model written before armcal recorded it
         cal.train_config_ = None
         cal.networks_ = None
+        _load_uncertainty(cal, path, meta)
         if meta.get("networks"):
             if arrays is None:
                 raise ModelFileError(f"{path}: the model needs networks.npz, which is missing; recalibrate")

@@ -2,5 +2,6 @@
 
 GEOMETRIC_METHODS = ("nominal", "frames", "lm")
 NETWORK_METHODS = ("hybrid", "coupled", "dnn")
-METHODS = GEOMETRIC_METHODS + NETWORK_METHODS
+GP_METHODS = ("gp",)  # the LM skeleton plus a Gaussian-process residual model (armcal.learning.gp)
+METHODS = GEOMETRIC_METHODS + NETWORK_METHODS + GP_METHODS
 PRIORS = ("lm", "frames", "nominal")

@@ -11,7 +11,11 @@ A model directory holds:
   why, condition number), orientation weight, training configuration and history, network
   architecture and scalers' shapes, which branches were kept, and SHA-256 sums of the other files;
 * ``networks.npz`` — the residual networks' weights and scalers (hybrid / coupled / dnn only),
-  plain arrays loaded with ``allow_pickle=False``.
+  plain arrays loaded with ``allow_pickle=False``;
+* ``uncertainty.npz`` — the arrays of the Gaussian-process uncertainty model (the ``gp`` method's
+  GP, or the uncertainty model of another method; its settings and hyper-parameters are
+  ``model.json``'s ``uncertainty`` entry); absent in directories written before armcal stored
+  one, and for models calibrated without it.
 
 Nothing is pickled. A model written by another format version, or by another major.minor
 armcal release, or whose files fail their checksums, is refused with one clear line.
@@ -30,11 +34,12 @@ from armcal._io import atomic_dir
 from armcal.errors import ModelFileError, RobotFileError
 from armcal.model.robot import parse_robot, robot_to_toml
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "write_model_dir", "read_model_dir", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note", "rejected_rows_items"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "UNCERTAINTY_FILE", "write_model_dir", "read_model_dir", "read_uncertainty_arrays", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note", "rejected_rows_items"]
 
 FORMAT = "armcal-model"
 FORMAT_VERSION = 1
 NOMINAL_ROBOT = "nominal_robot.toml"
+UNCERTAINTY_FILE = "uncertainty.npz"
 
 
 def _sha256(path: Path) -> str:
@@ -94,8 +99,9 @@ def _major_minor(v: str) -> tuple:
     return tuple(parts[:2])
 
 
-def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | None = None, nominal_robot=None) -> Path:
-    """Write a model directory atomically (an existing one is replaced only on success)."""
+def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | None = None, nominal_robot=None, uncertainty_arrays: dict[str, np.ndarray] | None = None) -> Path:
+    """Write a model directory atomically (an existing one is replaced only on success);
+    ``arrays`` go in ``networks.npz``, ``uncertainty_arrays`` in ``uncertainty.npz``."""
     path = Path(path)
     with atomic_dir(path) as tmp:
         (tmp / "robot.toml").write_text(robot_to_toml(robot, header=f"identified by armcal {__version__} ({meta.get('method')}); lengths mm, angles deg"))
@@ -106,6 +112,9 @@ def write_model_dir(path, robot, meta: dict, arrays: dict[str, np.ndarray] | Non
         if arrays is not None:
             np.savez(tmp / "networks.npz", **{k: np.asarray(v) for k, v in arrays.items()})
             files["networks.npz"] = _sha256(tmp / "networks.npz")
+        if uncertainty_arrays is not None:
+            np.savez(tmp / UNCERTAINTY_FILE, **{k: np.asarray(v) for k, v in uncertainty_arrays.items()})
+            files[UNCERTAINTY_FILE] = _sha256(tmp / UNCERTAINTY_FILE)
         doc = {"format": FORMAT, "format_version": FORMAT_VERSION, "armcal_version": __version__, "files": files, **meta}
         (tmp / "model.json").write_text(json.dumps(doc, indent=1, allow_nan=True))
     return path
@@ -150,6 +159,19 @@ def read_model_dir(path) -> tuple:
         except Exception as exc:  # zipfile / ValueError variants
             raise ModelFileError(f"{path}/networks.npz: damaged weights file ({exc}); recalibrate") from None
     return robot, meta, arrays
+
+
+def read_uncertainty_arrays(path) -> dict[str, np.ndarray]:
+    """The arrays of a model directory's uncertainty model (``uncertainty.npz``, already checked
+    by :func:`read_model_dir`); ModelFileError if it is missing or unreadable."""
+    f = Path(path) / UNCERTAINTY_FILE
+    if not f.is_file():
+        raise ModelFileError(f"{path}: {UNCERTAINTY_FILE} is missing from the model directory; recalibrate")
+    try:
+        with np.load(f, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except Exception as exc:  # zipfile / ValueError variants
+        raise ModelFileError(f"{f}: damaged uncertainty file ({exc}); recalibrate") from None
 
 
 def read_nominal_robot(path):
