@@ -208,3 +208,50 @@ def test_from_arrays_reports_damaged_files():
         ResidualNetworks.from_arrays(bad, cfg)
     assert issubclass(ModelFileError, ArmcalError)
 
+
+
+def _modified_robot():
+    from armcal.model.robot import Joint, Robot
+
+    rows = [(0.0, 0.0, 400.0, 5.0, 0.0), (150.0, -90.0, 0.0, -90.0, 0.0), (600.0, 0.0, 0.0, 3.0, 0.4), (120.0, -90.0, 640.0, 0.0, 0.0), (0.0, 90.0, 0.0, -2.0, 0.0), (0.0, -90.0, 0.0, 180.0, 0.0)]
+    return Robot("test_modified", tuple(Joint(a=a, alpha=al, d=d, theta=th, beta=be, min=-170.0, max=170.0) for a, al, d, th, be in rows), convention="modified")
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+@pytest.mark.parametrize("orientation", [True, False])
+def test_hybrid_forward_numpy_twin_agrees_with_the_torch_pass(convention, orientation):
+    """The few-pose NumPy path of HybridForward (Calibrator.predict's fast path) gives the torch
+    forward's poses to 1e-9 mm / 1e-12, and declines (None) outside the trained region."""
+    from armcal.learning.forward import HybridForward, JointRegion
+    from armcal.model.robot import load_robot
+
+    robot = load_robot("staubli_tx2_90l") if convention == "standard" else _modified_robot()
+    torch.manual_seed(0)
+    nets = ResidualNetworks(orientation=orientation).eval()
+    with torch.no_grad():  # visible corrections: a last layer of full size and non-zero scalers
+        for branch in [nets.position] + ([nets.orientation] if orientation else []):
+            branch.net[-1].weight.mul_(10.0)
+    nets.set_scalers(torch.linspace(-0.2, 0.2, 90, dtype=torch.float64), torch.linspace(0.5, 1.5, 90, dtype=torch.float64), [0.1, -0.2, 0.3], [0.5, 0.4, 0.3])
+    rng = np.random.default_rng(1)
+    q = rng.uniform(-1.0, 1.0, (7, 6))
+    region = JointRegion(np.zeros(6), np.full(6, 1.2))
+    model = HybridForward(robot, None, nets, {"position": "network", "orientation": "network" if orientation else None}, region)
+    tool = torch.as_tensor(pose_from(rng), dtype=torch.float64)
+    base = torch.as_tensor(pose_from(rng), dtype=torch.float64)
+    for b in (None, base.expand(7, 4, 4)):
+        with torch.inference_mode():
+            T = model(torch.as_tensor(q), tool.expand(7, 4, 4), b).numpy()
+        Tn = model.forward_numpy(q, tool.expand(7, 4, 4).numpy(), None if b is None else b.numpy())
+        assert np.abs(Tn[:, :3, 3] - T[:, :3, 3]).max() < 1e-9
+        assert np.abs(Tn[:, :3, :3] - T[:, :3, :3]).max() < 1e-12
+        assert np.abs(T[:, :3, 3] - model.skeleton_pose(torch.as_tensor(q), tool.expand(7, 4, 4))[0].detach().numpy()).max() > 1e-3  # corrections are on
+    q_out = q.copy()
+    q_out[3, 2] = 1.25  # inside the fade band: the torch pass fades, the twin declines
+    assert model.forward_numpy(q_out, tool.expand(7, 4, 4).numpy()) is None
+
+
+def pose_from(rng) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    T[:3, 3] = rng.normal(scale=100.0, size=3)
+    return T

@@ -552,13 +552,13 @@ class Calibrator:
         model = self._forward()
         tools = self.geometric_.tool_matrices(target, n)
         bases = self.geometric_.base_matrices(session, n) if tracker else None
-        if n <= _SMALL_BATCH:  # a few poses: the NumPy twin of the same forward pass (None where it does not apply)
-            T = model.forward_numpy(q, tools.numpy(), None if bases is None else bases.numpy())
-            if T is not None:
-                return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
         qt = torch.as_tensor(q)
         c = _GP_CHUNK if self.method == "gp" else _CHUNK
         with limit_threads(self.num_threads), torch.inference_mode():
+            if n <= _SMALL_BATCH and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
+                T = model.forward_numpy(q, tools.numpy(), None if bases is None else bases.numpy())  # None: not applicable
+                if T is not None:
+                    return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
             parts = [model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]) for i in range(0, n, c)]
         T = (parts[0] if len(parts) == 1 else torch.cat(parts)).numpy()
         return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])

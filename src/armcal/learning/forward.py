@@ -75,6 +75,38 @@ class JointRegion:
         return cls(d["center"], d["half_width"])
 
 
+_NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
+
+
+def _chain_numpy(q: np.ndarray, dh: np.ndarray, links: np.ndarray, convention: str) -> np.ndarray:
+    """(N, 4, 4) ``T_base_flange`` (mm): :func:`~armcal.geometry.kinematics.chain_frames`'s last
+    frame in NumPy float64, the same operations in the same order."""
+    theta = q + dh[:, 3]
+    c, s = np.cos(theta), np.sin(theta)
+    T = np.broadcast_to(np.eye(4), (len(q), 4, 4))
+    for i in range(dh.shape[0]):
+        ci, si = c[:, i, None], s[:, i, None]
+        if convention == "standard":
+            c0, c1 = T[:, :, 0], T[:, :, 1]
+            T = np.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[:, :, 2], T[:, :, 3]], axis=-1) @ links[i]
+        else:
+            A = T @ links[i]
+            a0, a1, a2 = A[:, :, 0], A[:, :, 1], A[:, :, 2]
+            T = np.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[:, :, 3]], axis=-1)
+    return T
+
+
+def _mlp_numpy(net: nn.Sequential, x: torch.Tensor) -> np.ndarray:
+    """(N, out) float64 output of an eval-mode ReLU MLP (Linear / ReLU / Dropout layers), each
+    layer called as its module would be, without the module call overhead."""
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            x = torch.nn.functional.linear(x, layer.weight, layer.bias)
+        elif isinstance(layer, nn.ReLU):
+            x = torch.relu(x)
+    return x.numpy().astype(np.float64)
+
+
 class HybridForward(nn.Module):
     """``forward(q, tool, base=None)``: the calibrated model's pose (see the module docstring).
 
@@ -109,6 +141,46 @@ class HybridForward(nn.Module):
         self.register_buffer("center", torch.as_tensor(center, dtype=torch.float64))
         self.register_buffer("half_width", torch.as_tensor(half, dtype=torch.float64))
         self.fade_rad = math.radians(FADE_DEG)
+
+    @torch.jit.unused
+    def forward_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None) -> np.ndarray | None:
+        """:meth:`forward` for a few poses with NumPy float64 around the same torch MLP calls
+        (per-op overhead, not arithmetic, dominates one pose: ~5× faster). The same maths in the
+        same order; agrees with :meth:`forward` to ~1e-12 mm (tests/test_networks.py).
+
+        Returns None where it does not apply — no skeleton, a joint-error model, networks in
+        training mode, or a pose outside the trained region (faded corrections) — and the
+        caller runs :meth:`forward`. Shapes as :meth:`forward`, as arrays (mm, rad).
+        """
+        nets = self.networks
+        if not self.skeleton or self.joint_errors is not None or (nets is not None and nets.training):
+            return None
+        use_nets = nets is not None and (self.use_position or self.use_orientation)
+        if use_nets and self.use_region:
+            d = np.remainder(q - self._np("center") + math.pi, 2 * math.pi) - math.pi
+            if np.any(np.abs(d) > self._np("half_width")):  # outside: the corrections fade (torch path)
+                return None
+        T = _chain_numpy(q, self._np("dh"), self._np("links"), self.convention) @ tool
+        P, R = T[:, :3, 3], T[:, :3, :3]
+        if use_nets:
+            sc = np.stack([np.sin(q), np.cos(q)], axis=-1).reshape(len(q), -1)
+            enc = np.concatenate([sc, sc[:, nets._pair_i.numpy()] * sc[:, nets._pair_j.numpy()]], axis=-1)
+            x = torch.from_numpy(((enc - nets.x_mean.numpy()) / nets.x_std.numpy()).astype(_NUMPY_DTYPES[self.net_dtype]))
+            with torch.inference_mode():
+                if self.use_position:
+                    P = P + (nets.p_mean.numpy() + nets.p_std.numpy() * _mlp_numpy(nets.position.net, x))
+                if self.use_orientation:
+                    M = nets.orientation.R0.numpy() + nets.orientation.S.numpy() * _mlp_numpy(nets.orientation.net, x).reshape(-1, 3, 3)
+                    U, _, Vh = np.linalg.svd(M)  # special_procrustes
+                    U[..., :, 2] *= np.where(np.linalg.det(U @ Vh) < 0, -1.0, 1.0)[:, None]
+                    R = (U @ Vh) @ R
+        out = np.zeros((len(q), 4, 4))
+        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, P, 1.0
+        return out if base is None else base @ out
+
+    @torch.jit.unused
+    def _np(self, name: str) -> np.ndarray:
+        return getattr(self, name).numpy()
 
     def skeleton_pose(self, q: torch.Tensor, tool: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(P_t (N, 3) mm, R_t (N, 3, 3))`` of the skeleton, robot base frame."""
