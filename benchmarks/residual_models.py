@@ -1,7 +1,7 @@
 """Which residual model should armcal's default use? GP residual candidates on real UR10 data.
 
-    .venv/bin/python benchmarks/residual_models.py                       # default candidates, seed 0
-    .venv/bin/python benchmarks/residual_models.py --seeds 0 1 2 --only lm gp_lm sgp_lm
+    .venv/bin/python benchmarks/residual_models.py --seeds 0 1 2          # the default candidates
+    .venv/bin/python benchmarks/residual_models.py --only lm gp_lm gpi_lm
     .venv/bin/python benchmarks/residual_models.py --campaigns            # 50 / 100 / 200 training poses
     .venv/bin/python benchmarks/residual_models.py --sim                  # realistic simulation check
     .venv/bin/python benchmarks/residual_models.py --out-of-region        # train q1 < 0, test q1 > 0
@@ -13,11 +13,13 @@ orientation (deg) likewise, the share of held-out poses inside the model's 95 % 
 
 * ``lm`` — ``Calibrator("ur10", method="lm")``: the skeleton alone.
 * ``hybrid`` — ``Calibrator("ur10")``: today's default (LM + residual networks).
-* ``gp_lm`` — the issue's baseline: exact GP (scikit-learn) on the LM residuals.
-* ``sgp_lm`` — the same with the sparse path (SGPR, ``N_INDUCING`` inducing points).
-* ``gp_lmje`` / ``sgp_lmje`` — GP on the LM + joint-errors (``"all"``) skeleton.
-* ``sgp_hybrid`` — sparse GP on the residual the hybrid leaves.
-* ``sgp_lm_enc`` — sparse GP on the paper's 90-feature encoding.
+* ``gp_lm`` — the issue's baseline: GP (GPyTorch marginal likelihood, one kernel shared by the
+  three outputs of each part) on the LM residuals.
+* ``gpi_lm`` — the same with independent kernels, one per output.
+* ``gp_lmje`` / ``gpi_lmje`` — the GPs on the LM + joint-errors (``"all"``) skeleton.
+* ``ens`` — the mean of hybrid's and ``gp_lm``'s corrected poses (rotations: the mean of the
+  two rotation vectors relative to the LM skeleton); the GP's radius.
+* ``gp_lm_enc`` — ``gp_lm`` on the paper's 90-feature encoding.
 """
 
 from __future__ import annotations
@@ -32,12 +34,12 @@ import torch
 
 from armcal.calibrator import Calibrator
 from armcal.data.tables import read_measurements
-from armcal.geometry.rotations import rotation_error, so3_exp, so3_log
+from armcal.geometry.rotations import rotation_error, so3_exp
 from armcal.learning.gp import ResidualGP
 
 SERIES_C = "/work/shared/data/ipa-robot-accuracy/Series_C/measurements_random_poses.csv"
-CANDIDATES = ("lm", "hybrid", "gp_lm", "sgp_lm", "gp_lmje", "sgp_lmje", "sgp_hybrid", "sgp_lm_enc")
-DEFAULT = ("lm", "sgp_lm", "sgp_lmje")
+CANDIDATES = ("lm", "hybrid", "gp_lm", "gpi_lm", "gp_lmje", "gpi_lmje", "ens", "gp_lm_enc")
+DEFAULT = ("lm", "hybrid", "gp_lm", "gpi_lm", "gp_lmje", "ens")
 
 
 def base_residuals(predict_base, geo, meas) -> tuple[np.ndarray, np.ndarray | None]:
@@ -57,6 +59,30 @@ def _skeleton_predict(cal):
     return f
 
 
+def _gp_predict(skeleton, gp):
+    """Base-frame pose of the skeleton corrected by the GP: P_t + ΔP, Exp(δψ)·R_t."""
+
+    def f(q, target):
+        Pt, Rt = skeleton(q, target)
+        mP, mpsi = gp.predict(q)
+        return Pt + mP, so3_exp(torch.as_tensor(mpsi)).numpy() @ Rt
+
+    return f
+
+
+def _mean_predict(skeleton, a, b):
+    """The mean of two corrected poses: positions averaged, rotations by the mean of their
+    rotation vectors relative to the skeleton."""
+
+    def f(q, target):
+        Pt, Rt = skeleton(q, target)
+        (Pa, Ra), (Pb, Rb) = a(q, target), b(q, target)
+        psi = 0.5 * (rotation_error(torch.as_tensor(Ra), torch.as_tensor(Rt)) + rotation_error(torch.as_tensor(Rb), torch.as_tensor(Rt)))
+        return 0.5 * (Pa + Pb), so3_exp(psi).numpy() @ Rt
+
+    return f
+
+
 def _row(name, eP, eR, rP, rR, seconds) -> dict:
     row = {"model": name, "pos_mean": eP.mean(), "pos_rmse": np.sqrt((eP**2).mean()), "pos_max": eP.max(), "rot_mean": eR.mean(), "rot_rmse": np.sqrt((eR**2).mean()), "rot_max": eR.max(), "fit_s": seconds}
     row["pos_cov"] = np.nan if rP is None else float((eP <= rP).mean())
@@ -65,34 +91,43 @@ def _row(name, eP, eR, rP, rR, seconds) -> dict:
     return row
 
 
-def evaluate(name: str, train, test, seed: int, robot="ur10", extra_tests=()) -> dict | list[dict]:
+def fit_candidate(name: str, train, seed: int, robot="ur10", cache=None):
+    """Fit candidate ``name``: (base-frame predictor (q, target) -> (P mm, R), skeleton, GP or
+    None, fit seconds). ``cache`` (a dict) shares the hybrid and gp_lm fits with ``ens``."""
+    cache = {} if cache is None else cache
+    if name == "ens":
+        (ph, _, _, th), (pg, geo, gp, tg) = (fit_candidate(n, train, seed, robot, cache) for n in ("hybrid", "gp_lm"))
+        return _mean_predict(_skeleton_predict(geo), ph, pg), geo, gp, th + tg
+    if name in cache:
+        return cache[name]
+    t0 = time.perf_counter()
+    if name == "hybrid":
+        cal = Calibrator(robot, seed=seed).fit(train)
+        out = (cal.predict_base, cal, None)
+    else:
+        skeleton = {"method": "lm"} | ({"identification": {"joint_errors": "all"}} if "lmje" in name else {})
+        cal = Calibrator(robot, seed=seed, **skeleton).fit(train)
+        predict, gp = _skeleton_predict(cal), None
+        if name.startswith("gp"):
+            dP, dpsi = base_residuals(predict, cal.geometric_, train)
+            kernels = "independent" if name.startswith("gpi_") else "shared"
+            gp = ResidualGP(features="encoded" if name.endswith("_enc") else "sincos", kernels=kernels, seed=seed).fit(train.q, dP, dpsi)
+            predict = _gp_predict(predict, gp)
+        out = (predict, cal, gp)
+    cache[name] = (out[0], out[1].geometric_, out[2], time.perf_counter() - t0)
+    return cache[name]
+
+
+def evaluate(name: str, train, test, seed: int, robot="ur10", extra_tests=(), cache=None) -> dict | list[dict]:
     """Fit candidate ``name`` on ``train`` and score it on ``test`` (base frame, mm / deg); with
     ``extra_tests``, a list of rows: ``test`` first, then each extra test set, one fit."""
-    t0 = time.perf_counter()
-    skeleton = {"method": "lm"} | ({"identification": {"joint_errors": "all"}} if "lmje" in name else {})
-    if name in ("hybrid", "sgp_hybrid"):
-        cal = Calibrator(robot, seed=seed).fit(train)
-        predict = cal.predict_base
-    else:
-        cal = Calibrator(robot, seed=seed, **skeleton).fit(train)
-        predict = _skeleton_predict(cal)
-    gp = None
-    if name.startswith(("gp_", "sgp_")):
-        dP, dpsi = base_residuals(predict, cal.geometric_, train)
-        opts = {"sparse_above": 10**9} if name.startswith("gp_") else {"sparse_above": 0}
-        gp = ResidualGP(features="encoded" if name.endswith("_enc") else "sincos", seed=seed, **opts).fit(train.q, dP, dpsi)
-    seconds = time.perf_counter() - t0
+    predict, geo, gp, seconds = fit_candidate(name, train, seed, robot, cache)
     rows = []
     for part in (test, *extra_tests):
-        dP, dpsi = base_residuals(predict, cal.geometric_, part)
-        rP = rR = None
-        if gp is not None:
-            mP, mpsi = gp.predict(part.q)
-            dP = dP - mP
-            E = so3_exp(torch.as_tensor(dpsi)) @ so3_exp(torch.as_tensor(-mpsi))  # R_meas·(Exp(mpsi)·R_t)ᵀ
-            dpsi = so3_log(E).numpy()
-            rP, rR = gp.radius95(part.q)
-        rows.append(_row(name, np.linalg.norm(dP, axis=1), np.degrees(np.linalg.norm(dpsi, axis=1)), rP, rR, seconds))
+        dP, dpsi = base_residuals(predict, geo, part)
+        rP, rR = (None, None) if gp is None else gp.radius95(part.q)
+        eR = np.full(part.n, np.nan) if dpsi is None else np.degrees(np.linalg.norm(dpsi, axis=1))
+        rows.append(_row(name, np.linalg.norm(dP, axis=1), eR, rP, rR, seconds))
     return rows if extra_tests else rows[0]
 
 
@@ -119,20 +154,21 @@ def main(argv=None):
     ap.add_argument("--sim", action="store_true", help="realistic simulation (staubli_tx2_90l, 3640 poses, 70/30) against its noise floor")
     ap.add_argument("--out-of-region", action="store_true", help="train q1 < 0, test q1 > 0: r95 out of region against in region")
     args = ap.parse_args(argv)
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
     meas = read_measurements(args.data, layout="ipa-series-c")
     print(f"load average at start: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     if args.sim:
         return simulation(args.only, args.seeds[0])
     if args.out_of_region:
         return out_of_region(meas, args.only)
-    rows = []
+    rows, caches = [], {}
     for seed in args.seeds:
         train, test = meas.split((0.7, 0.3), seed=seed)
         sizes = (50, 100, 200) if args.campaigns else (None,)
         for size, name in [(k, c) for k in sizes for c in args.only]:
             part = train if size is None else train.subset(np.sort(np.random.default_rng(seed).permutation(train.n)[:size]))
-            rows.append(evaluate(name, part, test, seed) | ({} if size is None else {"model": f"{name}@{size}"}))
+            cache = caches.setdefault((seed, size), {})
+            rows.append(evaluate(name, part, test, seed, cache=cache) | ({} if size is None else {"model": f"{name}@{size}"}))
             print(f"seed {seed} {name}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items() if k != "model"), flush=True)
     print_table(rows, f"Series C random 70/30, seeds {args.seeds} (mm / deg; cov = share inside the 95 % radius)")
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
@@ -146,7 +182,8 @@ def simulation(names, seed: int):
     meas, truth = simulate(load_robot("staubli_tx2_90l"), "realistic", 3640, seed=seed)
     train, test = meas.split((0.7, 0.3), seed=seed)
     floor = noise_floor(truth, test)
-    rows = [evaluate(name, train, test, seed, robot="staubli_tx2_90l") for name in names]
+    cache = {}
+    rows = [evaluate(name, train, test, seed, robot="staubli_tx2_90l", cache=cache) for name in names]
     print_table(rows, f"realistic simulation, staubli_tx2_90l, 70/30 of 3640, seed {seed}")
     rmse = floor["position_mm"]["rmse"]
     for r in rows:

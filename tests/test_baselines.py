@@ -311,3 +311,18 @@ def test_init_does_no_work_and_keeps_arguments():
     assert (m.cv, m.grid, m.seed, m.max_epochs) == (4, {"lr": [1e-3]}, 7, 9)
     assert not hasattr(m, "fit_seconds_")
     assert set(BASELINES) == {"svr", "bp", "elman"}
+
+
+def test_gp_baseline_fits_the_smooth_field_and_position_only(data):
+    from armcal.experiments.baselines import GPBaseline
+
+    q, y, qt, yt = data
+    m = GPBaseline(seed=0, max_iter=30, cv_folds=0).fit(q, y)
+    pred = m.predict(qt)
+    assert pred.shape == (100, 6) and pred.dtype == np.float64
+    rel = np.sqrt(((pred - yt) ** 2).mean(0)) / yt.std(0)
+    assert np.all(rel < 0.2)  # a noise-free smooth field: the GP explains most of it
+    assert set(m.best_params_) == {"position", "orientation"} and m.fit_seconds_ > 0
+    assert GPBaseline(seed=0, max_iter=10, cv_folds=0).fit(q, y[:, :3]).predict(qt).shape == (100, 3)
+    with pytest.raises(ArmcalError, match="not fitted"):
+        GPBaseline().predict(qt)

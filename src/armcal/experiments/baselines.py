@@ -57,6 +57,7 @@ __all__ = [
     "SVRBaseline",
     "BPBaseline",
     "ElmanBaseline",
+    "GPBaseline",
     "BASELINES",
     "apply_correction",
     "pose_error_targets",
@@ -815,3 +816,51 @@ class _Scaled(torch.nn.Module):
 
 
 BASELINES = {"svr": SVRBaseline, "bp": BPBaseline, "elman": ElmanBaseline}
+
+
+# --------------------------------------------------------------------------- GP
+
+
+class GPBaseline:
+    """Gaussian-process error compensation (:class:`armcal.learning.gp.ResidualGP`): one exact GP
+    per part (position, orientation) on ``[sin q, cos q]``, its hyper-parameters by GPyTorch's
+    marginal likelihood (no grid search: the likelihood chooses them), targets standardised per
+    output.
+
+    Same interface as the other baselines: ``fit(q, y)`` with ``y`` (N, 6) ``[δp mm, δψ rad]`` or
+    (N, 3) ``δp``, ``predict(q)`` (N, k), ``fit_seconds_``, ``best_params_`` (the fitted
+    hyper-parameters, standardised units). Not in :data:`BASELINES` (the paper's three); the
+    comparison runs it as method ``gp``.
+
+    Args:
+        seed: seeds the GP (hyper-parameter subset above ``max_exact`` poses, CV folds).
+        **gp_kw: further :class:`~armcal.learning.gp.ResidualGP` settings (``kernels``,
+            ``max_exact``, ``max_iter``, ``cv_folds``, ...).
+    """
+
+    name = "gp"
+
+    def __init__(self, *, seed: int = 0, **gp_kw):
+        self.seed = seed
+        self.gp_kw = dict(gp_kw)
+
+    def fit(self, q, y) -> "GPBaseline":
+        """Fit on joint angles ``q`` (N, 6) rad and pose errors ``y`` (N, 6) or (N, 3); returns self."""
+        from armcal.learning.gp import ResidualGP
+
+        q = _check_q(q, "fit")
+        y = _check_y(y, len(q))
+        t0 = time.perf_counter()
+        self.gp_ = ResidualGP(seed=self.seed, **self.gp_kw).fit(q, y[:, :3], y[:, 3:6] if y.shape[1] == 6 else None)
+        self.n_outputs_ = y.shape[1]
+        self.fit_seconds_ = time.perf_counter() - t0
+        parts = self.gp_.to_dict()["parts"]
+        self.best_params_ = {name: {k: np.round(v, 4).tolist() for k, v in meta.items()} for name, meta in parts.items() if meta is not None}
+        return self
+
+    def predict(self, q) -> np.ndarray:
+        """Predicted pose errors (N, k) float64, same columns and units as the ``y`` of ``fit``."""
+        if not hasattr(self, "fit_seconds_"):
+            raise ArmcalError(f"this {type(self).__name__} is not fitted yet: call fit(q, y) first")
+        dP, dpsi = self.gp_.predict(_check_q(q, "predict"))
+        return dP if dpsi is None else np.concatenate([dP, dpsi], axis=1)

@@ -1,7 +1,7 @@
 """The paper's comparison (Tables 3 and 5, Figs. 3, 10, 11, 13, 14): every method on one split.
 
 :func:`compare` fits ``nominal``, ``frames``, ``lm``, the three error-compensation baselines
-(``svr``, ``bp``, ``elman`` of :mod:`armcal.experiments.baselines`) and the three network methods
+(``svr``, ``bp``, ``elman``, and the GP ``gp``, of :mod:`armcal.experiments.baselines`) and the three network methods
 (``hybrid``, ``coupled``, ``dnn``) on the same training data and scores them all on the same
 test poses with the paper's metrics (eq. 8, 9: position error mm, orientation error deg).
 
@@ -49,8 +49,8 @@ __all__ = [
     "write_comparison",
 ]
 
-COMPARE_METHODS = ("nominal", "frames", "lm", "svr", "bp", "elman", "hybrid", "coupled", "dnn")
-BASELINE_METHODS = ("svr", "bp", "elman")
+COMPARE_METHODS = ("nominal", "frames", "lm", "svr", "bp", "elman", "gp", "hybrid", "coupled", "dnn")
+BASELINE_METHODS = ("svr", "bp", "elman", "gp")
 _NETWORK_METHODS = ("hybrid", "coupled", "dnn")
 _STATS = ("mean", "rmse", "max", "std", "p95")
 
@@ -65,17 +65,19 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
     cores): SVR ``C ∈ {1, 10}`` × ``γ ∈ {0.3, 1}`` × ``ε = 0.05`` per output (standardised
     inputs and outputs; on the LM residuals of 3,640 simulated TX2-90L poses ``C = 100`` cost
     ten times the CPU of ``C = 10`` and fitted no better, ``γ = 1`` beat ``γ ≤ 0.3``), BP / Elman
-    ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold. ``fast``: one grid point,
-    2 folds and a few epochs (tests).
+    ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold; GP: the library defaults
+    (marginal likelihood, no grid). ``fast``: one grid point, 2 folds and a few epochs (tests);
+    GP: 15 L-BFGS iterations, no radius CV.
     """
     if fast:
         net = {"cv": 2, "grid": {"lr": [3e-3], "weight_decay": [0.0]}, "max_epochs": 8, "patience": 4}
-        return {"svr": {"cv": 2, "grid": {"C": [10.0], "gamma": [0.3], "epsilon": [0.05]}}, "bp": dict(net), "elman": dict(net)}
+        return {"svr": {"cv": 2, "grid": {"C": [10.0], "gamma": [0.3], "epsilon": [0.05]}}, "bp": dict(net), "elman": dict(net), "gp": {"max_iter": 15, "cv_folds": 0}}
     net = {"cv": 3, "grid": {"lr": [1e-3, 3e-3], "weight_decay": [0.0, 1e-4]}}
     return {
         "svr": {"cv": 3, "grid": {"C": [1.0, 10.0], "gamma": [0.3, 1.0], "epsilon": [0.05]}},
         "bp": dict(net),
         "elman": dict(net),
+        "gp": {},
     }
 
 
@@ -170,7 +172,7 @@ class Comparison:
             "robot": self.robot,
             "orientation": self.orientation,
             "seconds": self.seconds,
-            "notes": "svr, bp and elman compensate the LM skeleton (fitted on train + validation); their train_seconds include that LM fit",
+            "notes": "svr, bp, elman and gp compensate the LM skeleton (fitted on train + validation); their train_seconds include that LM fit",
         }
 
 
@@ -277,13 +279,13 @@ class _Run:
         """Fit the baseline ``method`` to the LM skeleton's pose errors and score the compensated
         skeleton on the test part; its time includes the LM fit."""
         from armcal.calibrator import Calibrator
-        from armcal.experiments.baselines import BASELINES
+        from armcal.experiments.baselines import BASELINES, GPBaseline
 
         if self.lm_cal is None:
             self.lm_cal = Calibrator(self.robot, method="lm", seed=self.seed).fit(self.fit_data)
         geo = self.lm_cal.geometric_
         y = baseline_targets(geo, self.fit_data)
-        model = BASELINES[method](seed=self.seed, **self.baseline_kw.get(method, {})).fit(self.fit_data.q, y)
+        model = (BASELINES | {"gp": GPBaseline})[method](seed=self.seed, **self.baseline_kw.get(method, {})).fit(self.fit_data.q, y)
         rep, ep, er = _errors(self.test, *baseline_predict(geo, model, self.test))
         seconds = self.lm_cal.fit_seconds_ + model.fit_seconds_
         return MethodResult(method, rep, seconds, ep, er, note="on the lm skeleton", details={"best_params": model.best_params_})
@@ -309,7 +311,7 @@ def results_table(comparison: Comparison) -> str:
         cells = [p["mean"], p["max"], p["std"], p["rmse"], o.get("mean"), o.get("max"), o.get("std"), o.get("rmse")]
         lines.append(f"{r.method:<9}" + "".join(f"{_fmt(c):>10}" for c in cells) + f"{r.train_seconds:>9.2f}")
     if any(r.method in BASELINE_METHODS for r in comparison.results):
-        lines.append("svr, bp, elman compensate the LM skeleton; their train s include the LM fit")
+        lines.append("svr, bp, elman, gp compensate the LM skeleton; their train s include the LM fit")
     return "\n".join(lines)
 
 
