@@ -64,11 +64,15 @@ __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS", "NoUn
 
 _CHUNK = 16384
 _GP_CHUNK = 2048  # the gp method's prediction holds a (chunk × training poses) kernel: ~50 MB at 3,000 poses
-UNCERTAINTY_MAX_POSES = 300
+UNCERTAINTY_MAX_POSES = 500
 """The uncertainty model of a non-gp method is fitted on at most this many (seeded, random) honest
-poses: the exact GP's marginal-likelihood fit grows as n³ and took ~5 s at 300 poses, ~10 s at 500
-and ~20 s at 600 on the shared 2-core machine (position and orientation together), against a
-24 s hybrid fit; 300 poses still place the radius within a few per cent of its coverage."""
+poses — all of the demo's 464 validation poses. Its cost grows as n³: on the loaded 2-core machine
+the GP took ~15 s on 464 poses with the marginal likelihood on all of them, ~27 s on 3,000 with it
+on 300, against a 24 s hybrid fit."""
+UNCERTAINTY_GP = {"max_exact": 200, "max_iter": 50}
+"""ResidualGP settings of the uncertainty model (``gp=`` overrides them): hyper-parameters on a
+seeded subset of 200 poses by 50 L-BFGS iterations, the posterior and its K-fold calibration on
+all: ~4 s on 464 poses on the loaded machine, where all 464 and 100 iterations took ~15 s."""
 UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its K-fold calibration needs some)
 
 
@@ -383,9 +387,9 @@ class Calibrator:
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
-    def _gp_model(self) -> ResidualGP:
-        """A new :class:`ResidualGP` with the user's settings (``gp=``) and the fit's seed."""
-        settings = dict(self.gp or {})
+    def _gp_model(self, defaults: dict | None = None) -> ResidualGP:
+        """A new :class:`ResidualGP` with ``defaults``, the user's settings (``gp=``) and the fit's seed."""
+        settings = dict(defaults or {}) | dict(self.gp or {})
         settings.setdefault("seed", int(self.seed))
         try:
             return ResidualGP(**settings)
@@ -422,6 +426,7 @@ class Calibrator:
         self.gp_ = self._gp_model().fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
         self.uncertainty_ = self.gp_
         self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
+        self.uncertainty_info_ |= self._outside_entry(data.q, data.subset(keep))
 
     def _fit_uncertainty(self, data: Measurements) -> None:
         """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's
@@ -441,8 +446,41 @@ class Calibrator:
         part = data.subset(rows)
         P, R = self._predict(part.q, part.target)
         dP, dpsi = self._base_residuals(part, P, R)
-        self.uncertainty_ = self._gp_model().fit(part.q, dP, dpsi if self.orientation_ else None)
-        self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": where, "n_poses": int(len(rows)), "mean_applied": False}
+        self.uncertainty_ = self._gp_model(UNCERTAINTY_GP).fit(part.q, dP, dpsi if self.orientation_ else None)
+        self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": where, "n_poses": int(len(rows)), "mean_applied": False} | self._outside_entry(data.q, part)
+
+    def _outside_entry(self, q_seen: np.ndarray, part: Measurements) -> dict:
+        """What :meth:`pose_uncertainty` needs outside the joint region of the fit poses
+        ``q_seen``: the region (:class:`JointRegion`) and the 95 % quantiles of the *skeleton's*
+        residual norms on the uncertainty model's poses ``part`` (mm, deg). There the model's
+        correction over its skeleton was never validated, so its error is bounded only by the
+        skeleton's plus the correction itself."""
+        Pt, Rt = self._skeleton_base(part.q, part.target)
+        dP, dpsi = self._base_residuals(part, Pt, Rt)
+        rot = None if dpsi is None or not self.orientation_ else float(np.degrees(np.quantile(np.linalg.norm(dpsi, axis=-1), 0.95)))
+        return {"region": JointRegion.of(q_seen).to_dict(), "outside_pos_mm": float(np.quantile(np.linalg.norm(dP, axis=-1), 0.95)), "outside_rot_deg": rot}
+
+    def _outside_radii(self, q: np.ndarray, target, r_pos: np.ndarray, r_rot: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The radii raised outside the fit poses' joint region: ``max(r, (1 − w)·r_out)``, ``w``
+        the region's fade weight (1 inside, 0 at FADE_DEG outside, as the networks fade) and
+        ``r_out = skeleton's 95 % residual + ‖model − skeleton‖`` at the pose (the triangle
+        inequality on an unvalidated correction). Inside the region the GP's radius stands."""
+        info = self.uncertainty_info_ or {}
+        if not info.get("region"):
+            return r_pos, r_rot
+        w = JointRegion.from_dict(info["region"]).weight(torch.as_tensor(q)).numpy()
+        out = np.flatnonzero(w < 1.0)
+        if not out.size:
+            return r_pos, r_rot
+        tg = target if target is None or np.ndim(target) == 0 else np.asarray(target, dtype=object)[out]
+        Pm, Rm = self._predict(q[out], tg)
+        Pt, Rt = self._skeleton_base(q[out], tg)
+        r_pos = r_pos.copy()
+        r_pos[out] = np.maximum(r_pos[out], (1.0 - w[out]) * (info["outside_pos_mm"] + np.linalg.norm(Pm - Pt, axis=-1)))
+        if r_rot is not None and info.get("outside_rot_deg") is not None:
+            r_rot = r_rot.copy()
+            r_rot[out] = np.maximum(r_rot[out], (1.0 - w[out]) * (info["outside_rot_deg"] + orientation_errors(Rm, Rt)))
+        return r_pos, r_rot
 
     def _check_enough_poses(self, robot: Robot, data: Measurements) -> None:
         """One rule for every method (:func:`check_enough_poses`), on the unknowns the method's
@@ -614,7 +652,10 @@ class Calibrator:
             pose lie with 95 % probability once the model's prediction is applied. For ``gp`` it
             is the GP's calibrated radius; for the other methods, whose uncertainty GP's mean is
             not applied, ``‖GP mean‖ + radius`` (the triangle inequality: a slightly
-            conservative bound on the error around the model's prediction). It depends on
+            conservative bound on the error around the model's prediction). Outside the joint
+            region of the fit poses, where nothing validated the model's correction over its
+            skeleton, the radius rises to the skeleton's 95 % residual plus that correction
+            (fading in over FADE_DEG, as the networks fade out). It depends on
             the joints only (``session`` and ``target`` are accepted for symmetry with
             :meth:`predict`), and grows away from the poses the uncertainty model was fitted on.
         Raises:
@@ -633,6 +674,7 @@ class Calibrator:
                 dP, dpsi = self.uncertainty_.predict(q)
                 r_pos = r_pos + np.linalg.norm(dP, axis=-1)
                 r_rot = None if r_rot is None or dpsi is None else r_rot + np.degrees(np.linalg.norm(dpsi, axis=-1))
+        r_pos, r_rot = self._outside_radii(q, target, np.asarray(r_pos, dtype=np.float64), None if r_rot is None else np.asarray(r_rot, dtype=np.float64))
         return {"pos_r95_mm": np.asarray(r_pos, dtype=np.float64), "rot_r95_deg": None if r_rot is None or not self.orientation_ else np.asarray(r_rot, dtype=np.float64)}
 
     @property

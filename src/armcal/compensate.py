@@ -52,6 +52,8 @@ why in ``reason``:
   controller refuses to change in a Cartesian move.
 * ``joint_limits`` — a joint of the solution lies outside the robot's limits (no 2π wrapping: the
   solution stays continuous with the start).
+* ``uncertain`` — with ``max_r95_mm`` set, the model's 95 % position uncertainty radius at the
+  solution (``Calibrator.pose_uncertainty``) is above it.
 * ``ok`` — within tolerance.
 
 Units: mm, rad inside; residuals reported in mm and degrees. Quaternions, where they cross an
@@ -71,7 +73,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from armcal.calibrator import Calibrator, load
+from armcal.calibrator import Calibrator, NoUncertaintyError, load
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET
 from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
@@ -110,6 +112,7 @@ class Status(str, Enum):
     BRANCH_CHANGE = "branch_change"
     NOT_CONVERGED = "not_converged"
     CONFIGURATION_CHANGE = "configuration_change"
+    UNCERTAIN = "uncertain"
 
 
 STATUSES = tuple(s.value for s in Status)
@@ -151,6 +154,8 @@ class CompensationSettings:
         ik_seeds: starts of the geometric IK for rows without start joints: a count of nearest
             table poses, or (S, 6) joint vectors (rad), see :func:`nominal_ik`.
         seed: seeds the IK's table of random configurations.
+        max_r95_mm: a solved row whose 95 % position uncertainty radius (``pos_r95_mm``, mm) is
+            above this is refused as ``uncertain``; None (default): no limit.
     """
 
     max_iterations: int = 20  # the model's own Jacobian meets the tolerances in ≤ 4 steps, the skeleton's gains ~3 digits a step
@@ -164,8 +169,11 @@ class CompensationSettings:
     unreachable_deg: float = 1.0
     ik_seeds: int | tuple = 32
     seed: int = 0
+    max_r95_mm: float | None = None
 
     def __post_init__(self):
+        if self.max_r95_mm is not None and (not _is_number(self.max_r95_mm) or not self.max_r95_mm > 0 or not math.isfinite(self.max_r95_mm)):
+            raise ArmcalError(f"max_r95_mm: expected a positive number of mm or None, found {self.max_r95_mm!r}")
         for name in ("max_iterations", "chunk_size"):
             v = getattr(self, name)
             if not _is_count(v) or v < 1:
@@ -1075,7 +1083,20 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
         _Rule(Status.BRANCH_CHANGE, flipped, lambda j: "the arm configuration flips between start and solution (det J changes sign: a shoulder, elbow or wrist singularity lies between them)"),
         _Rule(Status.CONFIGURATION_CHANGE, other, config_changed),
         _Rule(Status.JOINT_LIMITS, outside, lambda j: _limit_text(q[j], lim)),
+        *_uncertain_rule(cal, q, tgt[r], s),
     ]
+
+
+def _uncertain_rule(cal, q: np.ndarray, tgt: np.ndarray, s: CompensationSettings) -> list[_Rule]:
+    """The ``uncertain`` rule (rows whose 95 % position radius is above ``max_r95_mm``), or none
+    when there is no limit; a model without an uncertainty model raises its NoUncertaintyError."""
+    if s.max_r95_mm is None:
+        return []
+    r95 = np.full(len(q), np.nan)
+    fin = np.all(np.isfinite(q), axis=1)
+    if fin.any():
+        r95[fin] = cal.pose_uncertainty(q[fin], target=tgt[fin])["pos_r95_mm"]
+    return [_Rule(Status.UNCERTAIN, r95 > s.max_r95_mm, lambda j: f"95 % position uncertainty {r95[j]:.3g} mm is above the limit of {s.max_r95_mm:g} mm (max_r95_mm)")]
 
 
 def _apply_rules(rules: list[_Rule], r: np.ndarray, verdicts: _Verdicts) -> None:
@@ -1123,8 +1144,11 @@ def _pos_r95(cal, q: np.ndarray, tgt: np.ndarray, ok: np.ndarray) -> np.ndarray 
     if not callable(method):
         return None
     out = np.full(len(q), np.nan)
-    if ok.any():
+    try:
         u = method(q[ok], target=tgt[ok])
+    except NoUncertaintyError:  # a model directory written before armcal stored an uncertainty model
+        return None
+    if ok.any():
         out[ok] = np.asarray(u["pos_r95_mm"] if not hasattr(u, "pos_r95_mm") else u.pos_r95_mm, dtype=np.float64)
     return out
 

@@ -34,7 +34,7 @@ def cmd_calibrate(args) -> int:
     if args.accept_poor_fit:
         ident["accept_poor_fit"] = True
     progress = progress_callback(args)
-    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress)
+    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress, uncertainty=not args.no_uncertainty)
     cal.fit(meas, source=_source(args))
     heldout = None if test is None else _heldout(cal, robot, meas, test, args)
     cal.save(args.out, heldout=heldout)
@@ -55,6 +55,7 @@ def cmd_calibrate(args) -> int:
     if heldout is not None:
         print(fmt_report(heldout["before"], "held-out before (frames only)"))
         print(fmt_report(heldout["after"], f"held-out after ({args.method})"))
+    print(_uncertainty_text(cal))
     print(f"{args.method} calibration of {meas.n} poses in {cal.fit_seconds_:.2f} s; model written to {args.out}")
     return 0
 
@@ -66,6 +67,20 @@ def _source(args) -> dict:
     from armcal.data.modelstore import file_sha256, robot_sha256
 
     return {"data_file": str(args.data), "data_sha256": file_sha256(args.data), "command": " ".join(["armcal", *sys.argv[1:]]), "robot_sha256": robot_sha256(args.robot)}
+
+
+def _uncertainty_text(cal) -> str:
+    """One line: what the model's 95 % radii come from, or why it has none."""
+    info = cal.uncertainty_info_ or {}
+    if not cal.has_uncertainty:
+        return f"uncertainty: none ({info.get('reason') or 'not asked for'})"
+    return f"uncertainty: Gaussian-process 95 % radii fitted on {info.get('n_poses')} poses ({info.get('fitted_on')})"
+
+
+def _coverage_text(rep: dict) -> str:
+    """One line: the share of scored poses within their 95 % radius."""
+    parts = [f"{name} {100 * rep[key]['coverage95']:.1f} %" for key, name in (("position_mm", "position"), ("orientation_deg", "orientation")) if (rep.get(key) or {}).get("coverage95") is not None]
+    return "within their 95 % radius: " + ", ".join(parts)
 
 
 def _kept_text(cal, branch: str) -> str:
@@ -120,6 +135,7 @@ def _calibrate_summary(cal, meas, heldout=None) -> dict:
         "held_fixed_joint_terms": None if cal.identification_ is None else sum(p.status == "fixed" and p.group == "joint" and not p.reason.startswith("not fitted") for p in cal.identification_.parameters),
         "joint_error_model": (cal.joint_error_choice_ or {}).get("chosen"),
         "rejected_rows": cal.rejected_rows_,
+        "uncertainty": cal.uncertainty_info_,
     }
 
 
@@ -138,6 +154,7 @@ def cmd_evaluate(args) -> int:
         print(json.dumps(rep | ({"note": note} if note else {})))
     else:
         print(fmt_report(rep, cal.method))
+        print(_coverage_text(rep) if cal.has_uncertainty else _NO_UNCERTAINTY_NOTE)
         if cal.position_only_:
             print("orientation: not scored (a position-only model: its tool orientation was never identified)")
         if note:
@@ -174,10 +191,31 @@ def cmd_predict(args) -> int:
     cal = load(args.model)
     meas = _read_joints_or_measurements(args)
     P, R = cal.predict(meas.q, meas.session, meas.target)
-    write_poses(args.out, P, None if cal.position_only_ else R)
+    radii = _radius_columns(cal, meas)
+    write_poses(args.out, P, None if cal.position_only_ else R, after=radii)
     record_output(args.out, "poses")
-    print(f"wrote {len(P)} predicted poses (x, y, z mm{'' if cal.position_only_ else '; qw, qx, qy, qz'}) to {args.out}")
+    shown = "" if radii is None else "; " + ", ".join(radii.columns)
+    print(f"wrote {len(P)} predicted poses (x, y, z mm{'' if cal.position_only_ else '; qw, qx, qy, qz'}{shown}) to {args.out}")
+    if radii is None:
+        print(_NO_UNCERTAINTY_NOTE)
     return 0
+
+
+_NO_UNCERTAINTY_NOTE = "note: this model has no uncertainty model (written before armcal stored one, or calibrated with --no-uncertainty): no 95 % radii; recalibrate to get them"
+
+
+def _radius_columns(cal, meas):
+    """The ``pos_r95_mm`` (and, for a model with orientation, ``rot_r95_deg``) columns, or None
+    for a model without an uncertainty model."""
+    import pandas as pd
+
+    if not cal.has_uncertainty:
+        return None
+    u = cal.pose_uncertainty(meas.q, meas.session, meas.target)
+    cols = {"pos_r95_mm": u["pos_r95_mm"]}
+    if u["rot_r95_deg"] is not None:
+        cols["rot_r95_deg"] = u["rot_r95_deg"]
+    return pd.DataFrame(cols)
 
 
 def _read_joints_or_measurements(args):
@@ -219,6 +257,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")
     p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
+    p.add_argument("--no-uncertainty", action="store_true", help="fit no uncertainty model (no 95 %% radii in predict, evaluate, compensate; a faster fit)")
     p.add_argument("--test", metavar="FILE", help="held-out measurement file (e.g. from armcal split): scored before (frames only) and after calibration, stored in the model")
     p.add_argument("--out", required=True, help="model directory to write")
     force_opt(p)

@@ -5,7 +5,7 @@ and :mod:`armcal.export` (parsing only; heavy imports happen inside the commands
 
     armcal compensate MODEL_DIR TARGETS --out FILE [--joints] [--joint-units deg|rad] [--session S]
                       [--frame base|tracker|work] [--work-object x,y,z,rx,ry,rz|FILE.toml]
-                      [--configuration FLAGS] [--home q1,…,q6] [--layout L]
+                      [--configuration FLAGS] [--home q1,…,q6] [--layout L] [--max-r95-mm X]
     armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|ur-kinematics|dh-table|all]
 
 ``compensate`` prints one summary line (met / refused by reason / worst residual); its exit status
@@ -49,7 +49,7 @@ def cmd_compensate(args) -> int:
         q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout)
         target = args.target if args.target is not None else label_column(extra, "target")
         session = args.session if args.session is not None else label_column(extra, "session")
-        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration)
+        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm)
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
         from armcal.data.targets import read_target_file
@@ -60,11 +60,13 @@ def cmd_compensate(args) -> int:
 
             targets = replace(targets, target=[args.target] * len(targets))
         res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object,
-                               configuration=args.configuration, home=_home_rad(args.home))
+                               configuration=args.configuration, home=_home_rad(args.home), max_r95_mm=args.max_r95_mm)
         extra = targets.extra
     write_compensation(res, args.out, extra=extra)
     record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
+    if res.pos_r95_mm is None:
+        print("note: this model has no uncertainty model (written before armcal stored one, or calibrated with --no-uncertainty): no pos_r95_mm column")
     return 0
 
 
@@ -109,6 +111,7 @@ def register(sub) -> None:
     p.add_argument("--session", default=None, help="tracker session of every target (default: the file's session column, or the model's only one)")
     p.add_argument("--target", default=None, help="measured target (tool) of every row (default: the file's target column, or the model's first)")
     p.add_argument("--robot", default=None, help="with --joints: the controller's nominal robot (default the built-in robot the model was calibrated from)")
+    p.add_argument("--max-r95-mm", type=float, default=None, metavar="X", help="refuse (status uncertain) the targets whose 95 %% position uncertainty radius pos_r95_mm is above X mm")
     force_opt(p)
     p.set_defaults(func=cmd_compensate)
 

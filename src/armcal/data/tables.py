@@ -180,13 +180,14 @@ def write_measurements(meas: Measurements, path: str | Path, joint_units: str = 
     write_table(_join(None, cols, meas.extra), path)
 
 
-def write_poses(path: str | Path, P, R=None, extra: pd.DataFrame | None = None) -> None:
+def write_poses(path: str | Path, P, R=None, extra: pd.DataFrame | None = None, after: pd.DataFrame | None = None) -> None:
     """Write poses atomically (CSV or Parquet by extension): the ``extra`` columns first, then
-    ``x, y, z`` (mm) and, when ``R`` is given, ``qw, qx, qy, qz`` (w first, ``w ≥ 0``).
+    ``x, y, z`` (mm) and, when ``R`` is given, ``qw, qx, qy, qz`` (w first, ``w ≥ 0``), then the
+    ``after`` columns (e.g. the model's 95 % radii ``pos_r95_mm``, ``rot_r95_deg``).
 
     Args:
         P: (N, 3) positions in mm.
         R: (N, 3, 3) rotation matrices, or None.
         extra: optional DataFrame of N rows written in front (e.g. the input's joints).
     """
-    write_table(_join(extra, _pose_columns(P, R), None), path)
+    write_table(_join(extra, _pose_columns(P, R), after), path)
