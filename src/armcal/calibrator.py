@@ -215,6 +215,9 @@ class _GPForward(torch.nn.Module):
         self.skeleton = skeleton
         self.gp = gp
 
+    def __prepare_scriptable__(self):  # torch.jit.script calls this first: one clear line instead of a TorchScript traceback
+        raise ArmcalError("a gp model has no TorchScript form (its GP runs in Python): export urdf, toml or dh-table (the skeleton), or use the model directory")
+
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P, R = self.skeleton.skeleton_pose(q, tool)
         dP, dpsi = self.gp.predict_torch(q)
@@ -622,7 +625,9 @@ class Calibrator:
     def score(self, data: Measurements) -> dict:
         """The paper's metrics (eq. 8, 9) on ``data``: ``{"n", "position_mm", "orientation_deg"}``;
         ``orientation_deg`` is None on position-only data and for a position-only model (its
-        tool orientation was never identified)."""
+        tool orientation was never identified). A model with an uncertainty model adds
+        ``coverage95``: ``{"position_mm", "orientation_deg"}``, the share of poses whose error is
+        within their 95 % radius (:meth:`pose_uncertainty`)."""
         P, R = self.predict(data.q, data.session, data.target)
         rep = error_report(data.position, data.rotation, P, R if data.has_orientation and self.orientation_ else None)
         if self.has_uncertainty:
@@ -630,12 +635,15 @@ class Calibrator:
         return rep
 
     def _add_coverage(self, rep: dict, data: Measurements, P: np.ndarray, R: np.ndarray) -> None:
-        """Add ``coverage95`` (the share of poses whose error is within their 95 % radius) to the
-        position and (where scored) orientation entries of a :meth:`score` report."""
+        """Add ``coverage95 = {"position_mm", "orientation_deg"}`` to a :meth:`score` report: the
+        share of poses whose error is within their 95 % radius (orientation None where not
+        scored). A key of its own: the ``position_mm`` / ``orientation_deg`` entries keep
+        exactly the error statistics they always had."""
         u = self.pose_uncertainty(data.q, data.session, data.target)
-        rep["position_mm"]["coverage95"] = float(np.mean(position_errors(data.position, P) <= u["pos_r95_mm"])) if data.n else float("nan")
+        cov = {"position_mm": float(np.mean(position_errors(data.position, P) <= u["pos_r95_mm"])) if data.n else float("nan"), "orientation_deg": None}
         if rep.get("orientation_deg") is not None and u["rot_r95_deg"] is not None:
-            rep["orientation_deg"]["coverage95"] = float(np.mean(orientation_errors(data.rotation, R) <= u["rot_r95_deg"])) if data.n else float("nan")
+            cov["orientation_deg"] = float(np.mean(orientation_errors(data.rotation, R) <= u["rot_r95_deg"])) if data.n else float("nan")
+        rep["coverage95"] = cov
 
     @property
     def has_uncertainty(self) -> bool:

@@ -79,7 +79,8 @@ def _uncertainty_text(cal) -> str:
 
 def _coverage_text(rep: dict) -> str:
     """One line: the share of scored poses within their 95 % radius."""
-    parts = [f"{name} {100 * rep[key]['coverage95']:.1f} %" for key, name in (("position_mm", "position"), ("orientation_deg", "orientation")) if (rep.get(key) or {}).get("coverage95") is not None]
+    cov = rep.get("coverage95") or {}
+    parts = [f"{name} {100 * cov[key]:.1f} %" for key, name in (("position_mm", "position"), ("orientation_deg", "orientation")) if cov.get(key) is not None]
     return "within their 95 % radius: " + ", ".join(parts)
 
 
@@ -191,12 +192,12 @@ def cmd_predict(args) -> int:
     cal = load(args.model)
     meas = _read_joints_or_measurements(args)
     P, R = cal.predict(meas.q, meas.session, meas.target)
-    radii = _radius_columns(cal, meas)
+    radii = _radius_columns(cal, meas) if args.r95 else None
     write_poses(args.out, P, None if cal.position_only_ else R, after=radii)
     record_output(args.out, "poses")
     shown = "" if radii is None else "; " + ", ".join(radii.columns)
     print(f"wrote {len(P)} predicted poses (x, y, z mm{'' if cal.position_only_ else '; qw, qx, qy, qz'}{shown}) to {args.out}")
-    if radii is None:
+    if args.r95 and radii is None:
         print(_NO_UNCERTAINTY_NOTE)
     return 0
 
@@ -277,6 +278,7 @@ def register(sub) -> None:
     p.add_argument("model", help="model directory")
     p.add_argument("data", help="file with q1…q6 columns")
     p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
+    p.add_argument("--r95", action="store_true", help="also write each pose's 95 %% uncertainty radii: pos_r95_mm (and rot_r95_deg for a model with orientation)")
     force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_predict)
