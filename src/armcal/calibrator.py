@@ -72,7 +72,8 @@ on 300, against a 24 s hybrid fit."""
 UNCERTAINTY_GP = {"max_exact": 200, "max_iter": 50}
 """ResidualGP settings of the uncertainty model (``gp=`` overrides them): hyper-parameters on a
 seeded subset of 200 poses by 50 L-BFGS iterations, the posterior and its K-fold calibration on
-all: ~4 s on 464 poses on the loaded machine, where all 464 and 100 iterations took ~15 s."""
+all: ~4 s on 464 poses on the loaded machine, where all 464 and 100 iterations took ~15 s; 2.6 s
+on the demo's 500 (of 3,094) poses, in a 13.9 s hybrid fit, with a test run beside it."""
 UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its K-fold calibration needs some)
 
 
@@ -622,15 +623,16 @@ class Calibrator:
             raise DataError(f"joint angles: expected shape (N, {n}) in rad, found {tuple(q.shape)}")
         return self._forward()(q, self.geometric_.tool_matrices(target, q.shape[0]))
 
-    def score(self, data: Measurements) -> dict:
+    def score(self, data: Measurements, *, coverage: bool = True) -> dict:
         """The paper's metrics (eq. 8, 9) on ``data``: ``{"n", "position_mm", "orientation_deg"}``;
         ``orientation_deg`` is None on position-only data and for a position-only model (its
         tool orientation was never identified). A model with an uncertainty model adds
         ``coverage95``: ``{"position_mm", "orientation_deg"}``, the share of poses whose error is
-        within their 95 % radius (:meth:`pose_uncertainty`)."""
+        within their 95 % radius (:meth:`pose_uncertainty`); ``coverage=False`` leaves it out
+        (in-sample, where it means little and the radii cost ~3 ms a pose)."""
         P, R = self.predict(data.q, data.session, data.target)
         rep = error_report(data.position, data.rotation, P, R if data.has_orientation and self.orientation_ else None)
-        if self.has_uncertainty:
+        if coverage and self.has_uncertainty:
             self._add_coverage(rep, data, P, R)
         return rep
 

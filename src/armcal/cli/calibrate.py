@@ -51,7 +51,7 @@ def cmd_calibrate(args) -> int:
         print(fmt_report(v["skeleton"], "skeleton"))
         print(fmt_report(v["networks"], "networks"))
         print("kept on validation: " + ", ".join(_kept_text(cal, b) for b in ("position", "orientation")))
-    print(fmt_report(cal.score(meas), "fit data (in-sample)"))
+    print(fmt_report(cal.score(meas, coverage=False), "fit data (in-sample)"))
     if heldout is not None:
         print(fmt_report(heldout["before"], "held-out before (frames only)"))
         print(fmt_report(heldout["after"], f"held-out after ({args.method})"))
@@ -125,7 +125,7 @@ def _calibrate_summary(cal, meas, heldout=None) -> dict:
     return {
         "method": cal.method,
         "fit_seconds": cal.fit_seconds_,
-        "fit": cal.score(meas),
+        "fit": cal.score(meas, coverage=False),
         "validation": cal.validation_,
         "kept": cal.kept_,
         "heldout": heldout,
