@@ -42,7 +42,7 @@ def test_evaluate_json_on_the_paper_protocol(capsys, workdir):
     rc, out, _ = run(capsys, "evaluate", workdir / "lm", workdir / "paper.csv", "--json")
     rep = json.loads(out)
     assert rc == 0 and rep["n"] == 300
-    assert set(rep["position_mm"]) == {"mean", "rmse", "max", "std", "p95"}
+    assert set(rep["position_mm"]) == {"mean", "rmse", "max", "std", "p95", "coverage95"}  # coverage of the 95 % radius (#9)
     assert rep["position_mm"]["max"] < 1e-6 and rep["orientation_deg"]["max"] < 1e-6
 
 
@@ -57,7 +57,7 @@ def test_predict_writes_poses(capsys, workdir, tmp_path):
     rc, out, _ = run(capsys, "predict", workdir / "lm", workdir / "paper.csv", "--out", tmp_path / "pred.csv")
     df = pd.read_csv(tmp_path / "pred.csv")
     src = pd.read_csv(workdir / "paper.csv")
-    assert rc == 0 and list(df.columns) == ["x", "y", "z", "qw", "qx", "qy", "qz"]
+    assert rc == 0 and list(df.columns) == ["x", "y", "z", "qw", "qx", "qy", "qz", "pos_r95_mm", "rot_r95_deg"]  # + the 95 % radii (#9)
     assert np.allclose(df[["x", "y", "z"]].to_numpy(), src[["x", "y", "z"]].to_numpy(), atol=1e-6)
     q = df[["qw", "qx", "qy", "qz"]].to_numpy()
     qs = src[["qw", "qx", "qy", "qz"]].to_numpy()

@@ -308,7 +308,7 @@ def test_settings_validate_reject_unknown_keys_and_round_trip():
     c = CompensationSettings.from_dict({"ik_seeds": seeds, "tol_mm": 1e-3})
     assert c.ik_seeds == ((0.0,) * 6, (0.0, 0.0, 0.5, 0.0, 0.0, 0.0))
     assert CompensationSettings.from_dict(c.to_dict()) == c
-    assert tuple(x.value for x in Status) == STATUSES == ("ok", "unreachable", "joint_limits", "branch_change", "not_converged", "configuration_change")
+    assert tuple(x.value for x in Status) == STATUSES == ("ok", "unreachable", "joint_limits", "branch_change", "not_converged", "configuration_change", "uncertain")
 
 
 def test_keyword_options_and_settings_object_agree(lm_cal, robot):

@@ -77,7 +77,7 @@ def test_position_only_models_report_and_write_no_orientation(tmp_path, capsys, 
     rep = json.loads(run(capsys, "evaluate", tmp_path / "m", tmp_path / "test.csv", "--json"))
     assert rep["orientation_deg"] is None and rep["position_mm"]["rmse"] < 1.0
     run(capsys, "predict", tmp_path / "m", tmp_path / "test.csv", "--out", tmp_path / "p.csv")
-    assert list(pd.read_csv(tmp_path / "p.csv").columns) == ["x", "y", "z"]
+    assert list(pd.read_csv(tmp_path / "p.csv").columns) == ["x", "y", "z", "pos_r95_mm"]  # no orientation, no rot_r95_deg
     assert load(tmp_path / "m").position_only_
 
 

@@ -123,16 +123,16 @@ def test_uncertainty_of_a_geometric_model_outside_the_region_stays_honest(campai
 def test_predict_has_r95_columns_and_evaluate_reports_coverage(files, capsys):
     d = files
     capsys.readouterr()
-    assert armcal(["predict", str(d / "m"), str(d / "test.csv"), "--out", str(d / "plain.csv")]) == 0
+    assert armcal(["predict", str(d / "m"), str(d / "test.csv"), "--out", str(d / "plain.csv"), "--no-r95"]) == 0
     assert list(pd.read_csv(d / "plain.csv").columns) == ["x", "y", "z", "qw", "qx", "qy", "qz"]  # the columns asked for only
-    assert armcal(["predict", str(d / "m"), str(d / "test.csv"), "--out", str(d / "pred.csv"), "--r95"]) == 0
+    assert armcal(["predict", str(d / "m"), str(d / "test.csv"), "--out", str(d / "pred.csv")]) == 0
     df = pd.read_csv(d / "pred.csv")
     assert list(df.columns)[-2:] == ["pos_r95_mm", "rot_r95_deg"] and (df["pos_r95_mm"] > 0).all() and (df["rot_r95_deg"] > 0).all()
     assert "pos_r95_mm" in capsys.readouterr().out
     assert armcal(["evaluate", str(d / "m"), str(d / "test.csv"), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     for key in ("position_mm", "orientation_deg"):
-        assert 0.8 <= rep["coverage95"][key] <= 1.0 and set(rep[key]) == {"mean", "rmse", "max", "std", "p95"}
+        assert 0.8 <= rep[key]["coverage95"] <= 1.0 and set(rep[key]) == {"mean", "rmse", "max", "std", "p95", "coverage95"}
     assert armcal(["evaluate", str(d / "m"), str(d / "test.csv")]) == 0
     assert "within their 95 % radius: position" in capsys.readouterr().out
 
@@ -143,7 +143,7 @@ def test_position_only_model_has_no_rot_r95(tmp_path, campaign):
     assert cal.pose_uncertainty(test.q)["rot_r95_deg"] is None
     cal.save(tmp_path / "p")
     write_measurements(test, tmp_path / "test.csv")
-    assert armcal(["predict", str(tmp_path / "p"), str(tmp_path / "test.csv"), "--out", str(tmp_path / "pred.csv"), "--r95"]) == 0
+    assert armcal(["predict", str(tmp_path / "p"), str(tmp_path / "test.csv"), "--out", str(tmp_path / "pred.csv")]) == 0
     cols = list(pd.read_csv(tmp_path / "pred.csv").columns)
     assert "pos_r95_mm" in cols and "rot_r95_deg" not in cols
 
@@ -184,11 +184,11 @@ def test_old_model_dir_without_uncertainty_still_loads_and_predicts(tmp_path, fi
     with pytest.raises(NoUncertaintyError, match="written before armcal stored an uncertainty model"):
         cal.pose_uncertainty(test.q)
     capsys.readouterr()
-    assert armcal(["predict", str(old), str(files / "test.csv"), "--out", str(tmp_path / "pred.csv"), "--r95"]) == 0
+    assert armcal(["predict", str(old), str(files / "test.csv"), "--out", str(tmp_path / "pred.csv")]) == 0
     assert "no uncertainty model" in capsys.readouterr().out
     assert "pos_r95_mm" not in pd.read_csv(tmp_path / "pred.csv").columns
     assert armcal(["evaluate", str(old), str(files / "test.csv"), "--json"]) == 0
-    assert "coverage95" not in json.loads(capsys.readouterr().out)
+    assert "coverage95" not in json.loads(capsys.readouterr().out)["position_mm"]
     q = test.q[:2]
     P, R = cal.predict_base(q)
     assert compensate_poses(cal, Targets(position=P, rotation=R, q=q), frame="base").pos_r95_mm is None

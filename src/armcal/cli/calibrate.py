@@ -152,7 +152,7 @@ def cmd_evaluate(args) -> int:
     if args.residuals:
         _write_residuals(cal, meas, args)
     if args.json:
-        print(json.dumps(rep | ({"note": note} if note else {})))
+        print(json.dumps(_evaluate_json(rep) | ({"note": note} if note else {})))
     else:
         print(fmt_report(rep, cal.method))
         print(_coverage_text(rep) if cal.has_uncertainty else _NO_UNCERTAINTY_NOTE)
@@ -161,6 +161,17 @@ def cmd_evaluate(args) -> int:
         if note:
             print(note)
     return 0
+
+
+def _evaluate_json(rep: dict) -> dict:
+    """``evaluate --json``: the coverage of the 95 % radius sits beside the statistics it
+    qualifies, as ``position_mm.coverage95`` and ``orientation_deg.coverage95``."""
+    rep = dict(rep)
+    cov = rep.pop("coverage95", None) or {}
+    for key in ("position_mm", "orientation_deg"):
+        if rep.get(key) is not None and cov.get(key) is not None:
+            rep[key] = {**rep[key], "coverage95": cov[key]}
+    return rep
 
 
 def _overlap_note(cal, meas, args) -> str | None:
@@ -192,12 +203,12 @@ def cmd_predict(args) -> int:
     cal = load(args.model)
     meas = _read_joints_or_measurements(args)
     P, R = cal.predict(meas.q, meas.session, meas.target)
-    radii = _radius_columns(cal, meas) if args.r95 else None
+    radii = None if args.no_r95 else _radius_columns(cal, meas)
     write_poses(args.out, P, None if cal.position_only_ else R, after=radii)
     record_output(args.out, "poses")
     shown = "" if radii is None else "; " + ", ".join(radii.columns)
     print(f"wrote {len(P)} predicted poses (x, y, z mm{'' if cal.position_only_ else '; qw, qx, qy, qz'}{shown}) to {args.out}")
-    if args.r95 and radii is None:
+    if not args.no_r95 and radii is None:
         print(_NO_UNCERTAINTY_NOTE)
     return 0
 
@@ -278,7 +289,7 @@ def register(sub) -> None:
     p.add_argument("model", help="model directory")
     p.add_argument("data", help="file with q1…q6 columns")
     p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
-    p.add_argument("--r95", action="store_true", help="also write each pose's 95 %% uncertainty radii: pos_r95_mm (and rot_r95_deg for a model with orientation)")
+    p.add_argument("--no-r95", action="store_true", help="leave out each pose's 95 %% uncertainty radii (written by default when the model has them: pos_r95_mm, and rot_r95_deg for a model with orientation)")
     force_opt(p)
     data_opts(p)
     p.set_defaults(func=cmd_predict)
