@@ -5,6 +5,11 @@ busy 2-core CPU; the 150-pose I-optimal plans with joint errors take most of it)
 
     .venv/bin/python benchmarks/plan.py [--sizes 25,60,150] [--seeds 5] [--criteria i,d]
         [--lm-joint-errors none|harmonics|gravity|all] [--plan-joint-errors KIND] [--default-sizes 25] [--no-default]
+        [--plan-settings JSON] [--no-random]
+
+``--plan-settings`` passes further :class:`~armcal.identification.design.PlanSettings` (e.g.
+``'{"seed": 1}'``: another candidate pool, to see how much one plan's luck weighs); ``--no-random``
+skips the random sets, whose figures are below (the planned-only 25-pose run takes about 4 s).
 
 What it does:
 
@@ -60,11 +65,48 @@ Measured (2026-12, this machine, 2 shared cores; 5 seeds; RMSE mm mean ± std)::
 
 The first target (25 planned within 5 % of 150 random) is missed in every variant: 150 random poses
 also average the model error that no 25-pose design can, where the fitted model lacks terms.
+
+Tried to close it by principle (2026-12, LM + harmonics, 25 I-optimal poses planned for ``all``,
+5 seeds each; the target is ≤ 0.0750 mm = 1.05 × 0.0714; none reached it, so none is in the code;
+the variants lived in a scratch copy of ``design.py``). Plan seed = ``PlanSettings.seed``, the
+candidate pool; mean ± std over the 5 arms::
+
+    plan seed                                  0                 1                 2
+    I-optimal for all (the reference)          0.0775 ± 0.0063   0.0797 ± 0.0046   0.0775 ± 0.0031
+    (a) maximin floor: no two poses closer than s (RMS of the joint offsets over the ranges,
+        random 25-sets have a mean nearest-neighbour distance of 0.21)
+        s = 0.15                               0.0801 ± 0.0033   0.0797 ± 0.0046   0.0827 ± 0.0050
+        s = 0.20                               0.0791 ± 0.0051
+        s = 0.25                               0.0821 ± 0.0048   0.0784 ± 0.0038   0.0815 ± 0.0045
+        s = 0.30                               0.0824 ± 0.0047   0.0872 ± 0.0098   0.0848 ± 0.0037
+    (a) compound: among candidates within x of the best I-gain (greedy; improving swaps in the
+        exchange), the one farthest from the chosen poses
+        x = 0.02                               0.0758 ± 0.0045   0.0808 ± 0.0066   0.0758 ± 0.0048
+        x = 0.05                               0.0779 ± 0.0044   0.0810 ± 0.0054   0.0805 ± 0.0061
+        x = 0.10                               0.0793 ± 0.0044   0.0857 ± 0.0027   0.0802 ± 0.0023
+        x = 0.20                               0.0774 ± 0.0040   0.0784 ± 0.0036   0.0824 ± 0.0049
+    (b) DuMouchel & Jones: prior precision 1/τ² on the gravity columns (scaled: 1 ≈ one pose)
+        τ = 0.3                                0.0801 ± 0.0052   0.0822 ± 0.0038   0.0780 ± 0.0047
+        τ = 1                                  0.0809 ± 0.0069
+        τ = 3                                  0.0793 ± 0.0029   0.0777 ± 0.0048   0.0804 ± 0.0041
+    (b') Box & Draper IMSE for the harmonics fit: trace(M₁₁⁻¹W₁₁) + r · integrated squared bias
+        of the gravity columns (alias M₁₁⁻¹M₁₂ against the use region's), greedy + exchange
+        r = 0 (= I-optimal for harmonics)      0.0842 ± 0.0061
+        r = 1 / 3 / 10 / 30 / 100 (plan seed 0: 0.0783 / 0.0773 / 0.0794 / 0.0830 / 0.0818)
+    (c) no joint margin (margin_deg 0)         0.0792 ± 0.0054   0.0830 ± 0.0071   0.0791 ± 0.0025
+    a larger pool (10,000)                     0.0805 ± 0.0048   0.0839 ± 0.0042   0.0824 ± 0.0048
+
+The spread over plan seeds (0.0775–0.0797 for the reference) is as large as any variant's effect:
+none is better than the reference beyond that noise, and the best single cells (0.0758) are still
+1.06 × the 150 random poses. A better optimum of the criterion (a larger pool) is *worse* on test:
+at 25 poses the test error is set by the error no fitted term describes, not by the noise variance
+the criteria measure. Only fitting that error closes the gap (LM with ``all``: 25 random 0.045 mm).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 import warnings
@@ -106,13 +148,13 @@ def _cell(values) -> str:
     return f"{v.mean():7.4f} ± {v.std():.4f} ({v.min():.3f}–{v.max():.3f})"
 
 
-def _designs(robot, sizes, criteria, joint_errors, pool) -> dict:
+def _designs(robot, sizes, criteria, joint_errors, pool, extra=None) -> dict:
     """{(n, label): Plan} planned on the nominal robot, once for all seeds."""
     plans = {}
     for n in sizes:
         for crit in criteria:
             t0 = time.perf_counter()
-            p = plan_poses(robot, n, {"tool_mm": PROBE_MM, "pool": pool, "seed": 0, "criterion": crit, "joint_errors": joint_errors})
+            p = plan_poses(robot, n, {"tool_mm": PROBE_MM, "pool": pool, "seed": 0, "criterion": crit, "joint_errors": joint_errors, **(extra or {})})
             plans[(n, crit.upper())] = p
             print(f"planned {n:>4} poses {crit.upper()}-optimal (joint errors {joint_errors}) in {time.perf_counter() - t0:5.1f} s: log det {p.planned.log_det:7.3f} "
                   f"(random {p.random.log_det:7.3f}), trace(M⁻¹W) {p.planned.i_optimality:.4f} ({p.random.i_optimality:.4f}), cond {p.planned.condition_number:.2f} ({p.random.condition_number:.2f})", flush=True)
@@ -129,6 +171,8 @@ def main(argv=None) -> int:
     ap.add_argument("--plan-joint-errors", default=None, help="joint errors the plan is made for (default: those LM identifies)")
     ap.add_argument("--default-sizes", default=None, help="sizes at which the default method is also fitted (default: all)")
     ap.add_argument("--no-default", action="store_true", help="LM only (the default method trains networks: slower)")
+    ap.add_argument("--plan-settings", default=None, help="extra plan settings as JSON, e.g. '{\"spacing\": 0.2}'")
+    ap.add_argument("--no-random", action="store_true", help="skip the random sets (their figures are in the docstring)")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -137,8 +181,8 @@ def main(argv=None) -> int:
     methods = {lm: {"method": "lm", **({"identification": {"joint_errors": args.lm_joint_errors}} if args.lm_joint_errors != "none" else {})}, "default": {}}
     robot = load_robot("staubli_tx2_90l")
     t_all = time.perf_counter()
-    plans = _designs(robot, sizes, args.criteria.split(","), args.plan_joint_errors or args.lm_joint_errors, args.pool)
-    kinds = [label for (_, label) in plans if _ == sizes[0]] + ["random"]
+    plans = _designs(robot, sizes, args.criteria.split(","), args.plan_joint_errors or args.lm_joint_errors, args.pool, json.loads(args.plan_settings) if args.plan_settings else None)
+    kinds = [label for (_, label) in plans if _ == sizes[0]] + ([] if args.no_random else ["random"])
     res = {(n, kind, m): [] for n in sizes for kind in kinds for m in methods}
     secs = {key: [] for key in res}
     for seed in range(args.seeds):
@@ -146,7 +190,7 @@ def main(argv=None) -> int:
         rng = np.random.default_rng([seed, 7])
         test = play(truth, sample_joints(robot, N_TEST, rng), seed=10_000 + seed)
         for n in sizes:
-            sets = {kind: plans[(n, kind)].q for kind in kinds[:-1]} | {"random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))}
+            sets = {kind: plans[(n, kind)].q for kind in kinds if kind != "random"} | ({} if args.no_random else {"random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))})
             for k, (kind, q) in enumerate(sets.items()):
                 meas = play(truth, q, seed=1000 * seed + 10 * n + (1 if kind == "random" else 0))  # the random sets' noise as before
                 for m, kw in methods.items():
@@ -163,7 +207,7 @@ def main(argv=None) -> int:
     for n in sizes:
         for kind in kinds:
             print(f"{n:>5} {kind:<8}" + "".join(f"{_cell(res[(n, kind, m)]):>30}{np.mean(secs[(n, kind, m)]) if secs[(n, kind, m)] else float('nan'):7.1f}" for m in shown))
-    if 25 in sizes and 150 in sizes:
+    if 25 in sizes and 150 in sizes and not args.no_random:
         r25, r150 = (np.nanmean(res[(n, "random", lm)]) for n in (25, 150))
         for kind in kinds[:-1]:
             p25 = np.nanmean(res[(25, kind, lm)])
