@@ -1,5 +1,5 @@
 """``armcal split``: a seeded train / test split of a measurement file, stratified by ``session``
-and ``target`` (parsing, the split itself and the two writes).
+and ``target`` (parsing and the two writes; the split is :func:`armcal.data.splits.stratified_split`).
 
 ::
 
@@ -10,36 +10,15 @@ from __future__ import annotations
 
 import argparse
 
-import numpy as np
-
 from armcal._io import record_output
 from armcal.cli.options import check_out, data_opts, force_opt, read_data
 from armcal.errors import ArmcalError
 
-__all__ = ["register", "stratified_split"]
-
-
-def stratified_split(meas, test_fraction: float, seed: int = 0):
-    """(train, test) rows of ``meas``: each session × target group split in the same proportion.
-
-    Every group gives ``round(test_fraction · group size)`` rows to the test part, drawn by one
-    ``numpy.random.default_rng(seed)`` (groups in order of first appearance), so the same seed
-    gives the same split. Both parts keep the file's row order.
-    """
-    rng = np.random.default_rng(seed)
-    keys = np.char.add(np.char.add(meas.session.astype(str), "\x00"), meas.target.astype(str))
-    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
-    test = []
-    for g in np.argsort(first):
-        rows = np.flatnonzero(inverse == g)
-        k = int(round(test_fraction * len(rows)))
-        test.append(rng.permutation(rows)[:k])
-    mask = np.zeros(meas.n, dtype=bool)
-    mask[np.concatenate(test)] = True
-    return meas.subset(~mask), meas.subset(mask)
+__all__ = ["register"]
 
 
 def cmd_split(args) -> int:
+    from armcal.data.splits import stratified_split
     from armcal.data.tables import write_measurements
 
     if args.out_train == args.out_test:

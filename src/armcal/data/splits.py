@@ -13,7 +13,7 @@ import pandas as pd
 from armcal.data.measurements import Measurements
 from armcal.errors import ArmcalError, DataError
 
-__all__ = ["concat_measurements", "calibration_split", "experiment_split"]
+__all__ = ["concat_measurements", "calibration_split", "experiment_split", "stratified_split"]
 
 
 def concat_measurements(*parts: Measurements) -> Measurements:
@@ -83,3 +83,23 @@ def experiment_split(data: Measurements, test: Measurements | None, seed: int, f
     if test is not None and test.has_orientation != data.has_orientation:
         raise DataError("the training file and the test file must both have orientation columns or both have none")
     return parts[0], parts[1], parts[2]
+
+
+def stratified_split(meas: Measurements, test_fraction: float, seed: int = 0) -> tuple[Measurements, Measurements]:
+    """(train, test) rows of ``meas``: each session × target group split in the same proportion.
+
+    Every group gives ``round(test_fraction · group size)`` rows to the test part, drawn by one
+    ``numpy.random.default_rng(seed)`` (groups in order of first appearance), so the same seed
+    gives the same split. Both parts keep the file's row order.
+    """
+    rng = np.random.default_rng(seed)
+    keys = np.char.add(np.char.add(meas.session.astype(str), "\x00"), meas.target.astype(str))
+    _, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    test = []
+    for g in np.argsort(first):
+        rows = np.flatnonzero(inverse == g)
+        k = int(round(test_fraction * len(rows)))
+        test.append(rng.permutation(rows)[:k])
+    mask = np.zeros(meas.n, dtype=bool)
+    mask[np.concatenate(test)] = True
+    return meas.subset(~mask), meas.subset(mask)
