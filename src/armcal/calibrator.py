@@ -85,6 +85,13 @@ AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well condi
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
 
 
+def _frames_numpy(frames: dict, labels: np.ndarray) -> np.ndarray:
+    """The (4, 4) frame of resolved row ``labels`` when they all name one frame, else the (N, 4, 4) stack."""
+    if len(labels) and all(x == labels[0] for x in labels):
+        return np.asarray(frames[labels[0]], dtype=np.float64)
+    return np.asarray([frames[x] for x in labels], dtype=np.float64).reshape(-1, 4, 4)
+
+
 def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
     """Position RMSE (mm) of a geometric model on a campaign."""
     P, _ = model.pose(meas.q, meas.session, meas.target)
@@ -592,15 +599,19 @@ class Calibrator:
         session's; cache-sized chunks are several times faster than one huge batch."""
         n = len(q)
         model = self._forward()
-        tools = self.geometric_.tool_matrices(target, n)
-        bases = self.geometric_.base_matrices(session, n) if tracker else None
+        geo = self.geometric_
+        if n <= _SMALL_BATCH and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
+            tool = _frames_numpy(geo.tools, geo.resolve_targets(target, n))
+            base = _frames_numpy(geo.bases, geo.resolve_sessions(session, n)) if tracker else None
+            with limit_threads(self.num_threads):
+                pose = model.pose_numpy(q, tool, base)
+            if pose is not None:  # None: not applicable
+                return pose
+        tools = geo.tool_matrices(target, n)
+        bases = geo.base_matrices(session, n) if tracker else None
         qt = torch.as_tensor(q)
         c = _GP_CHUNK if self.method == "gp" else _CHUNK
         with limit_threads(self.num_threads), torch.inference_mode():
-            if n <= _SMALL_BATCH and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
-                T = model.forward_numpy(q, tools.numpy(), None if bases is None else bases.numpy())  # None: not applicable
-                if T is not None:
-                    return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
             parts = [model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]) for i in range(0, n, c)]
         T = (parts[0] if len(parts) == 1 else torch.cat(parts)).numpy()
         return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])

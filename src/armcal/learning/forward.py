@@ -78,32 +78,87 @@ class JointRegion:
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
 
-def _chain_numpy(q: np.ndarray, dh: np.ndarray, links: np.ndarray, convention: str) -> np.ndarray:
-    """(N, 4, 4) ``T_base_flange`` (mm): :func:`~armcal.geometry.kinematics.chain_frames`'s last
-    frame in NumPy float64, the same operations in the same order."""
-    theta = q + dh[:, 3]
-    c, s = np.cos(theta), np.sin(theta)
-    T = np.broadcast_to(np.eye(4), (len(q), 4, 4))
-    for i in range(dh.shape[0]):
-        ci, si = c[:, i, None], s[:, i, None]
-        if convention == "standard":
-            c0, c1 = T[:, :, 0], T[:, :, 1]
-            T = np.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[:, :, 2], T[:, :, 3]], axis=-1) @ links[i]
-        else:
-            A = T @ links[i]
-            a0, a1, a2 = A[:, :, 0], A[:, :, 1], A[:, :, 2]
-            T = np.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[:, :, 3]], axis=-1)
+def _link_parts(dh: np.ndarray, links: np.ndarray, convention: str) -> np.ndarray:
+    """(3, n, 4, 4) ``(A, B, D)`` with link i = ``cos θ_i·A_i + sin θ_i·B_i + D_i`` (θ_i = q_i +
+    the table's offset): the q-dependent factor ``Rz(θ)`` (modified: ``Rz(θ)·Tz(d)``) of each link
+    of :func:`~armcal.geometry.kinematics.link_constants` split into its cos, sin and constant
+    parts and multiplied into the constant part ``C_i`` once (exact: those parts hold only 0, ±1, d)."""
+    n = len(links)
+    cos_part, sin_part, const = np.zeros((n, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 4, 4))
+    cos_part[:, 0, 0] = cos_part[:, 1, 1] = 1.0
+    sin_part[:, 0, 1], sin_part[:, 1, 0] = -1.0, 1.0
+    const[:, 2, 2] = const[:, 3, 3] = 1.0
+    if convention == "standard":  # Rz(θ)·C
+        return np.stack([cos_part @ links, sin_part @ links, const @ links])
+    const[:, 2, 3] = dh[:, 2]  # C·Rz(θ)·Tz(d)
+    return np.stack([links @ cos_part, links @ sin_part, links @ const])
+
+
+def _chain_numpy(q: np.ndarray, theta0: np.ndarray, parts: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``T_base_flange`` (mm) for q (N, n) rad in NumPy float64: the last frame of
+    :func:`~armcal.geometry.kinematics.chain_frames`, with the links of :func:`_link_parts`
+    (the same product, rounded differently: agrees to ~1e-13 mm)."""
+    theta = q + theta0
+    A, B, D = parts
+    L = np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + D  # (N, n, 4, 4)
+    T = L[:, 0]
+    for i in range(1, L.shape[1]):
+        T = T @ L[:, i]
     return T
 
 
-def _mlp_numpy(net: nn.Sequential, x: torch.Tensor) -> np.ndarray:
-    """(N, out) float64 output of an eval-mode ReLU MLP (Linear / ReLU / Dropout layers), each
-    layer called as its module would be, without the module call overhead."""
-    for layer in net:
-        if isinstance(layer, nn.Linear):
-            x = torch.nn.functional.linear(x, layer.weight, layer.bias)
-        elif isinstance(layer, nn.ReLU):
-            x = torch.relu(x)
+class _NumpyPass:
+    """What :meth:`HybridForward.forward_numpy` reads, taken from the module once: NumPy views of
+    its float64 buffers (they share memory, so in-place updates — training steps,
+    ``set_scalers``, ``load_state_dict`` — are seen), the links split by :func:`_link_parts`, and
+    each kept MLP as its ``(weight, bias)`` tensors (called as ``nn.Linear`` calls them: the same
+    kernel, the same float32 numbers as the module)."""
+
+    def __init__(self, fwd: "HybridForward"):
+        dh = fwd.dh.numpy()
+        self.theta0 = dh[:, 3]
+        self.parts = _link_parts(dh, fwd.links.numpy(), fwd.convention)
+        self.center, self.half_width = fwd.center.numpy(), fwd.half_width.numpy()
+        nets = fwd.networks
+        self.use_nets = nets is not None and (fwd.use_position or fwd.use_orientation)
+        if not self.use_nets:
+            return
+        self.pair_i, self.pair_j = nets._pair_i.numpy(), nets._pair_j.numpy()
+        self.x_mean, self.x_std = nets.x_mean.numpy(), nets.x_std.numpy()
+        self.net_dtype = _NUMPY_DTYPES[fwd.net_dtype]
+        self.position = _linear_layers(nets.position.net) if fwd.use_position else None
+        self.p_mean, self.p_std = nets.p_mean.numpy(), nets.p_std.numpy()
+        self.orientation = _linear_layers(nets.orientation.net) if fwd.use_orientation else None
+        if fwd.use_orientation:
+            self.R0, self.S = nets.orientation.R0.numpy(), nets.orientation.S.numpy()
+
+    def features(self, q: np.ndarray) -> torch.Tensor:
+        """(N, n_features) standardised encoding in the net dtype:
+        :meth:`~armcal.learning.networks.ResidualNetworks.standardise`'s operations in its order."""
+        n, m = q.shape[0], 2 * q.shape[1]
+        enc = np.empty((n, m + len(self.pair_i)))
+        sc = enc[:, :m]
+        np.sin(q, out=sc[:, 0::2])
+        np.cos(q, out=sc[:, 1::2])
+        np.multiply(sc[:, self.pair_i], sc[:, self.pair_j], out=enc[:, m:])
+        np.subtract(enc, self.x_mean, out=enc)
+        np.divide(enc, self.x_std, out=enc)
+        return torch.from_numpy(enc.astype(self.net_dtype))
+
+
+def _linear_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """``(weight, bias)`` of each ``nn.Linear`` of an eval-mode ReLU MLP (Linear / ReLU / Dropout
+    layers, ReLU after every Linear but the last), detached views of the parameters."""
+    return [(layer.weight.detach(), layer.bias.detach()) for layer in net if isinstance(layer, nn.Linear)]
+
+
+def _mlp_numpy(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> np.ndarray:
+    """(N, out) float64 output of the MLP of :func:`_linear_layers` (call under inference mode)."""
+    last = len(layers) - 1
+    for k, (weight, bias) in enumerate(layers):
+        x = torch.nn.functional.linear(x, weight, bias)
+        if k < last:
+            x.relu_()
     return x.numpy().astype(np.float64)
 
 
@@ -121,6 +176,8 @@ class HybridForward(nn.Module):
     ``forward`` takes q (N, n) float64 rad, ``tool`` (N, 4, 4) or (4, 4) ``T_flange_target`` and
     optionally ``base`` (N, 4, 4) or (4, 4) ``T_meas_base`` (mm); returns (N, 4, 4) float64.
     """
+
+    __jit_ignored_attributes__ = ["_numpy_pass"]  # forward_numpy's arrays (a plain Python object), built on first use
 
     def __init__(self, robot, joints=None, networks: ResidualNetworks | None = None, kept: dict | None = None, region: JointRegion | None = None):
         super().__init__()
@@ -142,45 +199,62 @@ class HybridForward(nn.Module):
         self.register_buffer("half_width", torch.as_tensor(half, dtype=torch.float64))
         self.fade_rad = math.radians(FADE_DEG)
 
+    def __getstate__(self):  # copies (copy.deepcopy, pickle) rebuild forward_numpy's views of their own tensors
+        state = super().__getstate__()
+        state.pop("_numpy_pass", None)
+        return state
+
     @torch.jit.unused
     def forward_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None) -> np.ndarray | None:
         """:meth:`forward` for a few poses with NumPy float64 around the same torch MLP calls
-        (per-op overhead, not arithmetic, dominates one pose: ~5× faster). The same maths in the
-        same order; agrees with :meth:`forward` to ~1e-12 mm (tests/test_networks.py).
+        (per-op overhead, not arithmetic, dominates one pose: several times faster). The same
+        maths; agrees with :meth:`forward` to ~1e-12 mm (tests/test_networks.py).
 
         Returns None where it does not apply — no skeleton, a joint-error model, networks in
         training mode, or a pose outside the trained region (faded corrections) — and the
         caller runs :meth:`forward`. Shapes as :meth:`forward`, as arrays (mm, rad).
         """
+        pose = self.pose_numpy(q, tool, base)
+        if pose is None:
+            return None
+        out = np.zeros((len(q), 4, 4))
+        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = pose[1], pose[0], 1.0
+        return out
+
+    @torch.jit.unused
+    def pose_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`forward_numpy` as ``(P (N, 3) mm, R (N, 3, 3))``, C-contiguous float64 (None
+        where it does not apply). ``tool`` and ``base`` are (N, 4, 4) or (4, 4)."""
         nets = self.networks
         if not self.skeleton or self.joint_errors is not None or (nets is not None and nets.training):
             return None
-        use_nets = nets is not None and (self.use_position or self.use_orientation)
-        if use_nets and self.use_region:
-            d = np.remainder(q - self._np("center") + math.pi, 2 * math.pi) - math.pi
-            if np.any(np.abs(d) > self._np("half_width")):  # outside: the corrections fade (torch path)
+        fast = self.__dict__.get("_numpy_pass")
+        if fast is None:
+            fast = self._numpy_pass = _NumpyPass(self)
+        if fast.use_nets and self.use_region:
+            d = np.remainder(q - fast.center + math.pi, 2 * math.pi) - math.pi
+            if (np.abs(d) > fast.half_width).any():  # outside: the corrections fade (torch path)
                 return None
-        T = _chain_numpy(q, self._np("dh"), self._np("links"), self.convention) @ tool
+        T = _chain_numpy(q, fast.theta0, fast.parts) @ tool
         P, R = T[:, :3, 3], T[:, :3, :3]
-        if use_nets:
-            sc = np.stack([np.sin(q), np.cos(q)], axis=-1).reshape(len(q), -1)
-            enc = np.concatenate([sc, sc[:, nets._pair_i.numpy()] * sc[:, nets._pair_j.numpy()]], axis=-1)
-            x = torch.from_numpy(((enc - nets.x_mean.numpy()) / nets.x_std.numpy()).astype(_NUMPY_DTYPES[self.net_dtype]))
+        if fast.use_nets:
+            x = fast.features(q)
             with torch.inference_mode():
-                if self.use_position:
-                    P = P + (nets.p_mean.numpy() + nets.p_std.numpy() * _mlp_numpy(nets.position.net, x))
-                if self.use_orientation:
-                    M = nets.orientation.R0.numpy() + nets.orientation.S.numpy() * _mlp_numpy(nets.orientation.net, x).reshape(-1, 3, 3)
+                if fast.position is not None:
+                    P = P + (fast.p_mean + fast.p_std * _mlp_numpy(fast.position, x))
+                if fast.orientation is not None:
+                    M = fast.R0 + fast.S * _mlp_numpy(fast.orientation, x).reshape(-1, 3, 3)
                     U, _, Vh = np.linalg.svd(M)  # special_procrustes
-                    U[..., :, 2] *= np.where(np.linalg.det(U @ Vh) < 0, -1.0, 1.0)[:, None]
-                    R = (U @ Vh) @ R
-        out = np.zeros((len(q), 4, 4))
-        out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, P, 1.0
-        return out if base is None else base @ out
-
-    @torch.jit.unused
-    def _np(self, name: str) -> np.ndarray:
-        return getattr(self, name).numpy()
+                    dR = U @ Vh
+                    flip = np.linalg.det(dR) < 0
+                    if flip.any():
+                        U[flip, :, 2] *= -1.0
+                        dR = U @ Vh
+                    R = dR @ R
+        if base is not None:
+            Rb = base[..., :3, :3]
+            P, R = (Rb @ P[..., None])[..., 0] + base[..., :3, 3], Rb @ R
+        return np.ascontiguousarray(P), np.ascontiguousarray(R)
 
     def skeleton_pose(self, q: torch.Tensor, tool: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(P_t (N, 3) mm, R_t (N, 3, 3))`` of the skeleton, robot base frame."""
