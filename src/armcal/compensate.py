@@ -78,6 +78,7 @@ from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET
 from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
 from armcal._threads import limit_threads
+from armcal.geometry.analytic_ik import N_SOLUTIONS, AnalyticArm, analytic_ik, fit_structure
 from armcal.geometry.ik import geometric_jacobian, model_jacobian, skeleton_jacobian, solve_poses
 from armcal.geometry.kinematics import chain_frames, forward_kinematics, link_constants
 from armcal.geometry.rotations import rotation_error
@@ -121,6 +122,7 @@ JACOBIANS = ("auto", "model", "skeleton")
 _LIMIT_TOL = 1e-9  # rad
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
 _IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
+_ANALYTIC_EDGE = 1e-2  # how far past ±1 a cosine of the closed form of an identified skeleton may lie: its workspace is a little wider or narrower than the ideal one; the polish decides
 _CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 
 
@@ -820,11 +822,66 @@ def _seed_table(robot, family, orientation: bool, seed: int) -> _SeedTable:
 
 @dataclass
 class _Jobs:
-    """IK jobs of :func:`_configured_ik`: one (row, full configuration) pair each."""
+    """IK jobs of :func:`_configured_ik`: one (row, full configuration) pair each, and what the
+    search found for each so far."""
 
     rows: np.ndarray  # (J,) row of each job
     config: np.ndarray  # (J, 3) the job's full configuration (±1 flags)
-    starts: np.ndarray  # (J, S, 6) its seeds (rad)
+    found: np.ndarray  # (J, 6) the in-limit solution nearest to home (rad; NaN: none yet)
+    outside: np.ndarray  # (J,) the configuration's solution exists, but not inside the limits
+    closest: np.ndarray  # (J,) smallest position error of any attempt (mm)
+
+    @classmethod
+    def of(cls, requested: np.ndarray) -> "_Jobs":
+        """Every (row, full configuration) job of the requested flags (N, 3) (0 = free)."""
+        rows, configs = [], []
+        for i, req in enumerate(requested):
+            for c in _full_configurations(req):
+                rows.append(i)
+                configs.append(c)
+        rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
+        j = len(rows)
+        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf))
+
+    def done(self, family) -> np.ndarray:
+        """(J,) jobs that need no more starts: solved, or (with named flags) known to lie outside the limits."""
+        return np.isfinite(self.found[:, 0]) | (self.outside if family is not None else False)
+
+    def take(self, a: _IKAttempts, jobs: np.ndarray, robot, family, home: np.ndarray, landed: bool = False) -> None:
+        """Keep the attempts ``a`` of the jobs ``jobs[a.rows]``: a converged solution in the job's
+        configuration, moved by turns of 2π into the limits nearest to home, where it is nearer
+        to home than the one kept; mark the jobs whose solution lies only outside the limits.
+        With ``landed`` (named flags only) a solution counts for the job of its row whose
+        configuration it landed in, whichever job it was started for."""
+        lim = robot.limits()
+        jf = jobs[a.rows]
+        ref = home[self.rows[jf]]
+        qk = _wrap_into_limits(a.q, lim, ref)
+        inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
+        np.minimum.at(self.closest, jf, a.position_mm)
+        if family is None:
+            same = np.ones(len(jf), dtype=bool)
+        else:
+            flags = configuration_flags(qk, robot, family)
+            if landed:
+                jf, same = self._job_of(self.rows[jf], flags)
+            else:
+                same = np.all(flags == self.config[jf], axis=1)
+        good = a.converged & same
+        for j in np.flatnonzero(good & inside):
+            if not np.isfinite(self.found[jf[j]]).all() or np.linalg.norm(qk[j] - ref[j]) < np.linalg.norm(self.found[jf[j]] - ref[j]):
+                self.found[jf[j]] = qk[j]
+        self.outside[jf[good & ~inside]] = True
+
+    def _job_of(self, rows: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(job of each (row, flags) pair — 0 where there is none —, whether there is one)."""
+        key = lambda r, f: r * 27 + ((f.astype(np.int64) + 1) * np.array([9, 3, 1])).sum(-1)  # noqa: E731
+        codes = key(self.rows, self.config)
+        order = np.argsort(codes, kind="stable")
+        want = key(rows, flags)
+        pos = np.clip(np.searchsorted(codes[order], want), 0, len(codes) - 1)
+        job = order[pos]
+        return np.where(codes[job] == want, job, 0), codes[job] == want
 
 
 def _full_configurations(requested: np.ndarray) -> np.ndarray:
@@ -833,25 +890,18 @@ def _full_configurations(requested: np.ndarray) -> np.ndarray:
     return np.array([[a, b, c] for a in opts[0] for b in opts[1] for c in opts[2]], dtype=np.int8)
 
 
-def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: CompensationSettings) -> _Jobs:
-    """Every (row, full configuration) job with its seeds: the ``ik_seeds`` table poses nearest
+def _job_seeds(robot, family, T_flange, rows, configs, home, orientation: bool, s: CompensationSettings) -> np.ndarray:
+    """(J, S, 6) the seeds of the jobs ``(rows, configs)``: the ``ik_seeds`` table poses nearest
     to the row's desired flange pose among the table's joints *of that configuration*; for
     position-only rows the home pose first (the position solve then moves the arm least from it)."""
     n_seeds = int(s.ik_seeds) if _is_count(s.ik_seeds) else None
-    table = _seed_table(robot, family, orientation, s.seed)
-    q_tab = table.q
-    feat = _pose_features(T_flange, orientation, table.length)
-    rows, configs = [], []
-    for i, req in enumerate(requested):
-        for c in _full_configurations(req):
-            rows.append(i)
-            configs.append(c)
-    rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
     home_w = _wrap_into_limits(home[rows], robot.limits(), home[rows])
     if n_seeds is None:  # the given (S, 6) seeds for every job
         given = np.asarray(s.ik_seeds, dtype=np.float64)
         starts = np.broadcast_to(given[None], (len(rows), *given.shape)).copy()
     else:
+        table = _seed_table(robot, family, orientation, s.seed)
+        feat = _pose_features(T_flange, orientation, table.length)
         starts = np.zeros((len(rows), n_seeds, 6))
         for c in np.unique(configs, axis=0):
             sel = np.flatnonzero(np.all(configs == c, axis=1))
@@ -859,16 +909,116 @@ def _ik_jobs(robot, family, T_flange, requested, home, orientation: bool, s: Com
             k = min(n_seeds, pool.size)
             _, idx = tree.query(feat[rows[sel]], k=k)
             idx = np.asarray(idx).reshape(sel.size, k)
-            starts[sel] = q_tab[pool[idx[:, np.arange(n_seeds) % k]]]
+            starts[sel] = table.q[pool[idx[:, np.arange(n_seeds) % k]]]
     if not orientation:
         starts = np.concatenate([home_w[:, None, :], starts], axis=1)
-    return _Jobs(rows, configs, starts)
+    return starts
+
+
+_ANALYTIC_ARMS: dict = {}  # skeleton key → AnalyticArm or None; a few models per process at most
+
+
+def _analytic_arm(robot) -> AnalyticArm | None:
+    """The closed-form structure of this skeleton (:func:`armcal.geometry.analytic_ik.fit_structure`),
+    looked up once per DH table and convention."""
+    dh = robot.dh_table().numpy()
+    key = (dh.tobytes(), dh.shape, robot.convention)
+    if key not in _ANALYTIC_ARMS:
+        if len(_ANALYTIC_ARMS) >= _SEED_TABLES_MAX:
+            _ANALYTIC_ARMS.pop(next(iter(_ANALYTIC_ARMS)))
+        _ANALYTIC_ARMS[key] = fit_structure(dh, robot.convention)
+    return _ANALYTIC_ARMS[key]
+
+
+def _ik_pairs(robot, T_t, tool_t, starts, jf, kf, orientation: bool, s: CompensationSettings) -> _IKAttempts:
+    """:func:`_solve_ik_pairs` at the tolerances of a start of the model's solve."""
+    return _solve_ik_pairs(robot, T_t, tool_t, starts, jf, kf, orientation=orientation, max_iterations=100,
+                           tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG, orientation_weight=float(s.orientation_weight))
+
+
+def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs: _Jobs, home: np.ndarray, s: CompensationSettings) -> np.ndarray:
+    """Solve the jobs in closed form; returns the jobs left for the numerical search.
+
+    The eight solutions of the skeleton's nearest ideal structure for every row, each moved by
+    turns of 2π into the limits nearest to home, are the candidates of the jobs whose
+    configuration their flags match. The candidate nearest to home of each row is polished first
+    by damped least squares on the skeleton itself (no step where the skeleton is the ideal
+    structure: the closed form already meets the tolerance); where it does not land inside the
+    limits, or lands farther from home than another candidate starts, those are polished too. A
+    polished solution counts for the configuration it lands in. A configuration with no
+    closed-form solution has none.
+
+    Rows where the ideal structure is only just out of reach (a cosine within ``_ANALYTIC_EDGE``
+    past ±1, clipped: the skeleton's workspace there is a little wider) or where no candidate
+    lands inside the limits send their open jobs to the numerical search, as before: next to
+    the workspace edge and the shoulder singularity the ideal structure's solutions can lie far
+    from the skeleton's, and the refusals (``unreachable``, ``joint_limits``) then read as they did.
+    """
+    lim = robot.limits()
+    q8, ok8 = analytic_ik(arm, T_flange, edge=0.0 if arm.exact else _ANALYTIC_EDGE)  # (n, 8, 6) rad
+    n, J = len(T_flange), len(jobs.rows)
+    hard = np.zeros(n, dtype=bool)
+    if not arm.exact:
+        hard = np.any(ok8 & ~analytic_ik(arm, T_flange, edge=0.0)[1], axis=1)
+    ref = np.repeat(home, N_SOLUTIONS, axis=0)
+    qw = _wrap_into_limits(np.nan_to_num(q8).reshape(-1, 6), lim, ref).reshape(q8.shape)
+    inside = np.all((qw >= lim[:, 0] - _LIMIT_TOL) & (qw <= lim[:, 1] + _LIMIT_TOL), axis=-1)
+    match = ok8[jobs.rows] & np.all(configuration_flags(qw, robot, family)[jobs.rows] == jobs.config[:, None, :], axis=-1)  # (J, 8)
+    has = match.any(axis=1)
+    branch = np.argmax(match, axis=1)  # the job's candidate (one branch per configuration)
+    starts = qw[jobs.rows]  # (J, 8, 6)
+    dist = np.where(has & inside[jobs.rows, branch], np.linalg.norm(starts[np.arange(J), branch] - home[jobs.rows], axis=1), np.inf)
+    first = np.full(n, -1)
+    for j in np.argsort(dist, kind="stable"):
+        if np.isfinite(dist[j]) and first[jobs.rows[j]] < 0:
+            first[jobs.rows[j]] = j
+    polished = np.zeros(J, dtype=bool)
+    solved = np.zeros(n, dtype=bool)
+    for k in range(2):
+        if k == 0:  # the nearest candidate of each row; every candidate of the hard rows
+            todo = np.flatnonzero(has & hard[jobs.rows])
+            todo = np.union1d(first[(first >= 0) & ~hard], todo).astype(np.int64)
+        else:  # the other candidates of rows whose first did not land inside the limits, or landed
+            # farther from home than they start (next to a singularity the polish can move far)
+            best = np.full(n, np.inf)
+            got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
+            np.minimum.at(best, jobs.rows[got], np.linalg.norm(jobs.found[got] - home[jobs.rows[got]], axis=1))
+            todo = np.flatnonzero(has & ~polished & (dist < best[jobs.rows]))
+        if todo.size:
+            jobs.take(_ik_pairs(robot, T_t, tool_t, starts, todo, branch[todo], True, s), np.arange(J), robot, family, home, landed=True)
+            polished[todo] = True
+        solved[jobs.rows[np.isfinite(jobs.found[:, 0])]] = True
+    return np.flatnonzero(~solved[jobs.rows] & ~jobs.done(family))
+
+
+def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.ndarray, home, orientation: bool, s: CompensationSettings) -> int:
+    """Solve the jobs ``todo`` numerically from their seeds (:func:`_job_seeds`): one seed at a
+    time while many jobs are left, then all remaining seeds of the few left at once; a job stops
+    at its first solution in its configuration (or, with named flags, one outside the limits).
+    Returns the number of seeds per job."""
+    starts = _job_seeds(robot, family, T_flange, jobs.rows[todo], jobs.config[todo], home, orientation, s)
+    T_s, tool_s = T_t[torch.as_tensor(todo)], tool_t[torch.as_tensor(todo)]
+    S = starts.shape[1]
+    left, k = np.arange(todo.size), 0  # indices into todo
+    while left.size and k < S:
+        ks = list(range(k, S)) if left.size * (S - k) <= _BATCH_SEEDS else [k]
+        k += len(ks)
+        jf, kf = np.repeat(left, len(ks)), np.tile(np.asarray(ks), left.size)
+        jobs.take(_ik_pairs(robot, T_s, tool_s, starts, jf, kf, orientation, s), todo, robot, family, home)
+        left = left[~jobs.done(family)[todo[left]]]
+    return S
 
 
 def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, home, s: CompensationSettings):
     """Joints of the geometric (skeleton) model for each desired pose in the requested
     configuration, nearest to ``home`` (each joint moved by turns of 2π into its limits, nearest
     to home).
+
+    A skeleton that fits a closed-form structure (:func:`armcal.geometry.analytic_ik.fit_structure`:
+    the spherical-wrist and UR arms) with named configuration flags is solved in closed form and
+    polished on the skeleton (:func:`_analytic_jobs`); the jobs that leaves open (no solution of
+    the configuration found), position-only rows and every other arm take the numerical path
+    (:func:`_numerical_jobs`).
 
     Args:
         robot: the model's skeleton; family: its configuration family (None: any solution).
@@ -880,7 +1030,6 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
         limits, else ``unreachable``) and a reason fragment.
     """
     n = len(T_des)
-    lim = robot.limits()
     home = np.broadcast_to(np.asarray(home, dtype=np.float64), (n, 6))
     if family is None:  # no named flags: the nearest in-limit solution of the plain geometric IK
         requested = np.zeros((n, 3), dtype=np.int8)
@@ -890,45 +1039,25 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     T_flange = Tn @ np.linalg.inv(tools.numpy())
     if not orientation:
         T_flange[:, :3, 3] = Tn[:, :3, 3]
-    jobs = _ik_jobs(robot, family, T_flange, requested, home, orientation, s)
+    jobs = _Jobs.of(requested)
     T_t, tool_t = torch.as_tensor(Tn[jobs.rows]), tools[torch.as_tensor(jobs.rows)]
-    J, S = jobs.starts.shape[:2]
-    found = np.full((J, 6), np.nan)
-    in_config_outside = np.zeros(J, dtype=bool)  # the configuration's solution exists, but not inside the limits
-    closest = np.full(J, np.inf)
-    todo, k = np.arange(J), 0
-    while todo.size and k < S:
-        ks = list(range(k, S)) if todo.size * (S - k) <= _BATCH_SEEDS else [k]
-        k += len(ks)
-        jf, kf = np.repeat(todo, len(ks)), np.tile(np.asarray(ks), todo.size)
-        a = _solve_ik_pairs(robot, T_t, tool_t, jobs.starts, jf, kf, orientation=orientation, max_iterations=100,
-                            tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG, orientation_weight=float(s.orientation_weight))
-        ref = home[jobs.rows[jf]]
-        qk = _wrap_into_limits(a.q, lim, ref)
-        inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
-        same = np.ones(len(jf), dtype=bool) if family is None else np.all(configuration_flags(qk, robot, family) == jobs.config[jf], axis=1)
-        np.minimum.at(closest, jf, a.position_mm)
-        good = a.converged & same
-        for j in np.flatnonzero(good & inside):
-            if not np.isfinite(found[jf[j]]).all() or np.linalg.norm(qk[j] - ref[j]) < np.linalg.norm(found[jf[j]] - ref[j]):
-                found[jf[j]] = qk[j]
-        in_config_outside[jf[good & ~inside]] = True
-        done = np.isfinite(found[:, 0]) | (in_config_outside if family is not None else False)
-        todo = todo[~done[todo]]
+    arm = _analytic_arm(robot) if orientation and family is not None else None
+    todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
+    S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size else 0
     q = np.full((n, 6), np.nan)
-    dist = np.where(np.isfinite(found[:, 0]), np.linalg.norm(np.nan_to_num(found) - home[jobs.rows], axis=1), np.inf)
+    dist = np.where(np.isfinite(jobs.found[:, 0]), np.linalg.norm(np.nan_to_num(jobs.found) - home[jobs.rows], axis=1), np.inf)
     for j in np.argsort(dist):
         if np.isfinite(dist[j]) and not np.isfinite(q[jobs.rows[j], 0]):
-            q[jobs.rows[j]] = found[j]
+            q[jobs.rows[j]] = jobs.found[j]
     status = np.full(n, Status.OK.value, dtype=object)
     text = np.full(n, "", dtype=object)
     for i in np.flatnonzero(~np.isfinite(q[:, 0])):
         mine = jobs.rows == i
-        if in_config_outside[mine].any():
+        if jobs.outside[mine].any():
             status[i], text[i] = Status.JOINT_LIMITS.value, "the pose's joint solution in the requested configuration lies outside the joint limits"
         else:
             status[i] = Status.UNREACHABLE.value
-            text[i] = f"the geometric IK found no joints in the requested configuration from {S} seeds (closest {closest[mine].min():.3g} mm)"
+            text[i] = f"the geometric IK found no joints in the requested configuration from {S} seeds (closest {jobs.closest[mine].min():.3g} mm)"
     return q, status, text
 
 
