@@ -28,16 +28,26 @@ from armcal.geometry.kinematics import chain_frames, link_constants
 from armcal.geometry.rotations import make_pose, so3_exp, so3_log
 from armcal.learning.networks import ResidualNetworks
 
-__all__ = ["FADE_DEG", "JointRegion", "fade_weight", "HybridForward"]
+__all__ = ["FADE_DEG", "JointRegion", "region_distance", "fade_weight", "link_parts", "chain_end", "HybridForward"]
 
+FEW_POSES = 16  # up to this many poses per call, per-op overhead (not arithmetic) sets the speed: chain_end, forward_numpy
 FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
+
+
+def region_distance(q: torch.Tensor, center: torch.Tensor, half_width: torch.Tensor) -> torch.Tensor:
+    """(N,) how far (rad) the worst joint of each pose lies outside the joint region (per joint
+    an arc ``center ± half_width``, rad); 0 inside. Differentiable, TorchScript-able."""
+    d = torch.remainder(q - center + math.pi, 2 * math.pi) - math.pi  # wrapped to [-π, π)
+    return torch.relu(d.abs() - half_width).amax(dim=-1)
 
 
 def fade_weight(q: torch.Tensor, center: torch.Tensor, half_width: torch.Tensor, fade_rad: float) -> torch.Tensor:
     """(N,) 1 inside the joint region (per joint an arc ``center ± half_width``, rad), falling
     linearly to 0 at ``fade_rad`` outside it (the worst joint counts); differentiable, TorchScript-able."""
-    d = torch.remainder(q - center + math.pi, 2 * math.pi) - math.pi  # wrapped to [-π, π)
-    outside = torch.relu(d.abs() - half_width).amax(dim=-1)
+    return _fade_of(region_distance(q, center, half_width), fade_rad)
+
+
+def _fade_of(outside: torch.Tensor, fade_rad: float) -> torch.Tensor:
     return torch.clamp(1.0 - outside / fade_rad, 0.0, 1.0)
 
 
@@ -78,26 +88,39 @@ class JointRegion:
 _NUMPY_DTYPES = {torch.float32: np.float32, torch.float64: np.float64}
 
 
-def _link_parts(dh: np.ndarray, links: np.ndarray, convention: str) -> np.ndarray:
+def link_parts(dh: torch.Tensor, links: torch.Tensor, convention: str) -> torch.Tensor:
     """(3, n, 4, 4) ``(A, B, D)`` with link i = ``cos θ_i·A_i + sin θ_i·B_i + D_i`` (θ_i = q_i +
-    the table's offset): the q-dependent factor ``Rz(θ)`` (modified: ``Rz(θ)·Tz(d)``) of each link
-    of :func:`~armcal.geometry.kinematics.link_constants` split into its cos, sin and constant
-    parts and multiplied into the constant part ``C_i`` once (exact: those parts hold only 0, ±1, d)."""
-    n = len(links)
-    cos_part, sin_part, const = np.zeros((n, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 4, 4))
-    cos_part[:, 0, 0] = cos_part[:, 1, 1] = 1.0
+    ``dh[i, 3]``), float64 like ``links``: the q-dependent factor ``Rz(θ)`` (modified:
+    ``Rz(θ)·Tz(d)``) of each DH link split into its cos, sin and constant parts and multiplied
+    into the constant part ``C_i`` = :func:`~armcal.geometry.kinematics.link_constants` once
+    (exact: those parts hold only 0, ±1 and d). :func:`chain_end` takes them."""
+    n = links.shape[0]
+    cos_part = torch.zeros(n, 4, 4, dtype=links.dtype)
+    sin_part, const = torch.zeros_like(cos_part), torch.zeros_like(cos_part)
+    cos_part[:, 0, 0], cos_part[:, 1, 1] = 1.0, 1.0
     sin_part[:, 0, 1], sin_part[:, 1, 0] = -1.0, 1.0
-    const[:, 2, 2] = const[:, 3, 3] = 1.0
+    const[:, 2, 2], const[:, 3, 3] = 1.0, 1.0
     if convention == "standard":  # Rz(θ)·C
-        return np.stack([cos_part @ links, sin_part @ links, const @ links])
+        return torch.stack([cos_part @ links, sin_part @ links, const @ links])
     const[:, 2, 3] = dh[:, 2]  # C·Rz(θ)·Tz(d)
-    return np.stack([links @ cos_part, links @ sin_part, links @ const])
+    return torch.stack([links @ cos_part, links @ sin_part, links @ const])
+
+
+def chain_end(q: torch.Tensor, theta0: torch.Tensor, parts: torch.Tensor) -> torch.Tensor:
+    """(N, 4, 4) ``T_base_flange`` (mm) for q (N, n) rad: the last frame of
+    :func:`~armcal.geometry.kinematics.chain_frames` (agrees to ~1e-13 mm, tests/test_forward.py)
+    with the links of :func:`link_parts` — all links in three broadcast operations, then one 4×4
+    product per joint: a third of the operations, which is what one pose costs (TorchScript)."""
+    theta = q + theta0
+    L = torch.cos(theta)[:, :, None, None] * parts[0] + torch.sin(theta)[:, :, None, None] * parts[1] + parts[2]
+    T = L[:, 0]
+    for i in range(1, L.shape[1]):
+        T = torch.bmm(T, L[:, i])  # bmm, not @: no broadcasting work
+    return T
 
 
 def _chain_numpy(q: np.ndarray, theta0: np.ndarray, parts: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) ``T_base_flange`` (mm) for q (N, n) rad in NumPy float64: the last frame of
-    :func:`~armcal.geometry.kinematics.chain_frames`, with the links of :func:`_link_parts`
-    (the same product, rounded differently: agrees to ~1e-13 mm)."""
+    """:func:`chain_end` in NumPy float64, the same operations in the same order."""
     theta = q + theta0
     A, B, D = parts
     L = np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + D  # (N, n, 4, 4)
@@ -115,9 +138,7 @@ class _NumpyPass:
     kernel, the same float32 numbers as the module)."""
 
     def __init__(self, fwd: "HybridForward"):
-        dh = fwd.dh.numpy()
-        self.theta0 = dh[:, 3]
-        self.parts = _link_parts(dh, fwd.links.numpy(), fwd.convention)
+        self.theta0, self.parts = fwd.theta0.numpy(), fwd.link_parts.numpy()
         self.center, self.half_width = fwd.center.numpy(), fwd.half_width.numpy()
         nets = fwd.networks
         self.use_nets = nets is not None and (fwd.use_position or fwd.use_orientation)
@@ -187,6 +208,8 @@ class HybridForward(nn.Module):
         self.convention = robot.convention if robot is not None else "standard"
         self.register_buffer("dh", dh)
         self.register_buffer("links", link_constants(dh, self.convention))
+        self.register_buffer("theta0", dh[:, 3].clone(), persistent=False)
+        self.register_buffer("link_parts", link_parts(dh, self.links, self.convention), persistent=False)
         self.joint_errors = joints.module() if joints is not None and robot is not None else None
         self.networks = networks
         self.use_position = networks is not None and kept.get("position") == "network"
@@ -198,6 +221,7 @@ class HybridForward(nn.Module):
         self.register_buffer("center", torch.as_tensor(center, dtype=torch.float64))
         self.register_buffer("half_width", torch.as_tensor(half, dtype=torch.float64))
         self.fade_rad = math.radians(FADE_DEG)
+        self.few_poses = FEW_POSES
 
     def __getstate__(self):  # copies (copy.deepcopy, pickle) rebuild forward_numpy's views of their own tensors
         state = super().__getstate__()
@@ -263,20 +287,34 @@ class HybridForward(nn.Module):
             return torch.zeros(n, 3, dtype=q.dtype, device=q.device), torch.eye(3, dtype=q.dtype, device=q.device).expand(n, 3, 3)
         joints = self.joint_errors
         qe = joints(q) if joints is not None else q
-        T = chain_frames(qe, self.dh, self.links, self.convention)[-1] @ tool
+        if q.shape[0] <= self.few_poses:  # per-op overhead dominates: a third of the operations
+            T = chain_end(qe, self.theta0, self.link_parts) @ tool
+        else:  # memory traffic dominates: one (N·4, 4)×(4, 4) product per joint, twice as fast
+            T = chain_frames(qe, self.dh, self.links, self.convention)[-1] @ tool
         return T[:, :3, 3], T[:, :3, :3]
+
+    def fade(self, q: torch.Tensor) -> torch.Tensor | None:
+        """(N,) :func:`fade_weight` of the trained region, or None where every pose lies inside
+        it (the weight would be 1 everywhere: the corrections apply as they are, fewer operations)."""
+        if not self.use_region:
+            return None
+        outside = region_distance(q, self.center, self.half_width)
+        if not bool((outside > 0.0).any()):
+            return None
+        return _fade_of(outside, self.fade_rad)
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P, R = self.skeleton_pose(q, tool)
         nets = self.networks
         if nets is not None and (self.use_position or self.use_orientation):
             x = nets.standardise(q).to(self.net_dtype)
-            w = fade_weight(q, self.center, self.half_width, self.fade_rad) if self.use_region else torch.ones_like(q[:, 0])
+            w = self.fade(q)
             if self.use_position:
-                P = P + nets.position_from_features(x) * w[:, None]
+                dP = nets.position_from_features(x)
+                P = P + (dP if w is None else dP * w[:, None])
             if self.use_orientation:
                 dR = nets.orientation_from_features(x)
-                if bool((w < 1.0).any()):
+                if w is not None:
                     dR = so3_exp(so3_log(dR) * w[:, None])
                 R = dR @ R
         T = make_pose(R, P)
