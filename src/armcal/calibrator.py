@@ -62,7 +62,7 @@ from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS", "NoUncertaintyError"]
 
-_CHUNK = 16384
+_CHUNK = 4096  # poses per forward call: the float64 encoding (3 MB) stays in cache; 16384 was ~20 % slower on 1 and 2 threads
 _GP_CHUNK = 2048  # the gp method's prediction holds a (chunk × training poses) kernel: ~50 MB at 3,000 poses
 UNCERTAINTY_MAX_POSES = 500
 """The uncertainty model of a non-gp method is fitted on at most this many (seeded, random) honest
@@ -611,10 +611,12 @@ class Calibrator:
         bases = geo.base_matrices(session, n) if tracker else None
         qt = torch.as_tensor(q)
         c = _GP_CHUNK if self.method == "gp" else _CHUNK
+        P, R = np.empty((n, 3)), np.empty((n, 3, 3))
         with limit_threads(self.num_threads), torch.inference_mode():
-            parts = [model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]) for i in range(0, n, c)]
-        T = (parts[0] if len(parts) == 1 else torch.cat(parts)).numpy()
-        return np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
+            for i in range(0, n, c):
+                T = model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]).numpy()
+                P[i : i + c], R[i : i + c] = T[:, :3, 3], T[:, :3, :3]
+        return P, R
 
     def predict_base(self, q, target=None) -> tuple[np.ndarray, np.ndarray]:
         """Predicted target pose in the robot base frame: (P (N, 3) mm, R (N, 3, 3))."""
