@@ -122,7 +122,6 @@ JACOBIANS = ("auto", "model", "skeleton")
 _LIMIT_TOL = 1e-9  # rad
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
 _IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
-_ANALYTIC_EDGE = 1e-2  # how far past ±1 a cosine of the closed form of an identified skeleton may lie: its workspace is a little wider or narrower than the ideal one; the polish decides
 _CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 
 
@@ -830,6 +829,7 @@ class _Jobs:
     found: np.ndarray  # (J, 6) the in-limit solution nearest to home (rad; NaN: none yet)
     outside: np.ndarray  # (J,) the configuration's solution exists, but not inside the limits
     closest: np.ndarray  # (J,) smallest position error of any attempt (mm)
+    beyond: np.ndarray  # (J,) the closed form has no solution for the row's pose at all
 
     @classmethod
     def of(cls, requested: np.ndarray) -> "_Jobs":
@@ -841,7 +841,7 @@ class _Jobs:
                 configs.append(c)
         rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
         j = len(rows)
-        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf))
+        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool))
 
     def done(self, family) -> np.ndarray:
         """(J,) jobs that need no more starts: solved, or (with named flags) known to lie outside the limits."""
@@ -948,22 +948,24 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     polished solution counts for the configuration it lands in. A configuration with no
     closed-form solution has none.
 
-    Rows where the ideal structure is only just out of reach (a cosine within ``_ANALYTIC_EDGE``
-    past ±1, clipped: the skeleton's workspace there is a little wider) or where no candidate
-    lands inside the limits send their open jobs to the numerical search, as before: next to
-    the workspace edge and the shoulder singularity the ideal structure's solutions can lie far
-    from the skeleton's, and the refusals (``unreachable``, ``joint_limits``) then read as they did.
+    Rows where the ideal structure is only just out of reach (the wrist point within
+    ``AnalyticArm.edge_mm`` outside its workspace: the skeleton's may be a little wider) have all their candidates
+    polished. Rows where no candidate lands inside the limits send their open jobs to the
+    numerical search, as before (next to the workspace edge and the singularities the ideal
+    structure's solutions can lie far from the skeleton's), but for the configurations the
+    closed form has no solution of, clear of the workspace edge and the singularities: those
+    are out of the skeleton's reach (``unreachable``).
     """
     lim = robot.limits()
-    q8, ok8 = analytic_ik(arm, T_flange, edge=0.0 if arm.exact else _ANALYTIC_EDGE)  # (n, 8, 6) rad
+    q8, ok8, edge = analytic_ik(arm, T_flange, edge_mm=arm.edge_mm, return_edge=True)  # (n, 8, 6) rad
     n, J = len(T_flange), len(jobs.rows)
-    hard = np.zeros(n, dtype=bool)
-    if not arm.exact:
-        hard = np.any(ok8 & ~analytic_ik(arm, T_flange, edge=0.0)[1], axis=1)
+    hard = edge.any(axis=1)
     ref = np.repeat(home, N_SOLUTIONS, axis=0)
     qw = _wrap_into_limits(np.nan_to_num(q8).reshape(-1, 6), lim, ref).reshape(q8.shape)
     inside = np.all((qw >= lim[:, 0] - _LIMIT_TOL) & (qw <= lim[:, 1] + _LIMIT_TOL), axis=-1)
-    match = ok8[jobs.rows] & np.all(configuration_flags(qw, robot, family)[jobs.rows] == jobs.config[:, None, :], axis=-1)  # (J, 8)
+    flags = configuration_flags(qw, robot, family)  # (n, 8, 3)
+    match = ok8[jobs.rows] & np.all(flags[jobs.rows] == jobs.config[:, None, :], axis=-1)  # (J, 8)
+    singular = np.any(ok8[..., None] & (flags == 0), axis=(1, 2))  # a candidate on a singularity matches no configuration
     has = match.any(axis=1)
     branch = np.argmax(match, axis=1)  # the job's candidate (one branch per configuration)
     starts = qw[jobs.rows]  # (J, 8, 6)
@@ -988,7 +990,8 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
             jobs.take(_ik_pairs(robot, T_t, tool_t, starts, todo, branch[todo], True, s), np.arange(J), robot, family, home, landed=True)
             polished[todo] = True
         solved[jobs.rows[np.isfinite(jobs.found[:, 0])]] = True
-    return np.flatnonzero(~solved[jobs.rows] & ~jobs.done(family))
+    jobs.beyond[:] = ~has & ~(hard | singular)[jobs.rows]  # no solution of the configuration, clear of the edges: out of reach
+    return np.flatnonzero(~solved[jobs.rows] & ~jobs.done(family) & ~jobs.beyond)
 
 
 def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.ndarray, home, orientation: bool, s: CompensationSettings) -> int:
@@ -1055,6 +1058,9 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
         mine = jobs.rows == i
         if jobs.outside[mine].any():
             status[i], text[i] = Status.JOINT_LIMITS.value, "the pose's joint solution in the requested configuration lies outside the joint limits"
+        elif jobs.beyond[mine].all():
+            status[i] = Status.UNREACHABLE.value
+            text[i] = "the pose is out of the skeleton's reach in the requested configuration (its closed-form IK has no solution there)"
         else:
             status[i] = Status.UNREACHABLE.value
             text[i] = f"the geometric IK found no joints in the requested configuration from {S} seeds (closest {jobs.closest[mine].min():.3g} mm)"

@@ -66,6 +66,13 @@ class AnalyticArm:
     deviation_rad: float
 
     @property
+    def edge_mm(self) -> float:
+        """How far (mm) the skeleton's workspace edge may lie from the ideal structure's: the
+        snapped twists turn the arm's ~reach (rad × mm), the snapped offsets add (six links), × 2."""
+        reach = float(np.sum(np.hypot(self.dh[:, 0], self.dh[:, 2])))
+        return 2.0 * (self.deviation_rad * reach + 6.0 * self.deviation_mm)
+
+    @property
     def exact(self) -> bool:
         """The given table is the ideal structure itself (nothing snapped beyond float noise)."""
         return self.deviation_mm < 1e-9 and self.deviation_rad < 1e-12
@@ -178,34 +185,37 @@ def _reflect(x: np.ndarray) -> np.ndarray:
     return np.where(np.abs(x) > 1.0, np.sign(x) * np.clip(2.0 - np.abs(x), -1.0, 1.0), x)
 
 
-def _acos_pair(c: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(±acos c)`` stacked on a new last axis (..., 2) and whether ``|c| ≤ 1 + edge``
-    (past ±1: :func:`_reflect`)."""
-    ok = np.abs(c) <= 1.0 + edge
+def _acos_pair(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(±acos c)`` stacked on a new last axis (..., 2) (past ±1: :func:`_reflect`) and whether
+    ``|c| ≤ 1`` within float noise."""
     a = np.arccos(_reflect(c))
-    return np.stack([a, -a], axis=-1), ok
+    return np.stack([a, -a], axis=-1), np.abs(c) <= 1.0 + _EDGE
 
 
-def _shoulder(p: np.ndarray, s1: float, lateral: float, edge: float) -> tuple[np.ndarray, np.ndarray]:
+def _shoulder(p: np.ndarray, s1: float, lateral: float, edge_mm: float):
     """The two ``θ1`` (..., 2) that put the point ``p`` (..., 3) at ``lateral`` (mm) along the
-    axis of joint 2 (frame 1's z: ``−s1·(−sin θ1·px + cos θ1·py)``), and whether they exist."""
+    axis of joint 2 (frame 1's z: ``−s1·(−sin θ1·px + cos θ1·py)``); whether they exist with the
+    point up to ``edge_mm`` inside the cylinder ``ρ = |lateral|`` round axis 1, and strictly."""
     rho = np.hypot(p[..., 0], p[..., 1])
-    ok = rho >= abs(lateral) * (1.0 - edge)
+    strict = rho >= abs(lateral) * (1.0 - _EDGE)
     k = np.arcsin(_reflect(s1 * lateral / np.where(rho > 0, rho, 1.0)))
     psi = np.arctan2(p[..., 1], p[..., 0])
-    return np.stack([psi + k, psi + math.pi - k], axis=-1), ok
+    return np.stack([psi + k, psi + math.pi - k], axis=-1), strict | (rho >= abs(lateral) - edge_mm), strict
 
 
-def _two_link(x: np.ndarray, y: np.ndarray, a2: float, link: tuple[float, float], edge: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Planar two-link ``(x, y) = Rz(θ2)·[(a2, 0) + Rz(θ3)·link]`` (mm): ``(θ2, θ3, ok)``, the two
-    elbow solutions on a new last axis (..., 2)."""
+def _two_link(x: np.ndarray, y: np.ndarray, a2: float, link: tuple[float, float], edge_mm: float):
+    """Planar two-link ``(x, y) = Rz(θ2)·[(a2, 0) + Rz(θ3)·link]`` (mm): ``(θ2, θ3, ok, strict)``,
+    the two elbow solutions on a new last axis (..., 2); ``ok``: the point lies within
+    ``edge_mm`` of the annulus the two links reach, ``strict``: inside it."""
     L = math.hypot(*link)
     phi = math.atan2(link[1], link[0])
-    c = (x * x + y * y - a2 * a2 - L * L) / (2.0 * a2 * L)
-    e, ok = _acos_pair(c, edge)  # θ3 + φ
+    r = np.hypot(x, y)
+    e, strict = _acos_pair((r * r - a2 * a2 - L * L) / (2.0 * a2 * L))  # θ3 + φ
+    ok = strict | ((r <= abs(a2) + L + edge_mm) & (r >= abs(abs(a2) - L) - edge_mm))
     theta3 = e - phi
     theta2 = np.arctan2(y, x)[..., None] - np.arctan2(L * np.sin(e), a2 + L * np.cos(e))
-    return theta2, theta3, ok[..., None] & np.ones(2, dtype=bool)
+    two = np.ones(2, dtype=bool)
+    return theta2, theta3, ok[..., None] & two, strict[..., None] & two
 
 
 def _in_frame1(v: np.ndarray, theta1: np.ndarray, dh: np.ndarray, point: bool) -> np.ndarray:
@@ -223,7 +233,7 @@ def _wrist(M: np.ndarray, alpha4: float, alpha5: float) -> tuple[np.ndarray, np.
     """``Rz(θ4)·Rx(α4)·Rz(θ5)·Rx(α5)·Rz(θ6) = M`` (..., 3, 3) with ``α4, α5 = ±π/2``: ``(θ4, θ5, θ6)``,
     the two wrist solutions on a new last axis (..., 2); on the singularity (``sin θ5 = 0``) θ4 = 0."""
     s4, s5 = math.copysign(1.0, alpha4), math.copysign(1.0, alpha5)
-    t5, _ = _acos_pair(-s4 * s5 * M[..., 2, 2], 1.0)  # M[:, 2] = (s5 sθ5 cθ4, s5 sθ5 sθ4, −s4 s5 cθ5)
+    t5, _ = _acos_pair(-s4 * s5 * M[..., 2, 2])  # a direction cosine: never past ±1 but by float noise  # M[:, 2] = (s5 sθ5 cθ4, s5 sθ5 sθ4, −s4 s5 cθ5)
     sin5 = np.sin(t5)
     sgn = np.where(sin5 >= 0, 1.0, -1.0) * s5
     singular = np.abs(sin5) < 1e-12
@@ -233,33 +243,35 @@ def _wrist(M: np.ndarray, alpha4: float, alpha5: float) -> tuple[np.ndarray, np.
     return t4, t5, np.arctan2(X[..., 1, 0], X[..., 0, 0])
 
 
-def _spherical(W: np.ndarray, dh: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
+def _spherical(W: np.ndarray, dh: np.ndarray, edge_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Total joint angles θ (..., 8, 6) and validity (..., 8) of a spherical-wrist arm for
-    ``W = T_05·Rz(θ6)`` (..., 4, 4); order shoulder × elbow × wrist."""
+    ``W = T_05·Rz(θ6)`` (..., 4, 4) — within ``edge_mm`` of the workspace, and strictly; order
+    shoulder × elbow × wrist."""
     s1, s3 = math.copysign(1.0, dh[0, 1]), math.copysign(1.0, dh[2, 1])
     p = W[..., :3, 3]  # the wrist centre: origin of frames 4 and 5
-    t1, ok1 = _shoulder(p, s1, dh[1, 2] + dh[2, 2], edge)
+    t1, ok1, st1 = _shoulder(p, s1, dh[1, 2] + dh[2, 2], edge_mm)
     p1 = _in_frame1(p[..., None, :], t1, dh, point=True)  # (..., 2, 3)
-    t2, t3, ok3 = _two_link(p1[..., 0], p1[..., 1], dh[1, 0], (dh[2, 0], -s3 * dh[3, 2]), edge)  # (..., 2, 2)
+    t2, t3, ok3, st3 = _two_link(p1[..., 0], p1[..., 1], dh[1, 0], (dh[2, 0], -s3 * dh[3, 2]), edge_mm)  # (..., 2, 2)
     t1b = np.broadcast_to(t1[..., None], t2.shape)
     R03 = (_link(t1b, *dh[0, [0, 1, 2]]) @ _link(t2, *dh[1, [0, 1, 2]]) @ _link(t3, *dh[2, [0, 1, 2]]))[..., :3, :3]
     M = np.swapaxes(R03, -1, -2) @ W[..., None, None, :3, :3]
     t4, t5, t6 = _wrist(M, dh[3, 1], dh[4, 1])  # (..., 2, 2, 2)
     ex = lambda t: np.broadcast_to(t[..., None], t4.shape)  # noqa: E731
     theta = np.stack([ex(t1b), ex(t2), ex(t3), t4, t5, t6], axis=-1)
-    ok = ok1[..., None, None, None] & ex(ok3)
-    return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,))
+    ok, strict = ok1[..., None, None, None] & ex(ok3), st1[..., None, None, None] & ex(st3)
+    return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,)), strict.reshape(ok.shape[:-3] + (8,))
 
 
-def _ur(W: np.ndarray, dh: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndarray]:
+def _ur(W: np.ndarray, dh: np.ndarray, edge_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Total joint angles θ (..., 8, 6) and validity (..., 8) of a UR-type arm for
-    ``W = T_05·Rz(θ6)`` (..., 4, 4); order θ1 × θ5 × θ3 (Hawkins 2013)."""
+    ``W = T_05·Rz(θ6)`` (..., 4, 4) — within ``edge_mm`` of the workspace, and strictly; order
+    θ1 × θ5 × θ3 (Hawkins 2013)."""
     s4, s5 = math.copysign(1.0, dh[3, 1]), math.copysign(1.0, dh[4, 1])
     p = W[..., :3, 3]  # origin of frame 5 (p05)
-    t1, ok1 = _shoulder(p, math.copysign(1.0, dh[0, 1]), dh[1, 2] + dh[2, 2] + dh[3, 2], edge)
+    t1, ok1, st1 = _shoulder(p, math.copysign(1.0, dh[0, 1]), dh[1, 2] + dh[2, 2] + dh[3, 2], edge_mm)
     axes = _in_frame1(np.swapaxes(W[..., None, :3, :3], -1, -2), t1[..., None], dh, point=False)  # (..., 2, 3 axes, 3)
     # along joint 2's axis: z5 → −s4·s5·cos θ5; x6, y6 → s4·sin θ5·(cos θ6, −sin θ6)
-    t5, ok5 = _acos_pair(-s4 * s5 * axes[..., 2, 2], edge)  # (..., 2, 2)
+    t5, ok5 = _acos_pair(-s4 * s5 * axes[..., 2, 2])  # (..., 2, 2); a direction cosine
     sin5 = np.sin(t5)
     sgn = np.where(sin5 >= 0, 1.0, -1.0) * s4
     t6 = np.where(np.abs(sin5) < 1e-12, 0.0, np.arctan2(-sgn * axes[..., 1, None, 2], sgn * axes[..., 0, None, 2]))
@@ -269,39 +281,44 @@ def _ur(W: np.ndarray, dh: np.ndarray, edge: float) -> tuple[np.ndarray, np.ndar
     T04 = T05 @ _inv(_link(t5, dh[4, 0], dh[4, 1], dh[4, 2]))
     T14 = _inv(_link(t1b, *dh[0, [0, 1, 2]])) @ T04
     t234 = np.arctan2(T14[..., 1, 0], T14[..., 0, 0])
-    t2, t3, ok3 = _two_link(T14[..., 0, 3], T14[..., 1, 3], dh[1, 0], (dh[2, 0], 0.0), edge)  # (..., 2, 2, 2)
+    t2, t3, ok3, st3 = _two_link(T14[..., 0, 3], T14[..., 1, 3], dh[1, 0], (dh[2, 0], 0.0), edge_mm)  # (..., 2, 2, 2)
     t4 = t234[..., None] - t2 - t3
     ex = lambda t: np.broadcast_to(t[..., None], t2.shape)  # noqa: E731
     theta = np.stack([ex(t1b), t2, t3, t4, ex(t5), ex(t6)], axis=-1)
     ok = ok1[..., None, None, None] & ok5[..., None, None] & ok3
-    return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,))
+    strict = st1[..., None, None, None] & ok5[..., None, None] & st3
+    return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,)), strict.reshape(ok.shape[:-3] + (8,))
 
 
-def analytic_ik(arm: AnalyticArm, T_base_flange, edge: float = _EDGE) -> tuple[np.ndarray, np.ndarray]:
+def analytic_ik(arm: AnalyticArm, T_base_flange, edge_mm: float = 0.0, return_edge: bool = False):
     """All eight closed-form joint solutions of flange poses, batched.
 
     Args:
         arm: the structure (:func:`fit_structure`).
         T_base_flange: (..., 4, 4) desired ``T_base_flange`` (mm): the pose of the last DH frame in
             the frame 0 of the given table (a tool: multiply by ``T_flange_target⁻¹`` first).
-        edge: how far past ±1 a cosine (or sine) of the solution may lie and still count (its
-            two branches then start just inside, on either side of the workspace edge): float
-            noise by default; for a skeleton near the ideal structure, whose own workspace reaches
-            a little farther, a larger margin lets the caller's polish decide.
+        edge_mm: how far (mm) a wrist point may lie outside the ideal structure's workspace (the
+            cylinder round axis 1, the annulus the arm reaches) and its solutions still count,
+            their two branches started just inside, on either side of the edge. 0 (default):
+            float noise only. A skeleton near the ideal structure reaches a little farther or
+            less far (:attr:`AnalyticArm.edge_mm`); its caller's polish decides.
+        return_edge: also return which solutions exist only thanks to ``edge_mm``.
     Returns:
-        ``(q, valid)``: (..., 8, 6) joint angles (rad, controller values ``θ − theta``, wrapped into
-        (−π, π]; NaN where a solution does not exist) and (..., 8) whether it exists. The order is
-        shoulder × elbow × wrist for ``"spherical_wrist"`` and θ1 × θ5 × θ3 for ``"ur"``; near
-        the edge of the workspace two solutions coincide, at a wrist singularity ``θ4`` is 0.
+        ``(q, valid)`` (and ``near_edge`` with ``return_edge``): (..., 8, 6) joint angles (rad,
+        controller values ``θ − theta``, wrapped into (−π, π]; NaN where a solution does not
+        exist), (..., 8) whether it exists and (..., 8) whether it lies past the strict edge. The
+        order is shoulder × elbow × wrist for ``"spherical_wrist"`` and θ1 × θ5 × θ3 for ``"ur"``;
+        at the edge of the workspace two solutions coincide, at a wrist singularity ``θ4`` is 0.
     """
     T = np.asarray(T_base_flange, dtype=np.float64)
     if T.shape[-2:] != (4, 4):
         raise ValueError(f"analytic_ik: expected (..., 4, 4) flange poses in mm, found shape {T.shape}")
     dh = arm.dh
-    last = _rot(2, 0.0) @ _trans(2, dh[5, 2]) @ _trans(0, dh[5, 0]) @ _rot(0, dh[5, 1]) @ _rot(1, dh[5, 4])
+    last = _trans(2, dh[5, 2]) @ _trans(0, dh[5, 0]) @ _rot(0, dh[5, 1]) @ _rot(1, dh[5, 4])
     W = _inv(arm.pre) @ T @ _inv(last)  # T_05 · Rz(θ6) of the standard chain
-    theta, ok = (_spherical if arm.structure == "spherical_wrist" else _ur)(W, dh, float(edge))
+    theta, ok, strict = (_spherical if arm.structure == "spherical_wrist" else _ur)(W, dh, float(edge_mm))
     q = theta - dh[:, 3]
     q = q - 2.0 * math.pi * np.ceil((q - math.pi) / (2.0 * math.pi))
     ok = ok & np.all(np.isfinite(q), axis=-1)
-    return np.where(ok[..., None], q, np.nan), ok
+    q = np.where(ok[..., None], q, np.nan)
+    return (q, ok, ok & ~strict) if return_edge else (q, ok)
