@@ -1170,7 +1170,8 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
-    flipped = configuration_sign(q_start[r], dh, conv) != configuration_sign(q, dh, conv)
+    signs = configuration_sign(np.concatenate([q_start[r], q]), dh, conv)  # start and solution in one pass
+    flipped = signs[: r.size] != signs[r.size :]
     outside = np.any((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL), axis=1)
     far_off = (e_mm > s.unreachable_mm) | (np.nan_to_num(e_deg) > s.unreachable_deg)
     singular = np.zeros(r.size, dtype=bool)
