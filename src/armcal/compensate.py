@@ -16,7 +16,12 @@ really is for joints q. Compensation inverts it: for each desired pose it finds 
   and prediction is the kinematic and non-geometric error the calibration found. The solve starts
   from the program's own joints.
 * :func:`nominal_ik` — numerical inverse kinematics of a geometric (DH) model: the robot file's
-  nominal one, or a calibrated model's skeleton. It gives the start where a target has no joints.
+  nominal one, or a calibrated model's skeleton.
+* The start where a target has no joints is the skeleton's geometric IK in the requested
+  configuration nearest to home: in closed form where the skeleton fits a spherical-wrist or UR
+  structure (:mod:`armcal.geometry.analytic_ik`, all eight solutions, polished on the skeleton by
+  a few damped least-squares steps), else — and next to the workspace edge or a singularity,
+  where the closed form of the nearest ideal structure is unsure — numerically from seeds.
 
 Solver settings are a :class:`CompensationSettings`; the solver itself — damped least squares /
 Levenberg–Marquardt on ``e = [P* − P(q) (mm); w · Log(R*·R(q)ᵀ) (rad)]`` (``w`` =
@@ -40,7 +45,8 @@ why in ``reason``:
 
 * ``unreachable`` — the desired position is farther from the base than the arm's reach bound
   (sum of the link lengths ``√(a² + d²)`` plus the tool offset); or, with no start joints, the
-  geometric IK found no solution from any seed; or the solve stalled at more than
+  geometric IK found no solution in the requested configuration (the closed form has none, or
+  none from any seed); or the solve stalled at more than
   ``unreachable_mm`` / ``unreachable_deg`` from the target.
 * ``not_converged`` — closer than that, but not within ``tol_mm`` / ``tol_deg`` after
   ``max_iterations``.
@@ -152,8 +158,9 @@ class CompensationSettings:
         chunk_size: rows solved at once (bounds memory on large batches).
         unreachable_mm, unreachable_deg: a stalled row farther than this is ``unreachable``,
             closer ``not_converged``.
-        ik_seeds: starts of the geometric IK for rows without start joints: a count of nearest
-            table poses, or (S, 6) joint vectors (rad), see :func:`nominal_ik`.
+        ik_seeds: starts of the numerical geometric IK for rows without start joints (arms
+            without a closed form, position-only rows, poses next to an edge or a singularity):
+            a count of nearest table poses, or (S, 6) joint vectors (rad), see :func:`nominal_ik`.
         seed: seeds the IK's table of random configurations.
         max_r95_mm: a solved row whose 95 % position uncertainty radius (``pos_r95_mm``, mm) is
             above this is refused as ``uncertain``; None (default): no limit.
