@@ -17,6 +17,7 @@ from armcal.model.configuration import configuration_flags
 from armcal.model.robot import load_robot
 
 ARMS = {"staubli_tx2_90l": "spherical_wrist", "ur10": "ur"}
+BUILT_IN = {**ARMS, "ur10e": "ur", "ur3e": "ur", "ur5": "ur", "ur5e": "ur"}
 
 
 def _fk(q, dh, convention):
@@ -42,12 +43,12 @@ def _as_modified(dh_std: np.ndarray, a0: float = 0.0, alpha0: float = 0.0) -> np
     return mod
 
 
-@pytest.mark.parametrize("name", list(ARMS))
+@pytest.mark.parametrize("name", list(BUILT_IN))
 def test_round_trip_eight_branches_and_flags(name):
     robot = load_robot(name)
     dh = robot.dh_table().numpy()
     arm = fit_structure(dh, robot.convention)
-    assert arm is not None and arm.structure == ARMS[name] and arm.exact
+    assert arm is not None and arm.structure == BUILT_IN[name] and arm.exact
     rng = np.random.default_rng(7)
     q = rng.uniform(-math.pi, math.pi, (400, 6))
     T = _fk(q, dh, robot.convention)
