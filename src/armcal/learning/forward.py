@@ -28,27 +28,28 @@ from armcal.geometry.kinematics import chain_frames, link_constants
 from armcal.geometry.rotations import make_pose, so3_exp, so3_log
 from armcal.learning.networks import ResidualNetworks
 
-__all__ = ["FADE_DEG", "JointRegion", "region_distance", "fade_weight", "link_parts", "chain_end", "HybridForward"]
+__all__ = ["FADE_DEG", "JointRegion", "fade_weight", "link_parts", "chain_end", "HybridForward"]
 
 FEW_POSES = 16  # up to this many poses per call, per-op overhead (not arithmetic) sets the speed: chain_end, forward_numpy
 FADE_DEG = 10.0  # network corrections fade to zero over this distance outside the trained joint region
 
 
-def region_distance(q: torch.Tensor, center: torch.Tensor, half_width: torch.Tensor) -> torch.Tensor:
-    """(N,) how far (rad) the worst joint of each pose lies outside the joint region (per joint
-    an arc ``center ± half_width``, rad); 0 inside. Differentiable, TorchScript-able."""
+def _region_excess(q: torch.Tensor, center: torch.Tensor, half_width: torch.Tensor) -> torch.Tensor:
+    """(N, n) how far (rad) each joint lies beyond its arc ``center ± half_width`` (rad) of the
+    joint region; negative inside."""
     d = torch.remainder(q - center + math.pi, 2 * math.pi) - math.pi  # wrapped to [-π, π)
-    return torch.relu(d.abs() - half_width).amax(dim=-1)
+    return d.abs() - half_width
 
 
 def fade_weight(q: torch.Tensor, center: torch.Tensor, half_width: torch.Tensor, fade_rad: float) -> torch.Tensor:
     """(N,) 1 inside the joint region (per joint an arc ``center ± half_width``, rad), falling
     linearly to 0 at ``fade_rad`` outside it (the worst joint counts); differentiable, TorchScript-able."""
-    return _fade_of(region_distance(q, center, half_width), fade_rad)
+    return _fade_of(_region_excess(q, center, half_width), fade_rad)
 
 
-def _fade_of(outside: torch.Tensor, fade_rad: float) -> torch.Tensor:
-    return torch.clamp(1.0 - outside / fade_rad, 0.0, 1.0)
+def _fade_of(excess: torch.Tensor, fade_rad: float) -> torch.Tensor:
+    """(N,) :func:`fade_weight` from the (N, n) :func:`_region_excess` (rad)."""
+    return torch.clamp(1.0 - torch.relu(excess).amax(dim=-1) / fade_rad, 0.0, 1.0)
 
 
 class JointRegion:
@@ -111,11 +112,11 @@ def chain_end(q: torch.Tensor, theta0: torch.Tensor, parts: torch.Tensor) -> tor
     :func:`~armcal.geometry.kinematics.chain_frames` (agrees to ~1e-13 mm, tests/test_forward.py)
     with the links of :func:`link_parts` — all links in three broadcast operations, then one 4×4
     product per joint: a third of the operations, which is what one pose costs (TorchScript)."""
-    theta = q + theta0
-    L = torch.cos(theta)[:, :, None, None] * parts[0] + torch.sin(theta)[:, :, None, None] * parts[1] + parts[2]
-    T = L[:, 0]
+    theta = (q + theta0).unsqueeze(-1).unsqueeze(-1)
+    L = torch.cos(theta) * parts[0] + torch.sin(theta) * parts[1] + parts[2]
+    T = L.select(1, 0)
     for i in range(1, L.shape[1]):
-        T = torch.bmm(T, L[:, i])  # bmm, not @: no broadcasting work
+        T = torch.bmm(T, L.select(1, i))  # bmm, not @: no broadcasting work
     return T
 
 
@@ -298,10 +299,10 @@ class HybridForward(nn.Module):
         it (the weight would be 1 everywhere: the corrections apply as they are, fewer operations)."""
         if not self.use_region:
             return None
-        outside = region_distance(q, self.center, self.half_width)
-        if not bool((outside > 0.0).any()):
+        excess = _region_excess(q, self.center, self.half_width)
+        if not bool((excess > 0.0).any()):
             return None
-        return _fade_of(outside, self.fade_rad)
+        return _fade_of(excess, self.fade_rad)
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P, R = self.skeleton_pose(q, tool)
@@ -316,7 +317,7 @@ class HybridForward(nn.Module):
                 dR = nets.orientation_from_features(x)
                 if w is not None:
                     dR = so3_exp(so3_log(dR) * w[:, None])
-                R = dR @ R
+                R = torch.bmm(dR, R)
         T = make_pose(R, P)
         if base is not None:
             T = base @ T
