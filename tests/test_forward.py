@@ -121,3 +121,18 @@ def test_pose_numpy_takes_one_frame_or_one_per_row():
     np.testing.assert_allclose(R1, R2, atol=1e-15)
     P0, _ = model.pose_numpy(q, np.eye(4))
     np.testing.assert_allclose(P1 - P0, np.broadcast_to([10.0, -20.0, 30.0], (4, 3)), atol=1e-9)
+
+
+def test_numpy_twin_with_dropout_layers_in_eval_mode():
+    torch.manual_seed(1)
+    nets = ResidualNetworks(hidden_pos=[32, 16], hidden_rot=[32, 16], dropout_pos=0.3, dropout_rot=0.2).eval()
+    with torch.no_grad():
+        nets.position.net[-1].weight.mul_(10.0)
+    model = HybridForward(_robot("standard"), None, nets, {"position": "network", "orientation": "network"}, None)
+    q = np.random.default_rng(6).uniform(-2.0, 2.0, (5, 6))
+    with torch.inference_mode():
+        ref = model(torch.as_tensor(q), torch.eye(4, dtype=torch.float64)).numpy()
+    T = model.forward_numpy(q, np.eye(4))
+    assert np.abs(T - ref)[:, :3, 3].max() < 1e-9 and np.abs(T - ref)[:, :3, :3].max() < 1e-12
+    nets.train()
+    assert model.forward_numpy(q, np.eye(4)) is None  # dropout active: the torch pass

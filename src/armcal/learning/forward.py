@@ -4,7 +4,8 @@ exported TorchScript file run.
 For commanded joints ``q`` (N, n) rad:
 
 1. skeleton: ``T_base_target = T_base_flange(q + δq(q)) · T_flange_target`` — the identified DH
-   chain (:func:`~armcal.geometry.kinematics.chain_frames`) at the joints the joint-error model
+   chain (:func:`~armcal.geometry.kinematics.chain_frames`; up to FEW_POSES poses
+   :func:`chain_end`, the same product in fewer operations) at the joints the joint-error model
    (:class:`~armcal.model.joint_errors.JointErrorTerms`) says the arm really sits at; ``P_t``, ``R_t``;
 2. residuals: ``ΔP`` (mm), ``ΔR`` of the kept network branches (:class:`ResidualNetworks`), faded
    to zero outside the joint region the networks were trained on (:class:`JointRegion`): ``w·ΔP``
@@ -14,6 +15,11 @@ For commanded joints ``q`` (N, n) rad:
 
 Everything is float64 except the MLPs (their own dtype). The module compiles with
 ``torch.jit.script``; in Python it is differentiable (the SVD layer keeps its stable backward).
+
+Speed (issue #12): for one pose per-op overhead, not arithmetic, sets the time, so up to
+FEW_POSES poses take fewer operations (:func:`chain_end`; the fade weight only where a pose
+lies outside the region), and :meth:`HybridForward.forward_numpy` runs the same pass in NumPy
+around the same torch MLP calls, with the arrays it reads taken once (``_NumpyPass``).
 """
 
 from __future__ import annotations
@@ -134,7 +140,7 @@ def _chain_numpy(q: np.ndarray, theta0: np.ndarray, parts: np.ndarray) -> np.nda
 class _NumpyPass:
     """What :meth:`HybridForward.forward_numpy` reads, taken from the module once: NumPy views of
     its float64 buffers (they share memory, so in-place updates — training steps,
-    ``set_scalers``, ``load_state_dict`` — are seen), the links split by :func:`_link_parts`, and
+    ``set_scalers``, ``load_state_dict`` — are seen), the links split by :func:`link_parts`, and
     each kept MLP as its ``(weight, bias)`` tensors (called as ``nn.Linear`` calls them: the same
     kernel, the same float32 numbers as the module)."""
 
@@ -168,18 +174,24 @@ class _NumpyPass:
         return torch.from_numpy(enc.astype(self.net_dtype))
 
 
-def _linear_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor]]:
-    """``(weight, bias)`` of each ``nn.Linear`` of an eval-mode ReLU MLP (Linear / ReLU / Dropout
-    layers, ReLU after every Linear but the last), detached views of the parameters."""
-    return [(layer.weight.detach(), layer.bias.detach()) for layer in net if isinstance(layer, nn.Linear)]
+def _linear_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor, bool]]:
+    """``(weight, bias, relu_after)`` of each ``nn.Linear`` of an eval-mode MLP of Linear / ReLU /
+    Dropout layers (Dropout is the identity in eval mode), as detached views of the parameters."""
+    layers = []
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            layers.append((layer.weight.detach(), layer.bias.detach(), False))
+        elif isinstance(layer, nn.ReLU):
+            layers[-1] = (*layers[-1][:2], True)
+    return layers
 
 
-def _mlp_numpy(layers: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> np.ndarray:
-    """(N, out) float64 output of the MLP of :func:`_linear_layers` (call under inference mode)."""
-    last = len(layers) - 1
-    for k, (weight, bias) in enumerate(layers):
+def _mlp_numpy(layers: list[tuple[torch.Tensor, torch.Tensor, bool]], x: torch.Tensor) -> np.ndarray:
+    """(N, out) float64 output of the MLP of :func:`_linear_layers` (call under inference mode),
+    each layer as its module computes it."""
+    for weight, bias, relu_after in layers:
         x = torch.nn.functional.linear(x, weight, bias)
-        if k < last:
+        if relu_after:
             x.relu_()
     return x.numpy().astype(np.float64)
 
