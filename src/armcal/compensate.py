@@ -875,9 +875,13 @@ class _Jobs:
             else:
                 same = np.all(flags == self.config[jf], axis=1)
         good = a.converged & same
-        for j in np.flatnonzero(good & inside):
-            if not np.isfinite(self.found[jf[j]]).all() or np.linalg.norm(qk[j] - ref[j]) < np.linalg.norm(self.found[jf[j]] - ref[j]):
-                self.found[jf[j]] = qk[j]
+        take = np.flatnonzero(good & inside)
+        d = np.linalg.norm(qk[take] - ref[take], axis=1)
+        nearest = _first_of_groups(jf[take], d)  # the nearest attempt per job
+        take, d = take[nearest], d[nearest]
+        kept = np.linalg.norm(self.found[jf[take]] - ref[take], axis=1)
+        better = ~np.isfinite(kept) | (d < kept)
+        self.found[jf[take[better]]] = qk[take[better]]
         self.outside[jf[good & ~inside]] = True
 
     def _job_of(self, rows: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -889,6 +893,15 @@ class _Jobs:
         pos = np.clip(np.searchsorted(codes[order], want), 0, len(codes) - 1)
         job = order[pos]
         return np.where(codes[job] == want, job, 0), codes[job] == want
+
+
+def _first_of_groups(groups: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Indices of the smallest value of each group (the first one on a tie), one per group present."""
+    if not groups.size:
+        return np.zeros(0, dtype=np.int64)
+    order = np.lexsort((values, groups))
+    g = groups[order]
+    return order[np.r_[True, g[1:] != g[:-1]]]
 
 
 def _full_configurations(requested: np.ndarray) -> np.ndarray:
@@ -978,9 +991,9 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     starts = qw[jobs.rows]  # (J, 8, 6)
     dist = np.where(has & inside[jobs.rows, branch], np.linalg.norm(starts[np.arange(J), branch] - home[jobs.rows], axis=1), np.inf)
     first = np.full(n, -1)
-    for j in np.argsort(dist, kind="stable"):
-        if np.isfinite(dist[j]) and first[jobs.rows[j]] < 0:
-            first[jobs.rows[j]] = j
+    cand = np.flatnonzero(np.isfinite(dist))
+    cand = cand[_first_of_groups(jobs.rows[cand], dist[cand])]  # the nearest candidate of each row
+    first[jobs.rows[cand]] = cand
     polished = np.zeros(J, dtype=bool)
     solved = np.zeros(n, dtype=bool)
     for k in range(2):
@@ -1055,10 +1068,9 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
     S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size else 0
     q = np.full((n, 6), np.nan)
-    dist = np.where(np.isfinite(jobs.found[:, 0]), np.linalg.norm(np.nan_to_num(jobs.found) - home[jobs.rows], axis=1), np.inf)
-    for j in np.argsort(dist):
-        if np.isfinite(dist[j]) and not np.isfinite(q[jobs.rows[j], 0]):
-            q[jobs.rows[j]] = jobs.found[j]
+    got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
+    got = got[_first_of_groups(jobs.rows[got], np.linalg.norm(jobs.found[got] - home[jobs.rows[got]], axis=1))]
+    q[jobs.rows[got]] = jobs.found[got]  # each row's solution nearest to home
     status = np.full(n, Status.OK.value, dtype=object)
     text = np.full(n, "", dtype=object)
     for i in np.flatnonzero(~np.isfinite(q[:, 0])):
