@@ -30,6 +30,11 @@ What it does, for each calibration method:
    Every such target must be served (no refusal); figures: served, mean and max landed error.
 
 Target: achieved error (noise-free) within 1.2× the model's noise-free forward error.
+
+Measured 2026-12-16 (shared 2-core CPU, load 2.6; closed-form IK seeding): served 1000 of 1000
+for hybrid (landed mean 0.0018 mm, max 0.0042 mm) and lm (landed mean 0.142 mm, max 0.360 mm);
+lm achieved / forward RMSE 0.977; 10,000 targets: 6,870/s with start joints, 3,165/s with the
+geometric IK (the numerical seed search before: ~500/s).
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 
