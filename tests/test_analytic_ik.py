@@ -156,7 +156,8 @@ def test_unreachable_pose_has_no_solution():
     assert not ok.any() and np.isnan(q8).all()
 
 
-def test_compensation_takes_the_closed_form_and_falls_back(monkeypatch):
+@pytest.mark.parametrize("name, config", [("staubli_tx2_90l", "righty,epositive,wpositive"), ("ur10", "shoulder_left,elbow_up,wrist_down")])
+def test_compensation_takes_the_closed_form_and_falls_back(monkeypatch, name, config):
     """compensate_poses on a closed-form arm gives the same served joints as the numerical path (a
     skeleton outside the structures), in the same configurations."""
     from dataclasses import replace
@@ -166,19 +167,19 @@ def test_compensation_takes_the_closed_form_and_falls_back(monkeypatch):
     from armcal.data import Targets
     from armcal.simulate import sample_joints, simulate
 
-    robot = load_robot("staubli_tx2_90l")
+    robot = load_robot(name)
     meas, _ = simulate(robot, "realistic", 150, seed=3)
     cal = Calibrator(robot, method="lm", identification={"joint_errors": "none"}).fit(meas)
     assert _analytic_arm(cal.geometric_.robot) is not None  # the identified skeleton fits
     q = sample_joints(robot, 30, np.random.default_rng(1))
     P, R = cal.predict(q)
-    res = compensate_poses(cal, Targets(position=P, rotation=R), configuration="righty,epositive,wpositive")
+    res = compensate_poses(cal, Targets(position=P, rotation=R), configuration=config)
     assert _analytic_arm(replace(cal.geometric_.robot, joints=cal.geometric_.robot.joints[:5])) is None
     # the same solve with the closed form withheld (the numerical seeding path)
     monkeypatch.setattr("armcal.compensate._analytic_arm", lambda robot: None)
-    ref = compensate_poses(cal, Targets(position=P, rotation=R), configuration="righty,epositive,wpositive")
+    ref = compensate_poses(cal, Targets(position=P, rotation=R), configuration=config)
     assert res.status.tolist() == ref.status.tolist()
     ok = res.ok
     assert ok.sum() >= 10
     np.testing.assert_allclose(res.q[ok], ref.q[ok], atol=1e-4)  # the same solutions (next to a wrist singularity q4, q6 trade µrad)
-    assert set(res.configuration[ok]) == {"righty,epositive,wpositive"}
+    assert set(res.configuration[ok]) == {config}
