@@ -85,8 +85,12 @@ AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well condi
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
 
 
-def _frames_numpy(frames: dict, labels: np.ndarray) -> np.ndarray:
-    """The (4, 4) frame of resolved row ``labels`` when they all name one frame, else the (N, 4, 4) stack."""
+def _frames_numpy(frames: dict, label, resolve, n: int) -> np.ndarray:
+    """The (4, 4) frame when every row names one (None: the model's first, as ``resolve`` reads
+    it), else the (N, 4, 4) stack of the rows' frames; ``resolve(label, n)`` maps row labels to names."""
+    if label is None:
+        return np.asarray(next(iter(frames.values())), dtype=np.float64)
+    labels = resolve(label, n)
     if len(labels) and all(x == labels[0] for x in labels):
         return np.asarray(frames[labels[0]], dtype=np.float64)
     return np.asarray([frames[x] for x in labels], dtype=np.float64).reshape(-1, 4, 4)
@@ -601,8 +605,8 @@ class Calibrator:
         model = self._forward()
         geo = self.geometric_
         if n <= _SMALL_BATCH and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
-            tool = _frames_numpy(geo.tools, geo.resolve_targets(target, n))
-            base = _frames_numpy(geo.bases, geo.resolve_sessions(session, n)) if tracker else None
+            tool = _frames_numpy(geo.tools, target, geo.resolve_targets, n)
+            base = _frames_numpy(geo.bases, session, geo.resolve_sessions, n) if tracker else None
             with limit_threads(self.num_threads):
                 pose = model.pose_numpy(q, tool, base)
             if pose is not None:  # None: not applicable

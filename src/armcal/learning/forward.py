@@ -187,8 +187,8 @@ def _linear_layers(net: nn.Sequential) -> list[tuple[torch.Tensor, torch.Tensor,
 
 
 def _mlp_numpy(layers: list[tuple[torch.Tensor, torch.Tensor, bool]], x: torch.Tensor) -> np.ndarray:
-    """(N, out) float64 output of the MLP of :func:`_linear_layers` (call under inference mode),
-    each layer as its module computes it."""
+    """(N, out) float64 output of the MLP of :func:`_linear_layers`, each layer as its module
+    computes it."""
     for weight, bias, relu_after in layers:
         x = torch.nn.functional.linear(x, weight, bias)
         if relu_after:
@@ -275,19 +275,18 @@ class HybridForward(nn.Module):
         T = _chain_numpy(q, fast.theta0, fast.parts) @ tool
         P, R = T[:, :3, 3], T[:, :3, :3]
         if fast.use_nets:
-            x = fast.features(q)
-            with torch.inference_mode():
-                if fast.position is not None:
-                    P = P + (fast.p_mean + fast.p_std * _mlp_numpy(fast.position, x))
-                if fast.orientation is not None:
-                    M = fast.R0 + fast.S * _mlp_numpy(fast.orientation, x).reshape(-1, 3, 3)
-                    U, _, Vh = np.linalg.svd(M)  # special_procrustes
+            x = fast.features(q)  # no autograd context needed: detached weights, an input without grad
+            if fast.position is not None:
+                P = P + (fast.p_mean + fast.p_std * _mlp_numpy(fast.position, x))
+            if fast.orientation is not None:
+                M = fast.R0 + fast.S * _mlp_numpy(fast.orientation, x).reshape(-1, 3, 3)
+                U, _, Vh = np.linalg.svd(M)  # special_procrustes
+                dR = U @ Vh
+                flip = np.linalg.det(dR) < 0
+                if flip.any():
+                    U[flip, :, 2] *= -1.0
                     dR = U @ Vh
-                    flip = np.linalg.det(dR) < 0
-                    if flip.any():
-                        U[flip, :, 2] *= -1.0
-                        dR = U @ Vh
-                    R = dR @ R
+                R = dR @ R
         if base is not None:
             Rb = base[..., :3, :3]
             P, R = (Rb @ P[..., None])[..., 0] + base[..., :3, 3], Rb @ R
