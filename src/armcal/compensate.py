@@ -127,6 +127,7 @@ JACOBIANS = ("auto", "model", "skeleton")
 
 _LIMIT_TOL = 1e-9  # rad
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
+_BATCH_SEEDS_CONFIGURED = 4096  # the same for the configured IK: its numerical jobs are the few rows next to an edge or a singularity, whose seeds all at once cost less than one round each
 _IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
 _CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 
@@ -1024,7 +1025,7 @@ def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.
     S = starts.shape[1]
     left, k = np.arange(todo.size), 0  # indices into todo
     while left.size and k < S:
-        ks = list(range(k, S)) if left.size * (S - k) <= _BATCH_SEEDS else [k]
+        ks = list(range(k, S)) if left.size * (S - k) <= _BATCH_SEEDS_CONFIGURED else [k]
         k += len(ks)
         jf, kf = np.repeat(left, len(ks)), np.tile(np.asarray(ks), left.size)
         jobs.take(_ik_pairs(robot, T_s, tool_s, starts, jf, kf, orientation, s), todo, robot, family, home)
