@@ -58,6 +58,7 @@ from armcal.data.modelstore import UNCERTAINTY_FILE, read_model_dir, read_nomina
 from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
 from armcal.learning.forward import HybridForward, JointRegion
 from armcal.learning.gp import ResidualGP
+from armcal.learning.stack import ResidualStack
 from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
 
 __all__ = ["Calibrator", "load", "METHODS", "GEOMETRIC_METHODS", "PRIORS", "NoUncertaintyError"]
@@ -240,6 +241,27 @@ class _GPForward(torch.nn.Module):
         return T if base is None else base @ T
 
 
+class _StackForward(torch.nn.Module):
+    """The forward pass of a model with a residual stack: the skeleton's and the networks' poses
+    (:class:`HybridForward`) combined by :meth:`ResidualStack.combine_torch`, then optionally the
+    session's base frame; differentiable in q (float64). Not TorchScript-able."""
+
+    def __init__(self, hybrid: HybridForward, stack: ResidualStack):
+        super().__init__()
+        self.hybrid = hybrid
+        self.stack = stack
+
+    def __prepare_scriptable__(self):
+        raise ArmcalError("the residual stack has no TorchScript form (its GPs run in Python): export urdf, toml or dh-table (the skeleton), or use the model directory")
+
+    def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
+        P_t, R_t = self.hybrid.skeleton_pose(q, tool)
+        T_n = self.hybrid(q, tool, None)
+        P, R = self.stack.combine_torch(q, P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
+        T = make_pose(R, P)
+        return T if base is None else base @ T
+
+
 class Calibrator:
     """Calibrate a robot from a measurement campaign.
 
@@ -261,6 +283,12 @@ class Calibrator:
             as it was; ``armcal calibrate`` turns it on.
         gp: dict of :class:`~armcal.learning.gp.ResidualGP` settings (e.g. ``{"cv_folds": 3}``)
             for the ``gp`` method's GP and for the uncertainty model; the seed is the fit's.
+        residual_gp: the residual stack (:mod:`armcal.learning.stack`) on top of the ``hybrid``
+            (or ``coupled``) model with the LM prior: the networks' pose and the skeleton's, each
+            corrected by a GP, averaged with weights chosen on the validation split; it is then
+            also the model's uncertainty. ``armcal calibrate`` asks for it (and ``--preset
+            paper`` does not); in the library it is off by default, like ``uncertainty``, so that
+            a plain fit stays the paper's method and as fast as it was.
 
     Fitted attributes (the same after :func:`load`): ``geometric_`` (the skeleton),
     ``identification_`` (the :class:`IdentificationResult` or None; after a load its ``model`` is
@@ -274,8 +302,9 @@ class Calibrator:
     (what it was fitted on, or why there is none).
     """
 
-    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1, uncertainty=False, gp=None):
+    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1, uncertainty=False, gp=None, residual_gp=False):
         self.uncertainty = uncertainty
+        self.residual_gp = residual_gp
         self.gp = gp
         self.robot = robot
         self.method = method
@@ -382,6 +411,7 @@ class Calibrator:
         self.train_config_ = None
         self.rejected_rows_ = []
         self.gp_ = None
+        self.stack_ = None
         self.uncertainty_ = None
         self.uncertainty_info_ = None
         self._honest_rows = None  # rows of data the final model did not train on (the validation split), or None: every inlier row
@@ -397,7 +427,9 @@ class Calibrator:
             self.rejected_rows_ = list(self.identification_.outliers) if self.identification_ is not None else []
         else:
             self._fit_networks(robot, data)
-        if self.uncertainty and self.method != "gp":
+        if self._wants_stack():
+            self._fit_stack(data)
+        elif self.uncertainty and self.method != "gp":
             self._fit_uncertainty(data)
         self.fit_seconds_ = time.perf_counter() - t0
         return self
@@ -442,6 +474,38 @@ class Calibrator:
         self.uncertainty_ = self.gp_
         self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
         self.uncertainty_info_ |= self._outside_entry(data.q, data.subset(keep))
+
+    def _wants_stack(self) -> bool:
+        return bool(self.residual_gp) and self.method in ("hybrid", "coupled") and self.prior == "lm"
+
+    def _fit_stack(self, data: Measurements) -> None:
+        """The residual stack (:class:`ResidualStack`) on the rows that are not outliers: the
+        networks member on the final model's residuals (when a branch was kept), the skeleton
+        member on the skeleton's; weights and radius scale on the validation rows. It replaces
+        the uncertainty model (its mean is applied)."""
+        out = set(self.rejected_rows_ or [])
+        rows = np.array([i for i in range(data.n) if i not in out], dtype=int)
+        part = data.subset(rows)
+        Pt, Rt = self._skeleton_base(part.q, part.target)
+        skel = self._base_residuals(part, Pt, Rt)
+        networks = self.networks_ is not None and any(v == "network" for v in (self.kept_ or {}).values()) and self._honest_rows is not None
+        model, honest = None, None
+        if networks:
+            P, R = self._predict(part.q, part.target)
+            model = self._base_residuals(part, P, R)
+            honest = np.flatnonzero(np.isin(rows, np.asarray(self._honest_rows, dtype=int)))
+        if not self.orientation_:
+            skel, model = (skel[0], None), None if model is None else (model[0], None)
+        if len(rows) < UNCERTAINTY_MIN_POSES or (networks and len(honest) < UNCERTAINTY_MIN_POSES):
+            self.uncertainty_info_ = {"model": None, "reason": f"only {len(rows)} poses ({0 if honest is None else len(honest)} honest) for the residual stack (needs {UNCERTAINTY_MIN_POSES})"}
+            return
+        with limit_threads(self.num_threads, blas=True):
+            self.stack_ = ResidualStack(seed=self.seed, gp=self.gp).fit(part.q, model, skel, honest)
+        self._forward_cache = None
+        self.uncertainty_ = self.stack_
+        where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
+        self.uncertainty_info_ = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": self.stack_.n_scale_, "weight": self.stack_.weight_, "mean_applied": True}
+        self.uncertainty_info_ |= self._outside_entry(data.q, part)
 
     def _fit_uncertainty(self, data: Measurements) -> None:
         """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's
@@ -580,7 +644,7 @@ class Calibrator:
 
     def _forward(self) -> HybridForward:
         """The forward model of the fitted state, rebuilt when that state was replaced."""
-        held = (self.geometric_, self.geometric_.robot, self.geometric_.joints, self.networks_, self.region_, getattr(self, "gp_", None))
+        held = (self.geometric_, self.geometric_.robot, self.geometric_.joints, self.networks_, self.region_, getattr(self, "gp_", None), getattr(self, "stack_", None))
         state = (held, tuple(sorted((self.kept_ or {}).items())), self.method)
         cached = self.__dict__.get("_forward_cache")
         if cached is None or any(a is not b for a, b in zip(cached[0][0], held)) or cached[0][1:] != state[1:]:
@@ -588,6 +652,8 @@ class Calibrator:
             module = HybridForward(self.geometric_.robot if skeleton else None, self.geometric_.joints, self.networks_, self.kept_, self.region_)
             if self.method == "gp":
                 module = _GPForward(module, self.gp_)
+            elif getattr(self, "stack_", None) is not None:
+                module = _StackForward(module, self.stack_)
             cached = self._forward_cache = (state, module)
         return cached[1]
 
@@ -614,7 +680,7 @@ class Calibrator:
         tools = geo.tool_matrices(target, n)
         bases = geo.base_matrices(session, n) if tracker else None
         qt = torch.as_tensor(q)
-        c = _GP_CHUNK if self.method == "gp" else _CHUNK
+        c = _GP_CHUNK if self.method == "gp" or getattr(self, "stack_", None) is not None else _CHUNK
         P, R = np.empty((n, 3)), np.empty((n, 3, 3))
         with limit_threads(self.num_threads), torch.inference_mode():
             for i in range(0, n, c):
@@ -697,7 +763,7 @@ class Calibrator:
             return {"pos_r95_mm": np.zeros(0), "rot_r95_deg": None if not self.orientation_ else np.zeros(0)}
         with limit_threads(self.num_threads):
             r_pos, r_rot = self.uncertainty_.radius95(q)
-            if self.method != "gp":  # the GP's mean is the model's remaining bias, not applied: the radius must hold it too
+            if self.method != "gp" and getattr(self, "stack_", None) is None:  # the GP's mean is the model's remaining bias, not applied: the radius must hold it too
                 dP, dpsi = self.uncertainty_.predict(q)
                 r_pos = r_pos + np.linalg.norm(dP, axis=-1)
                 r_rot = None if r_rot is None or dpsi is None else r_rot + np.degrees(np.linalg.norm(dpsi, axis=-1))
@@ -792,6 +858,8 @@ class Calibrator:
         info = dict(getattr(self, "uncertainty_info_", None) or {})
         if getattr(self, "uncertainty_", None) is None:
             return info or None
+        if isinstance(self.uncertainty_, ResidualStack):
+            return info | {"stack": self.uncertainty_.to_dict(), "file": UNCERTAINTY_FILE}
         return info | {"gp": self.uncertainty_.to_dict(), "file": UNCERTAINTY_FILE}
 
 
@@ -810,12 +878,17 @@ def _load_uncertainty(cal: Calibrator, path, meta: dict) -> None:
     """Set ``uncertainty_`` / ``uncertainty_info_`` (and the gp method's ``gp_``) from a model
     directory; a directory written before armcal stored an uncertainty model has none."""
     entry = meta.get("uncertainty")
-    cal.gp_ = cal.uncertainty_ = None
+    cal.gp_ = cal.uncertainty_ = cal.stack_ = None
     if entry is None:
         cal.uncertainty_info_ = {"model": None, "reason": "the model directory was written before armcal stored an uncertainty model"}
     else:
-        cal.uncertainty_info_ = {k: v for k, v in entry.items() if k not in ("gp", "file")}
-        if entry.get("gp"):
+        cal.uncertainty_info_ = {k: v for k, v in entry.items() if k not in ("gp", "stack", "file")}
+        if entry.get("stack"):
+            try:
+                cal.uncertainty_ = cal.stack_ = ResidualStack.from_dict(entry["stack"], read_uncertainty_arrays(path))
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ModelFileError(f"{path}: the residual stack in model.json / {UNCERTAINTY_FILE} is unreadable ({exc}); recalibrate") from None
+        elif entry.get("gp"):
             cal.uncertainty_ = ResidualGP.from_dict(entry["gp"], read_uncertainty_arrays(path))
     if cal.method == "gp":
         if cal.uncertainty_ is None:

@@ -34,7 +34,7 @@ def cmd_calibrate(args) -> int:
     if args.accept_poor_fit:
         ident["accept_poor_fit"] = True
     progress = progress_callback(args)
-    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress, uncertainty=not args.no_uncertainty)
+    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress, uncertainty=not args.no_uncertainty, residual_gp=_residual_gp(args))
     cal.fit(meas, source=_source(args))
     heldout = None if test is None else _heldout(cal, robot, meas, test, args)
     cal.save(args.out, heldout=heldout)
@@ -69,11 +69,21 @@ def _source(args) -> dict:
     return {"data_file": str(args.data), "data_sha256": file_sha256(args.data), "command": " ".join(["armcal", *sys.argv[1:]]), "robot_sha256": robot_sha256(args.robot)}
 
 
+def _residual_gp(args) -> bool:
+    """The residual stack is calibrate's default; ``--preset paper`` (the paper's exact method),
+    ``--no-residual-gp`` and ``--no-uncertainty`` leave it out."""
+    return not (args.no_residual_gp or args.no_uncertainty or args.preset == "paper")
+
+
 def _uncertainty_text(cal) -> str:
     """One line: what the model's 95 % radii come from, or why it has none."""
     info = cal.uncertainty_info_ or {}
     if not cal.has_uncertainty:
         return f"uncertainty: none ({info.get('reason') or 'not asked for'})"
+    if info.get("model") == "residual_stack":
+        w = info.get("weight") or {}
+        share = ", ".join(f"{k} {v:.2f}" for k, v in w.items())
+        return f"residual GP stack: networks member's weight {share} (chosen on {info.get('n_scale')} validation poses); its 95 % radii calibrated there"
     return f"uncertainty: Gaussian-process 95 % radii fitted on {info.get('n_poses')} poses ({info.get('fitted_on')})"
 
 
@@ -269,6 +279,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print a JSON summary instead of the tables")
     p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
+    p.add_argument("--no-residual-gp", action="store_true", help="leave out the residual GP stack (the default on top of hybrid: networks + GP and skeleton + GP, weighted on the validation split); --preset paper leaves it out too")
     p.add_argument("--no-uncertainty", action="store_true", help="fit no uncertainty model (no 95 %% radii in predict, evaluate, compensate; a faster fit)")
     p.add_argument("--test", metavar="FILE", help="held-out measurement file (e.g. from armcal split): scored before (frames only) and after calibration, stored in the model")
     p.add_argument("--out", required=True, help="model directory to write")

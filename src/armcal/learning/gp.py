@@ -45,6 +45,8 @@ __all__ = ["ResidualGP", "gaussian_norm_quantile", "gaussian_norm_quantiles", "g
 
 FEATURES = ("sincos", "encoded")
 KERNELS = ("shared", "independent")
+KERNEL_FORMS = ("rbf", "matern52")
+SOLVERS = ("gpytorch", "analytic")
 # Marginal likelihood on all poses up to this many (one L-BFGS step costs a batch of O(n³)
 # Cholesky factorisations); above, on a seeded subset of this many, then the exact posterior on all.
 MAX_EXACT = 3000
@@ -69,12 +71,17 @@ def joint_features(q, kind: str = "sincos") -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 def _sphere_rule(n_theta: int = 48, n_phi: int = 96) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors (M, 3) and weights (M,) integrating smooth functions over the unit sphere
-    (Gauss–Legendre in cos θ × the trapezoid rule in φ); the weights sum to 4π."""
+    (Gauss–Legendre in cos θ × the trapezoid rule in φ); the weights sum to 4π.
+
+    Only functions of ``(u_x², u_y², u_z²)`` are integrated here, and the rule is symmetric under
+    each sign flip (Legendre nodes in ±cos θ, φ at half steps), so its first octant with eight
+    times the weights gives the same sum with an eighth of the points (n_theta, n_phi even)."""
     x, w = np.polynomial.legendre.leggauss(n_theta)
     phi = (np.arange(n_phi) + 0.5) * (2 * np.pi / n_phi)
+    x, w, phi = x[x > 0], w[x > 0], phi[phi < 0.5 * np.pi]
     s = np.sqrt(1.0 - x**2)
-    u = np.stack([np.outer(s, np.cos(phi)), np.outer(s, np.sin(phi)), np.outer(x, np.ones(n_phi))], axis=-1)
-    return u.reshape(-1, 3), np.repeat(w * (2 * np.pi / n_phi), n_phi)
+    u = np.stack([np.outer(s, np.cos(phi)), np.outer(s, np.sin(phi)), np.outer(x, np.ones(len(phi)))], axis=-1)
+    return u.reshape(-1, 3), np.repeat(8.0 * w * (2 * np.pi / n_phi), len(phi))
 
 
 def _chi3_cdf_pdf(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -124,7 +131,9 @@ def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np
     scale = lam.max(axis=1)
     out = np.zeros(len(lam))
     ok = scale > 0
-    shape = lam[ok] / scale[ok, None]
+    # rows of one shared kernel share their normalised shape up to rounding: solve each shape once
+    shape, back = np.unique(np.round(lam[ok] / scale[ok, None], 12), axis=0, return_inverse=True)
+    back = back.reshape(-1)
     lo, hi = norm.ppf(0.5 * (1.0 + p)), chi(3).ppf(p)
     u, w = _sphere_rule()
     radii = np.empty(len(shape))
@@ -140,7 +149,7 @@ def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np
             if np.all(np.abs(step) <= 1e-13 * r):
                 break
         radii[s : s + chunk] = r
-    out[ok] = radii * np.sqrt(scale[ok])
+    out[ok] = radii[back] * np.sqrt(scale[ok])
     return out
 
 
@@ -154,12 +163,73 @@ def gaussian_norm_quantile(variances, p: float = 0.95) -> float:
 
 
 # ------------------------------------------------------------------------------------------------
-def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: torch.Tensor) -> torch.Tensor:
-    """ARD-RBF kernel matrix (N, M) of one output: ``s²·exp(−½‖(a − b)/ℓ‖²)``."""
+def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: torch.Tensor, kernel: str = "rbf") -> torch.Tensor:
+    """ARD kernel matrix (N, M) of one output, ``d = ‖(a − b)/ℓ‖``: ``"rbf"`` ``s²·exp(−½d²)``;
+    ``"matern52"`` ``s²·(1 + √5 d + 5d²/3)·exp(−√5 d)`` (GPyTorch's and scikit-learn's forms)."""
     ls = torch.exp(log_ls)
     a, b = A / ls, B / ls
-    d2 = (a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T
-    return torch.exp(log_sf2) * torch.exp(-0.5 * d2.clamp_min(0.0))
+    d2 = ((a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T).clamp_min(0.0)
+    if kernel == "rbf":
+        return torch.exp(log_sf2) * torch.exp(-0.5 * d2)
+    r = torch.sqrt(5.0 * d2 + 1e-300)  # √5 d; the offset keeps the gradient finite at d = 0
+    return torch.exp(log_sf2) * (1.0 + r + r * r / 3.0) * torch.exp(-r)
+
+
+def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52") -> tuple[float, np.ndarray]:
+    """Negative log marginal likelihood per target value, and its gradient, of p outputs that share
+    one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them).
+
+    ``theta = [log ℓ (F), log s², log σ²]``; X (N, F) and Yn (N, p) float64 tensors (standardised
+    targets). The gradient is analytic, ``∂/∂θ = ½ tr(W ∂K/∂θ)`` with ``W = p K⁻¹ − ααᵀ``,
+    ``α = K⁻¹Y`` (Rasmussen & Williams 2006, eq. 5.9); for the length scales
+    ``Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)²`` is reduced to two matrix products. Tested against GPyTorch's
+    ``ExactMarginalLogLikelihood`` and autograd: the same value and gradient, at a fraction of
+    the cost (one factorisation instead of p, no autograd graph). A failed factorisation
+    returns +inf.
+    """
+    F = X.shape[1]
+    N, p = Yn.shape
+    ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
+    Xs = X / torch.as_tensor(ls)
+    sq = (Xs * Xs).sum(-1)
+    d2 = (sq[:, None] + sq[None, :] - 2.0 * Xs @ Xs.T).clamp_min(0.0)
+    if kernel == "rbf":
+        Kf = torch.exp(-0.5 * d2)
+        dKf = Kf  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
+    else:
+        r = torch.sqrt(5.0 * d2)
+        e = torch.exp(-r)
+        Kf = (1.0 + r + r * r / 3.0) * e
+        dKf = (5.0 / 3.0) * (1.0 + r) * e  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
+    K = sf2 * Kf
+    K.diagonal().add_(sn2 + JITTER)
+    L, info = torch.linalg.cholesky_ex(K)
+    if int(info) != 0:
+        return math.inf, np.zeros_like(theta)
+    alpha = torch.cholesky_solve(Yn, L)
+    value = 0.5 * float((Yn * alpha).sum()) + p * float(torch.log(torch.diagonal(L)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
+    W = p * torch.cholesky_inverse(L) - alpha @ alpha.T
+    grad = np.empty(F + 2)
+    G = W * (sf2 * dKf)
+    rows = G.sum(1)
+    grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
+    grad[F] = 0.5 * float((W * (sf2 * Kf)).sum())
+    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum())
+    return value / (N * p), grad / (N * p)
+
+
+def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER) -> np.ndarray:
+    """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
+    (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
+    ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside)."""
+    from scipy.optimize import minimize
+
+    Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
+    F = Xt.shape[1]
+    bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
+    theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)]
+    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
+    return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
 
 class _OutputGP:
@@ -170,7 +240,8 @@ class _OutputGP:
     ``log_sn2[j]`` (standardised units).
     """
 
-    def __init__(self, X, Y, log_ls, log_sf2, log_sn2):
+    def __init__(self, X, Y, log_ls, log_sf2, log_sn2, kernel: str = "rbf"):
+        self.kernel = kernel
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
         p = self.Y.shape[1]
@@ -188,16 +259,23 @@ class _OutputGP:
 
     def _gram(self, j: int) -> torch.Tensor:
         X = self._t(self.X)
-        K = _kernel(X, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]))
+        K = _kernel(X, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel)
         return K + (math.exp(self.log_sn2[j]) + JITTER) * torch.eye(len(X), dtype=torch.float64)
 
     def _build(self):
         Yn = self._t((self.Y - self.y_mean) / self.y_std)
         self._L, self._alpha = [], []
+        self.nll_ = 0.0  # negative log marginal likelihood of the standardised targets, all outputs
         for j in range(self.Y.shape[1]):
-            L = torch.linalg.cholesky(self._gram(j))
+            same = j > 0 and self._same(j, j - 1)  # a shared kernel: one factorisation for its outputs
+            L = self._L[-1] if same else torch.linalg.cholesky(self._gram(j))
             self._L.append(L)
             self._alpha.append(torch.cholesky_solve(Yn[:, j : j + 1], L)[:, 0])
+            self.nll_ += 0.5 * float(Yn[:, j] @ self._alpha[-1]) + float(torch.log(torch.diagonal(L)).sum()) + 0.5 * len(Yn) * math.log(2 * math.pi)
+
+    def _same(self, i: int, j: int) -> bool:
+        """Outputs i and j have the same hyper-parameters (the same kernel matrix)."""
+        return bool(np.array_equal(self.log_ls[i], self.log_ls[j]) and self.log_sf2[i] == self.log_sf2[j] and self.log_sn2[i] == self.log_sn2[j])
 
     def predict(self, Xs) -> tuple[np.ndarray, np.ndarray]:
         """Mean (N, p) and predictive variance (N, p) of the measured target, noise included,
@@ -205,7 +283,11 @@ class _OutputGP:
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
-            Ks = _kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]))
+            if j > 0 and self._same(j, j - 1):  # shared kernel: the same cross-kernel and variance
+                mean.append(Ks @ alpha)
+                var.append(var[-1])
+                continue
+            Ks = _kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel)
             V = torch.linalg.solve_triangular(L, Ks.T, upper=False)
             mean.append(Ks @ alpha)
             var.append((math.exp(self.log_sf2[j]) - (V * V).sum(0)).clamp_min(0.0) + math.exp(self.log_sn2[j]))
@@ -214,7 +296,10 @@ class _OutputGP:
     def mean_torch(self, Xs: torch.Tensor) -> torch.Tensor:
         """Differentiable predictive mean (N, p) in target units for features Xs (N, F) float64."""
         X = self._t(self.X)
-        cols = [_kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j])) @ a for j, a in enumerate(self._alpha)]
+        if all(self._same(j, 0) for j in range(len(self._alpha))):  # shared kernel: one cross-kernel
+            cols = [_kernel(Xs, X, self._t(self.log_ls[0]), self._t(self.log_sf2[0]), self.kernel) @ torch.stack(self._alpha, 1)]
+            return cols[0] * self._t(self.y_std) + self._t(self.y_mean)
+        cols = [_kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel) @ a for j, a in enumerate(self._alpha)]
         return torch.stack(cols, 1) * self._t(self.y_std) + self._t(self.y_mean)
 
     def cv_predict(self, folds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -227,27 +312,29 @@ class _OutputGP:
         """
         mean, var = np.empty_like(self.Y), np.empty_like(self.Y)
         Yn = (self.Y - self.y_mean) / self.y_std
+        blocks = None
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
-            Kinv = torch.cholesky_inverse(L)
-            for f in np.unique(folds):
-                idx = torch.as_tensor(np.flatnonzero(folds == f))
-                Ci = torch.linalg.inv(Kinv[idx][:, idx])
+            if blocks is None or not self._same(j, j - 1):  # a shared kernel: the same inverse blocks
+                Kinv = torch.cholesky_inverse(L)
+                blocks = [(torch.as_tensor(np.flatnonzero(folds == f)), None) for f in np.unique(folds)]
+                blocks = [(idx, torch.linalg.inv(Kinv[idx][:, idx])) for idx, _ in blocks]
+                del Kinv
+            for idx, Ci in blocks:
                 mean[idx.numpy(), j] = Yn[idx.numpy(), j] - (Ci @ alpha[idx]).numpy()
                 var[idx.numpy(), j] = torch.diagonal(Ci).numpy()
-            del Kinv
         return mean * self.y_std + self.y_mean, var * self.y_std**2
 
     def refit(self, X, Y) -> "_OutputGP":
         """The same hyper-parameters conditioned on other data (the target scaling re-estimated)."""
-        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2)
+        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2, self.kernel)
 
     def to_state(self) -> tuple[dict, dict]:
-        meta = {"log_length_scales": self.log_ls.tolist(), "log_signal_var": self.log_sf2.tolist(), "log_noise_var": self.log_sn2.tolist()}
+        meta = {"log_length_scales": self.log_ls.tolist(), "log_signal_var": self.log_sf2.tolist(), "log_noise_var": self.log_sn2.tolist(), "kernel": self.kernel}
         return meta, {"X": self.X, "Y": self.Y}
 
     @classmethod
     def from_state(cls, meta: dict, arrays: dict) -> "_OutputGP":
-        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"])
+        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"], meta.get("kernel", "rbf"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -257,11 +344,12 @@ def _batch_gp_class():
     import gpytorch
 
     class BatchGP(gpytorch.models.ExactGP):
-        def __init__(self, X, Y, likelihood, batch):
+        def __init__(self, X, Y, likelihood, batch, kernel="rbf"):
             super().__init__(X, Y, likelihood)
             d = X.shape[-1]
             lo, hi = BOUNDS["length_scale"]
-            rbf = gpytorch.kernels.RBFKernel(ard_num_dims=d, batch_shape=batch, lengthscale_constraint=gpytorch.constraints.Interval(lo, hi))
+            cls = {"rbf": gpytorch.kernels.RBFKernel, "matern52": lambda **kw: gpytorch.kernels.MaternKernel(nu=2.5, **kw)}[kernel]
+            rbf = cls(ard_num_dims=d, batch_shape=batch, lengthscale_constraint=gpytorch.constraints.Interval(lo, hi))
             lo, hi = BOUNDS["signal_var"]
             self.covar_module = gpytorch.kernels.ScaleKernel(rbf, batch_shape=batch, outputscale_constraint=gpytorch.constraints.Interval(lo, hi))
             self.mean_module = gpytorch.means.ZeroMean(batch_shape=batch)
@@ -272,7 +360,7 @@ def _batch_gp_class():
     return BatchGP
 
 
-def _gpytorch_model(X: np.ndarray, Yn: np.ndarray, shared: bool = False):
+def _gpytorch_model(X: np.ndarray, Yn: np.ndarray, shared: bool = False, kernel: str = "rbf", start: float = 1.0):
     """A float64 :class:`BatchGP` on features X (N, F) and standardised targets Yn (N, p), one
     batch member per column (``shared``: all with the same hyper-parameters), started at
     scikit-learn's defaults (ℓ = 1, s² = 1, σ² = 0.1)."""
@@ -284,8 +372,8 @@ def _gpytorch_model(X: np.ndarray, Yn: np.ndarray, shared: bool = False):
     Yb = torch.as_tensor(Yn.T.copy(), dtype=torch.float64)
     lo, hi = BOUNDS["noise_var"]
     likelihood = gpytorch.likelihoods.GaussianLikelihood(batch_shape=batch, noise_constraint=gpytorch.constraints.Interval(lo, hi))
-    model = _batch_gp_class()(Xb, Yb, likelihood, batch).double()
-    model.covar_module.base_kernel.lengthscale = torch.ones(*batch, 1, X.shape[1], dtype=torch.float64)
+    model = _batch_gp_class()(Xb, Yb, likelihood, batch, kernel).double()
+    model.covar_module.base_kernel.lengthscale = torch.full((*batch, 1, X.shape[1]), float(start), dtype=torch.float64)
     model.covar_module.outputscale = torch.ones(batch, dtype=torch.float64)
     likelihood.noise = torch.full((*batch, 1), 0.1, dtype=torch.float64)
     return model, Xb, Yb
@@ -304,7 +392,7 @@ def _exact_settings():
     return stack
 
 
-def fit_hyperparameters(X, Yn, *, shared: bool = False, max_iter: int = MAX_ITER) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def fit_hyperparameters(X, Yn, *, shared: bool = False, max_iter: int = MAX_ITER, kernel: str = "rbf", start: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ARD-RBF + noise hyper-parameters of independent GPs, one per column of Yn, by GPyTorch's
     exact marginal likelihood (L-BFGS, strong-Wolfe line search, Cholesky, float64).
 
@@ -313,12 +401,13 @@ def fit_hyperparameters(X, Yn, *, shared: bool = False, max_iter: int = MAX_ITER
         shared: one set of hyper-parameters for all columns (their likelihoods summed), as
             scikit-learn fits a multi-output target; else one set per column.
         max_iter: L-BFGS iterations.
+        kernel: one of :data:`KERNEL_FORMS`; start: the initial length scale of every feature.
     Returns:
         ``(log ℓ (p, F), log s² (p,), log σ² (p,))`` in standardised units, within :data:`BOUNDS`.
     """
     import gpytorch
 
-    model, Xb, Yb = _gpytorch_model(np.asarray(X, dtype=np.float64), np.asarray(Yn, dtype=np.float64), shared)
+    model, Xb, Yb = _gpytorch_model(np.asarray(X, dtype=np.float64), np.asarray(Yn, dtype=np.float64), shared, kernel, start)
     model.train()
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(model.likelihood, model)
     opt = torch.optim.LBFGS(model.parameters(), lr=1.0, max_iter=int(max_iter), line_search_fn="strong_wolfe", tolerance_grad=1e-6, tolerance_change=1e-10)
@@ -355,13 +444,26 @@ class ResidualGP:
         seed: seeds the hyper-parameter subset and the folds; same seed, same model.
         num_threads: torch and BLAS threads while fitting (None: leave them). One is the default:
             on a shared, loaded 2-core machine two BLAS threads made the exact fit many times slower.
+        kernel: the kernel's form, one of :data:`KERNEL_FORMS` (``"rbf"``, the issue's baseline;
+            ``"matern52"``, whose rougher sample paths suit measured residuals better).
+        solver: ``"gpytorch"`` (GPyTorch's marginal likelihood, the reference) or ``"analytic"``
+            (:func:`shared_nll`, the same likelihood with one factorisation per part; shared
+            kernels only).
+        starts: initial length scales of the marginal-likelihood search, one run each; the run
+            whose hyper-parameters give the best marginal likelihood (on the poses they were
+            fitted on) is kept. The likelihood of these residuals is multi-modal:
+            on real UR10 data a single start at ℓ = 1 on a subset found a smooth mode that
+            doubled the error of the one the search over starts finds.
 
     Fitted attributes: ``position_`` / ``orientation_`` (:class:`_OutputGP`, orientation None
     when no ``dpsi`` was given), ``r95_scale_`` (``{"position", "orientation"}`` CV factors),
     ``n_train_``, ``n_hyper_`` (poses the marginal likelihood saw), ``fit_seconds_``.
     """
 
-    def __init__(self, *, features="sincos", kernels="shared", max_exact=MAX_EXACT, max_iter=MAX_ITER, cv_folds=5, coverage=0.95, seed=0, num_threads=1):
+    def __init__(self, *, features="sincos", kernels="shared", max_exact=MAX_EXACT, max_iter=MAX_ITER, cv_folds=5, coverage=0.95, seed=0, num_threads=1, kernel="rbf", solver="gpytorch", starts=(1.0,)):
+        self.kernel = kernel
+        self.solver = solver
+        self.starts = tuple(float(v) for v in starts)
         self.features = features
         self.kernels = kernels
         self.max_exact = max_exact
@@ -371,15 +473,26 @@ class ResidualGP:
         self.seed = seed
         self.num_threads = num_threads
 
-    def fit(self, q, dP_mm, dpsi_rad=None) -> "ResidualGP":
+    def fit(self, q, dP_mm, dpsi_rad=None, *, scale_rows=None) -> "ResidualGP":
         """Fit to joint angles q (N, 6) rad, position residuals dP_mm (N, 3) mm and, optionally,
-        orientation residuals dpsi_rad (N, 3) rad (rotation vectors, ``R_meas = Exp(dpsi)·R_t``)."""
+        orientation residuals dpsi_rad (N, 3) rad (rotation vectors, ``R_meas = Exp(dpsi)·R_t``).
+
+        ``scale_rows``: the rows whose K-fold errors calibrate the 95 % radius (default all): the
+        rows whose residuals are honest, when the others come from a model fitted on them. The
+        K-fold predictions of every row stay in ``cv_`` (``{part: (mean, var)}``, target units)."""
         import time
 
         if self.features not in FEATURES:
             raise ArmcalError(f"unknown GP features {self.features!r}: expected one of {', '.join(FEATURES)}")
         if self.kernels not in KERNELS:
             raise ArmcalError(f"unknown GP kernels {self.kernels!r}: expected one of {', '.join(KERNELS)}")
+        if self.kernel not in KERNEL_FORMS or self.solver not in SOLVERS:
+            raise ArmcalError(f"GP kernel must be one of {', '.join(KERNEL_FORMS)} and solver one of {', '.join(SOLVERS)}, found {self.kernel!r} and {self.solver!r}")
+        if self.solver == "analytic" and self.kernels != "shared":
+            raise ArmcalError("the analytic GP solver fits shared kernels only: use kernels='shared' or solver='gpytorch'")
+        if not self.starts or min(self.starts) <= 0:
+            raise ArmcalError(f"GP starts must be positive initial length scales, found {self.starts}")
+        self._scale_rows = None if scale_rows is None else np.asarray(scale_rows, dtype=int)
         if not 0.0 < float(self.coverage) < 1.0:
             raise ArmcalError(f"coverage must be in (0, 1), found {self.coverage}")
         if int(self.max_exact) < 10 or int(self.max_iter) < 1:
@@ -408,28 +521,46 @@ class ResidualGP:
         self.n_hyper_ = len(sub)
         std = Y[sub].std(axis=0)
         Yn = (Y[sub] - Y[sub].mean(axis=0)) / np.where(std > 0, std, 1.0)
-        if self.kernels == "independent":  # all outputs in one batch
-            log_ls, log_sf2, log_sn2 = fit_hyperparameters(X[sub], Yn, max_iter=int(self.max_iter))
-        else:  # one shared set per part
-            hyper = [fit_hyperparameters(X[sub], Yn[:, c : c + 3], shared=True, max_iter=int(self.max_iter)) for c in range(0, Y.shape[1], 3)]
-            log_ls, log_sf2, log_sn2 = (np.concatenate(h) for h in zip(*hyper))
-        self.position_ = _OutputGP(X, Y[:, :3], log_ls[:3], log_sf2[:3], log_sn2[:3])
-        self.orientation_ = None if dpsi is None else _OutputGP(X, Y[:, 3:], log_ls[3:], log_sf2[3:], log_sn2[3:])
-        self.r95_scale_ = {name: self._cv_scale(part) for name, part in self._parts() if part is not None}
+        self.position_ = self._best_part(X, Y[:, :3], X[sub], Yn[:, :3])
+        self.orientation_ = None if dpsi is None else self._best_part(X, Y[:, 3:], X[sub], Yn[:, 3:])
+        self.cv_ = {}
+        self.r95_scale_ = {name: self._cv_scale(name, part) for name, part in self._parts() if part is not None}
+
+    def _hyperparameters(self, Xh, Yn, start: float):
+        """``(log ℓ (3, F), log s² (3,), log σ² (3,))`` of one part from one start."""
+        if self.solver == "analytic":
+            th = fit_shared(Xh, Yn, kernel=self.kernel, start=start, max_iter=int(self.max_iter))
+            F = Xh.shape[1]
+            return np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1])
+        return fit_hyperparameters(Xh, Yn, shared=self.kernels == "shared", max_iter=int(self.max_iter), kernel=self.kernel, start=start)
+
+    def _best_part(self, X, Y, Xh, Yn) -> "_OutputGP":
+        """The posterior on all poses of the start (:attr:`starts`) whose hyper-parameters give
+        the best marginal likelihood on the poses they were fitted on (Xh, Yn; standardised)."""
+        best, hyper = None, None
+        for start in self.starts:
+            h = self._hyperparameters(Xh, Yn, start)
+            nll = _OutputGP(Xh, Yn, *h, self.kernel).nll_ if len(self.starts) > 1 else 0.0
+            if best is None or nll < best:
+                best, hyper = nll, h
+        return _OutputGP(X, Y, *hyper, self.kernel)
 
     def _parts(self):
         return (("position", self.position_), ("orientation", self.orientation_))
 
-    def _cv_scale(self, part: _OutputGP) -> float:
+    def _cv_scale(self, name: str, part: _OutputGP) -> float:
         """The factor on the raw radius that makes ``coverage`` of the K-fold held-out errors fall
-        inside (hyper-parameters fixed, posterior refitted without each fold); 1 if cv_folds < 2."""
+        inside (hyper-parameters fixed, posterior refitted without each fold), on the scale rows;
+        1 if cv_folds < 2."""
         k = int(self.cv_folds)
         if k < 2:
             return 1.0
         folds = np.random.default_rng(self.seed).permutation(part.X.shape[0]) % k
         mean, var = part.cv_predict(folds)
-        raw = gaussian_norm_quantiles(var, self.coverage)
-        return float(np.quantile(np.linalg.norm(part.Y - mean, axis=1) / raw, self.coverage))
+        self.cv_[name] = (mean, var)
+        rows = slice(None) if self._scale_rows is None else self._scale_rows
+        raw = gaussian_norm_quantiles(var[rows], self.coverage)
+        return float(np.quantile(np.linalg.norm(part.Y[rows] - mean[rows], axis=1) / raw, self.coverage))
 
     # --------------------------------------------------------------------------------------------
     def _fitted(self):
@@ -476,7 +607,7 @@ class ResidualGP:
         return out[0], out[1]
 
     # --------------------------------------------------------------------------------------------
-    _SETTINGS = ("features", "kernels", "max_exact", "max_iter", "cv_folds", "coverage", "seed", "num_threads")
+    _SETTINGS = ("features", "kernels", "max_exact", "max_iter", "cv_folds", "coverage", "seed", "num_threads", "kernel", "solver", "starts")
 
     def to_dict(self) -> dict:
         """JSON-able settings and hyper-parameters; the arrays go in :meth:`to_arrays` (npz)."""

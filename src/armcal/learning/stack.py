@@ -1,0 +1,213 @@
+"""The residual stack: two Gaussian-process corrections of one skeleton, weighted by honest errors.
+
+armcal's default model on real robots. Two members correct the same kinematic skeleton (pose
+``P_t``, ``R_t`` in the robot base frame, mm):
+
+* **networks + GP** — the residual networks' pose ``(P_n, R_n)`` corrected by a GP on the
+  networks' own residuals, ``P_a = P_n + g_a(q)``, ``R_a = Exp(γ_a(q))·R_n``;
+* **skeleton + GP** — the skeleton corrected by a GP on its residuals (the ``gp`` method),
+  ``P_b = P_t + g_b(q)``, ``R_b = Exp(γ_b(q))·R_t``.
+
+The stacked pose averages the two corrections over the skeleton, per part (position,
+orientation) with one weight ``w`` each: ``P = P_t + w·(P_a − P_t) + (1 − w)·(P_b − P_t)`` and
+``R = Exp(w·ψ_a + (1 − w)·ψ_b)·R_t`` with ``ψ = Log(R·R_tᵀ)`` (the rotation vectors of the
+two corrections; they are fractions of a degree, where the mean of rotation vectors is the mean
+rotation to second order).
+
+**The weight is chosen on honest errors**, never on the data the members were fitted on: on
+the validation rows (which the networks did not train on), each member's error is its GP's
+K-fold held-out error there (:attr:`ResidualGP.cv_`), and ``w`` on a grid of WEIGHT_STEP
+minimises the mean norm of the combined error ``w·e_a + (1 − w)·e_b``. Where the networks are
+already at the noise floor (the simulation) this gives ``w = 1``; where a kernel model captures
+what the networks miss (the UR10 of Series C), an interior weight. Two models whose errors are
+only partly correlated average to a smaller error than either (on Series C the members' errors
+correlate at 0.68).
+
+**The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
+combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
+raw radius is the exact 95 % quantile of the norm of ``N(0, diag(σ²))``, and one factor per part
+scales it so that 95 % of the honest combined errors of the validation rows fall inside (their
+σ being the K-fold ones). Without validation rows (too few poses to train networks) the stack
+is the skeleton member alone (``w = 0``), calibrated on all its K-fold errors.
+
+Units: positions mm, rotation vectors rad, joint angles rad; radii mm and deg.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from armcal.errors import ArmcalError
+from armcal.geometry.rotations import so3_exp, so3_log
+from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles
+
+__all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
+
+WEIGHT_STEP = 0.05
+STACK_GP = {"kernel": "matern52", "solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 500, "max_iter": 100}
+"""The members' GP settings: a Matérn-5/2 ARD kernel shared by the three outputs of each part,
+hyper-parameters by the marginal likelihood on a seeded subset of 500 poses from three starts
+(the best on all poses is kept), the posterior on all poses."""
+
+_PARTS = ("position", "orientation")
+
+
+def _rotvec(R: torch.Tensor, R_ref: torch.Tensor) -> torch.Tensor:
+    """``Log(R·R_refᵀ)`` (…, 3) rad."""
+    return so3_log(R @ R_ref.transpose(-1, -2))
+
+
+class ResidualStack:
+    """Two GP-corrected members of one skeleton and their honest weights (see the module).
+
+    Fitted attributes: ``model_gp_`` (GP on the networks' residuals, None for a stack of the
+    skeleton member alone), ``skeleton_gp_``, ``weight_`` (``{part: w}``, the networks member's
+    share), ``r95_scale_`` (``{part: factor}``), ``honest_`` (``{part: mean honest error}`` of the
+    chosen weight, mm or rad, on the scale rows), ``n_scale_`` (rows the scale was set on).
+    """
+
+    def __init__(self, *, seed: int = 0, gp: dict | None = None, coverage: float = 0.95):
+        self.seed = int(seed)
+        self.gp = dict(gp or {})
+        self.coverage = float(coverage)
+
+    def _member(self) -> ResidualGP:
+        return ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp))
+
+    def fit(self, q, model_res, skeleton_res, honest_rows=None) -> "ResidualStack":
+        """Fit on joint angles q (N, 6) rad.
+
+        Args:
+            model_res: ``(dP (N, 3) mm, dpsi (N, 3) rad or None)``, the networks model's
+                base-frame residuals (measured minus predicted), or None: no networks (the stack
+                is the skeleton member alone).
+            skeleton_res: the same for the skeleton.
+            honest_rows: rows of q whose networks residuals are honest (not trained on); the
+                weights and the radius scale are set on them. Required with ``model_res``.
+        """
+        q = np.asarray(q, dtype=np.float64)
+        self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
+        self.model_gp_ = None
+        self.orientation_ = skeleton_res[1] is not None
+        if model_res is None:
+            self.weight_ = {p: 0.0 for p in self._parts()}
+            self._scale(None, np.arange(len(q)))
+            return self
+        if honest_rows is None or len(honest_rows) == 0:
+            raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
+        rows = np.asarray(honest_rows, dtype=int)
+        self.model_gp_ = self._member().fit(q, *model_res, scale_rows=rows)
+        self.weight_ = {}
+        for part, Ya, Yb in zip(self._parts(), model_res, skeleton_res):
+            ea = (Ya - self.model_gp_.cv_[part][0])[rows]
+            eb = (Yb - self.skeleton_gp_.cv_[part][0])[rows]
+            grid = np.round(np.arange(0.0, 1.0 + 1e-9, WEIGHT_STEP), 10)
+            score = [np.linalg.norm(w * ea + (1 - w) * eb, axis=1).mean() for w in grid]
+            self.weight_[part] = float(grid[int(np.argmin(score))])
+        self._scale((model_res, skeleton_res), rows)
+        return self
+
+    def _parts(self) -> tuple[str, ...]:
+        return _PARTS if self.orientation_ else _PARTS[:1]
+
+    def _scale(self, residuals, rows: np.ndarray) -> None:
+        """``r95_scale_`` and ``honest_`` from the K-fold errors and variances at ``rows``."""
+        self.r95_scale_, self.honest_ = {}, {}
+        self.n_scale_ = int(len(rows))
+        for k, part in enumerate(self._parts()):
+            w = self.weight_[part]
+            mb, vb = self.skeleton_gp_.cv_[part]
+            Yb = self.skeleton_gp_.position_.Y if part == "position" else self.skeleton_gp_.orientation_.Y
+            e, s = (1 - w) * (Yb - mb), (1 - w) * np.sqrt(vb)
+            if self.model_gp_ is not None:
+                ma, va = self.model_gp_.cv_[part]
+                e, s = e + w * (residuals[0][k] - ma), s + w * np.sqrt(va)
+            raw = gaussian_norm_quantiles(s[rows] ** 2, self.coverage)
+            ratio = np.linalg.norm(e[rows], axis=1) / np.maximum(raw, 1e-300)
+            self.r95_scale_[part] = float(np.quantile(ratio, self.coverage)) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
+            self.honest_[part] = float(np.linalg.norm(e[rows], axis=1).mean())
+
+    # --------------------------------------------------------------------------------------------
+    def _fitted(self):
+        if not hasattr(self, "skeleton_gp_"):
+            raise ArmcalError("this ResidualStack is not fitted yet")
+
+    def combine_torch(self, q: torch.Tensor, P_t, R_t, P_n, R_n) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stacked pose ``(P (N, 3) mm, R (N, 3, 3))`` from the skeleton's ``(P_t, R_t)`` and
+        the networks' ``(P_n, R_n)`` (equal to the skeleton's for a skeleton-only stack), float64
+        tensors, differentiable in q."""
+        self._fitted()
+        gb_P, gb_psi = self.skeleton_gp_.predict_torch(q)
+        wP = self.weight_["position"]
+        P = P_t + (1 - wP) * gb_P
+        if self.model_gp_ is not None:
+            ga_P, ga_psi = self.model_gp_.predict_torch(q)
+            P = P + wP * (P_n + ga_P - P_t)
+        if not self.orientation_ or gb_psi is None:
+            return P, R_n
+        wR = self.weight_["orientation"]
+        psi = (1 - wR) * gb_psi
+        if self.model_gp_ is not None:
+            psi = psi + wR * _rotvec(so3_exp(ga_psi) @ R_n, R_t)
+        return P, so3_exp(psi) @ R_t
+
+    def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
+        """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` of the stacked pose."""
+        self._fitted()
+        q = np.asarray(q, dtype=np.float64)
+        out = []
+        stds = [self.skeleton_gp_.predict(q, return_std=True)[2:]]
+        if self.model_gp_ is not None:
+            stds.append(self.model_gp_.predict(q, return_std=True)[2:])
+        for k, (part, unit) in enumerate(zip(_PARTS, (1.0, 180.0 / math.pi))):
+            if part not in self._parts():
+                out.append(None)
+                continue
+            w = self.weight_[part]
+            s = (1 - w) * stds[0][k] + (w * stds[1][k] if len(stds) > 1 else 0.0)
+            out.append(gaussian_norm_quantiles(s**2, self.coverage) * self.r95_scale_[part] * unit)
+        return out[0], out[1]
+
+    # --------------------------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-able state; the members' arrays go in :meth:`to_arrays`."""
+        self._fitted()
+        return {
+            "kind": "armcal-residual-stack",
+            "version": 1,
+            "seed": self.seed,
+            "coverage": self.coverage,
+            "orientation": bool(self.orientation_),
+            "weight": self.weight_,
+            "r95_scale": self.r95_scale_,
+            "honest": self.honest_,
+            "n_scale": self.n_scale_,
+            "skeleton_gp": self.skeleton_gp_.to_dict(),
+            "model_gp": None if self.model_gp_ is None else self.model_gp_.to_dict(),
+        }
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        self._fitted()
+        arrays = {f"skeleton_{k}": v for k, v in self.skeleton_gp_.to_arrays().items()}
+        if self.model_gp_ is not None:
+            arrays |= {f"model_{k}": v for k, v in self.model_gp_.to_arrays().items()}
+        return arrays
+
+    @classmethod
+    def from_dict(cls, d: dict, arrays: dict) -> "ResidualStack":
+        if d.get("kind") != "armcal-residual-stack" or d.get("version") != 1:
+            raise ArmcalError(f"not a residual stack state (kind {d.get('kind')!r}, version {d.get('version')!r})")
+        st = cls(seed=d["seed"], coverage=d["coverage"])
+        st.orientation_ = bool(d["orientation"])
+        st.weight_, st.r95_scale_, st.honest_, st.n_scale_ = dict(d["weight"]), dict(d["r95_scale"]), dict(d["honest"]), int(d["n_scale"])
+
+        def member(name):
+            pre = f"{name}_"
+            return ResidualGP.from_dict(d[f"{name}_gp"], {k[len(pre) :]: v for k, v in arrays.items() if k.startswith(pre)})
+
+        st.skeleton_gp_ = member("skeleton")
+        st.model_gp_ = None if d.get("model_gp") is None else member("model")
+        return st
