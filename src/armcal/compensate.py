@@ -85,8 +85,8 @@ from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
 from armcal._threads import limit_threads
 from armcal.geometry.analytic_ik import N_SOLUTIONS, AnalyticArm, analytic_ik, fit_structure
-from armcal.geometry.ik import geometric_jacobian, model_jacobian, skeleton_jacobian, solve_poses
-from armcal.geometry.kinematics import chain_frames, forward_kinematics, link_constants
+from armcal.geometry.ik import geometric_jacobian, model_jacobian, skeleton_jacobian, skeleton_jacobian_numpy, solve_poses
+from armcal.geometry.kinematics import FEW_ROWS, chain_frames, forward_kinematics, forward_kinematics_numpy, link_constants
 from armcal.geometry.rotations import rotation_error
 from armcal.model.robot import Frame
 from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, matches_configuration, parse_configuration
@@ -272,10 +272,16 @@ def configuration_sign(q, dh, convention: str) -> np.ndarray:
     passes a shoulder, elbow or wrist singularity: two joint vectors with different signs are on
     different configuration branches.
     """
-    q = torch.as_tensor(np.asarray(q, dtype=np.float64))
+    return np.sign(np.linalg.det(_skeleton_jacobian(np.asarray(q, dtype=np.float64), dh, convention)))
+
+
+def _skeleton_jacobian(q: np.ndarray, dh, convention: str, tool=None) -> np.ndarray:
+    """(N, 6, n) :func:`~armcal.geometry.ik.skeleton_jacobian` as an array: the NumPy twin for up
+    to FEW_ROWS rows (torch's per-operation overhead), torch's batched pass for more."""
+    if len(q) <= FEW_ROWS:
+        return skeleton_jacobian_numpy(q, dh, convention, tool)[1]
     dh = torch.as_tensor(dh) if not isinstance(dh, torch.Tensor) else dh
-    _, J = skeleton_jacobian(q, dh, convention)
-    return torch.sign(torch.linalg.det(J)).numpy()
+    return skeleton_jacobian(torch.as_tensor(q), dh, convention, None if tool is None else torch.as_tensor(tool))[1].numpy()
 
 
 def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> np.ndarray:
@@ -283,9 +289,9 @@ def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> n
     ok = np.all(np.isfinite(q), axis=1)
     out = np.zeros(len(q), dtype=bool)
     if ok.any():
-        _, J = skeleton_jacobian(torch.as_tensor(q[ok]), dh, convention)
+        J = _skeleton_jacobian(q[ok], dh, convention)
         J[:, 3:] *= 1000.0
-        s = torch.linalg.svdvals(J).numpy()
+        s = np.linalg.svd(J, compute_uv=False)
         out[ok] = s[:, -1] < ratio * s[:, 0]
     return out
 
@@ -443,15 +449,23 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
     links = link_constants(dh, conv)  # the q-independent part of each link, once per solve
     idx = torch.as_tensor(rows_f)
+    tools_np = tool_t[idx].numpy()
     start = np.ascontiguousarray(starts[rows_f, k_f])
 
+    def forward(q, i):  # forward_kinematics with a tool, the link constants kept
+        if len(i) <= FEW_ROWS:
+            return torch.from_numpy(forward_kinematics_numpy(q.numpy(), dh, conv, tools_np[i.numpy()]))
+        return chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]]
+
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept
+        if len(i) <= FEW_ROWS:
+            return torch.from_numpy(skeleton_jacobian_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])[1])
         frames = chain_frames(q, dh, links, conv)
         T = frames[-1] @ tool_t[idx[i]]
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
 
     sol = solve_poses(
-        lambda q, i: chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]],  # forward_kinematics with a tool
+        forward,
         jacobian,
         None,
         torch.as_tensor(start),
@@ -1121,12 +1135,19 @@ def _model_functions(cal, labels: np.ndarray, tools: torch.Tensor, jacobian: str
     with target ``labels`` and tools (rows, 4, 4)."""
     geo = cal.geometric_
     dh, conv = geo.robot.dh_table(), geo.robot.convention
+    tools_np = tools.numpy()
 
-    def forward(q, idx):
-        return cal.forward_base(q, labels[idx.numpy()])
+    def forward(q, idx):  # no autograd here (solve_poses' forward passes); a few rows: predict_base's NumPy pass, the same numbers
+        lab = labels[idx.numpy()]
+        if len(idx) > _FEW_MODEL_ROWS:
+            return cal.forward_base(q, lab)
+        P, R = cal.predict_base(q.numpy(), lab)
+        T = np.zeros((len(P), 4, 4))
+        T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, P, 1.0
+        return torch.from_numpy(T)
 
     def skeleton(q, idx):
-        return skeleton_jacobian(geo.effective_q(q), dh, conv, tools[idx])[1]
+        return torch.from_numpy(_skeleton_jacobian(geo.effective_q(q).detach().numpy(), dh, conv, tools_np[idx.numpy()]))
 
     def model(q, idx):
         lab = labels[idx.numpy()]
@@ -1134,6 +1155,9 @@ def _model_functions(cal, labels: np.ndarray, tools: torch.Tensor, jacobian: str
 
     primary, fallback = {"model": (model, None), "skeleton": (skeleton, None), "auto": (skeleton, model)}[jacobian]
     return forward, primary, fallback
+
+
+_FEW_MODEL_ROWS = 16  # up to this many rows Calibrator.predict_base runs the model's NumPy twin (same numbers as forward_base, ~3× faster for one pose); above, forward_base in one torch pass
 
 
 def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s: CompensationSettings) -> _Solved:

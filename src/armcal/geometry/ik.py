@@ -7,7 +7,7 @@ DH tables and pose functions ``q → T``.
 * :func:`pose_residual` — ``e = [P* − P (mm); Log(R*·Rᵀ) (rad)]``, the paper's pose error with
   the desired pose as the measurement.
 * :func:`geometric_jacobian`, :func:`skeleton_jacobian` — the analytic Jacobian of a revolute DH
-  chain; :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
+  chain (:func:`skeleton_jacobian_numpy`: its NumPy twin for a few rows); :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
   (its naive twin in the tests: finite differences).
 * :func:`dls_step` — the damped least-squares step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e``.
 * :func:`solve_poses` — batched Levenberg–Marquardt over many rows at once, returning a
@@ -27,15 +27,17 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
-from armcal.geometry.kinematics import forward_kinematics, joint_axis_frames
+from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_numpy, joint_axis_frames
 from armcal.geometry.rotations import rotation_error
 
 __all__ = [
     "pose_residual",
     "geometric_jacobian",
     "skeleton_jacobian",
+    "skeleton_jacobian_numpy",
     "model_jacobian",
     "dls_step",
     "solve_poses",
@@ -102,6 +104,28 @@ def skeleton_jacobian(q: torch.Tensor, dh: torch.Tensor, convention: str, tool: 
     """
     T, links = forward_kinematics(q, dh, convention, tool=tool, return_links=True)
     return T, geometric_jacobian(links, T[:, :3, 3], convention)
+
+
+def skeleton_jacobian_numpy(q, dh, convention: str, tool=None) -> tuple[np.ndarray, np.ndarray]:
+    """NumPy float64 twin of :func:`skeleton_jacobian` for a few rows, where torch's per-operation
+    overhead is most of the cost (:func:`~armcal.geometry.kinematics.forward_kinematics_numpy`);
+    agrees with it to float rounding.
+
+    Args:
+        q: (N, n) joint angles (rad); dh: (n, 5) table (tensor or array, mm / rad);
+        convention: ``"standard"`` or ``"modified"``; tool: (N, 4, 4) or (4, 4) ``T_flange_target`` (mm) or None.
+    Returns:
+        ``(T (N, 4, 4) T_base_target, J (N, 6, n))`` as NumPy arrays.
+    """
+    T, links = forward_kinematics_numpy(q, dh, convention, tool=tool, return_links=True)
+    if convention == "modified":
+        z, o = links[..., :3, 2], links[..., :3, 3]
+    else:  # joint i turns about z of frame i − 1 (the base frame for joint 1)
+        z = np.concatenate([np.broadcast_to([[0.0, 0.0, 1.0]], links.shape[:-3] + (1, 3)), links[..., :-1, :3, 2]], axis=-2)
+        o = np.concatenate([np.zeros(links.shape[:-3] + (1, 3)), links[..., :-1, :3, 3]], axis=-2)
+    r = T[..., None, :3, 3] - o
+    v = np.stack([z[..., 1] * r[..., 2] - z[..., 2] * r[..., 1], z[..., 2] * r[..., 0] - z[..., 0] * r[..., 2], z[..., 0] * r[..., 1] - z[..., 1] * r[..., 0]], axis=-1)
+    return T, np.swapaxes(np.concatenate([v, z], axis=-1), -1, -2)
 
 
 def model_jacobian(forward, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

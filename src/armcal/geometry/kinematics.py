@@ -28,6 +28,8 @@ __all__ = [
     "joint_axis_frames",
     "link_constants",
     "chain_frames",
+    "forward_kinematics_numpy",
+    "FEW_ROWS",
 ]
 
 DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
@@ -209,6 +211,78 @@ def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
         return links
     eye = torch.eye(4, dtype=links.dtype, device=links.device).expand(list(links.shape[:-3]) + [1, 4, 4])
     return torch.cat([eye, links[..., :-1, :, :]], dim=-3)
+
+
+FEW_ROWS = 256  # up to this many poses the NumPy twins run faster than torch (per-operation overhead: one pose ~8× faster); from ~1,000 torch's batched products win (10,000 poses: torch ~3× faster)
+_PARTS: dict = {}  # (DH table bytes, convention) → link parts; a few skeletons per process
+_PARTS_MAX = 16
+
+
+def _link_parts_numpy(dh, convention: str) -> np.ndarray:
+    """(3, n, 4, 4) ``(A, B, D)`` with link i = ``cos θ_i·A_i + sin θ_i·B_i + D_i`` (θ_i = q_i +
+    ``theta_i``): the q-dependent factor ``Rz(θ)`` (modified: ``Rz(θ)·Tz(d)``) split into its cos,
+    sin and constant parts (only 0, ±1 and d: exact) and multiplied into :func:`link_constants`.
+    Kept per DH table and convention (the table's bytes are the key)."""
+    table = np.ascontiguousarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
+    key = (table.tobytes(), table.shape, convention)
+    parts = _PARTS.get(key)
+    if parts is None:
+        links = link_constants(torch.as_tensor(table), convention).numpy()
+        n = len(table)
+        cos_part, sin_part, const = np.zeros((n, 4, 4)), np.zeros((n, 4, 4)), np.zeros((n, 4, 4))
+        cos_part[:, 0, 0] = cos_part[:, 1, 1] = 1.0
+        sin_part[:, 0, 1], sin_part[:, 1, 0] = -1.0, 1.0
+        const[:, 2, 2] = const[:, 3, 3] = 1.0
+        if convention == "standard":  # Rz(θ)·C
+            parts = np.stack([cos_part @ links, sin_part @ links, const @ links])
+        else:  # C·Rz(θ)·Tz(d)
+            const[:, 2, 3] = table[:, 2]
+            parts = np.stack([links @ cos_part, links @ sin_part, links @ const])
+        if len(_PARTS) >= _PARTS_MAX:
+            _PARTS.pop(next(iter(_PARTS)))
+        _PARTS[key] = parts = (table[:, 3].copy(), parts)
+    return parts
+
+
+def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, return_links: bool = False):
+    """NumPy float64 twin of :func:`forward_kinematics` (no base, no autograd) for a few poses,
+    where torch's per-operation overhead is most of the cost: all links in three broadcast
+    operations, then one 4×4 product per joint. Agrees with it to float rounding (~1e-13 mm).
+
+    Args:
+        q: (..., n) joint angles (rad), array-like.
+        dh: (n, 5) kinematic table (tensor or array), columns :data:`DH_COLUMNS` (mm / rad).
+        convention: ``"standard"`` or ``"modified"``.
+        tool: optional (..., 4, 4) or (4, 4) ``T_flange_target`` (mm).
+        return_links: also return the (..., n, 4, 4) cumulative link frames ``T_base_i``.
+    Returns:
+        (..., 4, 4) ``T_base_target`` in mm (and the link frames if asked for), NumPy arrays.
+    """
+    _check_convention(convention)
+    theta0, (A, B, D) = _link_parts_numpy(dh, convention)
+    q = np.asarray(q, dtype=np.float64)
+    n = len(theta0)
+    if q.shape[-1] != n:
+        raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {n} joints")
+    lead = q.shape[:-1]
+    theta = q.reshape(-1, n) + theta0
+    L = np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + D  # (N, n, 4, 4)
+    if return_links:
+        frames = np.empty_like(L)
+        frames[:, 0] = L[:, 0]
+        for i in range(1, n):
+            np.matmul(frames[:, i - 1], L[:, i], out=frames[:, i])
+        T = frames[:, -1]
+    else:
+        T = L[:, 0]
+        for i in range(1, n):
+            T = T @ L[:, i]
+    T = T.reshape(lead + (4, 4))
+    if tool is not None:
+        T = T @ np.asarray(tool, dtype=np.float64)
+    if return_links:
+        return T, frames.reshape(lead + (n, 4, 4))
+    return T
 
 
 def _np_rot(axis: int, angle: float) -> np.ndarray:

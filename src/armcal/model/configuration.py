@@ -45,7 +45,7 @@ import numpy as np
 import torch
 
 from armcal.errors import ArmcalError
-from armcal.geometry.kinematics import forward_kinematics
+from armcal.geometry.kinematics import FEW_ROWS, forward_kinematics, forward_kinematics_numpy
 
 __all__ = ["FAMILIES", "configuration_family", "configuration_flags", "configuration_names", "parse_configuration", "matches_configuration"]
 
@@ -71,9 +71,21 @@ def configuration_family(robot) -> str | None:
     return None
 
 
-def _wrap(x: torch.Tensor) -> torch.Tensor:
+def _wrap(x: np.ndarray) -> np.ndarray:
     """Angles wrapped into (−π, π] (rad)."""
-    return x - 2.0 * math.pi * torch.ceil((x - math.pi) / (2.0 * math.pi))
+    return x - 2.0 * math.pi * np.ceil((x - math.pi) / (2.0 * math.pi))
+
+
+def _shoulder_frames(q: np.ndarray, robot) -> tuple[np.ndarray, np.ndarray]:
+    """``(p_w, x1)`` (..., 3): the origin of DH frame 5 (mm) and the x axis of DH frame 1 in the
+    base frame; the NumPy chain for a few poses, torch's batched one for many."""
+    dh = robot.dh_table()
+    if q[..., 0].size <= FEW_ROWS:
+        _, links = forward_kinematics_numpy(q, dh, robot.convention, return_links=True)
+    else:
+        _, links = forward_kinematics(torch.as_tensor(q), dh, robot.convention, return_links=True)
+        links = links.numpy()
+    return links[..., 4, :3, 3], links[..., 0, :3, 0]
 
 
 def configuration_flags(q, robot, family: str | None = None) -> np.ndarray:
@@ -89,18 +101,17 @@ def configuration_flags(q, robot, family: str | None = None) -> np.ndarray:
     family = configuration_family(robot) if family is None else family
     if family not in FAMILIES:
         raise ArmcalError(f"robot {robot.name!r} has no configuration family (set configuration = \"staubli\" or \"ur\" in its robot file)")
-    qt = torch.as_tensor(np.asarray(q, dtype=np.float64))
-    _, links = forward_kinematics(qt, robot.dh_table(), robot.convention, return_links=True)
-    p_w = links[..., 4, :3, 3]  # origin of DH frame 5: the wrist centre / UR p05 (mm)
-    x1 = links[..., 0, :3, 0]  # x axis of DH frame 1
-    shoulder = torch.sign((p_w * x1).sum(-1))
+    q = np.asarray(q, dtype=np.float64)
+    p_w, x1 = _shoulder_frames(q, robot)  # p_w: the wrist centre / UR p05 (mm)
+    out = np.empty(q.shape[:-1] + (3,), dtype=np.int8)
+    out[..., 0] = shoulder = np.sign((p_w * x1).sum(-1))
     if family == "staubli":
-        elbow = torch.sign(_wrap(qt[..., 2]))
-        wrist = torch.sign(_wrap(qt[..., 4]))
+        out[..., 1] = np.sign(_wrap(q[..., 2]))
+        out[..., 2] = np.sign(_wrap(q[..., 4]))
     else:
-        elbow = -torch.sign(torch.sin(qt[..., 2])) * shoulder
-        wrist = torch.sign(torch.sin(qt[..., 4]))
-    return torch.stack([shoulder, elbow, wrist], dim=-1).numpy().astype(np.int8)
+        out[..., 1] = -np.sign(np.sin(q[..., 2])) * shoulder
+        out[..., 2] = np.sign(np.sin(q[..., 4]))
+    return out
 
 
 def configuration_names(flags, family: str) -> np.ndarray:
