@@ -1,7 +1,7 @@
 """The residual stack (networks + GP and skeleton + GP, weighted on honest errors): the analytic
 shared-kernel likelihood against GPyTorch's, the Matérn kernel against GPyTorch's, the weight
 that follows whichever member is better, the stacked pose and its radius, the Calibrator's use
-of it (applied, saved, loaded, refused by TorchScript with one line) and the CLI default."""
+of it (applied, saved, loaded, exported to TorchScript)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from armcal.errors import ArmcalError
 from armcal.learning.gp import ResidualGP, _gpytorch_model, _exact_settings, _kernel, shared_nll
 from armcal.learning.stack import ResidualStack
 from armcal.simulate import simulate
+
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
 
 ROBOT = "staubli_tx2_90l"
 FAST = {"max_exact": 120, "max_iter": 40, "cv_folds": 3}
@@ -147,8 +149,12 @@ def test_calibrator_applies_the_stack_and_saves_it(stacked, split, tmp_path):
     back = load(tmp_path / "m")
     np.testing.assert_allclose(back.predict(test.q, test.session, test.target)[0], P, atol=1e-9)  # ... and it is saved
     np.testing.assert_allclose(back.pose_uncertainty(test.q, test.session, test.target)["pos_r95_mm"], u["pos_r95_mm"], rtol=1e-9)
-    with pytest.raises(ArmcalError, match="TorchScript"):
-        torch.jit.script(back._forward())
+    from armcal.export import export_torchscript
+
+    f = export_torchscript(back, tmp_path / "m.pt")  # the stack's GP means are exported with it
+    T = torch.jit.load(str(f))(torch.as_tensor(test.q)).numpy()
+    Pb, _ = back.predict_base(test.q, test.target)
+    np.testing.assert_allclose(T[:, :3, 3], Pb, atol=1e-9)
 
 
 def test_stack_jacobian_is_differentiable(stacked, split):

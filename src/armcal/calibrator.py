@@ -243,23 +243,26 @@ class _GPForward(torch.nn.Module):
 
 class _StackForward(torch.nn.Module):
     """The forward pass of a model with a residual stack: the skeleton's and the networks' poses
-    (:class:`HybridForward`) combined by :meth:`ResidualStack.combine_torch`, then optionally the
-    session's base frame; differentiable in q (float64). Not TorchScript-able."""
+    (:class:`HybridForward`) combined by the stack's GP means (:class:`StackMeans`, the same sums
+    as :meth:`ResidualStack.combine_torch`), then optionally the session's base frame;
+    differentiable in q (float64) and TorchScript-able (the export scripts it)."""
 
     def __init__(self, hybrid: HybridForward, stack: ResidualStack):
         super().__init__()
         self.hybrid = hybrid
-        self.stack = stack
+        self.means = stack.module()
 
-    def __prepare_scriptable__(self):
-        raise ArmcalError("the residual stack has no TorchScript form (its GPs run in Python): export urdf, toml or dh-table (the skeleton), or use the model directory")
+    def skeleton_pose(self, q: torch.Tensor, tool: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.hybrid.skeleton_pose(q, tool)
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P_t, R_t = self.hybrid.skeleton_pose(q, tool)
         T_n = self.hybrid(q, tool, None)
-        P, R = self.stack.combine_torch(q, P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
+        P, R = self.means(q, P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
         T = make_pose(R, P)
-        return T if base is None else base @ T
+        if base is None:
+            return T
+        return base @ T
 
 
 class Calibrator:

@@ -171,6 +171,11 @@ class ResidualStack:
             out.append(gaussian_norm_quantiles(s**2, self.coverage) * self.r95_scale_[part] * unit)
         return out[0], out[1]
 
+    def module(self) -> "StackMeans":
+        """The members' GP means as a TorchScript-able module (:class:`StackMeans`)."""
+        self._fitted()
+        return StackMeans(self)
+
     # --------------------------------------------------------------------------------------------
     def to_dict(self) -> dict:
         """JSON-able state; the members' arrays go in :meth:`to_arrays`."""
@@ -211,3 +216,64 @@ class ResidualStack:
         st.skeleton_gp_ = member("skeleton")
         st.model_gp_ = None if d.get("model_gp") is None else member("model")
         return st
+
+
+class _MeanGP(torch.nn.Module):
+    """The posterior mean of one part of a member (three outputs sharing one kernel) as buffers:
+    ``m(x) = k(x, X)·α·std + mean`` on ``x = [sin q, cos q]``, float64."""
+
+    def __init__(self, part):
+        super().__init__()
+        if part is None:
+            raise ArmcalError("internal: no GP part to script")
+        if not all(part._same(j, 0) for j in range(len(part._alpha))):
+            raise ArmcalError("a residual stack with independent kernels has no TorchScript form: use shared kernels (the default) or the model directory")
+        t = lambda x: torch.as_tensor(np.asarray(x, dtype=np.float64))
+        self.register_buffer("X", t(part.X))
+        self.register_buffer("alpha", torch.stack(part._alpha, 1).to(torch.float64))
+        self.register_buffer("inv_ls", torch.exp(-t(part.log_ls[0])))
+        self.register_buffer("y_std", t(part.y_std))
+        self.register_buffer("y_mean", t(part.y_mean))
+        self.sf2 = float(math.exp(part.log_sf2[0]))
+        self.matern = part.kernel == "matern52"
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        a, b = x * self.inv_ls, self.X * self.inv_ls
+        d2 = ((a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T).clamp_min(0.0)
+        if self.matern:
+            r = torch.sqrt(5.0 * d2 + 1e-300)
+            k = self.sf2 * (1.0 + r + r * r / 3.0) * torch.exp(-r)
+        else:
+            k = self.sf2 * torch.exp(-0.5 * d2)
+        return (k @ self.alpha) * self.y_std + self.y_mean
+
+
+class StackMeans(torch.nn.Module):
+    """:meth:`ResidualStack.combine_torch` as a TorchScript-able module (the GP means as buffers),
+    for the exported model; the radii stay in the model directory. Features ``[sin q, cos q]``."""
+
+    def __init__(self, stack: ResidualStack):
+        super().__init__()
+        if stack.skeleton_gp_.features != "sincos" or (stack.model_gp_ is not None and stack.model_gp_.features != "sincos"):
+            raise ArmcalError("a residual stack on the 'encoded' features has no TorchScript form: use the model directory")
+        self.w_pos = float(stack.weight_["position"])
+        self.w_rot = float(stack.weight_.get("orientation", 0.0))
+        self.has_model = stack.model_gp_ is not None
+        self.orientation = bool(stack.orientation_)
+        self.b_pos = _MeanGP(stack.skeleton_gp_.position_)
+        self.b_rot = _MeanGP(stack.skeleton_gp_.orientation_) if self.orientation else self.b_pos
+        src = stack.model_gp_ if self.has_model else stack.skeleton_gp_
+        self.a_pos = _MeanGP(src.position_)
+        self.a_rot = _MeanGP(src.orientation_) if self.orientation else self.a_pos
+
+    def forward(self, q: torch.Tensor, P_t: torch.Tensor, R_t: torch.Tensor, P_n: torch.Tensor, R_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
+        P = P_t + (1.0 - self.w_pos) * self.b_pos(x)
+        if self.has_model:
+            P = P + self.w_pos * (P_n + self.a_pos(x) - P_t)
+        if not self.orientation:
+            return P, R_n
+        psi = (1.0 - self.w_rot) * self.b_rot(x)
+        if self.has_model:
+            psi = psi + self.w_rot * so3_log((so3_exp(self.a_rot(x)) @ R_n) @ R_t.transpose(-1, -2))
+        return P, so3_exp(psi) @ R_t
