@@ -7,8 +7,32 @@ Without MODEL_DIR a paper-sized hybrid model (MLPs 90-256-128-64-3 and 90-512-25
 fitted for one epoch on a simulated Stäubli TX2-90L: the timings depend on the network sizes,
 not on how well the model is trained. Each figure is the best of ``--repeat`` runs; the load
 average (``/proc/loadavg``) is printed beside it, since the machine may be shared. The NumPy
-reference (:func:`numpy_forward`) reads the weights from the model, checks its result against
+reference (:class:`NumpyForward`) reads the weights from the model, checks its result against
 ``Calibrator.predict_base`` and is timed on the same input.
+
+Measured (issue #12 point 5; the shared 2-core Xeon VM, torch 2.13 CPU, the default model,
+``--targets 0``; "before" is 8115ef6 run right after on the same machine, load in brackets):
+
+    ===========================================  ======================  =====================
+    figure                                       before                  after
+    ===========================================  ======================  =====================
+    numpy reference, 1 pose                      0.414 ms (1.15)         0.242 ms (0.65)
+    Calibrator.predict, 1 pose                   0.717 ms, 1.73× (1.15)  0.163 ms, 0.67× (0.65)
+    Calibrator.predict_base, 1 pose              0.672 ms, 1.62×         0.160 ms, 0.66×
+    TorchScript file, 1 pose                     0.544 ms, 1.31× (1.15)  0.196 ms, 0.81× (0.65)
+    Calibrator.predict, 100000 poses, 2 threads  ~105,000/s (1.1)        119,000/s (0.4–0.6)
+    ===========================================  ======================  =====================
+
+The machine was never idle: one-pose times moved by up to 2× between runs a minute apart (the
+same code gave predict 0.16–0.39 ms at loads 0.65–1.8), so the in-process figures are the firmer
+ones. Per call (2,000 single calls each, interleaved in one process): predict 365 → 145 µs at
+best and 1.7× → 0.75× the NumPy reference by median; the TorchScript file of the old code 246
+µs at best, the new one 166 µs (medians 257 → 178 µs). Batched, in one process (load 0.4–0.7):
+chunks of 4,096 poses 119,000/s on 2 threads and 78,000/s on 1, chunks of 16,384 (before)
+101,000/s and 68,000/s. What is left of one pose is mostly not overhead: in the TorchScript
+file the two MLPs take ~55 µs, the SVD layer (``special_procrustes``: SVD, a determinant and
+the sign fix) ~39 µs, the chain ~20 µs, the encoding ~12 µs; in a 100,000-pose batch the
+float32 MLPs take ~60 % of the time and the batched 3×3 SVD ~20 %.
 """
 
 from __future__ import annotations
