@@ -11,8 +11,13 @@ candidate is fitted on the 70 % and scored on the 30 %: position error (mm) mean
 orientation (deg) likewise, the share of held-out poses inside the model's 95 % radius
 (``cov``), and the fit time (s) on this machine. Candidates (``--only``):
 
+* ``frames`` — base and tool frames only (the uncalibrated figure).
 * ``lm`` — ``Calibrator("ur10", method="lm")``: the skeleton alone.
-* ``hybrid`` — ``Calibrator("ur10")``: today's default (LM + residual networks).
+* ``svr``, ``bp``, ``elman`` — the paper's baselines, ``gp`` — the GP baseline, each on the LM
+  skeleton with ``armcal compare``'s settings (:func:`armcal.experiments.compare.baseline_settings`).
+* ``hybrid`` — ``Calibrator("ur10")``: the paper's method (LM + residual networks).
+* ``default`` — ``armcal calibrate``'s default, ``Calibrator("ur10", residual_gp=True,
+  uncertainty=True)``: hybrid plus the residual stack (:mod:`armcal.learning.stack`).
 * ``gp_lm`` — the issue's baseline: GP (GPyTorch marginal likelihood, one kernel shared by the
   three outputs of each part) on the LM residuals.
 * ``gpi_lm`` — the same with independent kernels, one per output.
@@ -38,8 +43,38 @@ from armcal.geometry.rotations import rotation_error, so3_exp
 from armcal.learning.gp import ResidualGP
 
 SERIES_C = "/work/shared/data/ipa-robot-accuracy/Series_C/measurements_random_poses.csv"
-CANDIDATES = ("lm", "hybrid", "gp_lm", "gpi_lm", "gp_lmje", "gpi_lmje", "ens", "gp_lm_enc")
-DEFAULT = ("lm", "hybrid", "gp_lm", "gpi_lm", "gp_lmje", "ens")
+CANDIDATES = ("frames", "lm", "svr", "bp", "elman", "gp", "hybrid", "default", "gp_lm", "gpi_lm", "gp_lmje", "gpi_lmje", "ens", "gp_lm_enc")
+DEFAULT = ("frames", "lm", "svr", "bp", "elman", "gp", "hybrid", "default")
+
+
+class _Radius:
+    """A calibrator's 95 % radii in the ResidualGP interface (``radius95(q)``)."""
+
+    def __init__(self, cal):
+        self.cal = cal
+
+    def radius95(self, q):
+        u = self.cal.pose_uncertainty(q)
+        return u["pos_r95_mm"], u["rot_r95_deg"]
+
+
+def _baseline(name, train, seed, robot):
+    """A paper baseline (svr, bp, elman) or the gp baseline, as ``armcal compare`` runs it (its
+    settings, :func:`baseline_settings`), on the LM skeleton: (predictor, skeleton, radius model)."""
+    from armcal.experiments.baselines import BASELINES, GPBaseline
+    from armcal.experiments.compare import baseline_settings, baseline_targets
+
+    lm = Calibrator(robot, method="lm", seed=seed).fit(train)
+    y = baseline_targets(lm.geometric_, train)
+    model = (BASELINES | {"gp": GPBaseline})[name](seed=seed, **baseline_settings()[name]).fit(train.q, y)
+    skeleton = _skeleton_predict(lm)
+
+    def f(q, target):
+        Pt, Rt = skeleton(q, target)
+        d = model.predict(q)
+        return Pt + d[:, :3], so3_exp(torch.as_tensor(d[:, 3:6])).numpy() @ Rt
+
+    return f, lm, getattr(model, "gp_", None)
 
 
 def base_residuals(predict_base, geo, meas) -> tuple[np.ndarray, np.ndarray | None]:
@@ -101,9 +136,17 @@ def fit_candidate(name: str, train, seed: int, robot="ur10", cache=None):
     if name in cache:
         return cache[name]
     t0 = time.perf_counter()
-    if name == "hybrid":
+    if name == "hybrid":  # the paper's method, as Calibrator() fits it
         cal = Calibrator(robot, seed=seed).fit(train)
         out = (cal.predict_base, cal, None)
+    elif name == "default":  # armcal calibrate's default: hybrid + the residual stack
+        cal = Calibrator(robot, seed=seed, uncertainty=True, residual_gp=True).fit(train)
+        out = (cal.predict_base, cal, _Radius(cal))
+    elif name in ("svr", "bp", "elman", "gp"):
+        out = _baseline(name, train, seed, robot)
+    elif name == "frames":
+        cal = Calibrator(robot, method="frames", seed=seed).fit(train)
+        out = (_skeleton_predict(cal), cal, None)
     else:
         skeleton = {"method": "lm"} | ({"identification": {"joint_errors": "all"}} if "lmje" in name else {})
         cal = Calibrator(robot, seed=seed, **skeleton).fit(train)

@@ -57,7 +57,7 @@ from armcal.geometry.metrics import error_report, orientation_errors, position_e
 from armcal.data.modelstore import UNCERTAINTY_FILE, read_model_dir, read_nominal_robot, read_uncertainty_arrays, robot_sha256, write_model_dir
 from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
 from armcal.learning.forward import HybridForward, JointRegion
-from armcal.learning.gp import ResidualGP
+from armcal.learning.gp import GP_METHOD, ResidualGP
 from armcal.learning.stack import ResidualStack
 from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
 
@@ -473,7 +473,7 @@ class Calibrator:
             keep[list(self.identification_.outliers)] = False
         self.rejected_rows_ = [int(i) for i in np.flatnonzero(~keep)]
         self.kept_ = {"position": "gp", "orientation": "gp" if data.has_orientation else None}
-        self.gp_ = self._gp_model().fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
+        self.gp_ = self._gp_model(GP_METHOD).fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
         self.uncertainty_ = self.gp_
         self.uncertainty_info_ = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
         self.uncertainty_info_ |= self._outside_entry(data.q, data.subset(keep))

@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from armcal.errors import ArmcalError
+from armcal.learning.gp import GP_METHOD
 from armcal.data.measurements import Measurements
 from armcal.data.splits import calibration_split, experiment_split
 
@@ -66,8 +67,10 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
     inputs and outputs; on the LM residuals of 3,640 simulated TX2-90L poses ``C = 100`` cost
     ten times the CPU of ``C = 10`` and fitted no better, ``γ = 1`` beat ``γ ≤ 0.3``), BP / Elman
     ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold; GP: the library defaults
-    (marginal likelihood, no grid). ``fast``: one grid point, 2 folds and a few epochs (tests);
-    GP: 15 L-BFGS iterations, no radius CV.
+    (marginal likelihood, no grid) with the ``gp`` method's search (:data:`armcal.learning.gp.GP_METHOD`:
+    the analytic shared-kernel likelihood from three starting length scales, the issue's RBF
+    kernel). ``fast``: one grid point, 2 folds and a few epochs (tests); GP: 15 L-BFGS
+    iterations, no radius CV.
     """
     if fast:
         net = {"cv": 2, "grid": {"lr": [3e-3], "weight_decay": [0.0]}, "max_epochs": 8, "patience": 4}
@@ -77,7 +80,7 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
         "svr": {"cv": 3, "grid": {"C": [1.0, 10.0], "gamma": [0.3, 1.0], "epsilon": [0.05]}},
         "bp": dict(net),
         "elman": dict(net),
-        "gp": {},
+        "gp": dict(GP_METHOD),
     }
 
 

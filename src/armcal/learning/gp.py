@@ -52,6 +52,11 @@ SOLVERS = ("gpytorch", "analytic")
 MAX_EXACT = 3000
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
+GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
+"""The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
+of each part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
+(:func:`shared_nll`) from three starting length scales, the best likelihood kept. One start at
+ℓ = 1 found a smooth mode on some Series C splits; the three give the baseline its best chance."""
 BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
 
