@@ -11,28 +11,29 @@ reference (:class:`NumpyForward`) reads the weights from the model, checks its r
 ``Calibrator.predict_base`` and is timed on the same input.
 
 Measured (issue #12 point 5; the shared 2-core Xeon VM, torch 2.13 CPU, the default model,
-``--targets 0``; "before" is 8115ef6 run right after on the same machine, load in brackets):
+``--targets 0``; "before" is 8115ef6: this session's first run and a rerun right after the
+"after" run, load in brackets):
 
-    ===========================================  ======================  =====================
-    figure                                       before                  after
-    ===========================================  ======================  =====================
-    numpy reference, 1 pose                      0.414 ms (1.15)         0.242 ms (0.65)
-    Calibrator.predict, 1 pose                   0.717 ms, 1.73× (1.15)  0.163 ms, 0.67× (0.65)
-    Calibrator.predict_base, 1 pose              0.672 ms, 1.62×         0.160 ms, 0.66×
-    TorchScript file, 1 pose                     0.544 ms, 1.31× (1.15)  0.196 ms, 0.81× (0.65)
-    Calibrator.predict, 100000 poses, 2 threads  ~105,000/s (1.1)        119,000/s (0.4–0.6)
-    ===========================================  ======================  =====================
+    ===========================================  ========================  ========================
+    figure                                       before                    after
+    ===========================================  ========================  ========================
+    numpy reference, 1 pose                      0.413–0.414 ms (0.3–1.2)  0.242 ms (0.65)
+    Calibrator.predict, 1 pose                   0.71 ms, 1.72–1.73×       0.163 ms, 0.67× (0.65)
+    Calibrator.predict_base, 1 pose              0.67–0.70 ms, 1.62–1.68×  0.160 ms, 0.66× (0.65)
+    TorchScript file, 1 pose                     0.34–0.54 ms, 0.82–1.31×  0.196 ms, 0.81× (0.65)
+    Calibrator.predict, 100000 poses, 2 threads  106,000–110,000/s (1.1)   99,000–126,000/s (1.1–1.6)
+    ===========================================  ========================  ========================
 
 The machine was never idle: one-pose times moved by up to 2× between runs a minute apart (the
 same code gave predict 0.16–0.39 ms at loads 0.65–1.8), so the in-process figures are the firmer
 ones. Per call (2,000 single calls each, interleaved in one process): predict 365 → 145 µs at
 best and 1.7× → 0.75× the NumPy reference by median; the TorchScript file of the old code 246
-µs at best, the new one 166 µs (medians 257 → 178 µs). Batched, in one process (load 0.4–0.7):
-chunks of 4,096 poses 119,000/s on 2 threads and 78,000/s on 1, chunks of 16,384 (before)
-101,000/s and 68,000/s. What is left of one pose is mostly not overhead: in the TorchScript
-file the two MLPs take ~55 µs, the SVD layer (``special_procrustes``: SVD, a determinant and
-the sign fix) ~39 µs, the chain ~20 µs, the encoding ~12 µs; in a 100,000-pose batch the
-float32 MLPs take ~60 % of the time and the batched 3×3 SVD ~20 %.
+µs at best, the new one 166 µs (medians 257 → 178 µs). Batched, in one process (load 0.4–0.7),
+which the table's spread hides: chunks of 4,096 poses 119,000/s on 2 threads and 78,000/s on 1,
+chunks of 16,384 (before) 101,000/s and 68,000/s. Where one pose's time goes now (TorchScript
+file, each piece scripted alone): the two MLPs ~55 µs, the SVD layer (``special_procrustes``:
+SVD, a determinant, the sign fix) ~39 µs, the chain ~20 µs, the encoding ~12 µs; in a batch the
+float32 MLPs take ~45 % of the time, the batched 3×3 SVD ~20 %, the float64 encoding ~10 %.
 """
 
 from __future__ import annotations
