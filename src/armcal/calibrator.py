@@ -56,7 +56,7 @@ from armcal._version import __version__
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
 from armcal.data.modelstore import UNCERTAINTY_FILE, read_model_dir, read_nominal_robot, read_uncertainty_arrays, robot_sha256, write_model_dir
 from armcal.model.robot import Robot, builtin_robots, load_robot, robot_to_toml
-from armcal.learning.forward import HybridForward, JointRegion
+from armcal.learning.forward import FEW_POSES, HybridForward, JointRegion
 from armcal.learning.gp import GP_METHOD, ResidualGP
 from armcal.learning.stack import ResidualStack
 from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
@@ -81,7 +81,6 @@ UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its 
 class NoUncertaintyError(ArmcalError):
     """The model has no uncertainty model (a model directory written before armcal stored one,
     or one calibrated without it)."""
-_SMALL_BATCH = 16  # up to this many poses the per-op overhead of torch dominates: HybridForward.forward_numpy
 AUTO_MAX_CONDITION = 1e3  # a joint-error model must be at least this well conditioned to be chosen
 AUTO_MIN_GAIN = 0.05  # … and improve the validation RMSE by this share
 
@@ -673,7 +672,7 @@ class Calibrator:
         n = len(q)
         model = self._forward()
         geo = self.geometric_
-        if n <= _SMALL_BATCH and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
+        if n <= FEW_POSES and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
             tool = _frames_numpy(geo.tools, target, geo.resolve_targets, n)
             base = _frames_numpy(geo.bases, session, geo.resolve_sessions, n) if tracker else None
             with limit_threads(self.num_threads):
