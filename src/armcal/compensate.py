@@ -126,6 +126,7 @@ STATUSES = tuple(s.value for s in Status)
 JACOBIANS = ("auto", "model", "skeleton")
 
 _LIMIT_TOL = 1e-9  # rad
+_TURNS = 2.0 * math.pi * np.arange(-2, 3)  # the turns _wrap_into_limits tries (rad)
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
 _BATCH_SEEDS_CONFIGURED = 4096  # the same for the configured IK: its numerical jobs are the few rows next to an edge or a singularity, whose seeds all at once cost less than one round each
 _IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
@@ -297,17 +298,13 @@ def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> n
 
 
 def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
-    """Move each joint by multiples of 2π into its limits where possible, nearest to ``ref``."""
-    out = q.copy()
-    best = np.full(q.shape, np.inf)
-    for k in range(-2, 3):
-        cand = q + 2.0 * math.pi * k
-        inside = (cand >= lim[:, 0] - _LIMIT_TOL) & (cand <= lim[:, 1] + _LIMIT_TOL)
-        dist = np.where(inside, np.abs(cand - ref), np.inf)
-        take = dist < best
-        out = np.where(take, cand, out)
-        best = np.where(take, dist, best)
-    return out
+    """Move each joint by multiples of 2π (−2…2 turns) into its limits where possible, nearest to
+    ``ref`` (the fewest turns first on a tie); a joint with no turn inside its limits stays."""
+    cand = q[..., None] + _TURNS  # (..., 6, 5)
+    inside = (cand >= lim[:, :1] - _LIMIT_TOL) & (cand <= lim[:, 1:] + _LIMIT_TOL)
+    dist = np.where(inside, np.abs(cand - np.asarray(ref)[..., None]), np.inf)
+    k = np.argmin(dist, axis=-1)[..., None]
+    return np.where(np.isfinite(np.take_along_axis(dist, k, -1)), np.take_along_axis(cand, k, -1), q[..., None])[..., 0]
 
 
 def _limit_text(q: np.ndarray, lim: np.ndarray) -> str:
@@ -447,19 +444,19 @@ class _IKAttempts:
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
     dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
-    links = link_constants(dh, conv)  # the q-independent part of each link, once per solve
+    links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
     idx = torch.as_tensor(rows_f)
-    tools_np = tool_t[idx].numpy()
+    tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
     start = np.ascontiguousarray(starts[rows_f, k_f])
 
-    def forward(q, i):  # forward_kinematics with a tool, the link constants kept
+    def forward(q, i):  # forward_kinematics with a tool, the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            return torch.from_numpy(forward_kinematics_numpy(q.numpy(), dh, conv, tools_np[i.numpy()]))
+            return forward_kinematics_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])
         return chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]]
 
-    def jacobian(q, i):  # skeleton_jacobian with the link constants kept
+    def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            return torch.from_numpy(skeleton_jacobian_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])[1])
+            return skeleton_jacobian_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])[1]
         frames = chain_frames(q, dh, links, conv)
         T = frames[-1] @ tool_t[idx[i]]
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
@@ -468,9 +465,9 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
         forward,
         jacobian,
         None,
-        torch.as_tensor(start),
-        T_des[:, :3, 3][idx],
-        T_des[:, :3, :3][idx] if orientation else None,
+        start,
+        T_np[:, :3, 3],
+        T_np[:, :3, :3] if orientation else None,
         weight=orientation_weight,
         tol_mm=tol_mm,
         tol_rad=math.radians(tol_deg),
@@ -479,8 +476,8 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     )
     qk = _wrap_into_limits(sol.q.numpy(), lim, start)
     inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
-    pk = torch.linalg.vector_norm(sol.e_p, dim=-1).numpy()
-    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(torch.linalg.vector_norm(sol.e_r, dim=-1).numpy())
+    pk = np.linalg.norm(sol.e_p.numpy(), axis=-1)
+    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(np.linalg.norm(sol.e_r.numpy(), axis=-1))
     return _IKAttempts(rows_f, k_f, qk, sol.converged.numpy(), inside, pk, rk)
 
 
@@ -856,12 +853,10 @@ class _Jobs:
     @classmethod
     def of(cls, requested: np.ndarray) -> "_Jobs":
         """Every (row, full configuration) job of the requested flags (N, 3) (0 = free)."""
-        rows, configs = [], []
-        for i, req in enumerate(requested):
-            for c in _full_configurations(req):
-                rows.append(i)
-                configs.append(c)
-        rows, configs = np.asarray(rows, dtype=np.int64), np.asarray(configs, dtype=np.int8).reshape(-1, 3)
+        req = np.asarray(requested, dtype=np.int8).reshape(-1, 3)
+        fits = np.all((req[:, None, :] == 0) | (req[:, None, :] == _ALL_CONFIGURATIONS), axis=-1)  # (N, 8)
+        rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
+        rows, configs = rows.astype(np.int64), _ALL_CONFIGURATIONS[k]
         j = len(rows)
         return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool))
 
@@ -923,6 +918,9 @@ def _full_configurations(requested: np.ndarray) -> np.ndarray:
     """(K, 3) the full configurations (±1 each flag) compatible with ``requested`` (3,) (0 = free)."""
     opts = [[int(v)] if v != 0 else [1, -1] for v in requested]
     return np.array([[a, b, c] for a in opts[0] for b in opts[1] for c in opts[2]], dtype=np.int8)
+
+
+_ALL_CONFIGURATIONS = _full_configurations(np.zeros(3, dtype=np.int8))  # (8, 3): +1 before −1 on each flag
 
 
 def _job_seeds(robot, family, T_flange, rows, configs, home, orientation: bool, s: CompensationSettings) -> np.ndarray:
@@ -1130,24 +1128,24 @@ class _Solved:
     n_exact: int = 0  # rows that used the model's Jacobian
 
 
-def _model_functions(cal, labels: np.ndarray, tools: torch.Tensor, jacobian: str):
+def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: str):
     """``(forward, jacobian, exact)`` of :func:`armcal.geometry.ik.solve_poses` for a chunk of rows
-    with target ``labels`` and tools (rows, 4, 4)."""
+    with target ``labels`` and tools (rows, 4, 4) mm."""
     geo = cal.geometric_
     dh, conv = geo.robot.dh_table(), geo.robot.convention
-    tools_np = tools.numpy()
 
     def forward(q, idx):  # no autograd here (solve_poses' forward passes); a few rows: predict_base's NumPy pass, the same numbers
         lab = labels[idx.numpy()]
-        if len(idx) > _FEW_MODEL_ROWS:
+        q_np = q.numpy()
+        if len(idx) > _FEW_MODEL_ROWS or not np.isfinite(q_np).all():  # non-finite joints: NaN poses, as forward_base gives
             return cal.forward_base(q, lab)
-        P, R = cal.predict_base(q.numpy(), lab)
+        P, R = cal.predict_base(q_np, lab)
         T = np.zeros((len(P), 4, 4))
         T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, P, 1.0
-        return torch.from_numpy(T)
+        return T
 
     def skeleton(q, idx):
-        return torch.from_numpy(_skeleton_jacobian(geo.effective_q(q).detach().numpy(), dh, conv, tools_np[idx.numpy()]))
+        return _skeleton_jacobian(geo.effective_q(q).detach().numpy(), dh, conv, tools_np[idx.numpy()])
 
     def model(q, idx):
         lab = labels[idx.numpy()]
@@ -1164,22 +1162,21 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
     """Solve the rows ``rows_all`` from their starts, ``chunk_size`` rows at a time."""
     n = len(P_des)
     out = _Solved(q_start.copy(), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool))
-    Pt = torch.as_tensor(P_des)
-    Rt = None if R_des is None else torch.as_tensor(R_des)
+    tools_np = tools.numpy()
     chunk = int(s.chunk_size)
     with _eval_mode(cal):
         for c0 in range(0, rows_all.size, chunk):
             rows = rows_all[c0 : c0 + chunk]
-            forward, primary, fallback = _model_functions(cal, tgt[rows], tools[torch.as_tensor(rows)], s.jacobian)
+            forward, primary, fallback = _model_functions(cal, tgt[rows], tools_np[rows], s.jacobian)
             sol = solve_poses(
-                forward, primary, fallback, torch.as_tensor(q_start[rows]), Pt[rows], None if Rt is None else Rt[rows],
+                forward, primary, fallback, q_start[rows], P_des[rows], None if R_des is None else R_des[rows],
                 weight=float(s.orientation_weight), tol_mm=float(s.tol_mm), tol_rad=math.radians(s.tol_deg),
                 max_iterations=int(s.max_iterations), max_step=0.2,
             )
             out.q[rows] = sol.q.numpy()
-            out.e_mm[rows] = torch.linalg.vector_norm(sol.e_p, dim=-1).numpy()
+            out.e_mm[rows] = np.linalg.norm(sol.e_p.numpy(), axis=-1)
             if sol.e_r is not None:
-                out.e_deg[rows] = np.degrees(torch.linalg.vector_norm(sol.e_r, dim=-1).numpy())
+                out.e_deg[rows] = np.degrees(np.linalg.norm(sol.e_r.numpy(), axis=-1))
             out.iterations[rows] = sol.iterations.numpy()
             out.converged[rows] = sol.converged.numpy()
             out.n_exact += int(sol.exact_rows.sum())

@@ -18,7 +18,9 @@ Solver: residual ``[P* − P(q); w · Log(R*·R(q)ᵀ)]`` (``w`` mm/rad, ``weigh
 rest of the arm where it was), per-row adaptive ``λ`` relative to the mean diagonal of ``J Jᵀ``
 (accepted step: ``λ/10``; rejected: ``λ·10``; a row stops when λ passes 1e4 or after 5 steps in a
 row that gain less than 1 %) and a cap on the largest joint step. Rows that meet the tolerances
-leave the batch; the rest go on, so one hard row never holds up the others.
+leave the batch; the rest go on, so one hard row never holds up the others. The iteration runs in
+NumPy (one target costs a few dozen small operations a step: microseconds each, where torch's
+cost tens); the pose functions may be torch (autograd) or NumPy.
 
 Units: mm and rad; float64 throughout. Only :mod:`armcal.geometry` is used.
 """
@@ -56,7 +58,8 @@ _SLOW = 0.5  # cost ratio (error ratio 0.7) above which an accepted step counts 
 
 
 def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """Residual of poses ``T`` (..., 4, 4) against desired ones.
+    """Residual of poses ``T`` (..., 4, 4) against desired ones (tensors, or NumPy arrays: then
+    the rotation log is :func:`_rotation_error_numpy`).
 
     Args:
         P_des: (..., 3) desired positions (mm).
@@ -69,7 +72,31 @@ def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tens
     e_p = P_des - T[..., :3, 3]
     if R_des is None:
         return e_p, None
+    if isinstance(T, np.ndarray):
+        return e_p, _rotation_error_numpy(R_des, T[..., :3, :3])
     return e_p, rotation_error(R_des, T[..., :3, :3])
+
+
+def _rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
+    """NumPy float64 twin of :func:`armcal.geometry.rotations.rotation_error`,
+    ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
+    below 1e-4 rad, the axis from the symmetric part near π): the solver's residual in NumPy."""
+    R = R_meas @ np.swapaxes(R_pred, -1, -2)
+    cos = np.clip((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5, -1.0, 1.0)
+    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)  # sin θ · axis
+    sin = np.sqrt((w * w).sum(-1))
+    theta = np.arctan2(sin, cos)
+    small, near_pi = theta < 1e-4, cos < -0.99
+    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin))
+    out = w * scale[..., None]
+    if near_pi.any():  # R + Rᵀ − (tr − 1) I = 2 (1 − cos) a aᵀ: the axis is its largest column
+        S = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos[..., None, None] * np.eye(3)
+        col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
+        axis = np.take_along_axis(S, np.broadcast_to(col[..., None, None], S.shape[:-1] + (1,)), axis=-1)[..., 0]
+        axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-30)
+        sign = np.sign((axis * w).sum(-1, keepdims=True))
+        out = np.where(near_pi[..., None], axis * np.where(sign == 0, 1.0, sign) * theta[..., None], out)
+    return out
 
 
 def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) -> torch.Tensor:
@@ -162,13 +189,16 @@ def dls_step(J: torch.Tensor, e: torch.Tensor, lam: torch.Tensor) -> torch.Tenso
         J: (N, m, n) Jacobians (m = 6 pose rows or 3 position rows).
         e: (N, m) residuals, same units as the rows of J.
         lam: (N,) damping λ ≥ 0 (units of J Jᵀ).
+        All three tensors, or all three NumPy arrays (the result is of the same kind).
     Returns:
         (N, n) joint steps (rad).
     """
+    xp = np if isinstance(J, np.ndarray) else torch
     m = J.shape[-2]
-    A = J @ J.transpose(-1, -2) + lam[:, None, None] * torch.eye(m, dtype=J.dtype)
-    y = torch.linalg.solve(A, e[..., None])
-    return (J.transpose(-1, -2) @ y)[..., 0]
+    Jt = J.swapaxes(-1, -2)
+    A = J @ Jt + lam[:, None, None] * xp.eye(m, dtype=J.dtype)
+    y = xp.linalg.solve(A, e[..., None])
+    return (Jt @ y)[..., 0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -204,57 +234,71 @@ class _Goal:
     tol_mm: float
     tol_rad: float
 
-    def cost(self, e_p: torch.Tensor, e_r: torch.Tensor | None) -> torch.Tensor:
+    def cost(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
         c = (e_p * e_p).sum(-1)
         return c if e_r is None else c + self.weight * self.weight * (e_r * e_r).sum(-1)
 
-    def met(self, e_p: torch.Tensor, e_r: torch.Tensor | None) -> torch.Tensor:
-        ok = torch.linalg.vector_norm(e_p, dim=-1) <= self.tol_mm
+    def met(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
+        ok = np.sqrt((e_p * e_p).sum(-1)) <= self.tol_mm
         if e_r is not None:
-            ok &= torch.linalg.vector_norm(e_r, dim=-1) <= self.tol_rad
+            ok &= np.sqrt((e_r * e_r).sum(-1)) <= self.tol_rad
         return ok
 
 
 @dataclass
 class _RowState:
-    """The solver's per-row state (N rows), updated in place."""
+    """The solver's per-row state (N rows, NumPy), updated in place."""
 
-    q: torch.Tensor
-    e_p: torch.Tensor
-    e_r: torch.Tensor | None
-    cost: torch.Tensor
-    lam: torch.Tensor  # damping relative to the mean diagonal of J Jᵀ
-    iters: torch.Tensor
-    use_exact: torch.Tensor  # the row uses the exact Jacobian
-    stalled: torch.Tensor
-    no_gain: torch.Tensor  # steps in a row without a 1 % gain
-    J_cache: torch.Tensor  # the exact Jacobian, kept while its steps succeed
-    cache_ok: torch.Tensor
+    q: np.ndarray
+    e_p: np.ndarray
+    e_r: np.ndarray | None
+    cost: np.ndarray
+    lam: np.ndarray  # damping relative to the mean diagonal of J Jᵀ
+    iters: np.ndarray
+    use_exact: np.ndarray  # the row uses the exact Jacobian
+    stalled: np.ndarray
+    no_gain: np.ndarray  # steps in a row without a 1 % gain
+    J_cache: np.ndarray  # the exact Jacobian, kept while its steps succeed
+    cache_ok: np.ndarray
 
     @classmethod
     def start(cls, q0, e_p, e_r, cost, with_exact: bool) -> "_RowState":
         n = q0.shape[0]
         return cls(
-            q=q0.clone(),
+            q=q0.copy(),
             e_p=e_p,
             e_r=e_r,
             cost=cost,
-            lam=torch.full((n,), _LAMBDA0, dtype=q0.dtype),
-            iters=torch.zeros(n, dtype=torch.int64),
-            use_exact=torch.zeros(n, dtype=torch.bool),
-            stalled=torch.zeros(n, dtype=torch.bool),
-            no_gain=torch.zeros(n, dtype=torch.int64),
-            J_cache=torch.zeros(n if with_exact else 0, 6, q0.shape[1], dtype=q0.dtype),
-            cache_ok=torch.zeros(n, dtype=torch.bool),
+            lam=np.full(n, _LAMBDA0),
+            iters=np.zeros(n, dtype=np.int64),
+            use_exact=np.zeros(n, dtype=bool),
+            stalled=np.zeros(n, dtype=bool),
+            no_gain=np.zeros(n, dtype=np.int64),
+            J_cache=np.zeros((n if with_exact else 0, 6, q0.shape[1])),
+            cache_ok=np.zeros(n, dtype=bool),
         )
+
+
+def _array(x) -> np.ndarray:
+    """A float64 NumPy view of a tensor (no copy) or array."""
+    return x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
+
+
+def _calls(fn):
+    """``fn(q, idx)`` of the public tensor interface, called with NumPy ``q`` and ``idx`` (shared
+    memory, no copies) and returning a NumPy array."""
+    return lambda q, idx: _array(fn(torch.from_numpy(q), torch.from_numpy(idx)))
 
 
 def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_rad, max_iterations, max_step) -> PoseSolution:
     """Batched Levenberg–Marquardt on ``e(q) = [P* − P; w·Log(R*·Rᵀ)]`` (see the module docstring).
 
+    The iteration runs in NumPy float64 (a few rows cost microseconds per operation, not torch's
+    tens); the callbacks get and may return tensors (sharing the arrays' memory).
+
     Args:
         forward: ``forward(q, idx) → T (rows, 4, 4)`` evaluates the rows ``idx`` (a long tensor)
-            at joints ``q`` (rows, n).
+            at joints ``q`` (rows, n), a tensor or an array.
         jacobian: ``jacobian(q, idx) → J (rows, 6, n)``, the Jacobian used by default.
         exact: the same signature, or None: the Jacobian a row switches to when a step fails or
             contracts slowly while its error is above ten times the tolerance.
@@ -265,16 +309,18 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
         max_iterations: most steps per row.
         max_step: cap on the largest joint change of one step (rad).
     Returns:
-        :class:`PoseSolution`.
+        :class:`PoseSolution` (tensors).
     """
     goal = _Goal(weight, tol_mm, tol_rad)
+    forward, jacobian, exact = _calls(forward), _calls(jacobian), None if exact is None else _calls(exact)
+    q0, P_des, R_des = np.array(_array(q0)), _array(P_des), None if R_des is None else _array(R_des)
     with torch.no_grad():
-        T = forward(q0, torch.arange(q0.shape[0]))
+        T = forward(q0, np.arange(q0.shape[0]))
     e_p, e_r = pose_residual(P_des, R_des, T)
     s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
     for _ in range(max_iterations):
-        active = torch.nonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)[:, 0]
-        if active.numel() == 0:
+        active = np.flatnonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)
+        if active.size == 0:
             break
         qa = s.q[active]
         J = _row_jacobians(s, active, qa, jacobian, exact)
@@ -284,38 +330,39 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
             T_new = forward(q_new, active)
         ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
         _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
-    return PoseSolution(s.q, s.e_p, s.e_r, s.iters, goal.met(s.e_p, s.e_r), s.use_exact)
+    t = torch.from_numpy
+    return PoseSolution(t(s.q), t(s.e_p), None if s.e_r is None else t(s.e_r), t(s.iters), t(goal.met(s.e_p, s.e_r)), t(s.use_exact))
 
 
-def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> torch.Tensor:
+def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> np.ndarray:
     """(rows, 6, n) Jacobians of the active rows: the exact one where a row uses it, else the default."""
-    J = torch.empty(active.numel(), 6, qa.shape[1], dtype=qa.dtype)
+    J = np.empty((active.size, 6, qa.shape[1]))
     ex = s.use_exact[active]
-    if exact is not None and bool(ex.any()):
+    if exact is not None and ex.any():
         # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed
         # after a failed step: autograd through the whole model costs ~ten forward passes
         redo = ex & ~s.cache_ok[active]
-        if bool(redo.any()):
+        if redo.any():
             s.J_cache[active[redo]] = exact(qa[redo], active[redo])
             s.cache_ok[active[redo]] = True
         J[ex] = s.J_cache[active[ex]]
-    if bool((~ex).any()):
+    if not ex.all():
         J[~ex] = jacobian(qa[~ex], active[~ex])
     return J
 
 
-def _capped_step(J: torch.Tensor, s: _RowState, active, weight: float, max_step: float) -> torch.Tensor:
+def _capped_step(J: np.ndarray, s: _RowState, active, weight: float, max_step: float) -> np.ndarray:
     """The damped step of the active rows on the weighted system, its largest joint change capped."""
     m = 3 if s.e_r is None else 6
-    J = J[:, :m].clone()
+    J = J[:, :m].copy()
     e = s.e_p[active]
     if s.e_r is not None:
         J[:, 3:] *= weight
-        e = torch.cat([e, weight * s.e_r[active]], dim=-1)
-    scale = (J * J).sum(dim=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
+        e = np.concatenate([e, weight * s.e_r[active]], axis=-1)
+    scale = (J * J).sum(axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
     dq = dls_step(J, e, s.lam[active] * scale)
-    biggest = dq.abs().amax(-1, keepdim=True)
-    return dq * torch.clamp(max_step / biggest.clamp_min(1e-300), max=1.0)
+    biggest = np.abs(dq).max(-1, keepdims=True)
+    return dq * np.minimum(max_step / np.maximum(biggest, 1e-300), 1.0)
 
 
 def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact: bool) -> None:
@@ -331,7 +378,7 @@ def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact
     if s.e_r is not None:
         s.e_r[acc] = er_new[better]
     s.cost[acc] = c_new[better]
-    s.lam[acc] = torch.clamp(s.lam[acc] / 10.0, min=_LAMBDA_MIN)
+    s.lam[acc] = np.maximum(s.lam[acc] / 10.0, _LAMBDA_MIN)
     rej = active[~better]
     s.lam[rej] = s.lam[rej] * 10.0
     s.cache_ok[rej] = False

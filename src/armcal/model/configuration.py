@@ -119,11 +119,12 @@ def configuration_names(flags, family: str) -> np.ndarray:
     flags; a zero flag (singular) is left out."""
     f = np.asarray(flags)
     names = FAMILIES[family]
-    flat = f.reshape(-1, 3)
-    out = np.empty(len(flat), dtype=object)
-    for i, row in enumerate(flat):
-        out[i] = ",".join(names[k][0 if v > 0 else 1] for k, v in enumerate(row) if v != 0)
-    return out.reshape(f.shape[:-1])
+    flat = np.sign(f.reshape(-1, 3)).astype(np.int64)
+    table = np.empty(27, dtype=object)  # every sign triple's text, indexed by Σ (sign + 1)·3^(2−k)
+    for code in range(27):
+        row = (code // 9 - 1, code // 3 % 3 - 1, code % 3 - 1)
+        table[code] = ",".join(names[k][0 if v > 0 else 1] for k, v in enumerate(row) if v != 0)
+    return table[(flat + 1) @ np.array([9, 3, 1])].reshape(f.shape[:-1])
 
 
 def parse_configuration(text, family: str | None) -> np.ndarray:
