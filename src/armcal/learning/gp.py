@@ -23,7 +23,7 @@ tracker's noise). The raw radius is the exact 95 % quantile of ``‖N(0, diag(v(
 (:func:`gaussian_norm_quantile`, not 1.96 σ: a 3-D norm), found for a whole batch by
 interpolating the quantile of the normalised variance shape. That raw radius is then scaled by
 one factor per part, chosen by K-fold cross-validation on the training poses so that 95 % of the
-folds' errors fall inside: hyper-parameters fixed, the posterior refitted without each fold —
+folds' errors fall inside with 90 % confidence (:func:`tolerance_quantile`): hyper-parameters fixed, the posterior refitted without each fold —
 computed exactly from the full inverse kernel matrix (the held-out fold's predictive mean and
 covariance given the rest are ``y_I − C⁻¹ [K⁻¹y]_I`` and ``C⁻¹``, ``C = [K⁻¹]_II``; tested
 against refitting).
@@ -50,6 +50,11 @@ SOLVERS = ("gpytorch", "analytic")
 # Marginal likelihood on all poses up to this many (one L-BFGS step costs a batch of O(n³)
 # Cholesky factorisations); above, on a seeded subset of this many, then the exact posterior on all.
 MAX_EXACT = 3000
+NESTED_CV_MAX = 100
+"""Up to this many poses the radius CV refits the hyper-parameters without each fold (nested):
+on 50 Series C poses the shortcut's folds, whose hyper-parameters had seen them, gave an
+orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it the shortcut: on
+~125 simulated poses nested folds, each refitted on a fifth fewer poses, over-covered (0.99)."""
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
 GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
@@ -165,6 +170,29 @@ def gaussian_norm_quantile(variances, p: float = 0.95) -> float:
     if lam.shape != (3,):
         raise ArmcalError(f"variances: expected 3 finite non-negative values, found {lam}")
     return float(gaussian_norm_quantiles(lam[None, :], p)[0])
+
+
+def tolerance_quantile(x, p: float = 0.95, confidence: float = 0.9) -> float:
+    """A distribution-free upper confidence bound on the ``p`` quantile of the samples ``x``: the
+    smallest order statistic ``x_(k)`` with ``P(x_(k) ≥ q_p) ≥ confidence`` (Wilks 1941; the count
+    of samples below ``q_p`` is Binomial(n, p)), the largest sample when n is too small for that.
+    A radius scaled by it covers ``p`` of new errors with that confidence, where the plain sample
+    quantile covers them only about half the time, and far less on a few dozen poses."""
+    from scipy.stats import binom
+
+    x = np.sort(np.asarray(x, dtype=np.float64).ravel())
+    n = len(x)
+    if n == 0:
+        raise ArmcalError("tolerance_quantile: no samples")
+    k = np.arange(1, n + 1)
+    ok = binom.cdf(k - 1, n, p) >= confidence  # P(at most k − 1 samples below q_p)
+    return float(x[int(np.argmax(ok))] if ok.any() else x[-1])
+
+
+def cv_quantile(ratios, p: float, nested: bool) -> float:
+    """The radius scale from K-fold error ratios, nested or not: their :func:`tolerance_quantile`
+    (the plain quantile of nested folds under-covered on 50–100 Series C poses: 0.84–0.87)."""
+    return tolerance_quantile(ratios, p)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -561,11 +589,26 @@ class ResidualGP:
         if k < 2:
             return 1.0
         folds = np.random.default_rng(self.seed).permutation(part.X.shape[0]) % k
-        mean, var = part.cv_predict(folds)
+        nested = part.X.shape[0] <= NESTED_CV_MAX
+        mean, var = self._nested_cv(part, folds) if nested else part.cv_predict(folds)
         self.cv_[name] = (mean, var)
+        self.cv_nested_ = nested
         rows = slice(None) if self._scale_rows is None else self._scale_rows
         raw = gaussian_norm_quantiles(var[rows], self.coverage)
-        return float(np.quantile(np.linalg.norm(part.Y[rows] - mean[rows], axis=1) / raw, self.coverage))
+        return cv_quantile(np.linalg.norm(part.Y[rows] - mean[rows], axis=1) / raw, self.coverage, nested)
+
+    def _nested_cv(self, part: _OutputGP, folds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """K-fold held-out mean and variance with the hyper-parameters refitted without each fold
+        (same starts): on a few dozen poses the hyper-parameters chosen on all of them make the
+        shortcut's held-out errors optimistic (orientation coverage 0.75 at 50 Series C poses)."""
+        mean, var = np.empty_like(part.Y), np.empty_like(part.Y)
+        for f in np.unique(folds):
+            i, o = folds != f, folds == f
+            Y = part.Y[i]
+            std = Y.std(axis=0)
+            fit = self._best_part(part.X[i], Y, part.X[i], (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
+            mean[o], var[o] = fit.predict(part.X[o])
+        return mean, var
 
     # --------------------------------------------------------------------------------------------
     def _fitted(self):

@@ -26,8 +26,8 @@ correlate at 0.68).
 **The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
 raw radius is the exact 95 % quantile of the norm of ``N(0, diag(σ²))``, and one factor per part
-scales it so that 95 % of the honest combined errors of the validation rows fall inside (their
-σ being the K-fold ones). Without validation rows (too few poses to train networks) the stack
+scales it so that 95 % of the honest combined errors of the validation rows fall inside, with
+90 % confidence (:func:`~armcal.learning.gp.cv_quantile`; their σ being the K-fold ones). Without validation rows (too few poses to train networks) the stack
 is the skeleton member alone (``w = 0``), calibrated on all its K-fold errors.
 
 Units: positions mm, rotation vectors rad, joint angles rad; radii mm and deg.
@@ -42,7 +42,7 @@ import torch
 
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import so3_exp, so3_log
-from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles
+from armcal.learning.gp import ResidualGP, cv_quantile, gaussian_norm_quantiles
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
@@ -127,7 +127,8 @@ class ResidualStack:
                 e, s = e + w * (residuals[0][k] - ma), s + w * np.sqrt(va)
             raw = gaussian_norm_quantiles(s[rows] ** 2, self.coverage)
             ratio = np.linalg.norm(e[rows], axis=1) / np.maximum(raw, 1e-300)
-            self.r95_scale_[part] = float(np.quantile(ratio, self.coverage)) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
+            nested = bool(getattr(self.skeleton_gp_, "cv_nested_", False))
+            self.r95_scale_[part] = cv_quantile(ratio, self.coverage, nested) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
             self.honest_[part] = float(np.linalg.norm(e[rows], axis=1).mean())
 
     # --------------------------------------------------------------------------------------------
