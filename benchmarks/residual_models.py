@@ -240,7 +240,7 @@ def out_of_region(meas, names):
     train, test_in = meas.subset(np.sort(rng[: int(0.7 * len(rng))])), meas.subset(np.sort(rng[int(0.7 * len(rng)) :]))
     test_out = meas.subset(np.flatnonzero(meas.q[:, 0] > 0))
     print(f"train {train.n} (q1 < 0), in-region test {test_in.n}, out-of-region test {test_out.n}")
-    for name in [n for n in names if "gp" in n]:
+    for name in [n for n in names if "gp" in n or n == "default"]:
         a, b = evaluate(name, train, test_in, 0, extra_tests=(test_out,))
         print(f"{name:<12} in: mean {a['pos_mean']:.4f} cov {a['pos_cov']:.3f} r95 median {a['pos_r95_med']:.4f} | out: mean {b['pos_mean']:.4f} cov {b['pos_cov']:.3f} r95 median {b['pos_r95_med']:.4f} | ratio {b['pos_r95_med'] / a['pos_r95_med']:.2f}", flush=True)
 
