@@ -1126,6 +1126,25 @@ class _Solved:
     iterations: np.ndarray
     converged: np.ndarray
     n_exact: int = 0  # rows that used the model's Jacobian
+    landed: np.ndarray | None = None  # (N, 3) configuration flags of q where the refusal rules found them
+    has_landed: np.ndarray | None = None  # (N,) rows whose ``landed`` holds the flags of their q
+
+    def keep_flags(self, rows: np.ndarray, flags: np.ndarray) -> None:
+        """Remember the configuration flags (len(rows), 3) of ``q[rows]``."""
+        if self.landed is None:
+            self.landed, self.has_landed = np.zeros((len(self.q), 3), dtype=np.int8), np.zeros(len(self.q), dtype=bool)
+        self.landed[rows], self.has_landed[rows] = flags, True
+
+    def flags(self, rows: np.ndarray, robot, family) -> np.ndarray:
+        """(len(rows), 3) configuration flags of ``q[rows]``: those the refusal rules found, the
+        rest computed (one FK pass fewer per solve)."""
+        known = np.zeros(len(rows), dtype=bool) if self.has_landed is None else self.has_landed[rows]
+        out = np.zeros((len(rows), 3), dtype=np.int8)
+        if known.any():
+            out[known] = self.landed[rows[known]]
+        if not known.all():
+            out[~known] = configuration_flags(self.q[rows[~known]], robot, family)
+        return out
 
 
 def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: str):
@@ -1134,10 +1153,10 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
     geo = cal.geometric_
     dh, conv = geo.robot.dh_table(), geo.robot.convention
 
-    def forward(q, idx):  # no autograd here (solve_poses' forward passes); a few rows: predict_base's NumPy pass, the same numbers
+    def forward(q, idx):  # solve_poses' forward passes need no autograd: predict_base, the same numbers as forward_base
         lab = labels[idx.numpy()]
         q_np = q.numpy()
-        if len(idx) > _FEW_MODEL_ROWS or not np.isfinite(q_np).all():  # non-finite joints: NaN poses, as forward_base gives
+        if not np.isfinite(q_np).all():  # non-finite joints: NaN poses, as forward_base gives (the NumPy pass's SVD would raise)
             return cal.forward_base(q, lab)
         P, R = cal.predict_base(q_np, lab)
         T = np.zeros((len(P), 4, 4))
@@ -1153,9 +1172,6 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
 
     primary, fallback = {"model": (model, None), "skeleton": (skeleton, None), "auto": (skeleton, model)}[jacobian]
     return forward, primary, fallback
-
-
-_FEW_MODEL_ROWS = 16  # up to this many rows Calibrator.predict_base runs the model's NumPy twin (same numbers as forward_base, ~3× faster for one pose); above, forward_base in one torch pass
 
 
 def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s: CompensationSettings) -> _Solved:
@@ -1244,6 +1260,8 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     else:
         landed = configuration_flags(np.nan_to_num(q), robot, family)
         other = ~matches_configuration(landed, requested[r])
+        fin = np.all(np.isfinite(q), axis=1)
+        sol.keep_flags(r[fin], landed[fin])
 
     def config_changed(j):
         want = configuration_names(requested[r[j]], family)
@@ -1360,6 +1378,11 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     won = r[v2.status[r] == Status.OK.value]
     for name in ("q", "e_mm", "e_deg", "iterations", "converged"):
         getattr(sol, name)[won] = getattr(sol2, name)[won]
+    if sol.has_landed is not None:
+        sol.has_landed[won] = False  # their q changed
+    if sol2.has_landed is not None:
+        fresh = won[sol2.has_landed[won]]
+        sol.keep_flags(fresh, sol2.landed[fresh])
     sol.n_exact += len(won)
     q_start[won] = judge[won]
     verdicts.status[won], verdicts.reason[won] = Status.OK.value, ""
@@ -1368,10 +1391,13 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
 _THREADS = 1  # torch threads of a compensation: its ops are small; two threads ran it ~7x slower on the loaded 2-core machine
 
 
-def _compensate(cal, *args, **kwargs) -> CompensationResult:
-    """:func:`_compensate_on` on _THREADS torch threads."""
-    with limit_threads(_THREADS):
-        return _compensate_on(cal, *args, **kwargs)
+def _compensate(cal, P_des, *args, **kwargs) -> CompensationResult:
+    """:func:`_compensate_on` on _THREADS torch threads, and, for more than FEW_ROWS targets, as
+    many BLAS threads: NumPy's batched (N·m, 4)×(4, 4) products ran ~15× slower on two OpenBLAS
+    threads of the loaded 2-core machine (setting the limit costs ~0.4 ms: not for a few targets,
+    whose products are too small for BLAS to thread)."""
+    with limit_threads(_THREADS, blas=len(P_des) > FEW_ROWS):
+        return _compensate_on(cal, P_des, *args, **kwargs)
 
 
 def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
@@ -1407,7 +1433,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     shown = np.all(np.isfinite(sol.q), axis=1)
     config = np.full(n, "", dtype=object)
     if family is not None and shown.any():
-        config[shown] = configuration_names(configuration_flags(sol.q[shown], robot, family), family)
+        config[shown] = configuration_names(sol.flags(np.flatnonzero(shown), robot, family), family)
     ok = verdicts.status == Status.OK.value
     return CompensationResult(
         q=sol.q,

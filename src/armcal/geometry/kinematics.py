@@ -30,6 +30,7 @@ __all__ = [
     "chain_frames",
     "forward_kinematics_numpy",
     "FEW_ROWS",
+    "frame_vectors_numpy",
 ]
 
 DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
@@ -218,8 +219,8 @@ _PARTS: dict = {}  # (DH table bytes, convention) → link parts; a few skeleton
 _PARTS_MAX = 16
 
 
-def _link_parts_numpy(dh, convention: str) -> np.ndarray:
-    """(3, n, 4, 4) ``(A, B, D)`` with link i = ``cos θ_i·A_i + sin θ_i·B_i + D_i`` (θ_i = q_i +
+def _link_parts_numpy(dh, convention: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(theta (n,), parts, parts transposed)``: the joint zero offsets and (3, n, 4, 4) ``(A, B, D)`` with link i = ``cos θ_i·A_i + sin θ_i·B_i + D_i`` (θ_i = q_i +
     ``theta_i``): the q-dependent factor ``Rz(θ)`` (modified: ``Rz(θ)·Tz(d)``) split into its cos,
     sin and constant parts (only 0, ±1 and d: exact) and multiplied into :func:`link_constants`.
     Kept per DH table and convention (the table's bytes are the key)."""
@@ -240,7 +241,7 @@ def _link_parts_numpy(dh, convention: str) -> np.ndarray:
             parts = np.stack([links @ cos_part, links @ sin_part, links @ const])
         if len(_PARTS) >= _PARTS_MAX:
             _PARTS.pop(next(iter(_PARTS)))
-        _PARTS[key] = parts = (table[:, 3].copy(), parts)
+        _PARTS[key] = parts = (table[:, 3].copy(), parts, np.ascontiguousarray(np.swapaxes(parts, -1, -2)))
     return parts
 
 
@@ -259,7 +260,7 @@ def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, ret
         (..., 4, 4) ``T_base_target`` in mm (and the link frames if asked for), NumPy arrays.
     """
     _check_convention(convention)
-    theta0, (A, B, D) = _link_parts_numpy(dh, convention)
+    theta0, (A, B, D), _ = _link_parts_numpy(dh, convention)
     q = np.asarray(q, dtype=np.float64)
     n = len(theta0)
     if q.shape[-1] != n:
@@ -283,6 +284,33 @@ def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, ret
     if return_links:
         return T, frames.reshape(lead + (n, 4, 4))
     return T
+
+
+def frame_vectors_numpy(q, dh, convention: str, k: int, u) -> np.ndarray:
+    """``T_base_k(q) · u``: homogeneous vectors ``u`` (m, 4) given in DH frame ``k`` (1…n), in the
+    base frame (mm), for joints q (..., n) rad — e.g. ``u = (0, 0, 0, 1)`` the frame's origin,
+    ``(1, 0, 0, 0)`` its x axis. NumPy float64, any batch size: the chain runs right to left as
+    matrix–vector products, each link ``cos θ·A + sin θ·B + D`` applied as three (N·m, 4)×(4, 4)
+    products, a fraction of the work of the full frames of :func:`forward_kinematics`.
+
+    Returns:
+        (..., m, 4) the vectors in the base frame.
+    """
+    _check_convention(convention)
+    theta0, _, (At, Bt, Dt) = _link_parts_numpy(dh, convention)  # the parts transposed: V · Aᵀ
+    q = np.asarray(q, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    n = len(theta0)
+    if q.shape[-1] != n or not 1 <= k <= n:
+        raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {n} joints (frame {k} asked for)")
+    lead = q.shape[:-1]
+    m = len(u)
+    theta = np.repeat(q.reshape(-1, n)[:, :k] + theta0[:k], m, axis=0)  # (N·m, k)
+    c, s = np.cos(theta), np.sin(theta)
+    V = np.tile(u, (len(theta) // m, 1))  # (N·m, 4): plain 2-D products below
+    for i in range(k - 1, -1, -1):
+        V = c[:, i, None] * (V @ At[i]) + s[:, i, None] * (V @ Bt[i]) + V @ Dt[i]
+    return V.reshape(lead + u.shape)
 
 
 def _np_rot(axis: int, angle: float) -> np.ndarray:

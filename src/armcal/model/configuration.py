@@ -42,10 +42,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import torch
-
 from armcal.errors import ArmcalError
-from armcal.geometry.kinematics import FEW_ROWS, forward_kinematics, forward_kinematics_numpy
+from armcal.geometry.kinematics import FEW_ROWS, forward_kinematics_numpy, frame_vectors_numpy
 
 __all__ = ["FAMILIES", "configuration_family", "configuration_flags", "configuration_names", "parse_configuration", "matches_configuration"]
 
@@ -78,14 +76,17 @@ def _wrap(x: np.ndarray) -> np.ndarray:
 
 def _shoulder_frames(q: np.ndarray, robot) -> tuple[np.ndarray, np.ndarray]:
     """``(p_w, x1)`` (..., 3): the origin of DH frame 5 (mm) and the x axis of DH frame 1 in the
-    base frame; the NumPy chain for a few poses, torch's batched one for many."""
+    base frame: from the link frames for a few poses, else as two chains of vector products."""
     dh = robot.dh_table()
     if q[..., 0].size <= FEW_ROWS:
         _, links = forward_kinematics_numpy(q, dh, robot.convention, return_links=True)
-    else:
-        _, links = forward_kinematics(torch.as_tensor(q), dh, robot.convention, return_links=True)
-        links = links.numpy()
-    return links[..., 4, :3, 3], links[..., 0, :3, 0]
+        return links[..., 4, :3, 3], links[..., 0, :3, 0]
+    p_w = frame_vectors_numpy(q, dh, robot.convention, 5, _ORIGIN)[..., 0, :3]
+    x1 = frame_vectors_numpy(q, dh, robot.convention, 1, _X_AXIS)[..., 0, :3]
+    return p_w, x1
+
+
+_ORIGIN, _X_AXIS = np.array([[0.0, 0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0, 0.0]])
 
 
 def configuration_flags(q, robot, family: str | None = None) -> np.ndarray:
