@@ -182,6 +182,7 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=2, help="torch threads for the batched figures (default 2)")
     ap.add_argument("--batch", type=int, default=100_000, help="poses in the batched figure (default 100000)")
     ap.add_argument("--targets", type=int, default=10_000, help="targets in the compensation figure (default 10000; 0 skips it)")
+    ap.add_argument("--compensation-only", action="store_true", help="only the compensation figures (skips the predict / TorchScript ones)")
     args = ap.parse_args(argv)
 
     from armcal.export import export_torchscript
@@ -209,6 +210,9 @@ def main(argv=None) -> int:
         ratio = "" if ref_seconds is None else f"{seconds / ref_seconds:.2f}×"
         rows.append((name, f"{seconds * 1e3:.3f} ms", f"{n / seconds:,.0f}/s", ratio, goal, loadavg()))
 
+    if args.compensation_only:
+        _compensation_rows(cal, robot, rng, args, row)
+        return _print(cal, robot, err_mm, err_ts, rows)
     torch.set_num_threads(1)
     t_np1 = best(lambda: ref(q1), args.repeat, 200)
     row("numpy reference, 1 pose", t_np1, 1)
@@ -226,16 +230,46 @@ def main(argv=None) -> int:
     t_npb = best(lambda: ref(qb), max(2, args.repeat // 2))
     row(f"numpy reference, {args.batch} poses", t_npb, args.batch)
     row(f"Calibrator.predict, {args.batch} poses ({args.threads} threads)", best(lambda: cal.predict(qb), max(2, args.repeat // 2)), args.batch, t_npb, "≥100,000/s")
-    if args.targets:
-        from armcal.compensate import compensate_poses
-        from armcal.data.targets import Targets
+    _compensation_rows(cal, robot, rng, args, row)
+    return _print(cal, robot, err_mm, err_ts, rows)
 
-        qc = sample_joints(robot, args.targets, rng)
-        Pc, Rc = cal.predict(qc)
-        many, one = Targets(Pc, Rc), Targets(Pc[:1], Rc[:1])
-        row("compensate, 1 target", best(lambda: compensate_poses(cal, one), args.repeat), 1, None, "≤2 ms")
-        row(f"compensate, {args.targets} targets", best(lambda: compensate_poses(cal, many), 1), args.targets, None, "≥10,000/s")
 
+def timings(fn, repeat: int) -> list[float]:
+    """Wall times (s) of ``repeat`` calls of ``fn()`` after one warm-up call."""
+    fn()
+    out = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _compensation_rows(cal, robot, rng, args, row) -> None:
+    """One target (best and median of max(--repeat, 30) calls) and ``--targets`` targets (best and
+    median of 3 calls), each solved from the geometric IK (no start joints), called on one torch
+    thread as a real-time caller would: the compensation runs on one thread anyway, and from a
+    caller on two, each call first switches torch's pool (~1 ms on the loaded 2-core machine)."""
+    if not args.targets:
+        return
+    torch.set_num_threads(1)
+    cal.num_threads = 1
+    from armcal.compensate import compensate_poses
+    from armcal.data.targets import Targets
+    from armcal.simulate import sample_joints
+
+    qc = sample_joints(robot, args.targets, rng)
+    Pc, Rc = cal.predict(qc)
+    many, one = Targets(Pc, Rc), Targets(Pc[:1], Rc[:1])
+    t1 = timings(lambda: compensate_poses(cal, one), max(args.repeat, 30))
+    row("compensate, 1 target, best", min(t1), 1, None, "≤2 ms")
+    row("compensate, 1 target, median", float(np.median(t1)), 1, None, "≤2 ms")
+    tn = timings(lambda: compensate_poses(cal, many), 3)
+    row(f"compensate, {args.targets} targets, best", min(tn), args.targets, None, "≥10,000/s")
+    row(f"compensate, {args.targets} targets, median", float(np.median(tn)), args.targets, None, "≥10,000/s")
+
+
+def _print(cal, robot, err_mm, err_ts, rows) -> int:
     print(f"model: {cal.method} on {robot.name}; numpy reference vs predict_base: max |ΔP| = {err_mm:.2e} mm; TorchScript vs numpy: {err_ts:.2e}")
     widths = [max(len(str(r[i])) for r in rows + [("what", "time", "rate", "vs numpy", "goal", "load")]) for i in range(6)]
     for r in [("what", "time", "rate", "vs numpy", "goal", "load")] + rows:

@@ -297,6 +297,20 @@ def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> n
     return out
 
 
+_TABLES: dict = {}  # id(robot) → (robot, its DH table): a Robot is frozen, so its table never changes
+
+
+def _dh_table(robot) -> torch.Tensor:
+    """``robot.dh_table()`` (n, 5), built once per robot object (~25 µs a call otherwise, several
+    calls a target); shared: do not modify it in place."""
+    hit = _TABLES.get(id(robot))
+    if hit is None or hit[0] is not robot:  # the robot is held, so its id is not reused while cached
+        if len(_TABLES) >= 16:
+            _TABLES.pop(next(iter(_TABLES)))
+        hit = _TABLES[id(robot)] = (robot, robot.dh_table())
+    return hit[1]
+
+
 def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Move each joint by multiples of 2π (−2…2 turns) into its limits where possible, nearest to
     ``ref`` (the fewest turns first on a tie); a joint with no turn inside its limits stays."""
@@ -443,7 +457,7 @@ class _IKAttempts:
 
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
-    dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
+    dh, conv, lim = _dh_table(robot), robot.convention, robot.limits()
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
     idx = torch.as_tensor(rows_f)
     tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
@@ -954,7 +968,7 @@ _ANALYTIC_ARMS: dict = {}  # skeleton key → AnalyticArm or None; a few models 
 def _analytic_arm(robot) -> AnalyticArm | None:
     """The closed-form structure of this skeleton (:func:`armcal.geometry.analytic_ik.fit_structure`),
     looked up once per DH table and convention."""
-    dh = robot.dh_table().numpy()
+    dh = _dh_table(robot).numpy()
     key = (dh.tobytes(), dh.shape, robot.convention)
     if key not in _ANALYTIC_ARMS:
         if len(_ANALYTIC_ARMS) >= _SEED_TABLES_MAX:
@@ -1151,7 +1165,7 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
     """``(forward, jacobian, exact)`` of :func:`armcal.geometry.ik.solve_poses` for a chunk of rows
     with target ``labels`` and tools (rows, 4, 4) mm."""
     geo = cal.geometric_
-    dh, conv = geo.robot.dh_table(), geo.robot.convention
+    dh, conv = _dh_table(geo.robot), geo.robot.convention
 
     def forward(q, idx):  # solve_poses' forward passes need no autograd: predict_base, the same numbers as forward_base
         lab = labels[idx.numpy()]
@@ -1195,7 +1209,7 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
                 out.e_deg[rows] = np.degrees(np.linalg.norm(sol.e_r.numpy(), axis=-1))
             out.iterations[rows] = sol.iterations.numpy()
             out.converged[rows] = sol.converged.numpy()
-            out.n_exact += int(sol.exact_rows.sum())
+            out.n_exact += int(np.count_nonzero(sol.exact_rows.numpy()))
     return out
 
 
@@ -1224,7 +1238,7 @@ class _Rule:
 def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings, requested: np.ndarray, family) -> list[_Rule]:
     """The refusal rules of the solved rows ``r``, in the order they are checked (module docstring)."""
     robot = cal.geometric_.robot
-    dh, conv, lim = robot.dh_table(), robot.convention, robot.limits()
+    dh, conv, lim = _dh_table(robot), robot.convention, robot.limits()
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
     signs = configuration_sign(np.concatenate([q_start[r], q]), dh, conv)  # start and solution in one pass
@@ -1392,12 +1406,30 @@ _THREADS = 1  # torch threads of a compensation: its ops are small; two threads 
 
 
 def _compensate(cal, P_des, *args, **kwargs) -> CompensationResult:
-    """:func:`_compensate_on` on _THREADS torch threads, and, for more than FEW_ROWS targets, as
+    """:func:`_compensate_on` on _THREADS torch threads and, for more than FEW_ROWS targets, as
     many BLAS threads: NumPy's batched (N·m, 4)×(4, 4) products ran ~15× slower on two OpenBLAS
-    threads of the loaded 2-core machine (setting the limit costs ~0.4 ms: not for a few targets,
-    whose products are too small for BLAS to thread)."""
-    with limit_threads(_THREADS, blas=len(P_des) > FEW_ROWS):
+    threads of the loaded 2-core machine (setting that limit costs ~0.4 ms: not for a few
+    targets, whose products are too small for BLAS to split). A caller on another torch thread
+    count pays one switch of torch's pool each way (~1 ms on the loaded machine); on two threads
+    one target ran ~10× slower still."""
+    with limit_threads(_THREADS, blas=len(P_des) > FEW_ROWS), _model_threads(cal, _THREADS):
         return _compensate_on(cal, P_des, *args, **kwargs)
+
+
+@contextlib.contextmanager
+def _model_threads(cal, n: int):
+    """The calibrator's own calls (``predict_base``, ``pose_uncertainty``) on ``n`` threads too for
+    the block: each of them pins torch to ``cal.num_threads``, and switching the pool between 1 and
+    2 threads on every call of the solve made one target ~10× slower (``cal.num_threads`` 2)."""
+    old = getattr(cal, "num_threads", None)
+    if old == n:
+        yield
+        return
+    cal.num_threads = n
+    try:
+        yield
+    finally:
+        cal.num_threads = old
 
 
 def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
@@ -1411,7 +1443,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     n = len(P_des)
     tools = _tool_stack(geo, tgt)
     verdicts = _Verdicts(n)
-    far = _refuse_out_of_reach(P_des, robot.dh_table(), tools, verdicts)
+    far = _refuse_out_of_reach(P_des, _dh_table(robot), tools, verdicts)
     T_des = _desired_poses(P_des, R_des)
     q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
     given = np.all(np.isfinite(q_start), axis=1)

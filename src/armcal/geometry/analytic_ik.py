@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -71,6 +72,14 @@ class AnalyticArm:
         snapped twists turn the arm's ~reach (rad × mm), the snapped offsets add (six links), × 2."""
         reach = float(np.sum(np.hypot(self.dh[:, 0], self.dh[:, 2])))
         return 2.0 * (self.deviation_rad * reach + 6.0 * self.deviation_mm)
+
+    @cached_property
+    def ends(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(pre⁻¹, last⁻¹)`` (4, 4): the constant frames :func:`analytic_ik` strips off a flange
+        pose (``last = Tz(d6)·Tx(a6)·Rx(α6)·Ry(β6)``), computed once per arm."""
+        dh = self.dh
+        last = _trans(2, dh[5, 2]) @ _trans(0, dh[5, 0]) @ _rot(0, dh[5, 1]) @ _rot(1, dh[5, 4])
+        return _inv(self.pre), _inv(last)
 
     @property
     def exact(self) -> bool:
@@ -314,8 +323,8 @@ def analytic_ik(arm: AnalyticArm, T_base_flange, edge_mm: float = 0.0, return_ed
     if T.shape[-2:] != (4, 4):
         raise ValueError(f"analytic_ik: expected (..., 4, 4) flange poses in mm, found shape {T.shape}")
     dh = arm.dh
-    last = _trans(2, dh[5, 2]) @ _trans(0, dh[5, 0]) @ _rot(0, dh[5, 1]) @ _rot(1, dh[5, 4])
-    W = _inv(arm.pre) @ T @ _inv(last)  # T_05 · Rz(θ6) of the standard chain
+    pre_inv, last_inv = arm.ends
+    W = pre_inv @ T @ last_inv  # T_05 · Rz(θ6) of the standard chain
     theta, ok, strict = (_spherical if arm.structure == "spherical_wrist" else _ur)(W, dh, float(edge_mm))
     q = theta - dh[:, 3]
     q = q - 2.0 * math.pi * np.ceil((q - math.pi) / (2.0 * math.pi))

@@ -74,10 +74,23 @@ def _wrap(x: np.ndarray) -> np.ndarray:
     return x - 2.0 * math.pi * np.ceil((x - math.pi) / (2.0 * math.pi))
 
 
+_TABLES: dict = {}  # id(robot) → (robot, its DH table): a Robot is frozen, so its table never changes
+
+
+def _dh_table(robot):
+    """``robot.dh_table()``, built once per robot object (several flag calls a target); shared."""
+    hit = _TABLES.get(id(robot))
+    if hit is None or hit[0] is not robot:  # the robot is held, so its id is not reused while cached
+        if len(_TABLES) >= 16:
+            _TABLES.pop(next(iter(_TABLES)))
+        hit = _TABLES[id(robot)] = (robot, robot.dh_table())
+    return hit[1]
+
+
 def _shoulder_frames(q: np.ndarray, robot) -> tuple[np.ndarray, np.ndarray]:
     """``(p_w, x1)`` (..., 3): the origin of DH frame 5 (mm) and the x axis of DH frame 1 in the
     base frame: from the link frames for a few poses, else as two chains of vector products."""
-    dh = robot.dh_table()
+    dh = _dh_table(robot)
     if q[..., 0].size <= FEW_ROWS:
         _, links = forward_kinematics_numpy(q, dh, robot.convention, return_links=True)
         return links[..., 4, :3, 3], links[..., 0, :3, 0]
