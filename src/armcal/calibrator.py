@@ -506,7 +506,7 @@ class Calibrator:
         self._forward_cache = None
         self.uncertainty_ = self.stack_
         where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
-        self.uncertainty_info_ = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": self.stack_.n_scale_, "weight": self.stack_.weight_, "mean_applied": True}
+        self.uncertainty_info_ = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": self.stack_.n_scale_, "weight": self.stack_.weight_, "applied": self.stack_.applied_, "mean_applied": any(self.stack_.applied_.values())}
         self.uncertainty_info_ |= self._outside_entry(data.q, part)
 
     def _fit_uncertainty(self, data: Measurements) -> None:

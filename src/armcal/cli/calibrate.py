@@ -81,9 +81,9 @@ def _uncertainty_text(cal) -> str:
     if not cal.has_uncertainty:
         return f"uncertainty: none ({info.get('reason') or 'not asked for'})"
     if info.get("model") == "residual_stack":
-        w = info.get("weight") or {}
-        share = ", ".join(f"{k} {v:.2f}" for k, v in w.items())
-        return f"residual GP stack: networks member's weight {share} (chosen on {info.get('n_scale')} validation poses); its 95 % radii calibrated there"
+        w, applied = info.get("weight") or {}, info.get("applied") or {}
+        share = ", ".join(f"{k} {'applied, networks weight ' + format(v, '.2f') if applied.get(k) else 'not applied (no significant gain)'}" for k, v in w.items())
+        return f"residual GP stack: {share}; chosen and its 95 % radii calibrated on {info.get('n_scale')} honest poses"
     return f"uncertainty: Gaussian-process 95 % radii fitted on {info.get('n_poses')} poses ({info.get('fitted_on')})"
 
 

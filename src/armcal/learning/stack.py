@@ -23,6 +23,13 @@ what the networks miss (the UR10 of Series C), an interior weight. Two models wh
 only partly correlated average to a smaller error than either (on Series C the members' errors
 correlate at 0.68).
 
+**Applied only where it helps.** A part's stacked correction is applied only if its honest
+errors are significantly below those of the model it corrects (the networks' pose, or the
+skeleton's for a stack without networks): a one-sided Wilcoxon signed-rank test at p < 0.01 on
+at least 20 poses, the rule that keeps a network branch. Elsewhere (the simulation, where the
+skeleton with joint errors is already at the noise floor) the part keeps the uncorrected pose and
+the GPs give only its radius.
+
 **The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
 raw radius is the exact 95 % quantile of the norm of ``N(0, diag(σ²))``, and one factor per part
@@ -47,6 +54,8 @@ from armcal.learning.gp import ResidualGP, cv_quantile, gaussian_norm_quantiles
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
 WEIGHT_STEP = 0.05
+KEEP_P_VALUE = 0.01  # a part's stacked correction is applied only if it beats the uncorrected model at this p
+MIN_HONEST = 20  # ... on at least this many honest poses (the networks' keep-the-better rule)
 STACK_GP = {"kernel": "matern52", "solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 500, "max_iter": 100}
 """The members' GP settings: a Matérn-5/2 ARD kernel shared by the three outputs of each part,
 hyper-parameters by the marginal likelihood on a seeded subset of 500 poses from three starts
@@ -65,7 +74,8 @@ class ResidualStack:
 
     Fitted attributes: ``model_gp_`` (GP on the networks' residuals, None for a stack of the
     skeleton member alone), ``skeleton_gp_``, ``weight_`` (``{part: w}``, the networks member's
-    share), ``r95_scale_`` (``{part: factor}``), ``honest_`` (``{part: mean honest error}`` of the
+    share), ``applied_`` / ``p_value_`` (``{part: bool / p}``, the significance rule),
+    ``r95_scale_`` (``{part: factor}``), ``honest_`` (``{part: mean honest error}`` of the
     chosen weight, mm or rad, on the scale rows), ``n_scale_`` (rows the scale was set on).
     """
 
@@ -94,7 +104,7 @@ class ResidualStack:
         self.orientation_ = skeleton_res[1] is not None
         if model_res is None:
             self.weight_ = {p: 0.0 for p in self._parts()}
-            self._scale(None, np.arange(len(q)))
+            self._decide(None, skeleton_res, np.arange(len(q)))
             return self
         if honest_rows is None or len(honest_rows) == 0:
             raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
@@ -107,29 +117,44 @@ class ResidualStack:
             grid = np.round(np.arange(0.0, 1.0 + 1e-9, WEIGHT_STEP), 10)
             score = [np.linalg.norm(w * ea + (1 - w) * eb, axis=1).mean() for w in grid]
             self.weight_[part] = float(grid[int(np.argmin(score))])
-        self._scale((model_res, skeleton_res), rows)
+        self._decide(model_res, skeleton_res, rows)
         return self
+
+    def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """At ``rows``: the stacked correction's honest errors (N, 3), the uncorrected model's
+        (N, 3), and the stack's per-axis predictive σ (N, 3), from the members' K-fold predictions."""
+        w = self.weight_[part]
+        mb, vb = self.skeleton_gp_.cv_[part]
+        Yb = skeleton_res[k]
+        e, s = (1 - w) * (Yb - mb), (1 - w) * np.sqrt(vb)
+        base = Yb
+        if self.model_gp_ is not None:
+            ma, va = self.model_gp_.cv_[part]
+            e, s = e + w * (model_res[k] - ma), s + w * np.sqrt(va)
+            base = model_res[k]
+        return e[rows], base[rows], s[rows]
+
+    def _decide(self, model_res, skeleton_res, rows: np.ndarray) -> None:
+        """``applied_`` (the significance rule of the module), then ``r95_scale_`` and ``honest_``
+        on the errors of the pose each part gives (corrected or not), at ``rows``."""
+        from scipy.stats import wilcoxon
+
+        self.applied_, self.r95_scale_, self.honest_, self.p_value_ = {}, {}, {}, {}
+        self.n_scale_ = int(len(rows))
+        for k, part in enumerate(self._parts()):
+            e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows)
+            ne, nb = np.linalg.norm(e, axis=1), np.linalg.norm(base, axis=1)
+            p = float(wilcoxon(nb, ne, alternative="greater").pvalue) if len(rows) and np.any(nb != ne) else 1.0
+            self.p_value_[part] = p
+            self.applied_[part] = bool(len(rows) >= MIN_HONEST and p < KEEP_P_VALUE)
+            err = ne if self.applied_[part] else nb
+            raw = gaussian_norm_quantiles(s**2, self.coverage)
+            ratio = err / np.maximum(raw, 1e-300)
+            self.r95_scale_[part] = cv_quantile(ratio, self.coverage, False) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
+            self.honest_[part] = float(err.mean())
 
     def _parts(self) -> tuple[str, ...]:
         return _PARTS if self.orientation_ else _PARTS[:1]
-
-    def _scale(self, residuals, rows: np.ndarray) -> None:
-        """``r95_scale_`` and ``honest_`` from the K-fold errors and variances at ``rows``."""
-        self.r95_scale_, self.honest_ = {}, {}
-        self.n_scale_ = int(len(rows))
-        for k, part in enumerate(self._parts()):
-            w = self.weight_[part]
-            mb, vb = self.skeleton_gp_.cv_[part]
-            Yb = self.skeleton_gp_.position_.Y if part == "position" else self.skeleton_gp_.orientation_.Y
-            e, s = (1 - w) * (Yb - mb), (1 - w) * np.sqrt(vb)
-            if self.model_gp_ is not None:
-                ma, va = self.model_gp_.cv_[part]
-                e, s = e + w * (residuals[0][k] - ma), s + w * np.sqrt(va)
-            raw = gaussian_norm_quantiles(s[rows] ** 2, self.coverage)
-            ratio = np.linalg.norm(e[rows], axis=1) / np.maximum(raw, 1e-300)
-            nested = bool(getattr(self.skeleton_gp_, "cv_nested_", False))
-            self.r95_scale_[part] = cv_quantile(ratio, self.coverage, nested) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
-            self.honest_[part] = float(np.linalg.norm(e[rows], axis=1).mean())
 
     # --------------------------------------------------------------------------------------------
     def _fitted(self):
@@ -143,15 +168,17 @@ class ResidualStack:
         self._fitted()
         gb_P, gb_psi = self.skeleton_gp_.predict_torch(q)
         wP = self.weight_["position"]
-        P = P_t + (1 - wP) * gb_P
-        if self.model_gp_ is not None:
-            ga_P, ga_psi = self.model_gp_.predict_torch(q)
-            P = P + wP * (P_n + ga_P - P_t)
-        if not self.orientation_ or gb_psi is None:
+        ga_P, ga_psi = self.model_gp_.predict_torch(q) if self.model_gp_ is not None else (None, None)
+        P = P_n
+        if self.applied_["position"]:
+            P = P_t + (1 - wP) * gb_P
+            if ga_P is not None:
+                P = P + wP * (P_n + ga_P - P_t)
+        if not self.orientation_ or gb_psi is None or not self.applied_["orientation"]:
             return P, R_n
         wR = self.weight_["orientation"]
         psi = (1 - wR) * gb_psi
-        if self.model_gp_ is not None:
+        if ga_psi is not None:
             psi = psi + wR * _rotvec(so3_exp(ga_psi) @ R_n, R_t)
         return P, so3_exp(psi) @ R_t
 
@@ -188,6 +215,8 @@ class ResidualStack:
             "coverage": self.coverage,
             "orientation": bool(self.orientation_),
             "weight": self.weight_,
+            "applied": self.applied_,
+            "p_value": self.p_value_,
             "r95_scale": self.r95_scale_,
             "honest": self.honest_,
             "n_scale": self.n_scale_,
@@ -209,6 +238,7 @@ class ResidualStack:
         st = cls(seed=d["seed"], coverage=d["coverage"])
         st.orientation_ = bool(d["orientation"])
         st.weight_, st.r95_scale_, st.honest_, st.n_scale_ = dict(d["weight"]), dict(d["r95_scale"]), dict(d["honest"]), int(d["n_scale"])
+        st.applied_, st.p_value_ = dict(d["applied"]), dict(d.get("p_value") or {})
 
         def member(name):
             pre = f"{name}_"
@@ -259,6 +289,8 @@ class StackMeans(torch.nn.Module):
             raise ArmcalError("a residual stack on the 'encoded' features has no TorchScript form: use the model directory")
         self.w_pos = float(stack.weight_["position"])
         self.w_rot = float(stack.weight_.get("orientation", 0.0))
+        self.apply_pos = bool(stack.applied_["position"])
+        self.apply_rot = bool(stack.applied_.get("orientation", False))
         self.has_model = stack.model_gp_ is not None
         self.orientation = bool(stack.orientation_)
         self.b_pos = _MeanGP(stack.skeleton_gp_.position_)
@@ -269,10 +301,12 @@ class StackMeans(torch.nn.Module):
 
     def forward(self, q: torch.Tensor, P_t: torch.Tensor, R_t: torch.Tensor, P_n: torch.Tensor, R_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
-        P = P_t + (1.0 - self.w_pos) * self.b_pos(x)
-        if self.has_model:
-            P = P + self.w_pos * (P_n + self.a_pos(x) - P_t)
-        if not self.orientation:
+        P = P_n
+        if self.apply_pos:
+            P = P_t + (1.0 - self.w_pos) * self.b_pos(x)
+            if self.has_model:
+                P = P + self.w_pos * (P_n + self.a_pos(x) - P_t)
+        if not (self.orientation and self.apply_rot):
             return P, R_n
         psi = (1.0 - self.w_rot) * self.b_rot(x)
         if self.has_model:
