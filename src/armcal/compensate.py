@@ -1422,7 +1422,7 @@ def _model_threads(cal, n: int):
     the block: each of them pins torch to ``cal.num_threads``, and switching the pool between 1 and
     2 threads on every call of the solve made one target ~10× slower (``cal.num_threads`` 2)."""
     old = getattr(cal, "num_threads", None)
-    if old == n:
+    if old is None or old == n:  # None: the calibrator leaves torch's threads alone
         yield
         return
     cal.num_threads = n
