@@ -23,12 +23,12 @@ what the networks miss (the UR10 of Series C), an interior weight. Two models wh
 only partly correlated average to a smaller error than either (on Series C the members' errors
 correlate at 0.68).
 
-**Applied only where it helps.** A part's stacked correction is applied only if its honest
-errors are significantly below those of the model it corrects (the networks' pose, or the
-skeleton's for a stack without networks): a one-sided Wilcoxon signed-rank test at p < 0.01 on
-at least 20 poses, the rule that keeps a network branch. Elsewhere (the simulation, where the
-skeleton with joint errors is already at the noise floor) the part keeps the uncorrected pose and
-the GPs give only its radius.
+**Applied only where it helps.** With networks, a part's stacked correction is applied only if
+its mean honest error on the validation rows is below the networks' own there; otherwise the
+part keeps the networks' pose and the GPs give only its radius. (A significance test, as for the
+network branches, was tried: on 30 validation poses it refused real gains; and without networks
+the skeleton's residuals are in-sample, too optimistic to compare with K-fold errors, so a
+skeleton-only stack is always applied: its marginal likelihood is its regulariser.)
 
 **The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
@@ -54,8 +54,7 @@ from armcal.learning.gp import ResidualGP, cv_quantile, gaussian_norm_quantiles
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
 WEIGHT_STEP = 0.05
-KEEP_P_VALUE = 0.01  # a part's stacked correction is applied only if it beats the uncorrected model at this p
-MIN_HONEST = 20  # ... on at least this many honest poses (the networks' keep-the-better rule)
+
 STACK_GP = {"kernel": "matern52", "solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 500, "max_iter": 100}
 """The members' GP settings: a Matérn-5/2 ARD kernel shared by the three outputs of each part,
 hyper-parameters by the marginal likelihood on a seeded subset of 500 poses from three starts
@@ -74,7 +73,7 @@ class ResidualStack:
 
     Fitted attributes: ``model_gp_`` (GP on the networks' residuals, None for a stack of the
     skeleton member alone), ``skeleton_gp_``, ``weight_`` (``{part: w}``, the networks member's
-    share), ``applied_`` / ``p_value_`` (``{part: bool / p}``, the significance rule),
+    share), ``applied_`` (``{part: bool}``, the rule above),
     ``r95_scale_`` (``{part: factor}``), ``honest_`` (``{part: mean honest error}`` of the
     chosen weight, mm or rad, on the scale rows), ``n_scale_`` (rows the scale was set on).
     """
@@ -137,16 +136,12 @@ class ResidualStack:
     def _decide(self, model_res, skeleton_res, rows: np.ndarray) -> None:
         """``applied_`` (the significance rule of the module), then ``r95_scale_`` and ``honest_``
         on the errors of the pose each part gives (corrected or not), at ``rows``."""
-        from scipy.stats import wilcoxon
-
-        self.applied_, self.r95_scale_, self.honest_, self.p_value_ = {}, {}, {}, {}
+        self.applied_, self.r95_scale_, self.honest_ = {}, {}, {}
         self.n_scale_ = int(len(rows))
         for k, part in enumerate(self._parts()):
             e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows)
             ne, nb = np.linalg.norm(e, axis=1), np.linalg.norm(base, axis=1)
-            p = float(wilcoxon(nb, ne, alternative="greater").pvalue) if len(rows) and np.any(nb != ne) else 1.0
-            self.p_value_[part] = p
-            self.applied_[part] = bool(len(rows) >= MIN_HONEST and p < KEEP_P_VALUE)
+            self.applied_[part] = bool(self.model_gp_ is None or ne.mean() < nb.mean())
             err = ne if self.applied_[part] else nb
             raw = gaussian_norm_quantiles(s**2, self.coverage)
             ratio = err / np.maximum(raw, 1e-300)
@@ -216,7 +211,6 @@ class ResidualStack:
             "orientation": bool(self.orientation_),
             "weight": self.weight_,
             "applied": self.applied_,
-            "p_value": self.p_value_,
             "r95_scale": self.r95_scale_,
             "honest": self.honest_,
             "n_scale": self.n_scale_,
@@ -238,7 +232,7 @@ class ResidualStack:
         st = cls(seed=d["seed"], coverage=d["coverage"])
         st.orientation_ = bool(d["orientation"])
         st.weight_, st.r95_scale_, st.honest_, st.n_scale_ = dict(d["weight"]), dict(d["r95_scale"]), dict(d["honest"]), int(d["n_scale"])
-        st.applied_, st.p_value_ = dict(d["applied"]), dict(d.get("p_value") or {})
+        st.applied_ = dict(d["applied"])
 
         def member(name):
             pre = f"{name}_"
