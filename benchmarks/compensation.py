@@ -35,6 +35,9 @@ Measured 2026-12-16 (shared 2-core CPU, load 2.6; closed-form IK seeding): serve
 for hybrid (landed mean 0.0018 mm, max 0.0042 mm) and lm (landed mean 0.142 mm, max 0.360 mm);
 lm achieved / forward RMSE 0.977; 10,000 targets: 6,870/s with start joints, 3,165/s with the
 geometric IK (the numerical seed search before: ~500/s).
+Measured again 2026-12-16 after the NumPy fast paths of the compensation (load ~2.2,
+``--served-only``): served 1000 of 1000 for hybrid (landed mean 0.0018 mm, max 0.0042 mm) and lm
+(landed mean 0.142 mm, max 0.360 mm), the same landed figures as before.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 

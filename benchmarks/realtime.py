@@ -34,6 +34,23 @@ chunks of 16,384 (before) 101,000/s and 68,000/s. Where one pose's time goes now
 file, each piece scripted alone): the two MLPs ~55 µs, the SVD layer (``special_procrustes``:
 SVD, a determinant, the sign fix) ~39 µs, the chain ~20 µs, the encoding ~12 µs; in a batch the
 float32 MLPs take ~45 % of the time, the batched 3×3 SVD ~20 %, the float64 encoding ~10 %.
+
+Compensation (``--compensation-only``; targets without start joints, the geometric IK in closed
+form then the model's solve; one torch thread; "before" is 44bf9f5, run alternately with the
+"after" code in the same minutes, load 2.0–2.4):
+
+    ===========================================  ========================  ========================
+    figure                                       before                    after
+    ===========================================  ========================  ========================
+    compensate, 1 target (best / median)         10.0–12.8 / 12.3–13.9 ms  2.9–3.3 / 3.3–3.7 ms
+    compensate, 10,000 targets (best / median)   6,600–7,000 / 6,400–6,800/s  9,700–10,000 / 9,200–9,400/s
+    ===========================================  ========================  ========================
+
+Where one target's ~3 ms go now: the model's two ``predict_base`` passes ~0.4 ms, the closed
+form ~0.25 ms, the skeleton polish and the model's solve (NumPy LM iterations, NumPy FK and
+Jacobian) ~1 ms, the refusal checks ~0.2 ms, the rest is bookkeeping of many small NumPy calls.
+A caller on two torch threads pays ~1 ms more per call: the compensation runs on one, and
+switching torch's pool costs that on the loaded machine.
 """
 
 from __future__ import annotations
