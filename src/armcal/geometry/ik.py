@@ -336,16 +336,17 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
 
 def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> np.ndarray:
     """(rows, 6, n) Jacobians of the active rows: the exact one where a row uses it, else the default."""
-    J = np.empty((active.size, 6, qa.shape[1]))
     ex = s.use_exact[active]
-    if exact is not None and ex.any():
-        # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed
-        # after a failed step: autograd through the whole model costs ~ten forward passes
-        redo = ex & ~s.cache_ok[active]
-        if redo.any():
-            s.J_cache[active[redo]] = exact(qa[redo], active[redo])
-            s.cache_ok[active[redo]] = True
-        J[ex] = s.J_cache[active[ex]]
+    if exact is None or not ex.any():
+        return jacobian(qa, active)
+    J = np.empty((active.size, 6, qa.shape[1]))
+    # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed after a
+    # failed step: autograd through the whole model costs ~ten forward passes
+    redo = ex & ~s.cache_ok[active]
+    if redo.any():
+        s.J_cache[active[redo]] = exact(qa[redo], active[redo])
+        s.cache_ok[active[redo]] = True
+    J[ex] = s.J_cache[active[ex]]
     if not ex.all():
         J[~ex] = jacobian(qa[~ex], active[~ex])
     return J
