@@ -234,12 +234,14 @@ def simulation(names, seed: int):
 
 
 def out_of_region(meas, names):
-    """Train on q1 < 0, test on q1 > 0 (out of region) and on held-out q1 < 0 poses (in region)."""
-    inside = np.flatnonzero(meas.q[:, 0] < 0)
+    """Train on q1 < 0, test on q1 > 0 (out of region) and on held-out q1 < 0 poses (in region);
+    where q1 keeps one sign (Series C: all q1 < 0) the split is at q1's median instead."""
+    cut = 0.0 if np.any(meas.q[:, 0] > 0) and np.any(meas.q[:, 0] < 0) else float(np.median(meas.q[:, 0]))  # Series C: q1 < 0 everywhere
+    inside = np.flatnonzero(meas.q[:, 0] < cut)
     rng = np.random.default_rng(0).permutation(inside)
     train, test_in = meas.subset(np.sort(rng[: int(0.7 * len(rng))])), meas.subset(np.sort(rng[int(0.7 * len(rng)) :]))
-    test_out = meas.subset(np.flatnonzero(meas.q[:, 0] > 0))
-    print(f"train {train.n} (q1 < 0), in-region test {test_in.n}, out-of-region test {test_out.n}")
+    test_out = meas.subset(np.flatnonzero(meas.q[:, 0] > cut))
+    print(f"q1 from {np.degrees(meas.q[:, 0].min()):.1f} to {np.degrees(meas.q[:, 0].max()):.1f} deg, split at {np.degrees(cut):.1f} deg: train {train.n} (q1 below), in-region test {test_in.n}, out-of-region test {test_out.n}")
     for name in [n for n in names if "gp" in n or n == "default"]:
         a, b = evaluate(name, train, test_in, 0, extra_tests=(test_out,))
         print(f"{name:<12} in: mean {a['pos_mean']:.4f} cov {a['pos_cov']:.3f} r95 median {a['pos_r95_med']:.4f} | out: mean {b['pos_mean']:.4f} cov {b['pos_cov']:.3f} r95 median {b['pos_r95_med']:.4f} | ratio {b['pos_r95_med'] / a['pos_r95_med']:.2f}", flush=True)
