@@ -75,6 +75,7 @@ UNCERTAINTY_GP = {"max_exact": 200, "max_iter": 50}
 seeded subset of 200 poses by 50 L-BFGS iterations, the posterior and its K-fold calibration on
 all: ~4 s on 464 poses on the loaded machine, where all 464 and 100 iterations took ~15 s; 2.6 s
 on the demo's 500 (of 3,094) poses, in a 13.9 s hybrid fit, with a test run beside it."""
+STACK_MIN_DOF_RATIO = 100  # a skeleton-only stack compares against K-fold skeleton residuals below this many residual values per parameter
 UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its K-fold calibration needs some)
 
 
@@ -501,13 +502,40 @@ class Calibrator:
         if len(rows) < UNCERTAINTY_MIN_POSES or (networks and len(honest) < UNCERTAINTY_MIN_POSES):
             self.uncertainty_info_ = {"model": None, "reason": f"only {len(rows)} poses ({0 if honest is None else len(honest)} honest) for the residual stack (needs {UNCERTAINTY_MIN_POSES})"}
             return
+        skel_honest = None if networks else self._kfold_skeleton_residuals(part)
         with limit_threads(self.num_threads, blas=True):
-            self.stack_ = ResidualStack(seed=self.seed, gp=self.gp).fit(part.q, model, skel, honest)
+            self.stack_ = ResidualStack(seed=self.seed, gp=self.gp).fit(part.q, model, skel, honest, skeleton_honest=skel_honest)
         self._forward_cache = None
         self.uncertainty_ = self.stack_
         where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
         self.uncertainty_info_ = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": self.stack_.n_scale_, "weight": self.stack_.weight_, "applied": self.stack_.applied_, "mean_applied": any(self.stack_.applied_.values())}
         self.uncertainty_info_ |= self._outside_entry(data.q, part)
+
+    def _kfold_skeleton_residuals(self, part: Measurements, folds: int = 5):
+        """The skeleton's honest base-frame residuals ``(dP, dpsi or None)`` on ``part``: each pose
+        from the skeleton identified (same options and joint-error model) on the other folds —
+        when its in-sample residuals would flatter it, i.e. when it has more than one parameter
+        per STACK_MIN_DOF_RATIO residual values; else None (its own residuals are fair)."""
+        ident = self.identification_
+        if ident is None or part.n * (6 if self.orientation_ else 3) >= STACK_MIN_DOF_RATIO * max(int(ident.n_identified), 1):
+            return None
+        opts, _ = self._ident_options()
+        chosen = (self.joint_error_choice_ or {}).get("chosen") or (self._ident_options()[1] if self._ident_options()[1] not in (None, "auto") else "none")
+        fold = np.random.default_rng(self.seed).permutation(part.n) % folds
+        dP = np.zeros((part.n, 3))
+        dpsi = np.zeros((part.n, 3)) if self.orientation_ else None
+        for f in range(folds):
+            out, keep = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
+            try:
+                res = identify(part.subset(keep), self.robot_, "lm", {**opts, "joint_errors": chosen})
+            except ArmcalError:
+                return None  # a fold too small to identify the skeleton: fall back to its own residuals
+            held = part.subset(out)
+            P, R = res.model.pose(held.q, held.session, held.target)
+            dP[out] = held.position - P
+            if dpsi is not None and held.rotation is not None:
+                dpsi[out] = rotation_error(torch.as_tensor(held.rotation), torch.as_tensor(R)).numpy()
+        return dP, dpsi
 
     def _fit_uncertainty(self, data: Measurements) -> None:
         """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's

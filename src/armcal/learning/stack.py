@@ -27,8 +27,9 @@ correlate at 0.68).
 its mean honest error on the validation rows is below the networks' own there; otherwise the
 part keeps the networks' pose and the GPs give only its radius. (A significance test, as for the
 network branches, was tried: on 30 validation poses it refused real gains; and without networks
-the skeleton's residuals are in-sample, too optimistic to compare with K-fold errors, so a
-skeleton-only stack is always applied: its marginal likelihood is its regulariser.)
+the reference is the skeleton's honest residual: K-fold, each pose from a skeleton identified
+without it, where the skeleton has many parameters for its poses (the calibrator's rule), else
+its own residual.)
 
 **The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
@@ -86,7 +87,7 @@ class ResidualStack:
     def _member(self) -> ResidualGP:
         return ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp))
 
-    def fit(self, q, model_res, skeleton_res, honest_rows=None) -> "ResidualStack":
+    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_honest=None) -> "ResidualStack":
         """Fit on joint angles q (N, 6) rad.
 
         Args:
@@ -96,6 +97,10 @@ class ResidualStack:
             skeleton_res: the same for the skeleton.
             honest_rows: rows of q whose networks residuals are honest (not trained on); the
                 weights and the radius scale are set on them. Required with ``model_res``.
+            skeleton_honest: for a stack without networks, the skeleton's honest residuals
+                ``(dP, dpsi or None)`` (K-fold: each row from a skeleton fitted without it), the
+                reference its correction must beat; default ``skeleton_res`` (fair where the
+                skeleton has few parameters for its poses).
         """
         q = np.asarray(q, dtype=np.float64)
         self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
@@ -103,7 +108,7 @@ class ResidualStack:
         self.orientation_ = skeleton_res[1] is not None
         if model_res is None:
             self.weight_ = {p: 0.0 for p in self._parts()}
-            self._decide(None, skeleton_res, np.arange(len(q)))
+            self._decide(None, skeleton_res, np.arange(len(q)), skeleton_honest)
             return self
         if honest_rows is None or len(honest_rows) == 0:
             raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
@@ -119,29 +124,29 @@ class ResidualStack:
         self._decide(model_res, skeleton_res, rows)
         return self
 
-    def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows, skeleton_honest=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At ``rows``: the stacked correction's honest errors (N, 3), the uncorrected model's
         (N, 3), and the stack's per-axis predictive σ (N, 3), from the members' K-fold predictions."""
         w = self.weight_[part]
         mb, vb = self.skeleton_gp_.cv_[part]
         Yb = skeleton_res[k]
         e, s = (1 - w) * (Yb - mb), (1 - w) * np.sqrt(vb)
-        base = Yb
+        base = Yb if skeleton_honest is None else skeleton_honest[k]
         if self.model_gp_ is not None:
             ma, va = self.model_gp_.cv_[part]
             e, s = e + w * (model_res[k] - ma), s + w * np.sqrt(va)
             base = model_res[k]
         return e[rows], base[rows], s[rows]
 
-    def _decide(self, model_res, skeleton_res, rows: np.ndarray) -> None:
+    def _decide(self, model_res, skeleton_res, rows: np.ndarray, skeleton_honest=None) -> None:
         """``applied_`` (the significance rule of the module), then ``r95_scale_`` and ``honest_``
         on the errors of the pose each part gives (corrected or not), at ``rows``."""
         self.applied_, self.r95_scale_, self.honest_ = {}, {}, {}
         self.n_scale_ = int(len(rows))
         for k, part in enumerate(self._parts()):
-            e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows)
+            e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows, skeleton_honest)
             ne, nb = np.linalg.norm(e, axis=1), np.linalg.norm(base, axis=1)
-            self.applied_[part] = bool(self.model_gp_ is None or ne.mean() < nb.mean())
+            self.applied_[part] = bool(ne.mean() < nb.mean())
             err = ne if self.applied_[part] else nb
             raw = gaussian_norm_quantiles(s**2, self.coverage)
             ratio = err / np.maximum(raw, 1e-300)
