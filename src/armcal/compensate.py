@@ -85,11 +85,11 @@ from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
 from armcal._threads import limit_threads
 from armcal.geometry.analytic_ik import N_SOLUTIONS, AnalyticArm, analytic_ik, fit_structure
-from armcal.geometry.ik import geometric_jacobian, model_jacobian, skeleton_jacobian, skeleton_jacobian_numpy, solve_poses
+from armcal.geometry.ik import geometric_jacobian, jacobian_from_links_numpy, model_jacobian, skeleton_jacobian, skeleton_jacobian_numpy, solve_poses
 from armcal.geometry.kinematics import FEW_ROWS, chain_frames, forward_kinematics, forward_kinematics_numpy, link_constants
 from armcal.geometry.rotations import rotation_error
 from armcal.model.robot import Frame
-from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, matches_configuration, parse_configuration
+from armcal.model.configuration import configuration_family, configuration_flags, configuration_names, flags_from_frames, matches_configuration, parse_configuration
 
 __all__ = [
     "Status",
@@ -463,14 +463,22 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
     start = np.ascontiguousarray(starts[rows_f, k_f])
 
+    last = {}  # the NumPy pass's latest (q, rows, T, link frames): the Jacobian at an accepted step reuses them
+
     def forward(q, i):  # forward_kinematics with a tool, the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            return forward_kinematics_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])
+            q_np, i_np = q.numpy(), i.numpy()
+            T, frames = forward_kinematics_numpy(q_np, dh, conv, tools_np[i_np], return_links=True)
+            last.update(q=q_np.copy(), i=i_np.copy(), T=T, frames=frames)
+            return T
         return chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]]
 
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            return skeleton_jacobian_numpy(q.numpy(), dh, conv, tools_np[i.numpy()])[1]
+            q_np, i_np = q.numpy(), i.numpy()
+            if last and np.array_equal(last["i"], i_np) and np.array_equal(last["q"], q_np):  # the pose just evaluated: one chain fewer
+                return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv)
+            return skeleton_jacobian_numpy(q_np, dh, conv, tools_np[i_np])[1]
         frames = chain_frames(q, dh, links, conv)
         T = frames[-1] @ tool_t[idx[i]]
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
@@ -1241,7 +1249,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     dh, conv, lim = _dh_table(robot), robot.convention, robot.limits()
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
-    signs = configuration_sign(np.concatenate([q_start[r], q]), dh, conv)  # start and solution in one pass
+    signs, landed = _signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
     flipped = signs[: r.size] != signs[r.size :]
     outside = np.any((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL), axis=1)
     far_off = (e_mm > s.unreachable_mm) | (np.nan_to_num(e_deg) > s.unreachable_deg)
@@ -1272,7 +1280,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
         landed = np.zeros((r.size, 3), dtype=np.int8)
         other = np.zeros(r.size, dtype=bool)
     else:
-        landed = configuration_flags(np.nan_to_num(q), robot, family)
+        landed = configuration_flags(np.nan_to_num(q), robot, family) if landed is None else landed[r.size :]
         other = ~matches_configuration(landed, requested[r])
         fin = np.all(np.isfinite(q), axis=1)
         sol.keep_flags(r[fin], landed[fin])
@@ -1294,6 +1302,17 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
         _Rule(Status.JOINT_LIMITS, outside, lambda j: _limit_text(q[j], lim)),
         *_uncertain_rule(cal, q, tgt[r], s),
     ]
+
+
+def _signs_and_flags(qq: np.ndarray, robot, dh, conv: str, family) -> tuple[np.ndarray, np.ndarray | None]:
+    """(:func:`configuration_sign` of the joints ``qq`` (M, 6) rad, their configuration flags or
+    None): for a few finite rows from one pass of link frames (the Jacobian's and the flags'),
+    else the sign alone (the flags then come from :func:`configuration_flags`)."""
+    if len(qq) > FEW_ROWS or family is None or not np.isfinite(qq).all():
+        return configuration_sign(qq, dh, conv), None
+    T, frames = forward_kinematics_numpy(qq, dh, conv, return_links=True)
+    signs = np.sign(np.linalg.det(jacobian_from_links_numpy(frames, T[:, :3, 3], conv)))
+    return signs, flags_from_frames(qq, frames[:, 4, :3, 3], frames[:, 0, :3, 0], family)
 
 
 def _uncertain_rule(cal, q: np.ndarray, tgt: np.ndarray, s: CompensationSettings) -> list[_Rule]:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 
@@ -66,7 +66,7 @@ class AnalyticArm:
     deviation_mm: float
     deviation_rad: float
 
-    @property
+    @cached_property
     def edge_mm(self) -> float:
         """How far (mm) the skeleton's workspace edge may lie from the ideal structure's: the
         snapped twists turn the arm's ~reach (rad × mm), the snapped offsets add (six links), × 2."""
@@ -166,15 +166,23 @@ def _proper(structure: str, dh: np.ndarray) -> bool:
 
 
 def _link(theta: np.ndarray, a: float, alpha: float, d: float) -> np.ndarray:
-    """(..., 4, 4) standard DH link ``Rz(θ)·Tz(d)·Tx(a)·Rx(α)`` (mm / rad)."""
-    ct, st = np.cos(theta), np.sin(theta)
+    """(..., 4, 4) standard DH link ``Rz(θ)·Tz(d)·Tx(a)·Rx(α)`` (mm / rad): ``cos θ·A + sin θ·B + C``
+    with the constant parts of (a, α, d) (:func:`_link_parts`)."""
+    A, B, C = _link_parts(float(a), float(alpha), float(d))
+    return np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + C
+
+
+@lru_cache(maxsize=256)
+def _link_parts(a: float, alpha: float, d: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (4, 4) cos, sin and constant parts of :func:`_link` (a few links per arm: kept)."""
     ca, sa = math.cos(alpha), math.sin(alpha)
-    T = np.zeros(theta.shape + (4, 4))
-    T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 0, 3] = ct, -st * ca, st * sa, a * ct
-    T[..., 1, 0], T[..., 1, 1], T[..., 1, 2], T[..., 1, 3] = st, ct * ca, -ct * sa, a * st
-    T[..., 2, 1], T[..., 2, 2], T[..., 2, 3] = sa, ca, d
-    T[..., 3, 3] = 1.0
-    return T
+    A, B, C = np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))
+    A[0, 0], A[0, 3], A[1, 1], A[1, 2] = 1.0, a, ca, -sa
+    B[0, 1], B[0, 2], B[1, 0], B[1, 3] = -ca, sa, 1.0, a
+    C[2, 1], C[2, 2], C[2, 3], C[3, 3] = sa, ca, d, 1.0
+    for M in (A, B, C):
+        M.flags.writeable = False
+    return A, B, C
 
 
 def _inv(T: np.ndarray) -> np.ndarray:
@@ -265,9 +273,11 @@ def _spherical(W: np.ndarray, dh: np.ndarray, edge_mm: float) -> tuple[np.ndarra
     R03 = (_link(t1b, *dh[0, [0, 1, 2]]) @ _link(t2, *dh[1, [0, 1, 2]]) @ _link(t3, *dh[2, [0, 1, 2]]))[..., :3, :3]
     M = np.swapaxes(R03, -1, -2) @ W[..., None, None, :3, :3]
     t4, t5, t6 = _wrist(M, dh[3, 1], dh[4, 1])  # (..., 2, 2, 2)
-    ex = lambda t: np.broadcast_to(t[..., None], t4.shape)  # noqa: E731
-    theta = np.stack([ex(t1b), ex(t2), ex(t3), t4, t5, t6], axis=-1)
-    ok, strict = ok1[..., None, None, None] & ex(ok3), st1[..., None, None, None] & ex(st3)
+    theta = np.empty(t4.shape + (6,))
+    theta[..., 0], theta[..., 1], theta[..., 2] = t1b[..., None], t2[..., None], t3[..., None]  # broadcast over the wrist
+    theta[..., 3], theta[..., 4], theta[..., 5] = t4, t5, t6
+    ok = np.broadcast_to(ok1[..., None, None, None] & ok3[..., None], t4.shape)
+    strict = np.broadcast_to(st1[..., None, None, None] & st3[..., None], t4.shape)
     return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,)), strict.reshape(ok.shape[:-3] + (8,))
 
 

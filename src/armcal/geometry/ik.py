@@ -40,6 +40,7 @@ __all__ = [
     "geometric_jacobian",
     "skeleton_jacobian",
     "skeleton_jacobian_numpy",
+    "jacobian_from_links_numpy",
     "model_jacobian",
     "dls_step",
     "solve_poses",
@@ -82,21 +83,26 @@ def _rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
     ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
     below 1e-4 rad, the axis from the symmetric part near π): the solver's residual in NumPy."""
     R = R_meas @ np.swapaxes(R_pred, -1, -2)
-    cos = np.clip((R[..., 0, 0] + R[..., 1, 1] + R[..., 2, 2] - 1.0) * 0.5, -1.0, 1.0)
-    w = 0.5 * np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1)  # sin θ · axis
+    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
+    w = 0.5 * (R[..., _SKEW_I, _SKEW_J] - R[..., _SKEW_J, _SKEW_I])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
     sin = np.sqrt((w * w).sum(-1))
     theta = np.arctan2(sin, cos)
     small, near_pi = theta < 1e-4, cos < -0.99
+    if not near_pi.any():  # the common case: no axis from the symmetric part
+        scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin))
+        return w * scale[..., None]
     scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin))
     out = w * scale[..., None]
-    if near_pi.any():  # R + Rᵀ − (tr − 1) I = 2 (1 − cos) a aᵀ: the axis is its largest column
-        S = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos[..., None, None] * np.eye(3)
-        col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
-        axis = np.take_along_axis(S, np.broadcast_to(col[..., None, None], S.shape[:-1] + (1,)), axis=-1)[..., 0]
-        axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-30)
-        sign = np.sign((axis * w).sum(-1, keepdims=True))
-        out = np.where(near_pi[..., None], axis * np.where(sign == 0, 1.0, sign) * theta[..., None], out)
-    return out
+    # R + Rᵀ − (tr − 1) I = 2 (1 − cos) a aᵀ: the axis is its largest column
+    S = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos[..., None, None] * np.eye(3)
+    col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
+    axis = np.take_along_axis(S, np.broadcast_to(col[..., None, None], S.shape[:-1] + (1,)), axis=-1)[..., 0]
+    axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-30)
+    sign = np.sign((axis * w).sum(-1, keepdims=True))
+    return np.where(near_pi[..., None], axis * np.where(sign == 0, 1.0, sign) * theta[..., None], out)
+
+
+_SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # the entries (i, j) of the skew part that give the rotation vector
 
 
 def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) -> torch.Tensor:
@@ -145,14 +151,31 @@ def skeleton_jacobian_numpy(q, dh, convention: str, tool=None) -> tuple[np.ndarr
         ``(T (N, 4, 4) T_base_target, J (N, 6, n))`` as NumPy arrays.
     """
     T, links = forward_kinematics_numpy(q, dh, convention, tool=tool, return_links=True)
+    return T, jacobian_from_links_numpy(links, T[..., :3, 3], convention)
+
+
+def jacobian_from_links_numpy(links: np.ndarray, p: np.ndarray, convention: str) -> np.ndarray:
+    """NumPy twin of :func:`geometric_jacobian`: (..., 6, n) ``[z_i × (p − o_i); z_i]`` from the
+    (..., n, 4, 4) cumulative link frames (mm) of
+    :func:`~armcal.geometry.kinematics.forward_kinematics_numpy` at the point ``p`` (..., 3) mm,
+    so a caller that holds the frames (the pose just evaluated) builds the Jacobian without a
+    second chain. The cross product is written out (``np.cross`` costs ~10 µs a call)."""
+    n = links.shape[-3]
     if convention == "modified":
         z, o = links[..., :3, 2], links[..., :3, 3]
     else:  # joint i turns about z of frame i − 1 (the base frame for joint 1)
-        z = np.concatenate([np.broadcast_to([[0.0, 0.0, 1.0]], links.shape[:-3] + (1, 3)), links[..., :-1, :3, 2]], axis=-2)
-        o = np.concatenate([np.zeros(links.shape[:-3] + (1, 3)), links[..., :-1, :3, 3]], axis=-2)
-    r = T[..., None, :3, 3] - o
-    v = np.stack([z[..., 1] * r[..., 2] - z[..., 2] * r[..., 1], z[..., 2] * r[..., 0] - z[..., 0] * r[..., 2], z[..., 0] * r[..., 1] - z[..., 1] * r[..., 0]], axis=-1)
-    return T, np.swapaxes(np.concatenate([v, z], axis=-1), -1, -2)
+        z = np.empty(links.shape[:-3] + (n, 3))
+        o = np.empty_like(z)
+        z[..., 0, :], o[..., 0, :] = (0.0, 0.0, 1.0), 0.0
+        z[..., 1:, :], o[..., 1:, :] = links[..., :-1, :3, 2], links[..., :-1, :3, 3]
+    r = p[..., None, :] - o
+    J = np.empty(links.shape[:-3] + (6, n))
+    zt, rt = np.swapaxes(z, -1, -2), np.swapaxes(r, -1, -2)  # (..., 3, n)
+    J[..., 0, :] = zt[..., 1, :] * rt[..., 2, :] - zt[..., 2, :] * rt[..., 1, :]
+    J[..., 1, :] = zt[..., 2, :] * rt[..., 0, :] - zt[..., 0, :] * rt[..., 2, :]
+    J[..., 2, :] = zt[..., 0, :] * rt[..., 1, :] - zt[..., 1, :] * rt[..., 0, :]
+    J[..., 3:, :] = zt
+    return J
 
 
 def model_jacobian(forward, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -117,11 +117,17 @@ def configuration_flags(q, robot, family: str | None = None) -> np.ndarray:
         raise ArmcalError(f"robot {robot.name!r} has no configuration family (set configuration = \"staubli\" or \"ur\" in its robot file)")
     q = np.asarray(q, dtype=np.float64)
     p_w, x1 = _shoulder_frames(q, robot)  # p_w: the wrist centre / UR p05 (mm)
+    return flags_from_frames(q, p_w, x1, family)
+
+
+def flags_from_frames(q: np.ndarray, p_w: np.ndarray, x1: np.ndarray, family: str) -> np.ndarray:
+    """(..., 3) int8 flags of :func:`configuration_flags` from joints ``q`` (..., 6) rad and the
+    frames they need, ``p_w`` (the origin of DH frame 5, mm) and ``x1`` (the x axis of DH frame 1)
+    (..., 3) in the base frame: for a caller that already holds the link frames of ``q``."""
     out = np.empty(q.shape[:-1] + (3,), dtype=np.int8)
     out[..., 0] = shoulder = np.sign((p_w * x1).sum(-1))
     if family == "staubli":
-        out[..., 1] = np.sign(_wrap(q[..., 2]))
-        out[..., 2] = np.sign(_wrap(q[..., 4]))
+        out[..., 1:] = np.sign(_wrap(q[..., 2::2]))  # joints 3 and 5
     else:
         out[..., 1] = -np.sign(np.sin(q[..., 2])) * shoulder
         out[..., 2] = np.sign(np.sin(q[..., 4]))
