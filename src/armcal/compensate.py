@@ -297,18 +297,30 @@ def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> n
     return out
 
 
-_TABLES: dict = {}  # id(robot) → (robot, its DH table): a Robot is frozen, so its table never changes
+_TABLES: dict = {}  # id(robot) → (robot, its DH table, its limits): a Robot is frozen, so neither ever changes
+
+
+def _robot_tables(robot) -> tuple:
+    """``(robot, robot.dh_table() (n, 5), robot.limits() (n, 2) rad)``, built once per robot object."""
+    hit = _TABLES.get(id(robot))
+    if hit is None or hit[0] is not robot:  # the robot is held, so its id is not reused while cached
+        if len(_TABLES) >= 16:
+            _TABLES.pop(next(iter(_TABLES)))
+        lim = robot.limits()
+        lim.flags.writeable = False
+        hit = _TABLES[id(robot)] = (robot, robot.dh_table(), lim)
+    return hit
 
 
 def _dh_table(robot) -> torch.Tensor:
     """``robot.dh_table()`` (n, 5), built once per robot object (~25 µs a call otherwise, several
     calls a target); shared: do not modify it in place."""
-    hit = _TABLES.get(id(robot))
-    if hit is None or hit[0] is not robot:  # the robot is held, so its id is not reused while cached
-        if len(_TABLES) >= 16:
-            _TABLES.pop(next(iter(_TABLES)))
-        hit = _TABLES[id(robot)] = (robot, robot.dh_table())
-    return hit[1]
+    return _robot_tables(robot)[1]
+
+
+def _limits(robot) -> np.ndarray:
+    """``robot.limits()`` (n, 2) rad, once per robot object (several calls a target); read-only."""
+    return _robot_tables(robot)[2]
 
 
 def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -317,8 +329,8 @@ def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.nda
     cand = q[..., None] + _TURNS  # (..., 6, 5)
     inside = (cand >= lim[:, :1] - _LIMIT_TOL) & (cand <= lim[:, 1:] + _LIMIT_TOL)
     dist = np.where(inside, np.abs(cand - np.asarray(ref)[..., None]), np.inf)
-    k = np.argmin(dist, axis=-1)[..., None]
-    return np.where(np.isfinite(np.take_along_axis(dist, k, -1)), np.take_along_axis(cand, k, -1), q[..., None])[..., 0]
+    k = np.argmin(dist, axis=-1)
+    return np.where(inside.any(axis=-1), q + _TURNS[k], q)  # q + _TURNS[k] is cand's entry k, bit for bit
 
 
 def _limit_text(q: np.ndarray, lim: np.ndarray) -> str:
@@ -369,7 +381,7 @@ class IKResult:
 
 def _random_joints(robot, n: int, seed: int) -> np.ndarray:
     """(n, 6) joints uniform in the robot's limits ∩ ±180° (rad), seeded."""
-    lim = robot.limits()
+    lim = _limits(robot)
     lo = np.maximum(lim[:, 0], -math.pi)
     hi = np.minimum(lim[:, 1], math.pi)
     rng = np.random.default_rng([int(seed), 7])
@@ -457,7 +469,7 @@ class _IKAttempts:
 
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
-    dh, conv, lim = _dh_table(robot), robot.convention, robot.limits()
+    dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
     idx = torch.as_tensor(rows_f)
     tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
@@ -892,7 +904,7 @@ class _Jobs:
         to home than the one kept; mark the jobs whose solution lies only outside the limits.
         With ``landed`` (named flags only) a solution counts for the job of its row whose
         configuration it landed in, whichever job it was started for."""
-        lim = robot.limits()
+        lim = _limits(robot)
         jf = jobs[a.rows]
         ref = home[self.rows[jf]]
         qk = _wrap_into_limits(a.q, lim, ref)
@@ -950,7 +962,7 @@ def _job_seeds(robot, family, T_flange, rows, configs, home, orientation: bool, 
     to the row's desired flange pose among the table's joints *of that configuration*; for
     position-only rows the home pose first (the position solve then moves the arm least from it)."""
     n_seeds = int(s.ik_seeds) if _is_count(s.ik_seeds) else None
-    home_w = _wrap_into_limits(home[rows], robot.limits(), home[rows])
+    home_w = _wrap_into_limits(home[rows], _limits(robot), home[rows])
     if n_seeds is None:  # the given (S, 6) seeds for every job
         given = np.asarray(s.ik_seeds, dtype=np.float64)
         starts = np.broadcast_to(given[None], (len(rows), *given.shape)).copy()
@@ -1011,7 +1023,7 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     closed form has no solution of, clear of the workspace edge and the singularities: those
     are out of the skeleton's reach (``unreachable``).
     """
-    lim = robot.limits()
+    lim = _limits(robot)
     q8, ok8, edge = analytic_ik(arm, T_flange, edge_mm=arm.edge_mm, return_edge=True)  # (n, 8, 6) rad
     n, J = len(T_flange), len(jobs.rows)
     hard = edge.any(axis=1)
@@ -1246,7 +1258,7 @@ class _Rule:
 def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings, requested: np.ndarray, family) -> list[_Rule]:
     """The refusal rules of the solved rows ``r``, in the order they are checked (module docstring)."""
     robot = cal.geometric_.robot
-    dh, conv, lim = _dh_table(robot), robot.convention, robot.limits()
+    dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
     signs, landed = _signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
@@ -1391,8 +1403,9 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     joints where the row has some — and a row that passes is served; the others keep their first
     refusal. Rows with given start joints of a robot without configuration flags are not retried
     (nothing would keep them on the start's branch)."""
-    stuck = np.isin(verdicts.status[rows], _RETRIED[:2])  # given start joints: a move too far from them stays refused
-    r = rows[np.where(given[rows], stuck & (family is not None), np.isin(verdicts.status[rows], _RETRIED))]
+    st = verdicts.status[rows]
+    stuck = (st == _RETRIED[0]) | (st == _RETRIED[1])  # given start joints: a move too far from them stays refused
+    r = rows[np.where(given[rows], stuck & (family is not None), stuck | (st == _RETRIED[2]))]
     if not r.size:
         return
     robot = cal.geometric_.robot
@@ -1404,7 +1417,7 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     start2[r] = q_ik
     s2 = replace(s, jacobian="model")
     sol2 = _solve_rows(cal, P_des, R_des, start2, tgt, tools, r, s2)
-    sol2.q[r] = _wrap_into_limits(sol2.q[r], robot.limits(), start2[r])
+    sol2.q[r] = _wrap_into_limits(sol2.q[r], _limits(robot), start2[r])
     v2 = _Verdicts(len(q_start))
     judge = np.where(given[:, None], q_start, start2)  # moves and flips counted from the given start joints where there are some
     _apply_rules(_refusal_rules(cal, judge, tgt, sol2, r, s2, req, family), r, v2)
@@ -1478,7 +1491,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     solve_rows = verdicts.pending()
     sol = _solve_rows(cal, P_des, R_des, q_start, tgt, tools, solve_rows, s)
     if solve_rows.size:
-        sol.q[solve_rows] = _wrap_into_limits(sol.q[solve_rows], robot.limits(), q_start[solve_rows])  # a turn of 2π is the same joint position
+        sol.q[solve_rows] = _wrap_into_limits(sol.q[solve_rows], _limits(robot), q_start[solve_rows])  # a turn of 2π is the same joint position
         _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family), solve_rows, verdicts)
         _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol, solve_rows, verdicts, s)
     shown = np.all(np.isfinite(sol.q), axis=1)

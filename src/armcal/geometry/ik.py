@@ -83,9 +83,9 @@ def _rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
     ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
     below 1e-4 rad, the axis from the symmetric part near π): the solver's residual in NumPy."""
     R = R_meas @ np.swapaxes(R_pred, -1, -2)
-    cos = np.clip((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0, 1.0)
+    cos = np.minimum(np.maximum((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0), 1.0)
     w = 0.5 * (R[..., _SKEW_I, _SKEW_J] - R[..., _SKEW_J, _SKEW_I])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
-    sin = np.sqrt((w * w).sum(-1))
+    sin = np.sqrt(_sumsq(w))
     theta = np.arctan2(sin, cos)
     small, near_pi = theta < 1e-4, cos < -0.99
     if not near_pi.any():  # the common case: no axis from the symmetric part
@@ -258,14 +258,19 @@ class _Goal:
     tol_rad: float
 
     def cost(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
-        c = (e_p * e_p).sum(-1)
-        return c if e_r is None else c + self.weight * self.weight * (e_r * e_r).sum(-1)
+        c = _sumsq(e_p)
+        return c if e_r is None else c + self.weight * self.weight * _sumsq(e_r)
 
     def met(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
-        ok = np.sqrt((e_p * e_p).sum(-1)) <= self.tol_mm
+        ok = np.sqrt(_sumsq(e_p)) <= self.tol_mm
         if e_r is not None:
-            ok &= np.sqrt((e_r * e_r).sum(-1)) <= self.tol_rad
+            ok &= np.sqrt(_sumsq(e_r)) <= self.tol_rad
         return ok
+
+
+def _sumsq(x: np.ndarray) -> np.ndarray:
+    """Σ x² over the last axis (the ufunc's reduce: ``ndarray.sum`` adds a few µs of Python per call)."""
+    return np.add.reduce(x * x, axis=-1)
 
 
 @dataclass
@@ -337,22 +342,21 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
     goal = _Goal(weight, tol_mm, tol_rad)
     forward, jacobian, exact = _calls(forward), _calls(jacobian), None if exact is None else _calls(exact)
     q0, P_des, R_des = np.array(_array(q0)), _array(P_des), None if R_des is None else _array(R_des)
-    with torch.no_grad():
+    with torch.no_grad():  # the forward passes need no graph (an autograd Jacobian enables its own)
         T = forward(q0, np.arange(q0.shape[0]))
-    e_p, e_r = pose_residual(P_des, R_des, T)
-    s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
-    for _ in range(max_iterations):
-        active = np.flatnonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)
-        if active.size == 0:
-            break
-        qa = s.q[active]
-        J = _row_jacobians(s, active, qa, jacobian, exact)
-        dq = _capped_step(J, s, active, weight, max_step)
-        q_new = qa + dq
-        with torch.no_grad():
+        e_p, e_r = pose_residual(P_des, R_des, T)
+        s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
+        for _ in range(max_iterations):
+            active = np.flatnonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)
+            if active.size == 0:
+                break
+            qa = s.q[active]
+            J = _row_jacobians(s, active, qa, jacobian, exact)
+            dq = _capped_step(J, s, active, weight, max_step)
+            q_new = qa + dq
             T_new = forward(q_new, active)
-        ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
-        _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
+            ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
+            _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
     t = torch.from_numpy
     return PoseSolution(t(s.q), t(s.e_p), None if s.e_r is None else t(s.e_r), t(s.iters), t(goal.met(s.e_p, s.e_r)), t(s.use_exact))
 
@@ -383,9 +387,9 @@ def _capped_step(J: np.ndarray, s: _RowState, active, weight: float, max_step: f
     if s.e_r is not None:
         J[:, 3:] *= weight
         e = np.concatenate([e, weight * s.e_r[active]], axis=-1)
-    scale = (J * J).sum(axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
+    scale = np.add.reduce(J * J, axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
     dq = dls_step(J, e, s.lam[active] * scale)
-    biggest = np.abs(dq).max(-1, keepdims=True)
+    biggest = np.maximum.reduce(np.abs(dq), axis=-1, keepdims=True)
     return dq * np.minimum(max_step / np.maximum(biggest, 1e-300), 1.0)
 
 
