@@ -263,7 +263,7 @@ def reach_bound(dh, tool=None) -> float | np.ndarray:
     if tool is None:
         return arm
     t = np.asarray(tool.numpy() if isinstance(tool, torch.Tensor) else tool, dtype=np.float64)[..., :3, 3]
-    return arm + np.linalg.norm(t, axis=-1)
+    return arm + _norm(t)
 
 
 def configuration_sign(q, dh, convention: str) -> np.ndarray:
@@ -321,6 +321,13 @@ def _dh_table(robot) -> torch.Tensor:
 def _limits(robot) -> np.ndarray:
     """``robot.limits()`` (n, 2) rad, once per robot object (several calls a target); read-only."""
     return _robot_tables(robot)[2]
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis, the same sums as ``np.linalg.norm(x, axis=-1)`` without
+    its Python checks (~5 µs a call, a dozen calls a target)."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.sqrt(np.add.reduce(x * x, axis=-1))
 
 
 def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
@@ -510,8 +517,8 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     )
     qk = _wrap_into_limits(sol.q.numpy(), lim, start)
     inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
-    pk = np.linalg.norm(sol.e_p.numpy(), axis=-1)
-    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(np.linalg.norm(sol.e_r.numpy(), axis=-1))
+    pk = _norm(sol.e_p.numpy())
+    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r.numpy()))
     return _IKAttempts(rows_f, k_f, qk, sol.converged.numpy(), inside, pk, rk)
 
 
@@ -808,7 +815,7 @@ class _Verdicts:
 
 def _refuse_out_of_reach(P_des: np.ndarray, dh, tools: torch.Tensor, verdicts: _Verdicts) -> np.ndarray:
     """(N,) rows whose desired position lies beyond the arm's reach bound, refused as unreachable."""
-    dist = np.linalg.norm(P_des, axis=1)
+    dist = _norm(P_des)
     bound = reach_bound(dh, tools)
     far = dist > bound
     for i in np.flatnonzero(far):
@@ -888,9 +895,13 @@ class _Jobs:
     def of(cls, requested: np.ndarray) -> "_Jobs":
         """Every (row, full configuration) job of the requested flags (N, 3) (0 = free)."""
         req = np.asarray(requested, dtype=np.int8).reshape(-1, 3)
-        fits = np.all((req[:, None, :] == 0) | (req[:, None, :] == _ALL_CONFIGURATIONS), axis=-1)  # (N, 8)
-        rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
-        rows, configs = rows.astype(np.int64), _ALL_CONFIGURATIONS[k]
+        if not req.any():  # nothing requested: every configuration of every row (what the mask below gives)
+            n_all = len(_ALL_CONFIGURATIONS)
+            rows, configs = np.repeat(np.arange(len(req), dtype=np.int64), n_all), np.tile(_ALL_CONFIGURATIONS, (len(req), 1))
+        else:
+            fits = np.all((req[:, None, :] == 0) | (req[:, None, :] == _ALL_CONFIGURATIONS), axis=-1)  # (N, 8)
+            rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
+            rows, configs = rows.astype(np.int64), _ALL_CONFIGURATIONS[k]
         j = len(rows)
         return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool))
 
@@ -920,10 +931,10 @@ class _Jobs:
                 same = np.all(flags == self.config[jf], axis=1)
         good = a.converged & same
         take = np.flatnonzero(good & inside)
-        d = np.linalg.norm(qk[take] - ref[take], axis=1)
+        d = _norm(qk[take] - ref[take])
         nearest = _first_of_groups(jf[take], d)  # the nearest attempt per job
         take, d = take[nearest], d[nearest]
-        kept = np.linalg.norm(self.found[jf[take]] - ref[take], axis=1)
+        kept = _norm(self.found[jf[take]] - ref[take])
         better = ~np.isfinite(kept) | (d < kept)
         self.found[jf[take[better]]] = qk[take[better]]
         self.outside[jf[good & ~inside]] = True
@@ -941,8 +952,8 @@ class _Jobs:
 
 def _first_of_groups(groups: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Indices of the smallest value of each group (the first one on a tie), one per group present."""
-    if not groups.size:
-        return np.zeros(0, dtype=np.int64)
+    if groups.size <= 1:
+        return np.arange(groups.size, dtype=np.int64)
     order = np.lexsort((values, groups))
     g = groups[order]
     return order[np.r_[True, g[1:] != g[:-1]]]
@@ -1036,7 +1047,7 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     has = match.any(axis=1)
     branch = np.argmax(match, axis=1)  # the job's candidate (one branch per configuration)
     starts = qw[jobs.rows]  # (J, 8, 6)
-    dist = np.where(has & inside[jobs.rows, branch], np.linalg.norm(starts[np.arange(J), branch] - home[jobs.rows], axis=1), np.inf)
+    dist = np.where(has & inside[jobs.rows, branch], _norm(starts[np.arange(J), branch] - home[jobs.rows]), np.inf)
     first = np.full(n, -1)
     cand = np.flatnonzero(np.isfinite(dist))
     cand = cand[_first_of_groups(jobs.rows[cand], dist[cand])]  # the nearest candidate of each row
@@ -1046,12 +1057,13 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     for k in range(2):
         if k == 0:  # the nearest candidate of each row; every candidate of the hard rows
             todo = np.flatnonzero(has & hard[jobs.rows])
-            todo = np.union1d(first[(first >= 0) & ~hard], todo).astype(np.int64)
+            nearest = first[(first >= 0) & ~hard]  # one job a row, rows in order: sorted and unique already
+            todo = np.union1d(nearest, todo).astype(np.int64) if todo.size else nearest.astype(np.int64)
         else:  # the other candidates of rows whose first did not land inside the limits, or landed
             # farther from home than they start (next to a singularity the polish can move far)
             best = np.full(n, np.inf)
             got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
-            np.minimum.at(best, jobs.rows[got], np.linalg.norm(jobs.found[got] - home[jobs.rows[got]], axis=1))
+            np.minimum.at(best, jobs.rows[got], _norm(jobs.found[got] - home[jobs.rows[got]]))
             todo = np.flatnonzero(has & ~polished & (dist < best[jobs.rows]))
         if todo.size:
             jobs.take(_ik_pairs(robot, T_t, tool_t, starts, todo, branch[todo], True, s), np.arange(J), robot, family, home, landed=True)
@@ -1116,7 +1128,7 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size else 0
     q = np.full((n, 6), np.nan)
     got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
-    got = got[_first_of_groups(jobs.rows[got], np.linalg.norm(jobs.found[got] - home[jobs.rows[got]], axis=1))]
+    got = got[_first_of_groups(jobs.rows[got], _norm(jobs.found[got] - home[jobs.rows[got]]))]
     q[jobs.rows[got]] = jobs.found[got]  # each row's solution nearest to home
     status = np.full(n, Status.OK.value, dtype=object)
     text = np.full(n, "", dtype=object)
@@ -1224,9 +1236,9 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
                 max_iterations=int(s.max_iterations), max_step=0.2,
             )
             out.q[rows] = sol.q.numpy()
-            out.e_mm[rows] = np.linalg.norm(sol.e_p.numpy(), axis=-1)
+            out.e_mm[rows] = _norm(sol.e_p.numpy())
             if sol.e_r is not None:
-                out.e_deg[rows] = np.degrees(np.linalg.norm(sol.e_r.numpy(), axis=-1))
+                out.e_deg[rows] = np.degrees(_norm(sol.e_r.numpy()))
             out.iterations[rows] = sol.iterations.numpy()
             out.converged[rows] = sol.converged.numpy()
             out.n_exact += int(np.count_nonzero(sol.exact_rows.numpy()))

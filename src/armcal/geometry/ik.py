@@ -382,10 +382,11 @@ def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> np.ndarray:
 def _capped_step(J: np.ndarray, s: _RowState, active, weight: float, max_step: float) -> np.ndarray:
     """The damped step of the active rows on the weighted system, its largest joint change capped."""
     m = 3 if s.e_r is None else 6
-    J = J[:, :m].copy()
     e = s.e_p[active]
-    if s.e_r is not None:
-        J[:, 3:] *= weight
+    if s.e_r is None:
+        J = J[:, :3]
+    else:
+        J = J * np.array([[1.0], [1.0], [1.0], [weight], [weight], [weight]])  # the orientation rows × weight (a new array)
         e = np.concatenate([e, weight * s.e_r[active]], axis=-1)
     scale = np.add.reduce(J * J, axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
     dq = dls_step(J, e, s.lam[active] * scale)
