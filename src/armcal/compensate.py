@@ -233,10 +233,13 @@ class CompensationSettings:
         return d
 
 
+_DEFAULTS = CompensationSettings()
+
+
 def _settings(settings, options: dict) -> CompensationSettings:
     """``settings`` (a :class:`CompensationSettings`, a dict or None) overridden by keyword ``options``."""
     if settings is None:
-        base = CompensationSettings()
+        base = _DEFAULTS  # frozen and validated once
     elif isinstance(settings, CompensationSettings):
         base = settings
     elif isinstance(settings, dict):
@@ -1198,13 +1201,14 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
     with target ``labels`` and tools (rows, 4, 4) mm."""
     geo = cal.geometric_
     dh, conv = _dh_table(geo.robot), geo.robot.convention
+    one_tool = bool(len(labels)) and bool(np.all(labels == next(iter(geo.tools))))  # every row the model's first target: predict_base's default
 
     def forward(q, idx):  # solve_poses' forward passes need no autograd: predict_base, the same numbers as forward_base
         lab = labels[idx.numpy()]
         q_np = q.numpy()
         if not np.isfinite(q_np).all():  # non-finite joints: NaN poses, as forward_base gives (the NumPy pass's SVD would raise)
             return cal.forward_base(q, lab)
-        P, R = cal.predict_base(q_np, lab)
+        P, R = cal.predict_base(q_np, None if one_tool else lab)  # None: no labels to resolve (~10 µs a call)
         T = np.zeros((len(P), 4, 4))
         T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, P, 1.0
         return T
@@ -1276,11 +1280,12 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     signs, landed = _signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
     flipped = signs[: r.size] != signs[r.size :]
     outside = np.any((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL), axis=1)
-    far_off = (e_mm > s.unreachable_mm) | (np.nan_to_num(e_deg) > s.unreachable_deg)
+    e_deg0 = np.where(np.isnan(e_deg), 0.0, e_deg)  # position-only rows: no orientation error (nan_to_num's comparisons, without its checks)
+    far_off = (e_mm > s.unreachable_mm) | (e_deg0 > s.unreachable_deg)
     singular = np.zeros(r.size, dtype=bool)
     if (~conv_r).any():
         singular[~conv_r] = _near_singular(q[~conv_r], dh, conv)
-    close = (e_mm <= 10 * s.tol_mm) & (np.nan_to_num(e_deg) <= 10 * s.tol_deg)
+    close = (e_mm <= 10 * s.tol_mm) & (e_deg0 <= 10 * s.tol_deg)
     singular &= ~close  # within 10× the tolerance a stall is numerical, not geometric
     jitter = np.full((r.size, 2), np.nan)
     stuck = np.flatnonzero(~conv_r & ~far_off & ~singular)

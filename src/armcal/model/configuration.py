@@ -138,13 +138,26 @@ def configuration_names(flags, family: str) -> np.ndarray:
     """(...,) object array of configuration text (``"righty,epositive,wpositive"``) of (..., 3)
     flags; a zero flag (singular) is left out."""
     f = np.asarray(flags)
-    names = FAMILIES[family]
     flat = np.sign(f.reshape(-1, 3)).astype(np.int64)
-    table = np.empty(27, dtype=object)  # every sign triple's text, indexed by Σ (sign + 1)·3^(2−k)
-    for code in range(27):
-        row = (code // 9 - 1, code // 3 % 3 - 1, code % 3 - 1)
-        table[code] = ",".join(names[k][0 if v > 0 else 1] for k, v in enumerate(row) if v != 0)
-    return table[(flat + 1) @ np.array([9, 3, 1])].reshape(f.shape[:-1])
+    return _name_table(family)[(flat + 1) @ _CODE].reshape(f.shape[:-1])
+
+
+_CODE = np.array([9, 3, 1])
+_NAME_TABLES: dict = {}  # family → its 27 texts (FAMILIES is constant)
+
+
+def _name_table(family: str) -> np.ndarray:
+    """(27,) object array: every sign triple's text of ``family``, indexed by Σ (sign + 1)·3^(2−k); built once."""
+    table = _NAME_TABLES.get(family)
+    if table is None:
+        names = FAMILIES[family]
+        table = np.empty(27, dtype=object)
+        for code in range(27):
+            row = (code // 9 - 1, code // 3 % 3 - 1, code % 3 - 1)
+            table[code] = ",".join(names[k][0 if v > 0 else 1] for k, v in enumerate(row) if v != 0)
+        table.flags.writeable = False
+        _NAME_TABLES[family] = table
+    return table
 
 
 def parse_configuration(text, family: str | None) -> np.ndarray:
