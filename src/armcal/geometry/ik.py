@@ -401,16 +401,18 @@ def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact
     c_old = s.cost[active]
     better = c_new < c_old
     s.iters[active] += 1
-    acc = active[better]
-    s.q[acc] = q_new[better]
-    s.e_p[acc] = ep_new[better]
+    every = bool(better.all())  # the common step: every row accepted (no masks to apply, no rejects)
+    acc = active if every else active[better]
+    s.q[acc] = q_new if every else q_new[better]
+    s.e_p[acc] = ep_new if every else ep_new[better]
     if s.e_r is not None:
-        s.e_r[acc] = er_new[better]
-    s.cost[acc] = c_new[better]
+        s.e_r[acc] = er_new if every else er_new[better]
+    s.cost[acc] = c_new if every else c_new[better]
     s.lam[acc] = np.maximum(s.lam[acc] / 10.0, _LAMBDA_MIN)
-    rej = active[~better]
-    s.lam[rej] = s.lam[rej] * 10.0
-    s.cache_ok[rej] = False
+    if not every:
+        rej = active[~better]
+        s.lam[rej] = s.lam[rej] * 10.0
+        s.cache_ok[rej] = False
     if with_exact:
         # a step that fails or leaves most of the error, while the error is still well above
         # the tolerance (near it, float noise of the model, not the Jacobian, limits the gain)
