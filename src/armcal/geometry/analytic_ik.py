@@ -166,10 +166,24 @@ def _proper(structure: str, dh: np.ndarray) -> bool:
 
 
 def _link(theta: np.ndarray, a: float, alpha: float, d: float) -> np.ndarray:
-    """(..., 4, 4) standard DH link ``Rz(θ)·Tz(d)·Tx(a)·Rx(α)`` (mm / rad): ``cos θ·A + sin θ·B + C``
-    with the constant parts of (a, α, d) (:func:`_link_parts`)."""
-    A, B, C = _link_parts(float(a), float(alpha), float(d))
-    return np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + C
+    """(..., 4, 4) standard DH link ``Rz(θ)·Tz(d)·Tx(a)·Rx(α)`` (mm / rad). A few links (one
+    target's eight solutions): ``cos θ·A + sin θ·B + C`` with the kept constant parts of (a, α, d)
+    (:func:`_link_parts`; three operations where the entries cost fourteen); many: entry by entry
+    (less memory traffic than three full products). The same numbers either way."""
+    ct, st = np.cos(theta), np.sin(theta)
+    if ct.size <= _FEW_LINKS:
+        A, B, C = _link_parts(float(a), float(alpha), float(d))
+        return ct[..., None, None] * A + st[..., None, None] * B + C
+    ca, sa = math.cos(alpha), math.sin(alpha)
+    T = np.zeros(theta.shape + (4, 4))
+    T[..., 0, 0], T[..., 0, 1], T[..., 0, 2], T[..., 0, 3] = ct, -st * ca, st * sa, a * ct
+    T[..., 1, 0], T[..., 1, 1], T[..., 1, 2], T[..., 1, 3] = st, ct * ca, -ct * sa, a * st
+    T[..., 2, 1], T[..., 2, 2], T[..., 2, 3] = sa, ca, d
+    T[..., 3, 3] = 1.0
+    return T
+
+
+_FEW_LINKS = 256  # links per call up to which the kept parts are faster
 
 
 @lru_cache(maxsize=256)

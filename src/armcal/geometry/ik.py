@@ -7,7 +7,8 @@ DH tables and pose functions ``q → T``.
 * :func:`pose_residual` — ``e = [P* − P (mm); Log(R*·Rᵀ) (rad)]``, the paper's pose error with
   the desired pose as the measurement.
 * :func:`geometric_jacobian`, :func:`skeleton_jacobian` — the analytic Jacobian of a revolute DH
-  chain (:func:`skeleton_jacobian_numpy`: its NumPy twin for a few rows); :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
+  chain (:func:`skeleton_jacobian_numpy`: its NumPy twin for a few rows; :func:`jacobian_from_links_numpy`: the
+  same from link frames already at hand); :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
   (its naive twin in the tests: finite differences).
 * :func:`dls_step` — the damped least-squares step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e``.
 * :func:`solve_poses` — batched Levenberg–Marquardt over many rows at once, returning a
