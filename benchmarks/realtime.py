@@ -51,6 +51,33 @@ form ~0.25 ms, the skeleton polish and the model's solve (NumPy LM iterations, N
 Jacobian) ~1 ms, the refusal checks ~0.2 ms, the rest is bookkeeping of many small NumPy calls.
 A caller on two torch threads pays ~1 ms more per call: the compensation runs on one, and
 switching torch's pool costs that on the loaded machine.
+
+Second round (issue #12 point 5, "before" is 0ebc5d8, run alternately with the "after" code in
+the same two minutes, ``--repeat 7`` and ``--repeat 200``, load 0.7–0.9 and rising; the machine
+was shared, so one-target figures moved by up to 1.3× between runs a minute apart):
+
+    ===========================================  ==========================  ==========================
+    figure                                       before                      after
+    ===========================================  ==========================  ==========================
+    compensate, 1 target (best / median)         2.86–4.11 / 3.14–4.35 ms    2.48–2.96 / 2.87–3.16 ms
+    compensate, 10,000 targets (best / median)   9,280–10,650 / 8,680–10,600/s  8,370–10,880 / 8,340–9,820/s
+    ===========================================  ==========================  ==========================
+
+In one quieter stretch (load ~0.6) the "after" code gave 2.37–2.39 / 2.64 ms three runs in a
+row (``--repeat 200``); the 10,000-target figures are within the noise of each other. What went:
+the Jacobian of the skeleton polish's accepted step from the link frames its forward pass just
+made, the refusal checks' det J and configuration flags from one pass of frames, the NumPy
+Jacobian (70 → 36 µs) and rotation log with fewer operations, the closed form's links from kept
+cos/sin parts (438 → ~200 µs a target), the 2π wrapping without take_along_axis (38 → 14 µs, four
+calls a target), limits, default settings and configuration texts kept instead of rebuilt, norms
+without np.linalg.norm's checks, predict_base called without labels when every row is the
+model's first target. Where one target's ~2.4 ms go now (perf_counter around the pieces): the
+model's two predict_base passes ~0.3–0.45 ms (the networks), the closed form ~0.2 ms, the skeleton
+polish (one damped step: two chains, one Jacobian, the solver's bookkeeping) ~0.33 ms, the model's
+solve beside its predict_base passes ~0.25 ms, the refusal checks ~0.19 ms, the tracker→base
+mapping ~0.08 ms; the rest is the bookkeeping of the IK jobs (configuration flags of the eight
+closed-form solutions, the polished solution's flags, choosing nearest to home). The 2 ms goal was
+not reached.
 """
 
 from __future__ import annotations
