@@ -38,6 +38,8 @@ geometric IK (the numerical seed search before: ~500/s).
 Measured again 2026-12-16 after the NumPy fast paths of the compensation (load ~2.2,
 ``--served-only``): served 1000 of 1000 for hybrid (landed mean 0.0018 mm, max 0.0042 mm) and lm
 (landed mean 0.142 mm, max 0.360 mm), the same landed figures as before.
+Again after the second round of per-call cuts (load ~0.8, ``--served-only``): 1000 of 1000 for
+both, landed mean / max 0.0018 / 0.0042 mm (hybrid) and 0.142 / 0.360 mm (lm), as before.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 
