@@ -28,6 +28,8 @@ from functools import cached_property, lru_cache
 
 import numpy as np
 
+from armcal.geometry.kinematics import axis_rotation, axis_translation
+
 __all__ = ["STRUCTURES", "N_SOLUTIONS", "AnalyticArm", "modified_to_standard", "fit_structure", "analytic_ik"]
 
 STRUCTURES = ("spherical_wrist", "ur")
@@ -87,18 +89,7 @@ class AnalyticArm:
         return self.deviation_mm < 1e-9 and self.deviation_rad < 1e-12
 
 
-def _rot(axis: int, angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    R = np.eye(4)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
-def _trans(axis: int, dist: float) -> np.ndarray:
-    T = np.eye(4)
-    T[axis, 3] = dist
-    return T
+_rot, _trans = axis_rotation, axis_translation
 
 
 def modified_to_standard(dh) -> tuple[np.ndarray, np.ndarray]:

@@ -313,7 +313,8 @@ def frame_vectors_numpy(q, dh, convention: str, k: int, u) -> np.ndarray:
     return V.reshape(lead + u.shape)
 
 
-def _np_rot(axis: int, angle: float) -> np.ndarray:
+def axis_rotation(axis: int, angle: float) -> np.ndarray:
+    """4×4 float64 rotation by ``angle`` rad about the x (0), y (1) or z (2) axis."""
     c, s = np.cos(angle), np.sin(angle)
     R = np.eye(4)
     i, j = [(1, 2), (2, 0), (0, 1)][axis]
@@ -321,7 +322,8 @@ def _np_rot(axis: int, angle: float) -> np.ndarray:
     return R
 
 
-def _np_trans(axis: int, dist: float) -> np.ndarray:
+def axis_translation(axis: int, dist: float) -> np.ndarray:
+    """4×4 float64 translation by ``dist`` (mm) along the x (0), y (1) or z (2) axis."""
     T = np.eye(4)
     T[axis, 3] = dist
     return T
@@ -346,9 +348,9 @@ def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None)
         T = np.eye(4) if base is None else np.asarray(base, dtype=np.float64).copy()
         for qi, (a, alpha, d, theta, beta) in zip(row, dh):
             if convention == "standard":
-                L = _np_rot(2, qi + theta) @ _np_trans(2, d) @ _np_trans(0, a) @ _np_rot(0, alpha) @ _np_rot(1, beta)
+                L = axis_rotation(2, qi + theta) @ axis_translation(2, d) @ axis_translation(0, a) @ axis_rotation(0, alpha) @ axis_rotation(1, beta)
             else:
-                L = _np_rot(0, alpha) @ _np_trans(0, a) @ _np_rot(1, beta) @ _np_rot(2, qi + theta) @ _np_trans(2, d)
+                L = axis_rotation(0, alpha) @ axis_translation(0, a) @ axis_rotation(1, beta) @ axis_rotation(2, qi + theta) @ axis_translation(2, d)
             T = T @ L
         if tool is not None:
             T = T @ np.asarray(tool, dtype=np.float64)
