@@ -62,7 +62,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from armcal.geometry.kinematics import _np_rot, _np_trans
+from armcal.geometry.kinematics import axis_rotation, axis_translation
 from armcal._io import atomic_path
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import matrix_to_rpy
@@ -130,14 +130,14 @@ def urdf_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarra
     if convention == "standard":
         prev = np.eye(4)
         for a, alpha, d, theta, beta in dh:
-            origins.append(prev @ _np_rot(2, theta))
-            prev = _np_trans(2, d) @ _np_trans(0, a) @ _np_rot(0, alpha) @ _np_rot(1, beta)
+            origins.append(prev @ axis_rotation(2, theta))
+            prev = axis_translation(2, d) @ axis_translation(0, a) @ axis_rotation(0, alpha) @ axis_rotation(1, beta)
         return origins, prev
     if convention == "modified":
         prev = np.eye(4)
         for a, alpha, d, theta, beta in dh:
-            origins.append(prev @ _np_rot(0, alpha) @ _np_trans(0, a) @ _np_rot(1, beta) @ _np_rot(2, theta))
-            prev = _np_trans(2, d)
+            origins.append(prev @ axis_rotation(0, alpha) @ axis_translation(0, a) @ axis_rotation(1, beta) @ axis_rotation(2, theta))
+            prev = axis_translation(2, d)
         return origins, prev
     raise ArmcalError(f"unknown DH convention {convention!r}: expected standard or modified")
 
@@ -294,7 +294,7 @@ def ur_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarray]
     frame (UR: ``wrist_3_link``) to the DH flange — the identity when the last row has no a, alpha
     or beta, as on every UR."""
     origins, flange = urdf_joint_origins(dh, convention)
-    dz = _np_trans(2, float(flange[2, 3]))  # flange = Tz(d_n)·(Tx(a_n)·Rx(α_n)·Ry(β_n) or I): its z offset is d_n
+    dz = axis_translation(2, float(flange[2, 3]))  # flange = Tz(d_n)·(Tx(a_n)·Rx(α_n)·Ry(β_n) or I): its z offset is d_n
     origins[-1] = origins[-1] @ dz
     return origins, np.linalg.inv(dz) @ flange
 
