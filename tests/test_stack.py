@@ -99,7 +99,7 @@ def test_weight_follows_the_member_with_the_smaller_honest_error(good):
     P_t = torch.zeros(5, 3, dtype=torch.float64)
     P_n = torch.as_tensor(skel[:5] - net[:5])  # the networks' correction of a skeleton at 0
     R = torch.eye(3, dtype=torch.float64).expand(5, 3, 3)
-    P, _ = st.combine_torch(qt, P_t, R, P_n, R)
+    P, _ = st.module()(qt, P_t, R, P_n, R)
     w = st.weight_["position"]
     ga, gb = st.model_gp_.predict(q[:5])[0], st.skeleton_gp_.predict(q[:5])[0]
     np.testing.assert_allclose(P.numpy(), w * (P_n.numpy() + ga) + (1 - w) * gb, atol=1e-12)

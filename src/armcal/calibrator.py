@@ -243,8 +243,8 @@ class _GPForward(torch.nn.Module):
 
 class _StackForward(torch.nn.Module):
     """The forward pass of a model with a residual stack: the skeleton's and the networks' poses
-    (:class:`HybridForward`) combined by the stack's GP means (:class:`StackMeans`, the same sums
-    as :meth:`ResidualStack.combine_torch`), then optionally the session's base frame;
+    (:class:`HybridForward`) combined by the stack's GP means (:class:`StackMeans`), then
+    optionally the session's base frame;
     differentiable in q (float64) and TorchScript-able (the export scripts it)."""
 
     def __init__(self, hybrid: HybridForward, stack: ResidualStack):
@@ -519,8 +519,8 @@ class Calibrator:
         ident = self.identification_
         if ident is None or part.n * (6 if self.orientation_ else 3) >= STACK_MIN_DOF_RATIO * max(int(ident.n_identified), 1):
             return None
-        opts, _ = self._ident_options()
-        chosen = (self.joint_error_choice_ or {}).get("chosen") or (self._ident_options()[1] if self._ident_options()[1] not in (None, "auto") else "none")
+        opts, joint_errors = self._ident_options()
+        chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
         fold = np.random.default_rng(self.seed).permutation(part.n) % folds
         dP = np.zeros((part.n, 3))
         dpsi = np.zeros((part.n, 3)) if self.orientation_ else None

@@ -64,11 +64,6 @@ hyper-parameters by the marginal likelihood on a seeded subset of 500 poses from
 _PARTS = ("position", "orientation")
 
 
-def _rotvec(R: torch.Tensor, R_ref: torch.Tensor) -> torch.Tensor:
-    """``Log(R·R_refᵀ)`` (…, 3) rad."""
-    return so3_log(R @ R_ref.transpose(-1, -2))
-
-
 class ResidualStack:
     """Two GP-corrected members of one skeleton and their honest weights (see the module).
 
@@ -161,27 +156,6 @@ class ResidualStack:
         if not hasattr(self, "skeleton_gp_"):
             raise ArmcalError("this ResidualStack is not fitted yet")
 
-    def combine_torch(self, q: torch.Tensor, P_t, R_t, P_n, R_n) -> tuple[torch.Tensor, torch.Tensor]:
-        """The stacked pose ``(P (N, 3) mm, R (N, 3, 3))`` from the skeleton's ``(P_t, R_t)`` and
-        the networks' ``(P_n, R_n)`` (equal to the skeleton's for a skeleton-only stack), float64
-        tensors, differentiable in q."""
-        self._fitted()
-        gb_P, gb_psi = self.skeleton_gp_.predict_torch(q)
-        wP = self.weight_["position"]
-        ga_P, ga_psi = self.model_gp_.predict_torch(q) if self.model_gp_ is not None else (None, None)
-        P = P_n
-        if self.applied_["position"]:
-            P = P_t + (1 - wP) * gb_P
-            if ga_P is not None:
-                P = P + wP * (P_n + ga_P - P_t)
-        if not self.orientation_ or gb_psi is None or not self.applied_["orientation"]:
-            return P, R_n
-        wR = self.weight_["orientation"]
-        psi = (1 - wR) * gb_psi
-        if ga_psi is not None:
-            psi = psi + wR * _rotvec(so3_exp(ga_psi) @ R_n, R_t)
-        return P, so3_exp(psi) @ R_t
-
     def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
         """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` of the stacked pose."""
         self._fitted()
@@ -200,7 +174,7 @@ class ResidualStack:
         return out[0], out[1]
 
     def module(self) -> "StackMeans":
-        """The members' GP means as a TorchScript-able module (:class:`StackMeans`)."""
+        """The stacked pose as a TorchScript-able module (:class:`StackMeans`)."""
         self._fitted()
         return StackMeans(self)
 
@@ -279,8 +253,11 @@ class _MeanGP(torch.nn.Module):
 
 
 class StackMeans(torch.nn.Module):
-    """:meth:`ResidualStack.combine_torch` as a TorchScript-able module (the GP means as buffers),
-    for the exported model; the radii stay in the model directory. Features ``[sin q, cos q]``."""
+    """The stacked pose of the module docstring, TorchScript-able (the GP means as buffers): the
+    forward pass of a model with a stack, in ``predict`` and in the exported file; the radii stay
+    in the model directory (:meth:`ResidualStack.radius95`). Features ``[sin q, cos q]``.
+    ``forward(q, P_t, R_t, P_n, R_n)``: the skeleton's and the networks' poses (float64, mm)
+    to the stacked ``(P, R)``, differentiable in q."""
 
     def __init__(self, stack: ResidualStack):
         super().__init__()
