@@ -189,12 +189,6 @@ def tolerance_quantile(x, p: float = 0.95, confidence: float = 0.9) -> float:
     return float(x[int(np.argmax(ok))] if ok.any() else x[-1])
 
 
-def cv_quantile(ratios, p: float, nested: bool) -> float:
-    """The radius scale from K-fold error ratios, nested or not: their :func:`tolerance_quantile`
-    (the plain quantile of nested folds under-covered on 50–100 Series C poses: 0.84–0.87)."""
-    return tolerance_quantile(ratios, p)
-
-
 # ------------------------------------------------------------------------------------------------
 def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: torch.Tensor, kernel: str = "rbf") -> torch.Tensor:
     """ARD kernel matrix (N, M) of one output, ``d = ‖(a − b)/ℓ‖``: ``"rbf"`` ``s²·exp(−½d²)``;
@@ -592,10 +586,9 @@ class ResidualGP:
         nested = part.X.shape[0] <= NESTED_CV_MAX
         mean, var = self._nested_cv(part, folds) if nested else part.cv_predict(folds)
         self.cv_[name] = (mean, var)
-        self.cv_nested_ = nested
         rows = slice(None) if self._scale_rows is None else self._scale_rows
         raw = gaussian_norm_quantiles(var[rows], self.coverage)
-        return cv_quantile(np.linalg.norm(part.Y[rows] - mean[rows], axis=1) / raw, self.coverage, nested)
+        return tolerance_quantile(np.linalg.norm(part.Y[rows] - mean[rows], axis=1) / raw, self.coverage)
 
     def _nested_cv(self, part: _OutputGP, folds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """K-fold held-out mean and variance with the hyper-parameters refitted without each fold

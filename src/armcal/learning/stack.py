@@ -35,7 +35,7 @@ its own residual.)
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
 raw radius is the exact 95 % quantile of the norm of ``N(0, diag(σ²))``, and one factor per part
 scales it so that 95 % of the honest combined errors of the validation rows fall inside, with
-90 % confidence (:func:`~armcal.learning.gp.cv_quantile`; their σ being the K-fold ones). Without validation rows (too few poses to train networks) the stack
+90 % confidence (:func:`~armcal.learning.gp.tolerance_quantile`; their σ being the K-fold ones). Without validation rows (too few poses to train networks) the stack
 is the skeleton member alone (``w = 0``), calibrated on all its K-fold errors.
 
 Units: positions mm, rotation vectors rad, joint angles rad; radii mm and deg.
@@ -50,7 +50,7 @@ import torch
 
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import so3_exp, so3_log
-from armcal.learning.gp import ResidualGP, cv_quantile, gaussian_norm_quantiles
+from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, tolerance_quantile
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
@@ -59,7 +59,7 @@ WEIGHT_STEP = 0.05
 STACK_GP = {"kernel": "matern52", "solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 500, "max_iter": 100}
 """The members' GP settings: a Matérn-5/2 ARD kernel shared by the three outputs of each part,
 hyper-parameters by the marginal likelihood on a seeded subset of 500 poses from three starts
-(the best on all poses is kept), the posterior on all poses."""
+(the one with the best likelihood there is kept), the posterior on all poses."""
 
 _PARTS = ("position", "orientation")
 
@@ -98,6 +98,8 @@ class ResidualStack:
                 skeleton has few parameters for its poses).
         """
         q = np.asarray(q, dtype=np.float64)
+        if int((STACK_GP | self.gp).get("cv_folds", 5)) < 2:
+            raise ArmcalError("the residual stack weighs and calibrates its members on K-fold predictions: cv_folds must be at least 2")
         self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
         self.model_gp_ = None
         self.orientation_ = skeleton_res[1] is not None
@@ -134,7 +136,7 @@ class ResidualStack:
         return e[rows], base[rows], s[rows]
 
     def _decide(self, model_res, skeleton_res, rows: np.ndarray, skeleton_honest=None) -> None:
-        """``applied_`` (the significance rule of the module), then ``r95_scale_`` and ``honest_``
+        """``applied_`` (the rule of the module: applied where it lowers the mean honest error), then ``r95_scale_`` and ``honest_``
         on the errors of the pose each part gives (corrected or not), at ``rows``."""
         self.applied_, self.r95_scale_, self.honest_ = {}, {}, {}
         self.n_scale_ = int(len(rows))
@@ -145,7 +147,7 @@ class ResidualStack:
             err = ne if self.applied_[part] else nb
             raw = gaussian_norm_quantiles(s**2, self.coverage)
             ratio = err / np.maximum(raw, 1e-300)
-            self.r95_scale_[part] = cv_quantile(ratio, self.coverage, False) if int(self.skeleton_gp_.cv_folds) >= 2 else 1.0
+            self.r95_scale_[part] = tolerance_quantile(ratio, self.coverage)
             self.honest_[part] = float(err.mean())
 
     def _parts(self) -> tuple[str, ...]:
