@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from armcal.compensate import _wrap_into_limits
-from armcal.geometry.ik import _rotation_error_numpy, dls_step, skeleton_jacobian, skeleton_jacobian_numpy
+from armcal.geometry.ik import dls_step, skeleton_jacobian, skeleton_jacobian_numpy
 from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_numpy, frame_vectors_numpy
-from armcal.geometry.rotations import rotation_error, so3_exp
+from armcal.geometry.rotations import rotation_error, rotation_error_numpy, so3_exp
 from armcal.model.configuration import configuration_flags
 from armcal.model.robot import load_robot
 
@@ -75,7 +75,7 @@ def test_rotation_error_numpy_matches_torch_near_zero_and_pi():
     R_pred = so3_exp(torch.as_tensor(rng.normal(size=(120, 3)))).numpy()
     R_meas = so3_exp(torch.as_tensor(axis * angle[:, None])).numpy() @ R_pred
     expected = rotation_error(torch.as_tensor(R_meas), torch.as_tensor(R_pred)).numpy()
-    np.testing.assert_allclose(_rotation_error_numpy(R_meas, R_pred), expected, atol=1e-9)
+    np.testing.assert_allclose(rotation_error_numpy(R_meas, R_pred), expected, atol=1e-9)
 
 
 def test_dls_step_numpy_matches_torch():
@@ -125,3 +125,12 @@ def test_wrap_into_limits_matches_its_loop_twin(shape):
     q[..., 0].flat[::3] = np.nan
     np.testing.assert_array_equal(_wrap_into_limits(q, lim, ref), _wrap_loop(q, lim, ref))
     np.testing.assert_array_equal(_wrap_into_limits(q, lim, ref[(0,) * len(shape)]), _wrap_loop(q, lim, ref[(0,) * len(shape)]))
+
+
+def test_so3_exp_numpy_matches_torch_near_zero_and_beyond():
+    from armcal.geometry.rotations import so3_exp_numpy
+
+    rng = np.random.default_rng(2)
+    v = np.concatenate([rng.normal(size=(20, 3)), 1e-7 * rng.normal(size=(5, 3)), np.zeros((1, 3)), [[np.pi - 1e-9, 0.0, 0.0]]])
+    np.testing.assert_allclose(so3_exp_numpy(v), so3_exp(torch.as_tensor(v)).numpy(), atol=1e-14)
+    assert so3_exp_numpy(v[0]).shape == (3, 3) and so3_exp_numpy(v.reshape(3, 9, 3)).shape == (3, 9, 3, 3)

@@ -175,3 +175,27 @@ def test_torch_mean_matches_numpy_and_has_gradients(fitted):
     np.testing.assert_allclose(dP.detach().numpy(), gp.predict(qt.detach().numpy())[0], rtol=1e-10, atol=1e-12)
     dP.sum().backward()
     assert torch.isfinite(qt.grad).all() and qt.grad.abs().sum() > 0
+
+
+def test_few_row_predictions_in_numpy_match_torch(fitted):
+    """Up to FEW_ROWS rows an output GP predicts in NumPy: the torch path's mean and variance."""
+    from armcal.learning.gp import FEW_ROWS
+
+    gp, _, _ = fitted
+    q = _data(FEW_ROWS + 4, 13)[0]
+    mean, _, std, _ = gp.predict(q, return_std=True)  # more than FEW_ROWS: torch
+    for rows in (slice(0, 1), slice(0, FEW_ROWS)):
+        m1, _, s1, _ = gp.predict(q[rows], return_std=True)
+        np.testing.assert_allclose(m1, mean[rows], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(s1, std[rows], rtol=1e-10)
+
+
+def test_norm_quantiles_of_a_few_rows_and_of_many_agree():
+    """A few rows are solved one by one, many by their distinct shapes (from Satterthwaite's
+    start either way): the same radii, each at the exact quantile of its CDF."""
+    rng = np.random.default_rng(5)
+    v = np.concatenate([rng.random((40, 3)) ** 3, np.array([[1.0, 0.0, 0.0], [1.0, 1e-12, 0.0], [2.0, 2.0, 2.0]])])
+    many = gaussian_norm_quantiles(v)
+    few = np.concatenate([gaussian_norm_quantiles(v[i : i + 4]) for i in range(0, len(v), 4)])
+    np.testing.assert_allclose(few, many, rtol=1e-12)
+    np.testing.assert_allclose([gaussian_norm_cdf(r, lam) for r, lam in zip(many, v)], 0.95, atol=1e-12)

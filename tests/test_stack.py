@@ -164,3 +164,20 @@ def test_stack_jacobian_is_differentiable(stacked, split):
     T = stacked._forward()(q, tools)
     T[..., :3, 3].sum().backward()
     assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
+
+
+def test_few_pose_numpy_pass_is_the_torch_pass(stacked, split):
+    """Up to FEW_POSES poses predict runs the stack in NumPy (StackMeans.forward_numpy, the
+    output GPs' NumPy predictions): the same poses, radii and uncertainty as the torch pass."""
+    from armcal.learning.forward import FEW_POSES
+
+    _, test = split
+    q, sess, tgt = test.q[:5], test.session[:5], None if test.target is None else test.target[:5]
+    many = np.concatenate([test.q[:5], test.q[: FEW_POSES + 1]])  # more than FEW_POSES: the torch pass
+    P, R = stacked.predict(q, sess, tgt)
+    Pm, Rm = stacked.predict(many, np.concatenate([sess, test.session[: FEW_POSES + 1]]), None if tgt is None else np.concatenate([tgt, test.target[: FEW_POSES + 1]]))
+    np.testing.assert_allclose(P, Pm[:5], atol=1e-8)  # the networks run in float32 in both passes
+    np.testing.assert_allclose(R, Rm[:5], atol=1e-10)
+    u, um = stacked.stack_.radius95(q), stacked.stack_.radius95(many)
+    for a, b in zip(u, um):
+        np.testing.assert_allclose(a, b[:5], rtol=1e-9)

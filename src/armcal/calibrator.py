@@ -255,6 +255,19 @@ class _StackForward(torch.nn.Module):
     def skeleton_pose(self, q: torch.Tensor, tool: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.hybrid.skeleton_pose(q, tool)
 
+    def pose_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+        """The few-pose NumPy twin of :meth:`forward` as ``(P (N, 3) mm, R (N, 3, 3))``: the
+        hybrid's NumPy pass (:meth:`HybridForward.pose_numpy`, None where it does not apply)
+        combined by :meth:`StackMeans.forward_numpy`."""
+        parts = self.hybrid.pose_numpy(q, tool, with_skeleton=True)
+        if parts is None:
+            return None
+        P, R = self.means.forward_numpy(q, *parts)
+        if base is not None:
+            Rb = base[..., :3, :3]
+            P, R = (Rb @ P[..., None])[..., 0] + base[..., :3, 3], Rb @ R
+        return np.ascontiguousarray(P), np.ascontiguousarray(R)
+
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P_t, R_t = self.hybrid.skeleton_pose(q, tool)
         T_n = self.hybrid(q, tool, None)
@@ -700,7 +713,7 @@ class Calibrator:
         n = len(q)
         model = self._forward()
         geo = self.geometric_
-        if n <= FEW_POSES and isinstance(model, HybridForward):  # a few poses: the NumPy twin of the same pass
+        if n <= FEW_POSES and isinstance(model, (HybridForward, _StackForward)):  # a few poses: the NumPy twin of the same pass
             tool = _frames_numpy(geo.tools, target, geo.resolve_targets, n)
             base = _frames_numpy(geo.bases, session, geo.resolve_sessions, n) if tracker else None
             with limit_threads(self.num_threads):

@@ -34,7 +34,7 @@ import numpy as np
 import torch
 
 from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_numpy, joint_axis_frames
-from armcal.geometry.rotations import rotation_error
+from armcal.geometry.rotations import rotation_error, rotation_error_numpy
 
 __all__ = [
     "pose_residual",
@@ -61,7 +61,7 @@ _SLOW = 0.5  # cost ratio (error ratio 0.7) above which an accepted step counts 
 
 def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Residual of poses ``T`` (..., 4, 4) against desired ones (tensors, or NumPy arrays: then
-    the rotation log is :func:`_rotation_error_numpy`).
+    the rotation log is :func:`rotation_error_numpy`).
 
     Args:
         P_des: (..., 3) desired positions (mm).
@@ -75,35 +75,8 @@ def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tens
     if R_des is None:
         return e_p, None
     if isinstance(T, np.ndarray):
-        return e_p, _rotation_error_numpy(R_des, T[..., :3, :3])
+        return e_p, rotation_error_numpy(R_des, T[..., :3, :3])
     return e_p, rotation_error(R_des, T[..., :3, :3])
-
-
-def _rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
-    """NumPy float64 twin of :func:`armcal.geometry.rotations.rotation_error`,
-    ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
-    below 1e-4 rad, the axis from the symmetric part near π): the solver's residual in NumPy."""
-    R = R_meas @ np.swapaxes(R_pred, -1, -2)
-    cos = np.minimum(np.maximum((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0), 1.0)
-    w = 0.5 * (R[..., _SKEW_I, _SKEW_J] - R[..., _SKEW_J, _SKEW_I])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
-    sin = np.sqrt(_sumsq(w))
-    theta = np.arctan2(sin, cos)
-    small, near_pi = theta < 1e-4, cos < -0.99
-    if not near_pi.any():  # the common case: no axis from the symmetric part
-        scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin))
-        return w * scale[..., None]
-    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin))
-    out = w * scale[..., None]
-    # R + Rᵀ − (tr − 1) I = 2 (1 − cos) a aᵀ: the axis is its largest column
-    S = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos[..., None, None] * np.eye(3)
-    col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
-    axis = np.take_along_axis(S, np.broadcast_to(col[..., None, None], S.shape[:-1] + (1,)), axis=-1)[..., 0]
-    axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-30)
-    sign = np.sign((axis * w).sum(-1, keepdims=True))
-    return np.where(near_pi[..., None], axis * np.where(sign == 0, 1.0, sign) * theta[..., None], out)
-
-
-_SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # the entries (i, j) of the skew part that give the rotation vector
 
 
 def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) -> torch.Tensor:

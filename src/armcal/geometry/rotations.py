@@ -13,7 +13,8 @@ Conventions, stated once and used everywhere in armcal:
 Every function takes any leading batch shape, keeps the dtype and device of its input and is
 differentiable with torch autograd; ``skew``, ``vee``, ``so3_exp``, ``so3_log``, ``make_pose`` and
 ``special_procrustes`` (forward only) also compile with ``torch.jit.script`` (the exported
-TorchScript model calls them). This module imports nothing else from armcal.
+TorchScript model calls them). ``so3_exp_numpy`` and ``rotation_error_numpy`` are their NumPy
+float64 twins for the few-pose passes. This module imports nothing else from armcal.
 """
 
 from __future__ import annotations
@@ -28,6 +29,8 @@ __all__ = [
     "so3_exp",
     "so3_log",
     "rotation_error",
+    "so3_exp_numpy",
+    "rotation_error_numpy",
     "rotation_angle",
     "quat_to_matrix",
     "matrix_to_quat",
@@ -125,6 +128,50 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         sign = torch.where(sign == 0, torch.ones_like(sign), sign)
         out = torch.where(near_pi[..., None], axis * sign * theta[..., None], out)
     return out
+
+
+def so3_exp_numpy(rotvec: np.ndarray) -> np.ndarray:
+    """NumPy float64 twin of :func:`so3_exp`: (..., 3) rotation vectors (rad) to (..., 3, 3)
+    matrices, the same formulas (the series below 1e-6 rad)."""
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    theta2 = np.add.reduce(rotvec * rotvec, axis=-1)[..., None, None]
+    small = theta2 < 1e-12
+    safe = np.where(small, 1.0, theta2)
+    theta = np.sqrt(safe)
+    a = np.where(small, 1.0 - theta2 / 6.0, np.sin(theta) / theta)
+    b = np.where(small, 0.5 - theta2 / 24.0, (1.0 - np.cos(theta)) / safe)
+    x, y, z = rotvec[..., 0], rotvec[..., 1], rotvec[..., 2]
+    k = np.zeros(rotvec.shape[:-1] + (3, 3))
+    k[..., 0, 1], k[..., 0, 2], k[..., 1, 2] = -z, y, -x
+    k[..., 1, 0], k[..., 2, 0], k[..., 2, 1] = z, -y, x
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
+    """NumPy float64 twin of :func:`armcal.geometry.rotations.rotation_error`,
+    ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
+    below 1e-4 rad, the axis from the symmetric part near π): the IK solver's residual and the few-pose passes in NumPy."""
+    R = R_meas @ np.swapaxes(R_pred, -1, -2)
+    cos = np.minimum(np.maximum((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0), 1.0)
+    w = 0.5 * (R[..., _SKEW_I, _SKEW_J] - R[..., _SKEW_J, _SKEW_I])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
+    sin = np.sqrt(np.add.reduce(w * w, axis=-1))
+    theta = np.arctan2(sin, cos)
+    small, near_pi = theta < 1e-4, cos < -0.99
+    if not near_pi.any():  # the common case: no axis from the symmetric part
+        scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin))
+        return w * scale[..., None]
+    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin))
+    out = w * scale[..., None]
+    # R + Rᵀ − (tr − 1) I = 2 (1 − cos) a aᵀ: the axis is its largest column
+    S = 0.5 * (R + np.swapaxes(R, -1, -2)) - cos[..., None, None] * np.eye(3)
+    col = np.argmax(np.diagonal(S, axis1=-2, axis2=-1), axis=-1)
+    axis = np.take_along_axis(S, np.broadcast_to(col[..., None, None], S.shape[:-1] + (1,)), axis=-1)[..., 0]
+    axis = axis / np.maximum(np.sqrt((axis * axis).sum(-1, keepdims=True)), 1e-30)
+    sign = np.sign((axis * w).sum(-1, keepdims=True))
+    return np.where(near_pi[..., None], axis * np.where(sign == 0, 1.0, sign) * theta[..., None], out)
+
+
+_SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # the entries (i, j) of the skew part that give the rotation vector
 
 
 def rotation_error(R_meas: torch.Tensor, R_pred: torch.Tensor) -> torch.Tensor:

@@ -259,9 +259,11 @@ class HybridForward(nn.Module):
         return out
 
     @torch.jit.unused
-    def pose_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    def pose_numpy(self, q: np.ndarray, tool: np.ndarray, base: np.ndarray | None = None, *, with_skeleton: bool = False):
         """:meth:`forward_numpy` as ``(P (N, 3) mm, R (N, 3, 3))``, C-contiguous float64 (None
-        where it does not apply). ``tool`` and ``base`` are (N, 4, 4) or (4, 4)."""
+        where it does not apply). ``tool`` and ``base`` are (N, 4, 4) or (4, 4).
+        ``with_skeleton``: ``(P_t, R_t, P, R)``, the skeleton's pose first (no ``base``: the
+        residual stack's few-pose pass combines the two)."""
         nets = self.networks
         if not self.skeleton or self.joint_errors is not None or (nets is not None and nets.training):
             return None
@@ -274,6 +276,7 @@ class HybridForward(nn.Module):
                 return None
         T = _chain_numpy(q, fast.theta0, fast.parts) @ tool
         P, R = T[:, :3, 3], T[:, :3, :3]
+        P_t, R_t = P, R
         if fast.use_nets:
             x = fast.features(q)  # no autograd context needed: detached weights, an input without grad
             if fast.position is not None:
@@ -287,6 +290,8 @@ class HybridForward(nn.Module):
                     U[flip, :, 2] *= -1.0
                     dR = U @ Vh
                 R = dR @ R
+        if with_skeleton:
+            return P_t, R_t, P, R
         if base is not None:
             Rb = base[..., :3, :3]
             P, R = (Rb @ P[..., None])[..., 0] + base[..., :3, 3], Rb @ R

@@ -31,6 +31,7 @@ against refitting).
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 
@@ -56,6 +57,7 @@ on 50 Series C poses the shortcut's folds, whose hyper-parameters had seen them,
 orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it the shortcut: on
 ~125 simulated poses nested folds, each refitted on a fifth fewer poses, over-covered (0.99)."""
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
+FEW_ROWS = 16  # up to this many rows a prediction runs in NumPy: torch's per-operation cost would dominate
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
 GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
 """The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
@@ -79,6 +81,7 @@ def joint_features(q, kind: str = "sincos") -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=4)
 def _sphere_rule(n_theta: int = 48, n_phi: int = 96) -> tuple[np.ndarray, np.ndarray]:
     """Unit vectors (M, 3) and weights (M,) integrating smooth functions over the unit sphere
     (Gauss–Legendre in cos θ × the trapezoid rule in φ); the weights sum to 4π.
@@ -91,7 +94,17 @@ def _sphere_rule(n_theta: int = 48, n_phi: int = 96) -> tuple[np.ndarray, np.nda
     x, w, phi = x[x > 0], w[x > 0], phi[phi < 0.5 * np.pi]
     s = np.sqrt(1.0 - x**2)
     u = np.stack([np.outer(s, np.cos(phi)), np.outer(s, np.sin(phi)), np.outer(x, np.ones(len(phi)))], axis=-1)
-    return u.reshape(-1, 3), np.repeat(8.0 * w * (2 * np.pi / n_phi), len(phi))
+    u, w = u.reshape(-1, 3), np.repeat(8.0 * w * (2 * np.pi / n_phi), len(phi))
+    u.flags.writeable = w.flags.writeable = False  # cached: shared by every call
+    return u, w
+
+
+@functools.lru_cache(maxsize=8)
+def _norm_quantile_bounds(p: float) -> tuple[float, float]:
+    """``(z_{(1+p)/2}, χ₃⁻¹(p))``: the bounds of :func:`gaussian_norm_quantiles` per unit σ_max."""
+    from scipy.special import chdtri, ndtri
+
+    return float(ndtri(0.5 * (1.0 + p))), float(math.sqrt(chdtri(3.0, 1.0 - p)))
 
 
 def _chi3_cdf_pdf(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -126,13 +139,12 @@ def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np
     Returns:
         (N,) radii in the unit of √variances (isotropic: ``σ·χ₃⁻¹(p)``, 2.796 σ at 95 %).
 
-    Newton's method on the quadrature CDF of :func:`gaussian_norm_cdf`, started at the lower
-    bound ``z_{(1+p)/2}·σ_max`` (the norm exceeds its largest component) and clipped to the upper
-    bound ``χ₃⁻¹(p)·σ_max`` (the isotropic Gaussian of the largest variance); the CDF is concave
-    there, so the iterates rise monotonically to the root.
+    Newton's method on the quadrature CDF of :func:`gaussian_norm_cdf`, started at Satterthwaite's
+    two-moment approximation and clipped to the lower bound ``z_{(1+p)/2}·σ_max`` (the norm
+    exceeds its largest component) and the upper bound ``χ₃⁻¹(p)·σ_max`` (the isotropic Gaussian
+    of the largest variance); the CDF is concave there, so a start above the root steps below it
+    once and the iterates then rise monotonically to the root.
     """
-    from scipy.stats import chi, norm
-
     lam = np.asarray(variances, dtype=np.float64)
     if lam.ndim != 2 or lam.shape[1] != 3 or np.any(lam < 0) or not np.all(np.isfinite(lam)):
         raise ArmcalError(f"variances: expected (N, 3) finite non-negative values, found shape {lam.shape}")
@@ -141,15 +153,20 @@ def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np
     scale = lam.max(axis=1)
     out = np.zeros(len(lam))
     ok = scale > 0
-    # rows of one shared kernel share their normalised shape up to rounding: solve each shape once
-    shape, back = np.unique(np.round(lam[ok] / scale[ok, None], 12), axis=0, return_inverse=True)
-    back = back.reshape(-1)
-    lo, hi = norm.ppf(0.5 * (1.0 + p)), chi(3).ppf(p)
+    shape = lam[ok] / scale[ok, None]
+    if len(shape) > _FEW_SHAPES:  # rows of one shared kernel share their normalised shape up to rounding: solve each shape once
+        shape, back = np.unique(np.round(shape, 12), axis=0, return_inverse=True)
+        back = back.reshape(-1)
+    else:  # a few rows: solving each costs less than finding the duplicates
+        back = np.arange(len(shape))
+    lo, hi = _norm_quantile_bounds(float(p))
     u, w = _sphere_rule()
+    u2T = u.T**2
     radii = np.empty(len(shape))
     for s in range(0, len(shape), chunk):
-        b = np.maximum(shape[s : s + chunk] @ (u**2).T, 1e-300)  # (n, M)
-        r = np.full(len(b), lo)
+        part = shape[s : s + chunk]
+        b = np.maximum(part @ u2T, 1e-300)  # (n, M)
+        r = np.clip(_satterthwaite_start(part, p), lo, hi)
         for _ in range(60):
             F, f = _chi3_cdf_pdf(r[:, None] ** 2 / b)
             cdf = (w * F).sum(-1) / (4 * np.pi)
@@ -161,6 +178,19 @@ def gaussian_norm_quantiles(variances, p: float = 0.95, chunk: int = 2048) -> np
         radii[s : s + chunk] = r
     out[ok] = radii[back] * np.sqrt(scale[ok])
     return out
+
+
+_FEW_SHAPES = 32
+
+
+def _satterthwaite_start(shape: np.ndarray, p: float) -> np.ndarray:
+    """(n,) Newton's start for :func:`gaussian_norm_quantiles`: the quantile of Satterthwaite's
+    ``‖e‖² ≈ c·χ²_ν`` (the first two moments matched, ``c = Σλ²/Σλ``, ``ν = (Σλ)²/Σλ²``); a few
+    per cent from the root, so two or three steps reach it instead of seven from the lower bound."""
+    from scipy.special import chdtri
+
+    s1, s2 = shape.sum(axis=1), (shape * shape).sum(axis=1)
+    return np.sqrt(s2 / s1 * chdtri(s1 * s1 / s2, 1.0 - p))
 
 
 def gaussian_norm_quantile(variances, p: float = 0.95) -> float:
@@ -200,6 +230,17 @@ def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: tor
         return torch.exp(log_sf2) * torch.exp(-0.5 * d2)
     r = torch.sqrt(5.0 * d2 + 1e-300)  # √5 d; the offset keeps the gradient finite at d = 0
     return torch.exp(log_sf2) * (1.0 + r + r * r / 3.0) * torch.exp(-r)
+
+
+def _kernel_numpy(A: np.ndarray, B: np.ndarray, log_ls: np.ndarray, log_sf2: float, kernel: str = "rbf") -> np.ndarray:
+    """:func:`_kernel` in NumPy float64 (the few-row predictions)."""
+    inv_ls = np.exp(-np.asarray(log_ls, dtype=np.float64))
+    a, b = A * inv_ls, B * inv_ls
+    d2 = np.maximum(np.add.reduce(a * a, axis=-1)[:, None] + np.add.reduce(b * b, axis=-1)[None, :] - 2.0 * (a @ b.T), 0.0)
+    if kernel == "rbf":
+        return math.exp(log_sf2) * np.exp(-0.5 * d2)
+    r = np.sqrt(5.0 * d2 + 1e-300)
+    return math.exp(log_sf2) * (1.0 + r + r * r / 3.0) * np.exp(-r)
 
 
 def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52") -> tuple[float, np.ndarray]:
@@ -291,6 +332,7 @@ class _OutputGP:
 
     def _build(self):
         Yn = self._t((self.Y - self.y_mean) / self.y_std)
+        self.__dict__.pop("_numpy_factors", None)  # the few-row predictions' views of the old factors
         self._L, self._alpha = [], []
         self.nll_ = 0.0  # negative log marginal likelihood of the standardised targets, all outputs
         for j in range(self.Y.shape[1]):
@@ -306,7 +348,10 @@ class _OutputGP:
 
     def predict(self, Xs) -> tuple[np.ndarray, np.ndarray]:
         """Mean (N, p) and predictive variance (N, p) of the measured target, noise included,
-        both in target units (unit and unit²)."""
+        both in target units (unit and unit²). Up to :data:`FEW_ROWS` rows in NumPy
+        (:meth:`_predict_numpy`: the same formulas, without torch's per-operation cost)."""
+        if len(Xs) <= FEW_ROWS:
+            return self._predict_numpy(np.asarray(Xs, dtype=np.float64))
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
@@ -319,6 +364,26 @@ class _OutputGP:
             mean.append(Ks @ alpha)
             var.append((math.exp(self.log_sf2[j]) - (V * V).sum(0)).clamp_min(0.0) + math.exp(self.log_sn2[j]))
         return torch.stack(mean, 1).numpy() * self.y_std + self.y_mean, torch.stack(var, 1).numpy() * self.y_std**2
+
+    def _predict_numpy(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`predict` for a few rows in NumPy float64: one cross-kernel and one triangular
+        solve per distinct kernel (the factors read once, as views)."""
+        from scipy.linalg import solve_triangular
+
+        c = self.__dict__.get("_numpy_factors")
+        if c is None:
+            c = self._numpy_factors = ([L.numpy() for L in self._L], np.stack([a.numpy() for a in self._alpha], 1))
+        Ls, alpha = c
+        mean, var = np.empty((len(Xs), len(Ls))), np.empty((len(Xs), len(Ls)))
+        for j in range(len(Ls)):
+            if j > 0 and self._same(j, j - 1):  # shared kernel: the same cross-kernel and variance
+                mean[:, j], var[:, j] = Ks @ alpha[:, j], var[:, j - 1]
+                continue
+            Ks = _kernel_numpy(Xs, self.X, self.log_ls[j], self.log_sf2[j], self.kernel)
+            V = solve_triangular(Ls[j], Ks.T, lower=True, check_finite=False)
+            mean[:, j] = Ks @ alpha[:, j]
+            var[:, j] = np.maximum(math.exp(self.log_sf2[j]) - np.add.reduce(V * V, axis=0), 0.0) + math.exp(self.log_sn2[j])
+        return mean * self.y_std + self.y_mean, var * self.y_std**2
 
     def mean_torch(self, Xs: torch.Tensor) -> torch.Tensor:
         """Differentiable predictive mean (N, p) in target units for features Xs (N, F) float64."""

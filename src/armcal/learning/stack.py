@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from armcal.errors import ArmcalError
-from armcal.geometry.rotations import so3_exp, so3_log
+from armcal.geometry.rotations import rotation_error_numpy, so3_exp, so3_exp_numpy, so3_log
 from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, tolerance_quantile
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
@@ -228,6 +228,8 @@ class _MeanGP(torch.nn.Module):
     """The posterior mean of one part of a member (three outputs sharing one kernel) as buffers:
     ``m(x) = k(x, X)·α·std + mean`` on ``x = [sin q, cos q]``, float64."""
 
+    __jit_ignored_attributes__ = ["_arrays"]  # mean_numpy's arrays, built on first use
+
     def __init__(self, part):
         super().__init__()
         if part is None:
@@ -252,6 +254,23 @@ class _MeanGP(torch.nn.Module):
         else:
             k = self.sf2 * torch.exp(-0.5 * d2)
         return (k @ self.alpha) * self.y_std + self.y_mean
+
+    def mean_numpy(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`forward` in NumPy float64 for a few poses (the buffers read once, as views)."""
+        c = self.__dict__.get("_arrays")
+        if c is None:
+            inv_ls = self.inv_ls.numpy()
+            b = self.X.numpy() * inv_ls
+            c = self._arrays = (inv_ls, b.T.copy(), np.add.reduce(b * b, axis=-1), self.alpha.numpy(), self.y_std.numpy(), self.y_mean.numpy())
+        inv_ls, bT, bb, alpha, y_std, y_mean = c
+        a = x * inv_ls
+        d2 = np.maximum(np.add.reduce(a * a, axis=-1)[:, None] + bb[None, :] - 2.0 * (a @ bT), 0.0)
+        if self.matern:
+            r = np.sqrt(5.0 * d2 + 1e-300)
+            k = self.sf2 * (1.0 + r + r * r / 3.0) * np.exp(-r)
+        else:
+            k = self.sf2 * np.exp(-0.5 * d2)
+        return (k @ alpha) * y_std + y_mean
 
 
 class StackMeans(torch.nn.Module):
@@ -290,3 +309,18 @@ class StackMeans(torch.nn.Module):
         if self.has_model:
             psi = psi + self.w_rot * so3_log((so3_exp(self.a_rot(x)) @ R_n) @ R_t.transpose(-1, -2))
         return P, so3_exp(psi) @ R_t
+
+    def forward_numpy(self, q: np.ndarray, P_t: np.ndarray, R_t: np.ndarray, P_n: np.ndarray, R_n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`forward` in NumPy float64 for a few poses (no autograd): the same formulas."""
+        x = np.concatenate([np.sin(q), np.cos(q)], axis=-1)
+        P = P_n
+        if self.apply_pos:
+            P = P_t + (1.0 - self.w_pos) * self.b_pos.mean_numpy(x)
+            if self.has_model:
+                P = P + self.w_pos * (P_n + self.a_pos.mean_numpy(x) - P_t)
+        if not (self.orientation and self.apply_rot):
+            return P, R_n
+        psi = (1.0 - self.w_rot) * self.b_rot.mean_numpy(x)
+        if self.has_model:
+            psi = psi + self.w_rot * rotation_error_numpy(so3_exp_numpy(self.a_rot.mean_numpy(x)) @ R_n, R_t)
+        return P, so3_exp_numpy(psi) @ R_t
