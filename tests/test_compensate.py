@@ -616,7 +616,14 @@ def test_pos_r95_column_only_where_the_model_gives_one(lm_cal, robot, monkeypatc
     P, R = lm_cal.predict(q)
     plain = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q)).to_frame()
     assert "pos_r95_mm" not in plain.columns and "solver_residual_mm" in plain.columns
-    monkeypatch.setattr(lm_cal, "pose_uncertainty", lambda qq, target=None: {"pos_r95_mm": np.full(len(qq), 0.25)}, raising=False)
+    asked = []
+    monkeypatch.setattr(lm_cal, "pose_uncertainty", lambda qq, target=None, orientation=True: asked.append(orientation) or {"pos_r95_mm": np.full(len(qq), 0.25)}, raising=False)
     df = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q)).to_frame()
     assert df["pos_r95_mm"].tolist() == [0.25, 0.25]
     assert list(df.columns).index("pos_r95_mm") == list(df.columns).index("solver_residual_deg") + 1
+    assert asked == [False]  # the position radius only: the orientation's GP variances are not computed
+    quick = compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q), uncertainty=False).to_frame()
+    assert "pos_r95_mm" not in quick.columns and asked == [False]  # a real-time caller can leave the column out
+    np.testing.assert_allclose(quick[[f"q{i}" for i in range(1, 7)]].to_numpy(), df[[f"q{i}" for i in range(1, 7)]].to_numpy())
+    with pytest.raises(ArmcalError, match="max_r95_mm"):
+        compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q), uncertainty=False, max_r95_mm=1.0)

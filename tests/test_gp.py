@@ -188,6 +188,11 @@ def test_few_row_predictions_in_numpy_match_torch(fitted):
         m1, _, s1, _ = gp.predict(q[rows], return_std=True)
         np.testing.assert_allclose(m1, mean[rows], rtol=1e-10, atol=1e-12)
         np.testing.assert_allclose(s1, std[rows], rtol=1e-10)
+    r_pos, r_rot = gp.radius95(q[:3], orientation=False)
+    np.testing.assert_allclose(r_pos, gp.radius95(q[:3])[0], rtol=1e-12)
+    assert r_rot is None
+    assert gp.predict(q[:3])[0].shape == (3, 3)  # the means alone: no variance solve
+    np.testing.assert_allclose(gp.predict(q)[0], mean, rtol=1e-12, atol=1e-15)  # more than FEW_ROWS rows, means alone
 
 
 def test_norm_quantiles_of_a_few_rows_and_of_many_agree():

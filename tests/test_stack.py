@@ -181,3 +181,6 @@ def test_few_pose_numpy_pass_is_the_torch_pass(stacked, split):
     u, um = stacked.stack_.radius95(q), stacked.stack_.radius95(many)
     for a, b in zip(u, um):
         np.testing.assert_allclose(a, b[:5], rtol=1e-9)
+    full, pos = stacked.pose_uncertainty(q), stacked.pose_uncertainty(q, orientation=False)
+    np.testing.assert_allclose(pos["pos_r95_mm"], full["pos_r95_mm"], rtol=1e-12)
+    assert pos["rot_r95_deg"] is None and full["rot_r95_deg"] is not None

@@ -779,7 +779,7 @@ class Calibrator:
         self._fitted()
         return getattr(self, "uncertainty_", None) is not None
 
-    def pose_uncertainty(self, q, session=None, target=None) -> dict:
+    def pose_uncertainty(self, q, session=None, target=None, *, orientation: bool = True) -> dict:
         """The model's 95 % uncertainty radii at joint angles q (N, 6) rad.
 
         Returns:
@@ -794,6 +794,7 @@ class Calibrator:
             (fading in over FADE_DEG, as the networks fade out). It depends on
             the joints only (``session`` and ``target`` are accepted for symmetry with
             :meth:`predict`), and grows away from the poses the uncertainty model was fitted on.
+            ``orientation=False``: ``rot_r95_deg`` is None and not computed (about half the cost).
         Raises:
             NoUncertaintyError: the model has none (``uncertainty_info_`` says why).
         """
@@ -803,9 +804,9 @@ class Calibrator:
             raise NoUncertaintyError(f"this model has no uncertainty model: {why}; recalibrate to get pos_r95_mm")
         q = self._joints(q)
         if len(q) == 0:
-            return {"pos_r95_mm": np.zeros(0), "rot_r95_deg": None if not self.orientation_ else np.zeros(0)}
+            return {"pos_r95_mm": np.zeros(0), "rot_r95_deg": None if not (self.orientation_ and orientation) else np.zeros(0)}
         with limit_threads(self.num_threads):
-            r_pos, r_rot = self.uncertainty_.radius95(q)
+            r_pos, r_rot = self.uncertainty_.radius95(q, orientation=orientation)
             if self.method != "gp" and getattr(self, "stack_", None) is None:  # the GP's mean is the model's remaining bias, not applied: the radius must hold it too
                 dP, dpsi = self.uncertainty_.predict(q)
                 r_pos = r_pos + np.linalg.norm(dP, axis=-1)

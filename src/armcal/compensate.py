@@ -166,6 +166,10 @@ class CompensationSettings:
         seed: seeds the IK's table of random configurations.
         max_r95_mm: a solved row whose 95 % position uncertainty radius (``pos_r95_mm``, mm) is
             above this is refused as ``uncertain``; None (default): no limit.
+        uncertainty: write the model's 95 % position radius ``pos_r95_mm`` beside each served row
+            (default True, where the model has an uncertainty model); False leaves the column
+            out: a real-time caller saves the GP's variance, O(n²) in its n training poses per
+            target (~7 ms a target at 2,000 poses on the shared 2-core machine).
     """
 
     max_iterations: int = 20  # the model's own Jacobian meets the tolerances in ≤ 4 steps, the skeleton's gains ~3 digits a step
@@ -180,8 +184,13 @@ class CompensationSettings:
     ik_seeds: int | tuple = 32
     seed: int = 0
     max_r95_mm: float | None = None
+    uncertainty: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.uncertainty, bool):
+            raise ArmcalError(f"uncertainty: expected true or false, found {self.uncertainty!r}")
+        if self.max_r95_mm is not None and not self.uncertainty:
+            raise ArmcalError("max_r95_mm refuses rows by their pos_r95_mm, which uncertainty=False leaves out: drop one of the two")
         if self.max_r95_mm is not None and (not _is_number(self.max_r95_mm) or not self.max_r95_mm > 0 or not math.isfinite(self.max_r95_mm)):
             raise ArmcalError(f"max_r95_mm: expected a positive number of mm or None, found {self.max_r95_mm!r}")
         for name in ("max_iterations", "chunk_size"):
@@ -1352,7 +1361,7 @@ def _uncertain_rule(cal, q: np.ndarray, tgt: np.ndarray, s: CompensationSettings
     r95 = np.full(len(q), np.nan)
     fin = np.all(np.isfinite(q), axis=1)
     if fin.any():
-        r95[fin] = cal.pose_uncertainty(q[fin], target=tgt[fin])["pos_r95_mm"]
+        r95[fin] = cal.pose_uncertainty(q[fin], target=tgt[fin], orientation=False)["pos_r95_mm"]
     return [_Rule(Status.UNCERTAIN, r95 > s.max_r95_mm, lambda j: f"95 % position uncertainty {r95[j]:.3g} mm is above the limit of {s.max_r95_mm:g} mm (max_r95_mm)")]
 
 
@@ -1395,14 +1404,14 @@ def _requested_flags(configuration, family, n: int) -> np.ndarray:
 
 def _pos_r95(cal, q: np.ndarray, tgt: np.ndarray, ok: np.ndarray) -> np.ndarray | None:
     """(N,) the model's 95 % position uncertainty radius (mm) at the compensated joints, where the
-    calibrator offers one (``cal.pose_uncertainty(q, target=...)`` with a ``pos_r95_mm`` entry);
+    calibrator offers one (``cal.pose_uncertainty(q, target=..., orientation=False)`` with a ``pos_r95_mm`` entry);
     None otherwise (the column is then left out)."""
     method = getattr(cal, "pose_uncertainty", None)
     if not callable(method):
         return None
     out = np.full(len(q), np.nan)
     try:
-        u = method(q[ok], target=tgt[ok])
+        u = method(q[ok], target=tgt[ok], orientation=False)  # the position radius only: half the cost
     except NoUncertaintyError:  # a model directory written before armcal stored an uncertainty model
         return None
     if ok.any():
@@ -1529,7 +1538,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
         target=np.asarray(tgt, dtype=object),
         configuration=config,
         orientation_source=source,
-        pos_r95_mm=_pos_r95(cal, sol.q, tgt, ok),
+        pos_r95_mm=_pos_r95(cal, sol.q, tgt, ok) if s.uncertainty else None,
         seconds=time.perf_counter() - t0,
         info={"jacobian": s.jacobian, "rows_with_model_jacobian": sol.n_exact, "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
               "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family},

@@ -346,26 +346,30 @@ class _OutputGP:
         """Outputs i and j have the same hyper-parameters (the same kernel matrix)."""
         return bool(np.array_equal(self.log_ls[i], self.log_ls[j]) and self.log_sf2[i] == self.log_sf2[j] and self.log_sn2[i] == self.log_sn2[j])
 
-    def predict(self, Xs) -> tuple[np.ndarray, np.ndarray]:
-        """Mean (N, p) and predictive variance (N, p) of the measured target, noise included,
-        both in target units (unit and unit²). Up to :data:`FEW_ROWS` rows in NumPy
+    def predict(self, Xs, variance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Mean (N, p) and predictive variance (N, p; None without ``variance``: the triangular
+        solve, O(N·n²), is most of the cost) of the measured target, noise included, both in
+        target units (unit and unit²). Up to :data:`FEW_ROWS` rows in NumPy
         (:meth:`_predict_numpy`: the same formulas, without torch's per-operation cost)."""
         if len(Xs) <= FEW_ROWS:
-            return self._predict_numpy(np.asarray(Xs, dtype=np.float64))
+            return self._predict_numpy(np.asarray(Xs, dtype=np.float64), variance)
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
             if j > 0 and self._same(j, j - 1):  # shared kernel: the same cross-kernel and variance
                 mean.append(Ks @ alpha)
-                var.append(var[-1])
+                if variance:
+                    var.append(var[-1])
                 continue
             Ks = _kernel(Xs, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel)
-            V = torch.linalg.solve_triangular(L, Ks.T, upper=False)
             mean.append(Ks @ alpha)
-            var.append((math.exp(self.log_sf2[j]) - (V * V).sum(0)).clamp_min(0.0) + math.exp(self.log_sn2[j]))
-        return torch.stack(mean, 1).numpy() * self.y_std + self.y_mean, torch.stack(var, 1).numpy() * self.y_std**2
+            if variance:
+                V = torch.linalg.solve_triangular(L, Ks.T, upper=False)
+                var.append((math.exp(self.log_sf2[j]) - (V * V).sum(0)).clamp_min(0.0) + math.exp(self.log_sn2[j]))
+        mean = torch.stack(mean, 1).numpy() * self.y_std + self.y_mean
+        return mean, torch.stack(var, 1).numpy() * self.y_std**2 if variance else None
 
-    def _predict_numpy(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict_numpy(self, Xs: np.ndarray, variance: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """:meth:`predict` for a few rows in NumPy float64: one cross-kernel and one triangular
         solve per distinct kernel (the factors read once, as views)."""
         from scipy.linalg import solve_triangular
@@ -380,10 +384,11 @@ class _OutputGP:
                 mean[:, j], var[:, j] = Ks @ alpha[:, j], var[:, j - 1]
                 continue
             Ks = _kernel_numpy(Xs, self.X, self.log_ls[j], self.log_sf2[j], self.kernel)
-            V = solve_triangular(Ls[j], Ks.T, lower=True, check_finite=False)
             mean[:, j] = Ks @ alpha[:, j]
-            var[:, j] = np.maximum(math.exp(self.log_sf2[j]) - np.add.reduce(V * V, axis=0), 0.0) + math.exp(self.log_sn2[j])
-        return mean * self.y_std + self.y_mean, var * self.y_std**2
+            if variance:
+                V = solve_triangular(Ls[j], Ks.T, lower=True, check_finite=False)
+                var[:, j] = np.maximum(math.exp(self.log_sf2[j]) - np.add.reduce(V * V, axis=0), 0.0) + math.exp(self.log_sn2[j])
+        return mean * self.y_std + self.y_mean, var * self.y_std**2 if variance else None
 
     def mean_torch(self, Xs: torch.Tensor) -> torch.Tensor:
         """Differentiable predictive mean (N, p) in target units for features Xs (N, F) float64."""
@@ -685,7 +690,7 @@ class ResidualGP:
         X = joint_features(q, self.features)
         out, std = [], []
         for _, part in self._parts():
-            mean, var = (None, None) if part is None else part.predict(X)
+            mean, var = (None, None) if part is None else part.predict(X, variance=return_std)
             out.append(mean)
             std.append(None if var is None else np.sqrt(var))
         return (out[0], out[1], std[0], std[1]) if return_std else (out[0], out[1])
@@ -697,15 +702,15 @@ class ResidualGP:
         X = torch.cat([torch.sin(q), torch.cos(q)], dim=-1) if self.features == "sincos" else encode_joints(q)
         return self.position_.mean_torch(X), None if self.orientation_ is None else self.orientation_.mean_torch(X)
 
-    def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
+    def radius95(self, q, orientation: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` within which the
         measured position (orientation) of each pose lies with probability ``coverage``, once the
-        predicted residual is applied."""
+        predicted residual is applied; ``orientation=False`` leaves the orientation out (None)."""
         self._fitted()
         X = joint_features(q, self.features)
         out = []
         for (name, part), unit in zip(self._parts(), (1.0, 180.0 / math.pi)):
-            if part is None:
+            if part is None or (name == "orientation" and not orientation):
                 out.append(None)
                 continue
             _, var = part.predict(X)

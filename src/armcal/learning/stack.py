@@ -50,7 +50,7 @@ import torch
 
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import rotation_error_numpy, so3_exp, so3_exp_numpy, so3_log
-from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, tolerance_quantile
+from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, joint_features, tolerance_quantile
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
@@ -158,22 +158,30 @@ class ResidualStack:
         if not hasattr(self, "skeleton_gp_"):
             raise ArmcalError("this ResidualStack is not fitted yet")
 
-    def radius95(self, q) -> tuple[np.ndarray, np.ndarray | None]:
-        """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` of the stacked pose."""
+    def radius95(self, q, orientation: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
+        """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` of the stacked pose;
+        ``orientation=False`` leaves the orientation out (None: half the cost)."""
         self._fitted()
         q = np.asarray(q, dtype=np.float64)
         out = []
-        stds = [self.skeleton_gp_.predict(q, return_std=True)[2:]]
+        stds = [self._stds(self.skeleton_gp_, q, orientation)]
         if self.model_gp_ is not None:
-            stds.append(self.model_gp_.predict(q, return_std=True)[2:])
+            stds.append(self._stds(self.model_gp_, q, orientation))
         for k, (part, unit) in enumerate(zip(_PARTS, (1.0, 180.0 / math.pi))):
-            if part not in self._parts():
+            if part not in self._parts() or (part == "orientation" and not orientation):
                 out.append(None)
                 continue
             w = self.weight_[part]
             s = (1 - w) * stds[0][k] + (w * stds[1][k] if len(stds) > 1 else 0.0)
             out.append(gaussian_norm_quantiles(s**2, self.coverage) * self.r95_scale_[part] * unit)
         return out[0], out[1]
+
+    @staticmethod
+    def _stds(gp: ResidualGP, q: np.ndarray, orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """A member's per-axis predictive standard deviations (position mm, orientation rad or None)."""
+        X = joint_features(q, gp.features)
+        parts = (gp.position_, gp.orientation_ if orientation else None)
+        return tuple(None if part is None else np.sqrt(part.predict(X)[1]) for part in parts)
 
     def module(self) -> "StackMeans":
         """The stacked pose as a TorchScript-able module (:class:`StackMeans`)."""
