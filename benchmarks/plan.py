@@ -173,6 +173,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-default", action="store_true", help="LM only (the default method trains networks: slower)")
     ap.add_argument("--plan-settings", default=None, help="extra plan settings as JSON, e.g. '{\"spacing\": 0.2}'")
     ap.add_argument("--no-random", action="store_true", help="skip the random sets (their figures are in the docstring)")
+    ap.add_argument("--noise-free", action="store_true", help="play the campaigns and the test poses without tracker noise: what is left is the error of the design and of the model's missing terms")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     sizes = [int(x) for x in args.sizes.split(",")]
@@ -188,11 +189,11 @@ def main(argv=None) -> int:
     for seed in range(args.seeds):
         _, truth = simulate(robot, "realistic", 1, seed=seed)
         rng = np.random.default_rng([seed, 7])
-        test = play(truth, sample_joints(robot, N_TEST, rng), seed=10_000 + seed)
+        test = play(truth, sample_joints(robot, N_TEST, rng), seed=10_000 + seed, noise=not args.noise_free)
         for n in sizes:
             sets = {kind: plans[(n, kind)].q for kind in kinds if kind != "random"} | ({} if args.no_random else {"random": sample_joints(robot, n, np.random.default_rng([seed, 11, n]))})
             for k, (kind, q) in enumerate(sets.items()):
-                meas = play(truth, q, seed=1000 * seed + 10 * n + (1 if kind == "random" else 0))  # the random sets' noise as before
+                meas = play(truth, q, seed=1000 * seed + 10 * n + (1 if kind == "random" else 0), noise=not args.noise_free)  # the random sets' noise as before
                 for m, kw in methods.items():
                     if m == "default" and n not in dsizes:
                         continue
@@ -202,7 +203,7 @@ def main(argv=None) -> int:
         print(f"seed {seed} done ({time.perf_counter() - t_all:.0f} s)", file=sys.stderr, flush=True)
 
     shown = [m for m in methods if m != "default" or dsizes]
-    print(f"\nStaubli TX2-90L, realistic virtual arm, test position RMSE (mm) on {N_TEST} random poses; {args.seeds} seeds: mean ± std (min–max), mean fit time")
+    print(f"\nStaubli TX2-90L, realistic virtual arm{', no tracker noise' if args.noise_free else ''}, test position RMSE (mm) on {N_TEST} random poses; {args.seeds} seeds: mean ± std (min–max), mean fit time")
     print(f"{'poses':>5} {'set':<8}" + "".join(f"{m + ' RMSE mm':>30}{'fit s':>7}" for m in shown))
     for n in sizes:
         for kind in kinds:
