@@ -96,6 +96,22 @@ candidate pool; mean ± std over the 5 arms::
     (c) no joint margin (margin_deg 0)         0.0792 ± 0.0054   0.0830 ± 0.0071   0.0791 ± 0.0025
     a larger pool (10,000)                     0.0805 ± 0.0048   0.0839 ± 0.0042   0.0824 ± 0.0048
 
+Where the gap comes from (2026-12-16, ``--lm-joint-errors harmonics --plan-joint-errors all --criteria
+i --sizes 25,150 --no-default``, then the same with ``--noise-free``: campaigns and test poses
+played without tracker noise, everything else the same; 5 seeds)::
+
+                      with tracker noise     no tracker noise
+    25 I-optimal      0.0775 ± 0.0063        0.0691 ± 0.0055
+    25 random         0.1027 ± 0.0059        0.0913 ± 0.0062
+    150 I-optimal     0.0706 ± 0.0037        0.0638 ± 0.0048
+    150 random        0.0714 ± 0.0037        0.0648 ± 0.0045
+    25 I / 150 random 1.085                  1.067
+
+Without any noise, 25 planned poses are still 1.067 × the 150 random ones: the error the fitted
+model has no terms for (the compliance; LM + harmonics fits gear errors only) costs more than the
+5 % budget by itself, before the noise variance that the design criteria weigh. No choice of
+the 25 poses that only reduces variance can close it; fitting the missing terms does.
+
 The spread over plan seeds (0.0775–0.0797 for the reference) is as large as any variant's effect:
 none is better than the reference beyond that noise, and the best single cells (0.0758) are still
 1.06 × the 150 random poses. A better optimum of the criterion (a larger pool) is *worse* on test:
