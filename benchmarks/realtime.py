@@ -78,6 +78,37 @@ solve beside its predict_base passes ~0.25 ms, the refusal checks ~0.19 ms, the 
 mapping ~0.08 ms; the rest is the bookkeeping of the IK jobs (configuration flags of the eight
 closed-form solutions, the polished solution's flags, choosing nearest to home). The 2 ms goal was
 not reached.
+
+Third round (2026-12-16): the model ``armcal calibrate`` fits, the hybrid with its residual GP
+stack (``--residual-gp --poses 2000``: 2,000 simulated poses, the GPs condition on all of them,
+the size of a real campaign; ``--targets 1000 --repeat 5 --batch 20000``), "before" is c89a217
+(run with ``PYTHONPATH`` on its source), "after" the few-pose NumPy pass of the stack, the GP
+means and variances in NumPy up to 16 rows, the radius quantile's cached rule and Satterthwaite
+start, and compensation asking only for the position radius. The reference here is the hybrid's
+NumPy pass plus the stack's GP means written out in NumPy (:class:`_StackReference`)::
+
+    ===========================================  ================  ================
+    figure (stack model, 2,000 GP poses)         before (load 0.9–1.4)  after (load 1.1–1.5)
+    ===========================================  ================  ================
+    Calibrator.predict, 1 pose                   6.49 ms, 2.35×    1.99 ms, 0.58×
+    TorchScript file, 1 pose                     2.55 ms           2.45 ms
+    Calibrator.pose_uncertainty, 1 pose          24.9 ms           15.2 ms
+    Calibrator.predict, 20000 poses, 2 threads   3,520/s           3,482/s
+    compensate, 1 target (best)                  57.9 ms           19.9 ms
+    compensate, 1000 targets (best)              446/s             746/s
+    ===========================================  ================  ================
+
+The same day's machine was about 3× slower than in the rounds above: the NumPy reference took
+0.77–0.87 ms a pose (0.242 ms before), and the code of the second round's "after" column, rerun
+unchanged, compensated one target in 7.07 ms (2.4 ms then) and 2,736 targets/s. The paper-sized
+hybrid that day (load 1.4–1.65): predict 0.588 ms a pose (0.68× the reference), TorchScript
+0.763 ms, 43,547 poses/s batched, compensation 7.68 ms a target and 2,237 targets/s. The
+absolute goals are those of a quieter machine; the ratios to the reference are the firmer figures.
+
+What a stack costs: its GPs condition on every training pose, so a pose's mean costs O(n) and its
+radius O(n²) (a triangular solve per GP part: ~3.5 ms per part at n = 2,000 here); batched
+prediction is bound by the (poses × n) Matérn kernels of the four GP parts. A real-time caller
+that needs no radius passes ``uncertainty=False`` to :func:`armcal.compensate.compensate_poses`.
 """
 
 from __future__ import annotations
@@ -148,6 +179,7 @@ class NumpyForward:
         m = 2 * self.dh.shape[0]
         self.iu = np.triu_indices(m)
         self.region = None if cal.region_ is None else (cal.region_.center, cal.region_.half_width)
+        self.stack = None if getattr(cal, "stack_", None) is None else _StackReference(cal.stack_)
 
     def _fk(self, q: np.ndarray) -> np.ndarray:
         n = len(q)
@@ -179,6 +211,7 @@ class NumpyForward:
     def __call__(self, q: np.ndarray) -> np.ndarray:
         T = self._fk(q)
         P, R = T[:, :3, 3], T[:, :3, :3]
+        P_t, R_t = P, R
         sc = np.stack([np.sin(q), np.cos(q)], axis=-1).reshape(len(q), -1)
         x = ((np.concatenate([sc, sc[:, self.iu[0]] * sc[:, self.iu[1]]], axis=-1) - self.x_mean) / self.x_std).astype(np.float32)
         w = np.ones(len(q))
@@ -199,15 +232,62 @@ class NumpyForward:
 
                 dR = Rotation.from_rotvec(Rotation.from_matrix(dR).as_rotvec() * w[:, None]).as_matrix()
             R = dR @ R
+        if self.stack is not None:
+            P, R = self.stack(q, P_t, R_t, P, R)
         out = np.zeros((len(q), 4, 4))
         out[:, :3, :3], out[:, :3, 3], out[:, 3, 3] = R, P, 1.0
         return out
 
 
+class _StackReference:
+    """The residual stack's combination (:mod:`armcal.learning.stack`) written out in NumPy and
+    SciPy from the members' GP state: the posterior means ``k(x, X)·α·std + mean`` on
+    ``x = [sin q, cos q]`` and the weighted average of the two corrections over the skeleton."""
+
+    def __init__(self, stack):
+        from scipy.spatial.transform import Rotation
+
+        self.Rot = Rotation
+        self.w = stack.weight_
+        self.applied = stack.applied_
+        self.orientation = bool(stack.orientation_)
+        members = [stack.skeleton_gp_] + ([] if stack.model_gp_ is None else [stack.model_gp_])
+        self.parts = [[self._part(getattr(m, name)) if getattr(m, name) is not None else None for name in ("position_", "orientation_")] for m in members]
+
+    @staticmethod
+    def _part(g):
+        return (np.asarray(g.X), np.stack([a.numpy() for a in g._alpha], 1), np.exp(np.asarray(g.log_ls[0])), math.exp(g.log_sf2[0]), g.kernel, g.y_std, g.y_mean)
+
+    @classmethod
+    def _mean(cls, x, part, chunk: int = 4096):
+        if len(x) > chunk:  # bounded memory: an (N, n) kernel matrix per chunk
+            return np.concatenate([cls._mean(x[i : i + chunk], part) for i in range(0, len(x), chunk)])
+        X, alpha, ls, sf2, kernel, y_std, y_mean = part
+        a, b = x / ls, X / ls
+        d2 = np.maximum((a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T, 0.0)
+        k = sf2 * ((1 + np.sqrt(5 * d2) + 5 * d2 / 3) * np.exp(-np.sqrt(5 * d2)) if kernel == "matern52" else np.exp(-0.5 * d2))
+        return (k @ alpha) * y_std + y_mean
+
+    def __call__(self, q, P_t, R_t, P_n, R_n):
+        x = np.concatenate([np.sin(q), np.cos(q)], axis=1)
+        skel, model = self.parts[0], (self.parts[1] if len(self.parts) > 1 else None)
+        P, R = P_n, R_n
+        if self.applied["position"]:
+            w = self.w["position"]
+            P = P_t + (1 - w) * self._mean(x, skel[0]) + (w * (P_n + self._mean(x, model[0]) - P_t) if model else 0.0)
+        if self.orientation and self.applied.get("orientation"):
+            w, log = self.w["orientation"], lambda M: self.Rot.from_matrix(M).as_rotvec()
+            psi = (1 - w) * self._mean(x, skel[1])
+            if model:
+                psi = psi + w * log(self.Rot.from_rotvec(self._mean(x, model[1])).as_matrix() @ R_n @ np.swapaxes(R_t, 1, 2))
+            R = self.Rot.from_rotvec(psi).as_matrix() @ R_t
+        return P, R
+
+
 # ----------------------------------------------------------------------------------------------
 
 
-def _model(path):
+def _model(path, residual_gp: bool = False, poses: int = 400):
     from armcal.calibrator import Calibrator, load
     from armcal.model.robot import load_robot
     from armcal.simulate import simulate
@@ -215,8 +295,8 @@ def _model(path):
     if path:
         return load(path)
     robot = load_robot("staubli_tx2_90l")
-    meas, _ = simulate(robot, "realistic", 400, seed=1)
-    return Calibrator(robot, method="hybrid", params={"max_epochs": 1}, identification={"joint_errors": "none"}, keep_better=False).fit(meas)
+    meas, _ = simulate(robot, "realistic", poses, seed=1)
+    return Calibrator(robot, method="hybrid", params={"max_epochs": 1}, identification={"joint_errors": "none"}, keep_better=False, residual_gp=residual_gp).fit(meas)
 
 
 def main(argv=None) -> int:
@@ -227,13 +307,15 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=100_000, help="poses in the batched figure (default 100000)")
     ap.add_argument("--targets", type=int, default=10_000, help="targets in the compensation figure (default 10000; 0 skips it)")
     ap.add_argument("--compensation-only", action="store_true", help="only the compensation figures (skips the predict / TorchScript ones)")
+    ap.add_argument("--residual-gp", action="store_true", help="fit the model armcal calibrate fits: the hybrid and its residual stack (the GP means and radii scale with the training poses: see --poses)")
+    ap.add_argument("--poses", type=int, default=400, help="simulated poses of the fitted model (default 400; 70 %% train its networks and GPs)")
     args = ap.parse_args(argv)
 
     from armcal.export import export_torchscript
     from armcal.simulate import sample_joints
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)
-    cal = _model(args.model)
+    cal = _model(args.model, args.residual_gp, args.poses)
     robot = cal.geometric_.robot
     rng = np.random.default_rng(0)
     q1 = sample_joints(robot, 1, rng)
@@ -268,6 +350,8 @@ def main(argv=None) -> int:
             ts(qt1)
 
     row("TorchScript file, 1 pose", best(run_ts, args.repeat, 200), 1, t_np1, "≤3× ref, <0.2 ms")
+    if cal.has_uncertainty:
+        row("Calibrator.pose_uncertainty, 1 pose", best(lambda: cal.pose_uncertainty(q1), args.repeat, 50), 1, None, "")
 
     torch.set_num_threads(args.threads)
     cal.num_threads = args.threads
@@ -314,7 +398,8 @@ def _compensation_rows(cal, robot, rng, args, row) -> None:
 
 
 def _print(cal, robot, err_mm, err_ts, rows) -> int:
-    print(f"model: {cal.method} on {robot.name}; numpy reference vs predict_base: max |ΔP| = {err_mm:.2e} mm; TorchScript vs numpy: {err_ts:.2e}")
+    kind = cal.method + (f" + residual stack ({len(cal.stack_.skeleton_gp_.position_.X)} GP poses)" if getattr(cal, "stack_", None) is not None else "")
+    print(f"model: {kind} on {robot.name}; numpy reference vs predict_base: max |ΔP| = {err_mm:.2e} mm; TorchScript vs numpy: {err_ts:.2e}")
     widths = [max(len(str(r[i])) for r in rows + [("what", "time", "rate", "vs numpy", "goal", "load")]) for i in range(6)]
     for r in [("what", "time", "rate", "vs numpy", "goal", "load")] + rows:
         print("  ".join(str(c).ljust(w) for c, w in zip(r, widths)))
