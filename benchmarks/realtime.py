@@ -87,16 +87,16 @@ means and variances in NumPy up to 16 rows, the radius quantile's cached rule an
 start, and compensation asking only for the position radius. The reference here is the hybrid's
 NumPy pass plus the stack's GP means written out in NumPy (:class:`_StackReference`)::
 
-    ===========================================  ================  ================
-    figure (stack model, 2,000 GP poses)         before (load 0.9–1.4)  after (load 1.1–1.5)
-    ===========================================  ================  ================
-    Calibrator.predict, 1 pose                   6.49 ms, 2.35×    1.99 ms, 0.58×
-    TorchScript file, 1 pose                     2.55 ms           2.45 ms
-    Calibrator.pose_uncertainty, 1 pose          24.9 ms           15.2 ms
-    Calibrator.predict, 20000 poses, 2 threads   3,520/s           3,482/s
-    compensate, 1 target (best)                  57.9 ms           19.9 ms
-    compensate, 1000 targets (best)              446/s             746/s
-    ===========================================  ================  ================
+    ==========================================  =====================  ====================
+    figure (stack model, 2,000 GP poses)        before (load 0.9–1.4)  after (load 1.1–1.5)
+    ==========================================  =====================  ====================
+    Calibrator.predict, 1 pose                  6.49 ms, 2.35×         1.99 ms, 0.58×
+    TorchScript file, 1 pose                    2.55 ms                2.45 ms
+    Calibrator.pose_uncertainty, 1 pose         24.9 ms                15.2 ms
+    Calibrator.predict, 20000 poses, 2 threads  3,520/s                3,482/s
+    compensate, 1 target (best)                 57.9 ms                19.9 ms
+    compensate, 1000 targets (best)             446/s                  746/s
+    ==========================================  =====================  ====================
 
 The same day's machine was about 3× slower than in the rounds above: the NumPy reference took
 0.77–0.87 ms a pose (0.242 ms before), and the code of the second round's "after" column, rerun
