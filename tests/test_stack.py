@@ -184,3 +184,18 @@ def test_few_pose_numpy_pass_is_the_torch_pass(stacked, split):
     full, pos = stacked.pose_uncertainty(q), stacked.pose_uncertainty(q, orientation=False)
     np.testing.assert_allclose(pos["pos_r95_mm"], full["pos_r95_mm"], rtol=1e-12)
     assert pos["rot_r95_deg"] is None and full["rot_r95_deg"] is not None
+
+
+def test_gp_mean_in_place_and_differentiable_paths_agree(stacked, split):
+    """Without autograd the GP means fill one kernel buffer in place; with it, the plain
+    differentiable expression: the same means to rounding."""
+    _, test = split
+    q = torch.as_tensor(test.q[:40])
+    x = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
+    means = stacked.stack_.module()
+    for part in (means.a_pos, means.b_pos, means.a_rot, means.b_rot):
+        with torch.no_grad():
+            fast = part(x)
+        slow = part(x.clone().requires_grad_(True))
+        assert slow.requires_grad
+        np.testing.assert_allclose(fast.numpy(), slow.detach().numpy(), rtol=1e-10, atol=1e-13)

@@ -254,7 +254,10 @@ class _MeanGP(torch.nn.Module):
         self.matern = part.kernel == "matern52"
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        a, b = x * self.inv_ls, self.X * self.inv_ls
+        a = x * self.inv_ls
+        if not (torch.is_grad_enabled() and x.requires_grad):  # no autograd: the (N, n) kernel in place, ~1.5× faster
+            return (self._kernel_in_place(a) @ self.alpha) * (self.sf2 * self.y_std) + self.y_mean
+        b = self.X * self.inv_ls
         d2 = ((a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T).clamp_min(0.0)
         if self.matern:
             r = torch.sqrt(5.0 * d2 + 1e-300)
@@ -262,6 +265,18 @@ class _MeanGP(torch.nn.Module):
         else:
             k = self.sf2 * torch.exp(-0.5 * d2)
         return (k @ self.alpha) * self.y_std + self.y_mean
+
+    def _kernel_in_place(self, a: torch.Tensor) -> torch.Tensor:
+        """The kernel over ``sf2`` for scaled inputs ``a`` (N, F), each (N, n) pass written into
+        one buffer: a batch is bound by these passes over memory, not by arithmetic."""
+        b = self.X * self.inv_ls
+        d2 = torch.addmm((b * b).sum(-1)[None, :], a, b.T, beta=1.0, alpha=-2.0)
+        d2.add_((a * a).sum(-1)[:, None]).clamp_(min=0.0)
+        if not self.matern:
+            return d2.mul_(-0.5).exp_()
+        r = d2.mul_(5.0).add_(1e-300).sqrt_()
+        e = torch.neg(r).exp_()
+        return r.mul(r).div_(3.0).add_(r).add_(1.0).mul_(e)
 
     def mean_numpy(self, x: np.ndarray) -> np.ndarray:
         """:meth:`forward` in NumPy float64 for a few poses (the buffers read once, as views)."""
