@@ -97,7 +97,8 @@ def test_urdf_world_link_and_second_parser(tmp_path):
         urdf.update_cfg(qi)
         Tu = urdf.get_transform("tool0", "world")
         assert np.abs(Tu[:3, 3] * 1000.0 - P[i]).max() < 1e-6
-    upp = pytest.importorskip("urdf_parser_py.urdf")
+    import urdf_parser_py.urdf as upp  # the ROS parser, a test dependency: never skipped
+
     r = upp.URDF.from_xml_string(text.encode())
     assert r.name == "my_arm"
     assert [j.name for j in r.joints if j.type == "revolute"] == [f"joint_{i}" for i in range(1, 7)]
