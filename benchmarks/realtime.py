@@ -98,6 +98,12 @@ NumPy pass plus the stack's GP means written out in NumPy (:class:`_StackReferen
     compensate, 1000 targets (best)             446/s                  746/s
     ==========================================  =====================  ====================
 
+A rerun after the GP means' in-place kernel (no autograd: one (N, n) buffer; load 1.1–1.3):
+predict 1.41 ms a pose, TorchScript 1.86 ms, 6,790 poses/s batched (2.3× the 3,482/s above in
+one process, old and new kernels interleaved: 2,222–2,343 → 5,083–5,283/s on 8,192 poses),
+pose_uncertainty 14.5 ms, compensation 29.3 ms for the benchmark's one target (19.4–20.0 ms a
+target on 30 others, 12.1–14.5 ms with ``uncertainty=False``) and 719 targets/s.
+
 The same day's machine was about 3× slower than in the rounds above: the NumPy reference took
 0.77–0.87 ms a pose (0.242 ms before), and the code of the second round's "after" column, rerun
 unchanged, compensated one target in 7.07 ms (2.4 ms then) and 2,736 targets/s. The paper-sized
