@@ -40,6 +40,10 @@ Measured again 2026-12-16 after the NumPy fast paths of the compensation (load ~
 (landed mean 0.142 mm, max 0.360 mm), the same landed figures as before.
 Again after the second round of per-call cuts (load ~0.8, ``--served-only``): 1000 of 1000 for
 both, landed mean / max 0.0018 / 0.0042 mm (hybrid) and 0.142 / 0.360 mm (lm), as before.
+And with armcal calibrate's model (``--served-only --methods default``: the hybrid with its residual
+GP stack, load ~0.9, 55 s to fit): 1000 of 1000 served, configuration kept, landed mean / max
+0.0018 / 0.0042 mm (on this simulation the stack keeps the skeleton's pose, which is at the noise
+floor, and adds its radii), 1.05 s for the 1,000 targets with their pos_r95_mm.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 
@@ -147,7 +151,8 @@ def run(method: str, args, robot, meas, truth, test) -> dict:
     print(f"\n== {method} ==", flush=True)
     t0 = time.perf_counter()
     ident = None if args.joint_errors is None else {"joint_errors": args.joint_errors}
-    cal = Calibrator(robot, method=method, seed=args.seed, identification=ident).fit(meas)
+    kw = {"method": "hybrid", "residual_gp": True} if method == "default" else {"method": method}  # default: what armcal calibrate fits
+    cal = Calibrator(robot, seed=args.seed, identification=ident, **kw).fit(meas)
     print(f"  calibrated on {meas.n} poses in {time.perf_counter() - t0:.1f} s; kept {cal.kept_}; joint errors {getattr(cal, 'joint_error_choice_', None)}", flush=True)
     out = {"method": method, "fit_seconds": cal.fit_seconds_}
     out["served"] = served(cal, robot, truth, args.served, args.seed)
@@ -212,7 +217,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=3640, help="simulated poses")
     ap.add_argument("--targets", type=int, default=1000, help="desired poses to compensate")
     ap.add_argument("--speed-n", type=int, default=10000, help="targets of the throughput figure")
-    ap.add_argument("--methods", nargs="+", default=["hybrid", "lm"])
+    ap.add_argument("--methods", nargs="+", default=["hybrid", "lm"], help="calibration methods; 'default' is armcal calibrate's model (the hybrid with its residual GP stack)")
     ap.add_argument("--joint-errors", default=None, help="identification joint_errors option (default: the calibrator's)")
     ap.add_argument("--served", type=int, default=1000, help="reachable targets of the closed-loop 'served' check")
     ap.add_argument("--served-only", action="store_true", help="calibrate, run the 'served' check, and stop")
