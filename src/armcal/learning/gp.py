@@ -235,12 +235,19 @@ def _kernel(A: torch.Tensor, B: torch.Tensor, log_ls: torch.Tensor, log_sf2: tor
 def _kernel_numpy(A: np.ndarray, B: np.ndarray, log_ls: np.ndarray, log_sf2: float, kernel: str = "rbf") -> np.ndarray:
     """:func:`_kernel` in NumPy float64 (the few-row predictions)."""
     inv_ls = np.exp(-np.asarray(log_ls, dtype=np.float64))
-    a, b = A * inv_ls, B * inv_ls
-    d2 = np.maximum(np.add.reduce(a * a, axis=-1)[:, None] + np.add.reduce(b * b, axis=-1)[None, :] - 2.0 * (a @ b.T), 0.0)
+    b = B * inv_ls
+    return math.exp(log_sf2) * scaled_kernel_numpy(A * inv_ls, b.T, np.add.reduce(b * b, axis=-1), kernel)
+
+
+def scaled_kernel_numpy(a: np.ndarray, bT: np.ndarray, bb: np.ndarray, kernel: str) -> np.ndarray:
+    """The unit-variance kernel (N, n) of inputs already divided by the length scales: ``a``
+    (N, F), ``bT`` (F, n) the other set transposed and ``bb`` (n,) its squared norms (kept by a
+    caller that predicts often)."""
+    d2 = np.maximum(np.add.reduce(a * a, axis=-1)[:, None] + bb[None, :] - 2.0 * (a @ bT), 0.0)
     if kernel == "rbf":
-        return math.exp(log_sf2) * np.exp(-0.5 * d2)
+        return np.exp(-0.5 * d2)
     r = np.sqrt(5.0 * d2 + 1e-300)
-    return math.exp(log_sf2) * (1.0 + r + r * r / 3.0) * np.exp(-r)
+    return (1.0 + r + r * r / 3.0) * np.exp(-r)
 
 
 def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52") -> tuple[float, np.ndarray]:

@@ -50,7 +50,7 @@ import torch
 
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import rotation_error_numpy, so3_exp, so3_exp_numpy, so3_log
-from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, joint_features, tolerance_quantile
+from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, joint_features, scaled_kernel_numpy, tolerance_quantile
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
@@ -286,14 +286,8 @@ class _MeanGP(torch.nn.Module):
             b = self.X.numpy() * inv_ls
             c = self._arrays = (inv_ls, b.T.copy(), np.add.reduce(b * b, axis=-1), self.alpha.numpy(), self.y_std.numpy(), self.y_mean.numpy())
         inv_ls, bT, bb, alpha, y_std, y_mean = c
-        a = x * inv_ls
-        d2 = np.maximum(np.add.reduce(a * a, axis=-1)[:, None] + bb[None, :] - 2.0 * (a @ bT), 0.0)
-        if self.matern:
-            r = np.sqrt(5.0 * d2 + 1e-300)
-            k = self.sf2 * (1.0 + r + r * r / 3.0) * np.exp(-r)
-        else:
-            k = self.sf2 * np.exp(-0.5 * d2)
-        return (k @ alpha) * y_std + y_mean
+        k = scaled_kernel_numpy(x * inv_ls, bT, bb, "matern52" if self.matern else "rbf")
+        return (k @ alpha) * (self.sf2 * y_std) + y_mean
 
 
 class StackMeans(torch.nn.Module):
