@@ -160,28 +160,26 @@ class ResidualStack:
 
     def radius95(self, q, orientation: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
         """Calibrated radii ``(pos_r95_mm (N,), rot_r95_deg (N,) or None)`` of the stacked pose;
-        ``orientation=False`` leaves the orientation out (None: half the cost)."""
+        ``orientation=False`` leaves the orientation out (None: half the cost). A member whose
+        weight in a part is 0 adds nothing to its σ, and its variance there is not computed."""
         self._fitted()
         q = np.asarray(q, dtype=np.float64)
         out = []
-        stds = [self._stds(self.skeleton_gp_, q, orientation)]
-        if self.model_gp_ is not None:
-            stds.append(self._stds(self.model_gp_, q, orientation))
-        for k, (part, unit) in enumerate(zip(_PARTS, (1.0, 180.0 / math.pi))):
+        members = [(self.skeleton_gp_, lambda w: 1.0 - w)] + ([] if self.model_gp_ is None else [(self.model_gp_, lambda w: w)])
+        features: dict = {}
+        for part, unit in zip(_PARTS, (1.0, 180.0 / math.pi)):
             if part not in self._parts() or (part == "orientation" and not orientation):
                 out.append(None)
                 continue
-            w = self.weight_[part]
-            s = (1 - w) * stds[0][k] + (w * stds[1][k] if len(stds) > 1 else 0.0)
+            w, s = self.weight_[part], 0.0
+            for gp, coef in members:
+                c = coef(w)
+                if c != 0.0:
+                    if gp.features not in features:
+                        features[gp.features] = joint_features(q, gp.features)
+                    s = s + c * np.sqrt(getattr(gp, part + "_").predict(features[gp.features])[1])
             out.append(gaussian_norm_quantiles(s**2, self.coverage) * self.r95_scale_[part] * unit)
         return out[0], out[1]
-
-    @staticmethod
-    def _stds(gp: ResidualGP, q: np.ndarray, orientation: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """A member's per-axis predictive standard deviations (position mm, orientation rad or None)."""
-        X = joint_features(q, gp.features)
-        parts = (gp.position_, gp.orientation_ if orientation else None)
-        return tuple(None if part is None else np.sqrt(part.predict(X)[1]) for part in parts)
 
     def module(self) -> "StackMeans":
         """The stacked pose as a TorchScript-able module (:class:`StackMeans`)."""
