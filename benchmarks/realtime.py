@@ -102,7 +102,11 @@ A rerun after the GP means' in-place kernel (no autograd: one (N, n) buffer; loa
 predict 1.41 ms a pose, TorchScript 1.86 ms, 6,790 poses/s batched (2.3× the 3,482/s above in
 one process, old and new kernels interleaved: 2,222–2,343 → 5,083–5,283/s on 8,192 poses),
 pose_uncertainty 14.5 ms, compensation 29.3 ms for the benchmark's one target (19.4–20.0 ms a
-target on 30 others, 12.1–14.5 ms with ``uncertainty=False``) and 719 targets/s.
+target on 30 others, 12.1–14.5 ms with ``uncertainty=False``) and 719 targets/s. Then a stack member
+that weighs 0 in a part stopped computing its variance there (the radii bit-identical): on this
+model, whose networks' member weighs 0 in position, pose_uncertainty went from 13.3–15.0 to
+10.5–13.2 ms (both radii) and from 7.0–7.7 to 4.0–5.2 ms (position only), old and new
+interleaved in one process at load 0.4.
 
 The same day's machine was about 3× slower than in the rounds above: the NumPy reference took
 0.77–0.87 ms a pose (0.242 ms before), and the code of the second round's "after" column, rerun
