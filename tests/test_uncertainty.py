@@ -172,6 +172,14 @@ def test_compensate_writes_r95_and_refuses_uncertain_targets(tmp_path, files, lm
     df = pd.read_csv(tmp_path / "q2.csv")
     assert set(df.loc[r95 > cut, "status"]) == {"uncertain"} and set(df.loc[r95 <= cut, "status"]) == {"ok"}
     assert "uncertain" in capsys.readouterr().out
+    # --no-r95: the same joints without the column (a real-time caller's choice); with --max-r95-mm it is refused
+    assert armcal(["compensate", str(files / "m"), str(tmp_path / "t.csv"), "--out", str(tmp_path / "q3.csv"), "--no-r95"]) == 0
+    quick, full = pd.read_csv(tmp_path / "q3.csv"), pd.read_csv(tmp_path / "q.csv")
+    assert "pos_r95_mm" not in quick.columns and "no uncertainty model" not in capsys.readouterr().out
+    np.testing.assert_allclose(quick[[f"q{i}" for i in range(1, 7)]].to_numpy(), full[[f"q{i}" for i in range(1, 7)]].to_numpy())
+    assert armcal(["compensate", str(files / "m"), str(tmp_path / "t.csv"), "--out", str(tmp_path / "q4.csv"), "--no-r95", "--max-r95-mm", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "max_r95_mm" in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "q4.csv").exists()
 
 
 def test_old_model_dir_without_uncertainty_still_loads_and_predicts(tmp_path, files, campaign, capsys):

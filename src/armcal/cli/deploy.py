@@ -49,7 +49,7 @@ def cmd_compensate(args) -> int:
         q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout)
         target = args.target if args.target is not None else label_column(extra, "target")
         session = args.session if args.session is not None else label_column(extra, "session")
-        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm)
+        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95)
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
         from armcal.data.targets import read_target_file
@@ -60,12 +60,12 @@ def cmd_compensate(args) -> int:
 
             targets = replace(targets, target=[args.target] * len(targets))
         res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object,
-                               configuration=args.configuration, home=_home_rad(args.home), max_r95_mm=args.max_r95_mm)
+                               configuration=args.configuration, home=_home_rad(args.home), max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95)
         extra = targets.extra
     write_compensation(res, args.out, extra=extra)
     record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
-    if res.pos_r95_mm is None:
+    if res.pos_r95_mm is None and not args.no_r95:
         print("note: this model has no uncertainty model (written before armcal stored one, or calibrated with --no-uncertainty): no pos_r95_mm column")
     return 0
 
@@ -112,6 +112,7 @@ def register(sub) -> None:
     p.add_argument("--target", default=None, help="measured target (tool) of every row (default: the file's target column, or the model's first)")
     p.add_argument("--robot", default=None, help="with --joints: the controller's nominal robot (default the built-in robot the model was calibrated from)")
     p.add_argument("--max-r95-mm", type=float, default=None, metavar="X", help="refuse (status uncertain) the targets whose 95 %% position uncertainty radius pos_r95_mm is above X mm")
+    p.add_argument("--no-r95", action="store_true", help="leave out the pos_r95_mm column (written by default when the model has an uncertainty model; its GP variance costs O(n²) a target in the n training poses)")
     force_opt(p)
     p.set_defaults(func=cmd_compensate)
 
