@@ -314,14 +314,18 @@ class StackMeans(torch.nn.Module):
     def forward(self, q: torch.Tensor, P_t: torch.Tensor, R_t: torch.Tensor, P_n: torch.Tensor, R_n: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
         P = P_n
-        if self.apply_pos:
-            P = P_t + (1.0 - self.w_pos) * self.b_pos(x)
-            if self.has_model:
+        if self.apply_pos:  # a member of weight 0 adds nothing: its GP is not evaluated
+            P = P_t
+            if self.w_pos != 1.0:
+                P = P + (1.0 - self.w_pos) * self.b_pos(x)
+            if self.has_model and self.w_pos != 0.0:
                 P = P + self.w_pos * (P_n + self.a_pos(x) - P_t)
         if not (self.orientation and self.apply_rot):
             return P, R_n
-        psi = (1.0 - self.w_rot) * self.b_rot(x)
-        if self.has_model:
+        psi = torch.zeros_like(P_t)
+        if self.w_rot != 1.0:
+            psi = psi + (1.0 - self.w_rot) * self.b_rot(x)
+        if self.has_model and self.w_rot != 0.0:
             psi = psi + self.w_rot * so3_log((so3_exp(self.a_rot(x)) @ R_n) @ R_t.transpose(-1, -2))
         return P, so3_exp(psi) @ R_t
 
@@ -330,12 +334,16 @@ class StackMeans(torch.nn.Module):
         x = np.concatenate([np.sin(q), np.cos(q)], axis=-1)
         P = P_n
         if self.apply_pos:
-            P = P_t + (1.0 - self.w_pos) * self.b_pos.mean_numpy(x)
-            if self.has_model:
+            P = P_t
+            if self.w_pos != 1.0:
+                P = P + (1.0 - self.w_pos) * self.b_pos.mean_numpy(x)
+            if self.has_model and self.w_pos != 0.0:
                 P = P + self.w_pos * (P_n + self.a_pos.mean_numpy(x) - P_t)
         if not (self.orientation and self.apply_rot):
             return P, R_n
-        psi = (1.0 - self.w_rot) * self.b_rot.mean_numpy(x)
-        if self.has_model:
+        psi = np.zeros_like(P_t)
+        if self.w_rot != 1.0:
+            psi = psi + (1.0 - self.w_rot) * self.b_rot.mean_numpy(x)
+        if self.has_model and self.w_rot != 0.0:
             psi = psi + self.w_rot * rotation_error_numpy(so3_exp_numpy(self.a_rot.mean_numpy(x)) @ R_n, R_t)
         return P, so3_exp_numpy(psi) @ R_t
