@@ -106,7 +106,9 @@ target on 30 others, 12.1–14.5 ms with ``uncertainty=False``) and 719 targets/
 that weighs 0 in a part stopped computing its variance there (the radii bit-identical): on this
 model, whose networks' member weighs 0 in position, pose_uncertainty went from 13.3–15.0 to
 10.5–13.2 ms (both radii) and from 7.0–7.7 to 4.0–5.2 ms (position only), old and new
-interleaved in one process at load 0.4.
+interleaved in one process at load 0.4. And the stacked pose stopped evaluating such a member's GP: batched
+prediction 6,555–7,482 → 8,579–10,105 poses/s (8,192 poses, 2 threads) and one pose 1.32–1.57 →
+1.24–1.28 ms, interleaved at load 0.9–1.0, the poses bit-identical.
 
 The same day's machine was about 3× slower than in the rounds above: the NumPy reference took
 0.77–0.87 ms a pose (0.242 ms before), and the code of the second round's "after" column, rerun
