@@ -385,10 +385,13 @@ class _OutputGP:
         if c is None:
             c = self._numpy_factors = ([L.numpy() for L in self._L], np.stack([a.numpy() for a in self._alpha], 1))
         Ls, alpha = c
-        mean, var = np.empty((len(Xs), len(Ls))), np.empty((len(Xs), len(Ls)))
+        mean = np.empty((len(Xs), len(Ls)))
+        var = np.empty((len(Xs), len(Ls))) if variance else None
         for j in range(len(Ls)):
             if j > 0 and self._same(j, j - 1):  # shared kernel: the same cross-kernel and variance
-                mean[:, j], var[:, j] = Ks @ alpha[:, j], var[:, j - 1]
+                mean[:, j] = Ks @ alpha[:, j]
+                if variance:
+                    var[:, j] = var[:, j - 1]
                 continue
             Ks = _kernel_numpy(Xs, self.X, self.log_ls[j], self.log_sf2[j], self.kernel)
             mean[:, j] = Ks @ alpha[:, j]
