@@ -178,3 +178,32 @@ def test_loaded_model_has_the_fitted_attributes(tmp_path, campaign):
     old = load(tmp_path / "m")
     assert old.nominal_robot().name == "staubli_tx2_90l"
     torch.testing.assert_close(old.nominal_robot().dh_table(), cal.nominal_robot().dh_table(), atol=1e-12, rtol=0)
+
+
+def test_small_campaign_chooses_joint_errors_by_kfold(campaign):
+    """Too few poses for a validation split: the joint-error model is chosen by K-fold
+    cross-validation on every pose. On the realistic arm (gear errors, compliance) 40 poses take
+    ``all`` and beat the plain DH skeleton held out; on a pure DH arm they keep ``none``."""
+    from helpers import tracker_campaign
+
+    train, test = campaign
+    small = train.subset(np.arange(40))
+    cal = Calibrator("staubli_tx2_90l", seed=0).fit(small)
+    choice = cal.joint_error_choice_
+    assert choice["chosen"] == "all" and choice["folds"] == 5 and "cross-validation" in choice["reason"]
+    assert choice["all"]["cv_rmse_mm"] < 0.5 * choice["none"]["cv_rmse_mm"]
+    assert cal.kept_["position"] == "skeleton" and cal.geometric_.joints is not None
+    plain = Calibrator("staubli_tx2_90l", method="lm").fit(small)
+    assert cal.score(test)["position_mm"]["rmse"] < 0.5 * plain.score(test)["position_mm"]["rmse"]
+
+    _, _, dh_only, _ = tracker_campaign(n=40, seed=5, noise_mm=0.02)
+    kept = Calibrator("staubli_tx2_90l", seed=0).fit(dh_only).joint_error_choice_
+    assert kept["chosen"] == "none" and kept["none"]["cv_rmse_mm"] < 0.05
+
+
+def test_tiny_campaign_does_not_cross_validate():
+    from helpers import tracker_campaign
+
+    _, _, meas, _ = tracker_campaign(n=15, seed=6, noise_mm=0.02)
+    choice = Calibrator("staubli_tx2_90l", seed=0).fit(meas).joint_error_choice_
+    assert choice["chosen"] == "none" and "only 15 poses for a K-fold choice" in choice["reason"]

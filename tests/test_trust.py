@@ -96,7 +96,8 @@ def test_small_campaigns_fall_back_to_the_lm_skeleton(campaign):
     train, test = campaign
     small = train.subset(np.arange(60))  # 9 validation poses
     hybrid = Calibrator("staubli_tx2_90l", params=FAST).fit(small)
-    lm = Calibrator("staubli_tx2_90l", method="lm").fit(small)
+    chosen = hybrid.joint_error_choice_["chosen"]  # by K-fold cross-validation: too few validation poses
+    lm = Calibrator("staubli_tx2_90l", method="lm", identification={"joint_errors": chosen}).fit(small)
     assert hybrid.kept_ == {"position": "skeleton", "orientation": "skeleton"}
     t = hybrid.validation_["tests"]["position"]
     assert t["n"] < MIN_VALIDATION_POSES and not t["kept"]

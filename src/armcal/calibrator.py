@@ -76,6 +76,7 @@ seeded subset of 200 poses by 50 L-BFGS iterations, the posterior and its K-fold
 all: ~4 s on 464 poses on the loaded machine, where all 464 and 100 iterations took ~15 s; 2.6 s
 on the demo's 500 (of 3,094) poses, in a 13.9 s hybrid fit, with a test run beside it."""
 STACK_MIN_DOF_RATIO = 100  # a skeleton-only stack compares against K-fold skeleton residuals below this many residual values per parameter
+KFOLD_FOLDS = 5  # folds of the K-fold joint-error choice on small campaigns and of the skeleton's honest residuals
 UNCERTAINTY_MIN_POSES = 20  # fewer honest poses give no uncertainty model (its K-fold calibration needs some)
 
 
@@ -375,27 +376,70 @@ class Calibrator:
         return self._auto_joint_errors(robot, meas, val, opts)
 
     def _auto_joint_errors(self, robot, train, val, opts) -> tuple[GeometricModel, IdentificationResult]:
-        """The LM skeleton with the joint-error model that the validation split supports.
-
-        A joint-error model is taken only if it is well conditioned (condition number below
-        AUTO_MAX_CONDITION: harmonics fitted on a small arc of a joint extrapolate badly) and
-        lowers the validation position RMSE by at least AUTO_MIN_GAIN, significantly (the test
-        that keeps a network branch: :func:`_significant`); else the plain DH model.
-        """
-        fits, errors = {}, {}
-        for kind in ("none", "all", "gravity"):
-            if kind == "gravity" and fits.get("all", (None, None, 0))[2] <= AUTO_MAX_CONDITION:
-                break
+        """The LM skeleton with the joint-error model that the validation split supports (the
+        rules of :meth:`_choose_joint_errors`, on the validation poses' errors)."""
+        fits = {}
+        for kind in self._joint_error_candidates(fits):
             res = identify(train, robot, "lm", {**opts, "joint_errors": kind})
-            rmse = _position_rmse(res.model, val)
-            fits[kind] = (res, rmse, res.condition_number)
-            errors[kind] = position_errors(val.position, res.model.pose(val.q, val.session, val.target)[0])
+            fits[kind] = (res, position_errors(val.position, res.model.pose(val.q, val.session, val.target)[0]))
+        best = self._choose_joint_errors(fits, "validation_rmse_mm")
+        return fits[best][0].model, fits[best][0]
+
+    @staticmethod
+    def _joint_error_candidates(fits: dict):
+        """The joint-error kinds tried, in order: none, all (harmonics + gravity), and gravity alone
+        only when ``all`` (once in ``fits``) is too ill-conditioned to be chosen."""
+        yield "none"
+        yield "all"
+        if fits["all"][0].condition_number > AUTO_MAX_CONDITION:
+            yield "gravity"
+
+    def _choose_joint_errors(self, fits: dict, label: str, extra: dict | None = None) -> str:
+        """The kind among ``fits`` (kind → (identification, honest per-pose position errors mm)) to
+        take, recorded in ``joint_error_choice_``. A joint-error model is taken only if it is well
+        conditioned (condition number below AUTO_MAX_CONDITION: harmonics fitted on a small arc of
+        a joint extrapolate badly) and lowers the honest position RMSE by at least AUTO_MIN_GAIN,
+        significantly (the test that keeps a network branch: :func:`_significant`); else none.
+        Errors of None: a kind not scored (too ill-conditioned to be worth it, or not identifiable
+        on a fold)."""
+        rmse = {k: None if e is None else float(np.sqrt(np.mean(e**2))) for k, (_, e) in fits.items()}
         best = "none"
         for kind in ("all", "gravity"):
-            if kind in fits and fits[kind][2] <= AUTO_MAX_CONDITION and fits[kind][1] < (1.0 - AUTO_MIN_GAIN) * fits[best][1] and _significant(errors[best], errors[kind]):
+            if kind in fits and rmse[kind] is not None and fits[kind][0].condition_number <= AUTO_MAX_CONDITION and rmse[kind] < (1.0 - AUTO_MIN_GAIN) * rmse[best] and _significant(fits[best][1], fits[kind][1]):
                 best = kind
-        self.joint_error_choice_ = {k: {"validation_rmse_mm": v[1], "condition_number": v[2]} for k, v in fits.items()} | {"chosen": best}
-        return fits[best][0].model, fits[best][0]
+        self.joint_error_choice_ = {k: {label: rmse[k], "condition_number": fits[k][0].condition_number} for k in fits} | (extra or {}) | {"chosen": best}
+        return best
+
+    def _kfold_joint_errors(self, robot: Robot, data: Measurements, n_val: int) -> IdentificationResult | None:
+        """A campaign too small for a validation split (``n_val`` poses) chooses its joint-error
+        model by K-fold cross-validation instead: every pose's error from the skeleton identified
+        on the other folds, each kind on the same folds (paired), then the rules of
+        :meth:`_choose_joint_errors`. Returns the chosen kind's identification on every pose (None
+        when the campaign is too small to cross-validate: then none is chosen).
+
+        On the virtual TX2-90L, 25 random poses fit gear errors and compliance (``all``) to
+        0.04-0.06 mm where the plain DH model is at 0.17-0.24 mm; on small real UR10 campaigns
+        ``all`` is ill-conditioned and gravity alone gains nothing, so none stays."""
+        opts = self._ident_options()[0]
+        why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})"
+        if data.n < MIN_VALIDATION_POSES:
+            self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; only {data.n} poses for a K-fold choice (needs {MIN_VALIDATION_POSES})"}
+            return None
+        fits = {}
+        for kind in self._joint_error_candidates(fits):
+            try:
+                res = identify(data, robot, "lm", {**opts, "joint_errors": kind})
+            except ArmcalError:
+                if kind == "none":
+                    raise
+                break
+            held = self._kfold_residuals(data, kind) if kind == "none" or res.condition_number <= AUTO_MAX_CONDITION else None
+            fits[kind] = (res, None if held is None else np.linalg.norm(held[0], axis=-1))
+        if fits["none"][1] is None:
+            self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; a fold of {data.n} poses is too small to identify the skeleton"}
+            return fits["none"][0]
+        best = self._choose_joint_errors(fits, "cv_rmse_mm", {"folds": KFOLD_FOLDS, "reason": f"{why}: chosen by {KFOLD_FOLDS}-fold cross-validation on all {data.n} poses"})
+        return fits[best][0]
 
     def _skeleton_base(self, q, target) -> tuple[np.ndarray, np.ndarray]:
         n = len(q)
@@ -421,6 +465,7 @@ class Calibrator:
         self.networks_ = None
         self.region_ = None
         self.joint_error_choice_ = None
+        self._kfold_cache = {}
         self.history_ = None
         self.kept_ = {}
         self.validation_ = None
@@ -524,31 +569,47 @@ class Calibrator:
         self.uncertainty_info_ = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": self.stack_.n_scale_, "weight": self.stack_.weight_, "applied": self.stack_.applied_, "mean_applied": any(self.stack_.applied_.values())}
         self.uncertainty_info_ |= self._outside_entry(data.q, part)
 
-    def _kfold_skeleton_residuals(self, part: Measurements, folds: int = 5):
-        """The skeleton's honest base-frame residuals ``(dP, dpsi or None)`` on ``part``: each pose
-        from the skeleton identified (same options and joint-error model) on the other folds —
-        when its in-sample residuals would flatter it, i.e. when it has more than one parameter
-        per STACK_MIN_DOF_RATIO residual values; else None (its own residuals are fair)."""
+    def _kfold_skeleton_residuals(self, part: Measurements):
+        """The skeleton's honest residuals ``(dP, dpsi or None)`` on ``part`` (:meth:`_kfold_residuals`
+        with its joint-error model) when its in-sample residuals would flatter it, i.e. when it
+        has more than one parameter per STACK_MIN_DOF_RATIO residual values; else None (its own
+        residuals are fair)."""
         ident = self.identification_
         if ident is None or part.n * (6 if self.orientation_ else 3) >= STACK_MIN_DOF_RATIO * max(int(ident.n_identified), 1):
             return None
         opts, joint_errors = self._ident_options()
         chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
-        fold = np.random.default_rng(self.seed).permutation(part.n) % folds
+        return self._kfold_residuals(part, chosen)
+
+    def _kfold_residuals(self, part: Measurements, kind: str):
+        """Honest tracker-frame residuals ``(dP mm, dpsi rad or None)`` of the LM skeleton with
+        joint errors ``kind`` on ``part``: each pose from the skeleton identified (same options) on
+        the other KFOLD_FOLDS − 1 folds (folds seeded by the fit's seed, so every kind and the
+        stack see the same ones). None when a fold is too small to identify it. Kept per kind and
+        campaign, so that the joint-error choice and the stack share them."""
+        cache = self.__dict__.setdefault("_kfold_cache", {})
+        hit = cache.get(kind)
+        if hit is not None and hit[0].shape == part.q.shape and np.array_equal(hit[0], part.q) and np.array_equal(hit[1], part.position):
+            return hit[2]
+        opts = self._ident_options()[0]
+        fold = np.random.default_rng(self.seed).permutation(part.n) % KFOLD_FOLDS
         dP = np.zeros((part.n, 3))
         dpsi = np.zeros((part.n, 3)) if self.orientation_ else None
-        for f in range(folds):
+        out_value = (dP, dpsi)
+        for f in range(KFOLD_FOLDS):
             out, keep = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
             try:
-                res = identify(part.subset(keep), self.robot_, "lm", {**opts, "joint_errors": chosen})
+                res = identify(part.subset(keep), self.robot_, "lm", {**opts, "joint_errors": kind})
             except ArmcalError:
-                return None  # a fold too small to identify the skeleton: fall back to its own residuals
+                out_value = None  # a fold too small to identify the skeleton
+                break
             held = part.subset(out)
             P, R = res.model.pose(held.q, held.session, held.target)
             dP[out] = held.position - P
             if dpsi is not None and held.rotation is not None:
                 dpsi[out] = rotation_error(torch.as_tensor(held.rotation), torch.as_tensor(R)).numpy()
-        return dP, dpsi
+        cache[kind] = (part.q.copy(), part.position.copy(), out_value)
+        return out_value
 
     def _fit_uncertainty(self, data: Measurements) -> None:
         """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's
@@ -618,9 +679,8 @@ class Calibrator:
     def _skeleton_only(self, robot: Robot, data: Measurements, n_val: int) -> None:
         """Too few validation poses for any branch (or joint-error model) to be kept: no networks,
         the LM skeleton on every pose, with no joint errors unless they were asked for."""
-        if self._ident_options()[1] in (None, "auto"):
-            self.joint_error_choice_ = {"chosen": "none", "reason": f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})"}
-        self._refit_skeleton(robot, data)
+        res = self._kfold_joint_errors(robot, data, n_val) if self._ident_options()[1] in (None, "auto") else None
+        self._refit_skeleton(robot, data, res)
         self.train_config_ = self._train_config()
         self.kept_ = {"position": "skeleton", "orientation": "skeleton" if data.has_orientation else None}
         why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES}): networks not trained"
@@ -670,12 +730,14 @@ class Calibrator:
             if all(v in ("skeleton", None) for v in self.kept_.values()) and self.prior == "lm":
                 self._refit_skeleton(robot, data)
 
-    def _refit_skeleton(self, robot: Robot, data: Measurements) -> None:
+    def _refit_skeleton(self, robot: Robot, data: Measurements, res: IdentificationResult | None = None) -> None:
         """No branch kept: the model is its skeleton, so identify it on every pose (training and
-        validation), with the joint-error model chosen on the split, as ``method="lm"`` would."""
-        opts, joint_errors = self._ident_options()
-        chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
-        res = identify(data, robot, "lm", {**opts, "joint_errors": chosen})
+        validation), with the joint-error model chosen on the split, as ``method="lm"`` would
+        (``res``: that identification, when the choice already made it)."""
+        if res is None:
+            opts, joint_errors = self._ident_options()
+            chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
+            res = identify(data, robot, "lm", {**opts, "joint_errors": chosen})
         self.geometric_, self.identification_ = res.model, res
         self.rejected_rows_ = list(res.outliers)
         self._honest_rows = None  # identified on every pose: its few parameters leave the residuals nearly honest

@@ -107,7 +107,7 @@ def _identification_text(cal) -> str:
     lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith(("outliers", "kinematics held"))]
     choice = cal.joint_error_choice_
     if choice:
-        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto' on the validation split)")
+        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto' {'by ' + str(choice['folds']) + '-fold cross-validation' if 'folds' in choice else 'on the validation split'})")
     lines.append(f"{'parameter':<28} {'value':>14} {'std':>11}  unit")
     for p in res.parameters:
         if p.status == "identified":
@@ -269,7 +269,7 @@ def register(sub) -> None:
         choices=("auto", "none", "harmonics", "gravity", "all"),
         default=None,
         help="non-geometric joint errors identified with the DH parameters (gear harmonics, gravity compliance); "
-        "default: none for --method lm, auto (chosen on the validation split) for the skeleton of hybrid/coupled",
+        "default: none for --method lm, auto (chosen on the validation split; below 20 validation poses by 5-fold cross-validation on every pose) for the skeleton of hybrid/coupled",
     )
     p.add_argument(
         "--accept-poor-fit",
