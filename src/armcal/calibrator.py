@@ -677,8 +677,9 @@ class Calibrator:
         check_enough_poses(data, _generic_unknowns(robot, kind, data.has_orientation, je, (tuple(data.sessions), tuple(data.targets))), f"the '{self.method}' calibration")
 
     def _skeleton_only(self, robot: Robot, data: Measurements, n_val: int) -> None:
-        """Too few validation poses for any branch (or joint-error model) to be kept: no networks,
-        the LM skeleton on every pose, with no joint errors unless they were asked for."""
+        """Too few validation poses for any network branch to be kept: no networks, the LM
+        skeleton on every pose, with the joint errors asked for, or else those that K-fold
+        cross-validation on every pose supports (:meth:`_kfold_joint_errors`)."""
         res = self._kfold_joint_errors(robot, data, n_val) if self._ident_options()[1] in (None, "auto") else None
         self._refit_skeleton(robot, data, res)
         self.train_config_ = self._train_config()
