@@ -207,3 +207,18 @@ def test_tiny_campaign_does_not_cross_validate():
     _, _, meas, _ = tracker_campaign(n=15, seed=6, noise_mm=0.02)
     choice = Calibrator("staubli_tx2_90l", seed=0).fit(meas).joint_error_choice_
     assert choice["chosen"] == "none" and "only 15 poses for a K-fold choice" in choice["reason"]
+
+
+def test_a_one_session_model_refuses_data_that_mix_its_session_with_another():
+    """Data with the model's session beside an unknown one: the unknown placement is refused (it
+    used to be scored in the known session's frame, metres off); one unknown label alone is a
+    relabelled campaign and is served."""
+    from dataclasses import replace
+
+    meas, _ = simulate("staubli_tx2_90l", "realistic", 200, seed=2, n_sessions=2)
+    one = meas.subset(np.flatnonzero(meas.session == "s1"))
+    cal = Calibrator("staubli_tx2_90l", method="lm").fit(one.subset(np.arange(60)))
+    with pytest.raises(ArmcalError, match="session s2 not in the model .it has s1.; use --refit-base"):
+        cal.score(meas)
+    renamed = replace(one, session=np.full(one.n, "campaign-2", dtype=object))
+    assert cal.score(renamed)["position_mm"]["rmse"] == pytest.approx(cal.score(one)["position_mm"]["rmse"], rel=1e-12)

@@ -21,7 +21,10 @@ __all__ = ["GeometricModel"]
 
 
 def _resolve(labels, known: dict, kind: str, n: int) -> np.ndarray:
-    """Map row labels to known frame names; one known frame serves any label."""
+    """Map row labels to known frame names. A model with one frame serves data with one label of
+    any name (a campaign relabelled); data with several labels must name known frames only: an
+    unknown label beside others is another tracker placement (or target) that the one frame does
+    not describe, and mapping it there would give errors of metres."""
     names = list(known)
     if labels is None:
         return np.full(n, names[0], dtype=object)
@@ -30,7 +33,7 @@ def _resolve(labels, known: dict, kind: str, n: int) -> np.ndarray:
     labels = np.asarray(labels).astype(str).astype(object)
     missing = sorted(set(labels.tolist()) - set(names))
     if missing:
-        if len(names) == 1:
+        if len(names) == 1 and len(set(labels.tolist())) == 1:
             return np.full(n, names[0], dtype=object)
         raise ArmcalError(
             f"{kind} {', '.join(missing)} not in the model (it has {', '.join(names)}); "
