@@ -60,8 +60,14 @@ Measured (2026-12, this machine, 2 shared cores; 5 seeds; RMSE mm mean ± std)::
        25  0.0775 ± 0.0063                       0.1027 ± 0.0059
       150  0.0706 ± 0.0037                       0.0714 ± 0.0037
     I: 25 planned / 150 random = 1.085 (target ≤ 1.05, missed); / 25 random = 0.754 (met)
-    default method at 25 poses on those plans: 0.1806 ± 0.0286 vs random 0.2048 ± 0.0318 (with 25
-    poses it has too few validation poses and falls back to the LM skeleton without joint errors)
+    default method at 25 poses on those plans: 0.1806 ± 0.0286 vs random 0.2048 ± 0.0318 (before
+    5275d1d: with 25 poses it had too few validation poses and fell back to the LM skeleton
+    without joint errors). Since then it chooses the joint errors by 5-fold cross-validation on
+    every pose (all, on every seed here; 2026-12-16, ``--default-sizes 25,60``):
+       25  0.0371 ± 0.0040 (I)                   0.0450 ± 0.0049 (random)
+       60  0.0318 ± 0.0037 (I)                   0.0326 ± 0.0036 (random)
+    25 planned poses with the default method: half the error of LM + harmonics on 150 random
+    poses (0.0714), and 0.824 × the default method on 25 random ones.
 
 The first target (25 planned within 5 % of 150 random) is missed in every variant: 150 random poses
 also average the model error that no 25-pose design can, where the fitted model lacks terms.
@@ -111,6 +117,28 @@ Without any noise, 25 planned poses are still 1.067 × the 150 random ones: the 
 model has no terms for (the compliance; LM + harmonics fits gear errors only) costs more than the
 5 % budget by itself, before the noise variance that the design criteria weigh. No choice of
 the 25 poses that only reduces variance can close it; fitting the missing terms does.
+
+With the terms the arm has (LM + harmonics + gravity, ``--lm-joint-errors all --plan-joint-errors
+all``; 2026-12-16, 5 seeds) the gap is variance, and it is larger::
+
+                      I-optimal          random
+       25             0.0371 ± 0.0040    0.0450 ± 0.0049
+       60             0.0318 ± 0.0037    0.0326 ± 0.0036
+      150             0.0298 ± 0.0034    0.0298 ± 0.0036
+    25 I / 150 random = 1.245; 25 I / 25 random = 0.823
+
+Here the test MSE follows the design criterion: MSE = s + c · trace(M⁻¹W) with s = (0.0284 mm)²
+(the test poses' own noise) and c = 2.35e-4 mm² fits all six cells within 3 % (trace(M⁻¹W) as the
+planner prints it: 2.42 / 4.80 / 0.769 / 0.972 / 0.292 / 0.339). The 5 % target needs trace ≤ 0.73
+at 25 poses. No 25 poses can reach that: trace(M⁻¹W) is convex in the design measure ξ, so every
+design of the pool has n · trace ≥ 2φ(ξ) − max_x d(x, ξ) (the equivalence-theorem bound, d the
+prediction-variance derivative toward candidate x), which the 150-pose plan puts at 38.7: every
+25-pose set has trace ≥ 1.55, test RMSE ≥ 0.0342 mm, 1.15 × the 150 random poses. With 60 free
+parameters and 150 residuals, 25 poses cannot average the noise as 150 do. For LM + harmonics
+(54 parameters) the same bound is trace ≥ 1.40 at 25 poses; there it does not exclude the target
+by itself (a design with the least bias and that variance would sit at ≈ 1.02 ×), but it leaves
+a bias excess over 150 random poses of at most (0.017 mm)², against (0.024 mm)² for the I-optimal
+25 (noise-free table above).
 
 The spread over plan seeds (0.0775–0.0797 for the reference) is as large as any variant's effect:
 none is better than the reference beyond that noise, and the best single cells (0.0758) are still

@@ -137,3 +137,19 @@ def test_calibrate_prints_parameters_with_stds_and_groups_joint_terms(tmp_path, 
     assert "joint-error terms (not identifiable from these data)" in out and not any(line.startswith("held fixed: δq") for line in out.splitlines())
     doc = json.loads(run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--json", "--out", tmp_path / "m2"))
     assert doc["parameters"] and all(p["std"] is None or p["std"] >= 0 for p in doc["parameters"])
+
+
+def test_lm_chooses_its_joint_errors_by_kfold_on_request(tmp_path, capsys, campaign):
+    """``--method lm --joint-errors auto``: no validation split, so the choice is made by 5-fold
+    cross-validation on every pose, said in the report and stored; a method without an LM
+    skeleton refuses ``auto`` in one line."""
+    train, _ = campaign
+    write_measurements(train.subset(np.arange(50)), tmp_path / "train.csv")
+    out = run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--joint-errors", "auto", "--out", tmp_path / "m")
+    assert "joint-error model: all (chosen by 'auto' by 5-fold cross-validation)" in out
+    cal = load(tmp_path / "m")
+    assert cal.geometric_.joints is not None and cal.identification_.n_identified > 40
+    rc = main(["calibrate", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--method", "frames", "--joint-errors", "auto", "--out", str(tmp_path / "f")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc != 0 and len(err) == 1 and "use it with --method lm, gp or hybrid (not frames)" in err[0]
+    assert not (tmp_path / "f").exists()

@@ -361,7 +361,10 @@ class Calibrator:
         opts, joint_errors = self._ident_options()
         if self.method in GEOMETRIC_METHODS or self.method == "gp":
             if joint_errors == "auto":
-                raise ArmcalError("joint_errors 'auto' chooses on a validation split: use it with --method hybrid, or give none, harmonics, gravity or all")
+                if self.method not in ("lm", "gp"):
+                    raise ArmcalError(f"joint_errors 'auto' chooses the joint errors of the LM skeleton: use it with --method lm, gp or hybrid (not {self.method}), or give none, harmonics, gravity or all")
+                res = self._kfold_joint_errors(robot, meas, None)  # no validation split here: K-fold on every pose
+                return res.model, res
             kind = "lm" if self.method == "gp" else self.method
             res = identify(meas, robot, kind, opts if joint_errors is None else {**opts, "joint_errors": joint_errors})
             return res.model, res
@@ -410,21 +413,22 @@ class Calibrator:
         self.joint_error_choice_ = {k: {label: rmse[k], "condition_number": fits[k][0].condition_number} for k in fits} | (extra or {}) | {"chosen": best}
         return best
 
-    def _kfold_joint_errors(self, robot: Robot, data: Measurements, n_val: int) -> IdentificationResult | None:
-        """A campaign too small for a validation split (``n_val`` poses) chooses its joint-error
-        model by K-fold cross-validation instead: every pose's error from the skeleton identified
-        on the other folds, each kind on the same folds (paired), then the rules of
-        :meth:`_choose_joint_errors`. Returns the chosen kind's identification on every pose (None
-        when the campaign is too small to cross-validate: then none is chosen).
+    def _kfold_joint_errors(self, robot: Robot, data: Measurements, n_val: int | None) -> IdentificationResult:
+        """The joint-error model chosen by K-fold cross-validation on every pose, for a campaign
+        too small for a validation split (``n_val`` poses) or a method without one (``n_val``
+        None: ``lm`` and ``gp`` with ``joint_errors="auto"``): every pose's error from the
+        skeleton identified on the other folds, each kind on the same folds (paired), then the
+        rules of :meth:`_choose_joint_errors`. Returns the chosen kind's identification on every
+        pose (none, when the campaign is too small to cross-validate).
 
         On the virtual TX2-90L, 25 random poses fit gear errors and compliance (``all``) to
         0.04-0.06 mm where the plain DH model is at 0.17-0.24 mm; on small real UR10 campaigns
         ``all`` is ill-conditioned and gravity alone gains nothing, so none stays."""
         opts = self._ident_options()[0]
-        why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})"
+        why = f"only {n_val} validation poses (needs {MIN_VALIDATION_POSES})" if n_val is not None else f"method {self.method}"
         if data.n < MIN_VALIDATION_POSES:
             self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; only {data.n} poses for a K-fold choice (needs {MIN_VALIDATION_POSES})"}
-            return None
+            return identify(data, robot, "lm", {**opts, "joint_errors": "none"})
         fits = {}
         for kind in self._joint_error_candidates(fits):
             try:

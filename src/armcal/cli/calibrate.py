@@ -269,7 +269,7 @@ def register(sub) -> None:
         choices=("auto", "none", "harmonics", "gravity", "all"),
         default=None,
         help="non-geometric joint errors identified with the DH parameters (gear harmonics, gravity compliance); "
-        "default: none for --method lm, auto (chosen on the validation split; below 20 validation poses by 5-fold cross-validation on every pose) for the skeleton of hybrid/coupled",
+        "default: none for --method lm, auto (chosen on the validation split; below 20 validation poses by 5-fold cross-validation on every pose) for the skeleton of hybrid/coupled; auto with --method lm or gp chooses by 5-fold cross-validation on every pose",
     )
     p.add_argument(
         "--accept-poor-fit",
