@@ -18,6 +18,12 @@ Measured (2026-12-16, shared 2-core CPU; mean of seeds 0 1 2, held-out 832 poses
       200      0.5137          0.5137  yes   (30: both branches dropped, p 0.13–0.64)
       400      0.5129          0.5129  yes   (60: both branches dropped)
 
+Rerun 2026-12-16 after 5275d1d (below 20 validation poses the joint-error model is chosen by
+5-fold cross-validation on every pose, not left at none): 50 and 100 poses give the same figures,
+0.5588 / 0.5588 and 0.5235 / 0.5235 mm. The cross-validation keeps none on every seed: harmonics
++ gravity are ill-conditioned on these poses (condition number 1e4, above the 1e3 rule) and
+gravity alone is no better out of fold (e.g. 50 poses, seed 0: 0.4486 none, 0.4684 gravity).
+
 Before (networks kept when their validation RMSE was lower): 50 poses gave hybrid 0.500 vs LM
 0.476 mm on 555 held-out poses. With the p < 0.05 level, 400 poses / seed 2 kept a position
 branch at p = 0.045 that lost 2 µm held out (0.5145 vs 0.5124): hence KEEP_P_VALUE = 0.01.
