@@ -66,6 +66,9 @@ Measured (2026-12, this machine, 2 shared cores; 5 seeds; RMSE mm mean ± std)::
     every pose (all, on every seed here; 2026-12-16, ``--default-sizes 25,60``):
        25  0.0371 ± 0.0040 (I)                   0.0450 ± 0.0049 (random)
        60  0.0318 ± 0.0037 (I)                   0.0326 ± 0.0036 (random)
+      150  0.0298 ± 0.0034 (I, plan for all)     0.0298 ± 0.0036 (random)
+    (the same figures as LM + harmonics + gravity: the networks add nothing here). 25 planned /
+    150 random = 1.245 for the default method too: the variance bound below.
     25 planned poses with the default method: half the error of LM + harmonics on 150 random
     poses (0.0714), and 0.824 × the default method on 25 random ones.
 
