@@ -146,10 +146,23 @@ def test_lm_chooses_its_joint_errors_by_kfold_on_request(tmp_path, capsys, campa
     train, _ = campaign
     write_measurements(train.subset(np.arange(50)), tmp_path / "train.csv")
     out = run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--joint-errors", "auto", "--out", tmp_path / "m")
-    assert "joint-error model: all (chosen by 'auto' by 5-fold cross-validation)" in out
+    assert "joint-error model: all (chosen by 'auto': 5-fold cross-validation on every pose)" in out
     cal = load(tmp_path / "m")
     assert cal.geometric_.joints is not None and cal.identification_.n_identified > 40
     rc = main(["calibrate", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--method", "frames", "--joint-errors", "auto", "--out", str(tmp_path / "f")])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and len(err) == 1 and "use it with --method lm, gp or hybrid (not frames)" in err[0]
     assert not (tmp_path / "f").exists()
+
+
+def test_calibrate_reports_a_campaign_too_small_for_networks(tmp_path, capsys, campaign):
+    """The default ``calibrate`` on 40 poses (6 validation poses): no networks, the joint errors
+    chosen by K-fold cross-validation, and a report that says so (it used to raise KeyError
+    after writing the model)."""
+    train, test = campaign
+    write_measurements(train.subset(np.arange(40)), tmp_path / "train.csv")
+    write_measurements(test, tmp_path / "test.csv")
+    out = run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--test", tmp_path / "test.csv", "--out", tmp_path / "m")
+    assert "joint-error model: all (chosen by 'auto': 5-fold cross-validation on every pose)" in out
+    assert "networks not trained" in out and "held-out after (hybrid)" in out
+    assert load(tmp_path / "m").kept_["position"] == "skeleton"

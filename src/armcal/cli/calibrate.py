@@ -48,9 +48,10 @@ def cmd_calibrate(args) -> int:
         print(_identification_text(cal))
     if cal.validation_:
         v = cal.validation_
-        print(fmt_report(v["skeleton"], "skeleton"))
-        print(fmt_report(v["networks"], "networks"))
-        print("kept on validation: " + ", ".join(_kept_text(cal, b) for b in ("position", "orientation")))
+        for key in ("skeleton", "networks"):  # absent when the campaign was too small to train networks
+            if v.get(key):
+                print(fmt_report(v[key], key))
+        print("kept on validation: " + ", ".join(_kept_text(cal, b) for b in ("position", "orientation") if cal.kept_.get(b)))
     print(fmt_report(cal.score(meas, coverage=False), "fit data (in-sample)"))
     if heldout is not None:
         print(fmt_report(heldout["before"], "held-out before (frames only)"))
@@ -97,7 +98,11 @@ def _coverage_text(rep: dict) -> str:
 def _kept_text(cal, branch: str) -> str:
     t = ((cal.validation_ or {}).get("tests") or {}).get(branch)
     kept = cal.kept_.get(branch)
-    return f"{branch} {kept}" + (f" (Wilcoxon one-sided p = {t['p_value']:.3g}, n = {t['n']}: {t['reason']})" if t else "")
+    if not t:
+        return f"{branch} {kept}"
+    if t.get("p_value") is None:  # no test was run (too few validation poses to train networks)
+        return f"{branch} {kept} ({t['reason']})"
+    return f"{branch} {kept} (Wilcoxon one-sided p = {t['p_value']:.3g}, n = {t['n']}: {t['reason']})"
 
 
 def _identification_text(cal) -> str:
@@ -107,7 +112,8 @@ def _identification_text(cal) -> str:
     lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith(("outliers", "kinematics held"))]
     choice = cal.joint_error_choice_
     if choice:
-        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto' {'by ' + str(choice['folds']) + '-fold cross-validation' if 'folds' in choice else 'on the validation split'})")
+        how = f"{choice['folds']}-fold cross-validation on every pose" if "folds" in choice else choice.get("reason") or "the validation split"
+        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto': {how})")
     lines.append(f"{'parameter':<28} {'value':>14} {'std':>11}  unit")
     for p in res.parameters:
         if p.status == "identified":
