@@ -124,8 +124,8 @@ def test_refit_base_for_a_new_tracker_placement(campaign):
     meas, truth = simulate("staubli_tx2_90l", "realistic", 400, seed=4, n_sessions=2)
     first, second = meas.subset(meas.session == "s1"), meas.subset(meas.session == "s2")
     cal = Calibrator("staubli_tx2_90l", method="lm").fit(first)
-    with pytest.raises(ArmcalError):
-        Calibrator("staubli_tx2_90l", method="lm", identification={"joint_errors": "auto"}).fit(first)
+    with pytest.raises(ArmcalError, match="not frames"):  # no LM skeleton to choose joint errors for
+        Calibrator("staubli_tx2_90l", method="frames", identification={"joint_errors": "auto"}).fit(first)
     raw = cal.score(second)
     moved = cal.refit_base(second).score(second)
     assert moved["position_mm"]["rmse"] < 0.3 < raw["position_mm"]["rmse"]

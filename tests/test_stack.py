@@ -199,3 +199,31 @@ def test_gp_mean_in_place_and_differentiable_paths_agree(stacked, split):
         slow = part(x.clone().requires_grad_(True))
         assert slow.requires_grad
         np.testing.assert_allclose(fast.numpy(), slow.detach().numpy(), rtol=1e-10, atol=1e-13)
+
+
+def test_skeleton_only_stack_is_judged_by_the_chain_held_out():
+    """A skeleton with many parameters for its poses fits its own poses closely: its in-sample
+    residuals are small, its K-fold (honest) ones are not. With nothing in them that q explains,
+    the GP's correction is not applied, and the radii of new poses cover errors like the honest
+    ones (judged on the in-sample residuals it was applied and its radii scaled to them). With a
+    smooth error in every fold's residuals, the chain (fold skeleton, then a GP on its residuals
+    of the other folds) shows the GP's gain, and the correction is applied."""
+    rng = np.random.default_rng(3)
+    n, k = 60, 5
+    q = rng.uniform(-2.5, 2.5, size=(n, 6))
+    fold = rng.permutation(n) % k
+    in_sample = rng.normal(0.0, 0.005, size=(n, 3))
+    noise = rng.normal(0.0, 0.03, size=(k, n, 3))  # fold skeleton k's residuals, unrelated to q
+    st = ResidualStack(seed=0, gp=FAST).fit(q, None, (in_sample, None), skeleton_folds=(fold, noise, None))
+    honest = noise[fold, np.arange(n)]
+    assert st.applied_ == {"position": False}
+    assert st.honest_["position"] == pytest.approx(np.linalg.norm(honest, axis=1).mean(), rel=1e-12)
+    q_new = rng.uniform(-2.5, 2.5, size=(400, 6))  # new poses meet errors like the honest ones
+    r_pos, _ = st.radius95(q_new)
+    assert np.mean(np.linalg.norm(rng.normal(0.0, 0.03, size=(400, 3)), axis=1) <= r_pos) >= 0.9
+
+    smooth = 0.2 * np.stack([np.sin(q[:, 0]), np.cos(q[:, 1]), np.sin(q[:, 0] + q[:, 1])], axis=1)
+    folds = smooth + 0.1 * noise
+    st = ResidualStack(seed=0, gp=FAST).fit(q, None, (smooth + in_sample, None), skeleton_folds=(fold, folds, None))
+    assert st.applied_ == {"position": True}
+    assert st.honest_["position"] < 0.5 * np.linalg.norm(folds[fold, np.arange(n)], axis=1).mean()

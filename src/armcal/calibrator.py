@@ -438,7 +438,7 @@ class Calibrator:
                     raise
                 break
             held = self._kfold_residuals(data, kind) if kind == "none" or res.condition_number <= AUTO_MAX_CONDITION else None
-            fits[kind] = (res, None if held is None else np.linalg.norm(held[0], axis=-1))
+            fits[kind] = (res, None if held is None else held["honest"])
         if fits["none"][1] is None:
             self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; a fold of {data.n} poses is too small to identify the skeleton"}
             return fits["none"][0]
@@ -566,7 +566,8 @@ class Calibrator:
             return
         skel_honest = None if networks else self._kfold_skeleton_residuals(part)
         with limit_threads(self.num_threads, blas=True):
-            self.stack_ = ResidualStack(seed=self.seed, gp=self.gp).fit(part.q, model, skel, honest, skeleton_honest=skel_honest)
+            folds = None if skel_honest is None else (skel_honest["fold"], skel_honest["dP"], skel_honest["dpsi"])
+            self.stack_ = ResidualStack(seed=self.seed, gp=self.gp).fit(part.q, model, skel, honest, skeleton_folds=folds)
         self._forward_cache = None
         self.uncertainty_ = self.stack_
         where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
@@ -574,10 +575,10 @@ class Calibrator:
         self.uncertainty_info_ |= self._outside_entry(data.q, part)
 
     def _kfold_skeleton_residuals(self, part: Measurements):
-        """The skeleton's honest residuals ``(dP, dpsi or None)`` on ``part`` (:meth:`_kfold_residuals`
-        with its joint-error model) when its in-sample residuals would flatter it, i.e. when it
-        has more than one parameter per STACK_MIN_DOF_RATIO residual values; else None (its own
-        residuals are fair)."""
+        """The K-fold skeletons' base-frame residuals on ``part`` (:meth:`_kfold_residuals`, with
+        the skeleton's joint-error model) when its in-sample residuals would flatter it, i.e. when
+        it has more than one parameter per STACK_MIN_DOF_RATIO residual values; else None (its
+        own residuals are fair)."""
         ident = self.identification_
         if ident is None or part.n * (6 if self.orientation_ else 3) >= STACK_MIN_DOF_RATIO * max(int(ident.n_identified), 1):
             return None
@@ -585,35 +586,37 @@ class Calibrator:
         chosen = (self.joint_error_choice_ or {}).get("chosen") or (joint_errors if joint_errors not in (None, "auto") else "none")
         return self._kfold_residuals(part, chosen)
 
-    def _kfold_residuals(self, part: Measurements, kind: str):
-        """Honest tracker-frame residuals ``(dP mm, dpsi rad or None)`` of the LM skeleton with
-        joint errors ``kind`` on ``part``: each pose from the skeleton identified (same options) on
-        the other KFOLD_FOLDS − 1 folds (folds seeded by the fit's seed, so every kind and the
-        stack see the same ones). None when a fold is too small to identify it. Kept per kind and
-        campaign, so that the joint-error choice and the stack share them."""
+    def _kfold_residuals(self, part: Measurements, kind: str) -> dict | None:
+        """The LM skeleton with joint errors ``kind`` (same options) identified KFOLD_FOLDS times
+        on ``part``, each time without one fold (folds seeded by the fit's seed, so every kind and
+        the stack see the same ones): ``{"fold": (N,), "dP": (K, N, 3) mm, "dpsi": (K, N, 3) rad or
+        None}``, skeleton k's base-frame residuals at every row, and ``"honest"``: (N,) norms of
+        each row's own fold's position residual (the skeleton not identified on it). None when a
+        fold is too small to identify the skeleton. Kept per kind and campaign, so that the
+        joint-error choice and the stack share them."""
         cache = self.__dict__.setdefault("_kfold_cache", {})
         hit = cache.get(kind)
         if hit is not None and hit[0].shape == part.q.shape and np.array_equal(hit[0], part.q) and np.array_equal(hit[1], part.position):
             return hit[2]
         opts = self._ident_options()[0]
         fold = np.random.default_rng(self.seed).permutation(part.n) % KFOLD_FOLDS
-        dP = np.zeros((part.n, 3))
-        dpsi = np.zeros((part.n, 3)) if self.orientation_ else None
-        out_value = (dP, dpsi)
-        for f in range(KFOLD_FOLDS):
-            out, keep = np.flatnonzero(fold == f), np.flatnonzero(fold != f)
-            try:
-                res = identify(part.subset(keep), self.robot_, "lm", {**opts, "joint_errors": kind})
-            except ArmcalError:
-                out_value = None  # a fold too small to identify the skeleton
-                break
-            held = part.subset(out)
-            P, R = res.model.pose(held.q, held.session, held.target)
-            dP[out] = held.position - P
-            if dpsi is not None and held.rotation is not None:
-                dpsi[out] = rotation_error(torch.as_tensor(held.rotation), torch.as_tensor(R)).numpy()
-        cache[kind] = (part.q.copy(), part.position.copy(), out_value)
-        return out_value
+        dP = np.zeros((KFOLD_FOLDS, part.n, 3))
+        dpsi = np.zeros((KFOLD_FOLDS, part.n, 3)) if self.orientation_ and part.has_orientation else None
+        out = {"fold": fold, "dP": dP, "dpsi": dpsi}
+        try:
+            for f in range(KFOLD_FOLDS):
+                model = identify(part.subset(np.flatnonzero(fold != f)), self.robot_, "lm", {**opts, "joint_errors": kind}).model
+                P_mb, R_mb = model.to_base(part.position, part.rotation, part.session)
+                T = model.base_target(part.q, part.target).numpy()
+                dP[f] = P_mb - T[:, :3, 3]
+                if dpsi is not None:
+                    dpsi[f] = rotation_error(torch.as_tensor(R_mb), torch.as_tensor(T[:, :3, :3])).numpy()
+        except ArmcalError:  # a fold too small to identify the skeleton, or without a session
+            out = None
+        if out is not None:
+            out["honest"] = np.linalg.norm(dP[fold, np.arange(part.n)], axis=-1)
+        cache[kind] = (part.q.copy(), part.position.copy(), out)
+        return out
 
     def _fit_uncertainty(self, data: Measurements) -> None:
         """The uncertainty model of a non-gp method: a :class:`ResidualGP` on the final model's

@@ -112,7 +112,7 @@ def _identification_text(cal) -> str:
     lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith(("outliers", "kinematics held"))]
     choice = cal.joint_error_choice_
     if choice:
-        how = f"{choice['folds']}-fold cross-validation on every pose" if "folds" in choice else choice.get("reason") or "the validation split"
+        how = f"{choice['folds']}-fold cross-validation on every pose" if "folds" in choice else choice.get("reason") or "on the validation split"
         lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto': {how})")
     lines.append(f"{'parameter':<28} {'value':>14} {'std':>11}  unit")
     for p in res.parameters:

@@ -29,7 +29,12 @@ part keeps the networks' pose and the GPs give only its radius. (A significance 
 network branches, was tried: on 30 validation poses it refused real gains; and without networks
 the reference is the skeleton's honest residual: K-fold, each pose from a skeleton identified
 without it, where the skeleton has many parameters for its poses (the calibrator's rule), else
-its own residual.)
+its own residual. The corrected pose is then judged by the whole chain held out: each fold's
+skeleton, a GP fitted on that skeleton's residuals of the other folds, the fold's poses predicted
+by both. A new pose meets a skeleton and a GP that never saw it; the in-sample residuals, which
+the many parameters shrink, do not show that: judged on them (the GP's K-fold errors against its
+in-sample targets), a GP that lost 1-6 % held out was applied on 25-60 simulated poses, and its
+radii covered 66-70 % of the held-out errors on one arm.)
 
 **The 95 % radius** of the stacked pose: per axis the members' predictive standard deviations
 combine as ``σ = w·σ_a + (1 − w)·σ_b`` (the bound for any correlation of the two errors), the
@@ -82,7 +87,7 @@ class ResidualStack:
     def _member(self) -> ResidualGP:
         return ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp))
 
-    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_honest=None) -> "ResidualStack":
+    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_honest=None, skeleton_folds=None) -> "ResidualStack":
         """Fit on joint angles q (N, 6) rad.
 
         Args:
@@ -96,6 +101,12 @@ class ResidualStack:
                 ``(dP, dpsi or None)`` (K-fold: each row from a skeleton fitted without it), the
                 reference its correction must beat; default ``skeleton_res`` (fair where the
                 skeleton has few parameters for its poses).
+            skeleton_folds: for a stack without networks, ``(fold (N,), dP (K, N, 3), dpsi (K,
+                N, 3) or None)``: the base-frame residuals at every row of the K skeletons of a
+                K-fold identification, skeleton k identified without the rows of fold k. The
+                honest residuals are then those of each row's own fold, and the correction is
+                judged by the whole chain held out: fold k's GP fitted on fold k's skeleton
+                residuals of the other rows, predicting fold k's rows (:meth:`_chain_cv`).
         """
         q = np.asarray(q, dtype=np.float64)
         if int((STACK_GP | self.gp).get("cv_folds", 5)) < 2:
@@ -103,9 +114,13 @@ class ResidualStack:
         self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
         self.model_gp_ = None
         self.orientation_ = skeleton_res[1] is not None
+        self._chain = None
         if model_res is None:
             self.weight_ = {p: 0.0 for p in self._parts()}
+            if skeleton_folds is not None:
+                skeleton_honest, self._chain = self._chain_cv(q, *skeleton_folds)
             self._decide(None, skeleton_res, np.arange(len(q)), skeleton_honest)
+            self._chain = None
             return self
         if honest_rows is None or len(honest_rows) == 0:
             raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
@@ -121,14 +136,40 @@ class ResidualStack:
         self._decide(model_res, skeleton_res, rows)
         return self
 
+    def _chain_cv(self, q, fold, dP, dpsi) -> tuple[tuple, dict]:
+        """The skeleton + GP chain held out, per fold k of a K-fold identification: the honest
+        residuals ``(dP (N, 3), dpsi or None)`` (each row's from the skeleton identified without
+        its fold) and ``{part: (mean, var)}``, each row's prediction by a GP (the member's
+        settings, hyper-parameters refitted) on the other rows' residuals of that same skeleton.
+        A row's corrected error is then what a new pose would meet: neither the skeleton nor the
+        GP saw it. (The radii still scale the deployed GP's own K-fold σ, which is what they
+        multiply on a new pose: the factor absorbs how much it understates these errors.)"""
+        fold = np.asarray(fold)
+        n = len(q)
+        honest = [np.asarray(dP)[fold, np.arange(n)], None if dpsi is None else np.asarray(dpsi)[fold, np.arange(n)]]
+        chain = {p: (np.empty((n, 3)), np.empty((n, 3))) for p in self._parts()}
+        for f in np.unique(fold):
+            i, o = fold != f, fold == f
+            gp = ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp | {"cv_folds": 0}))
+            gp.fit(q[i], np.asarray(dP)[f][i], None if dpsi is None or not self.orientation_ else np.asarray(dpsi)[f][i])
+            mp, mr, sp, sr = gp.predict(q[o], return_std=True)
+            for part, m, sd in zip(self._parts(), (mp, mr), (sp, sr)):
+                chain[part][0][o], chain[part][1][o] = m, sd**2
+        return tuple(honest), chain
+
     def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows, skeleton_honest=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At ``rows``: the stacked correction's honest errors (N, 3), the uncorrected model's
-        (N, 3), and the stack's per-axis predictive σ (N, 3), from the members' K-fold predictions."""
+        (N, 3), and the stack's per-axis predictive σ (N, 3), from the members' K-fold predictions
+        (for a skeleton-only stack with folds, the chain's: :meth:`_chain_cv`)."""
         w = self.weight_[part]
-        mb, vb = self.skeleton_gp_.cv_[part]
-        Yb = skeleton_res[k]
-        e, s = (1 - w) * (Yb - mb), (1 - w) * np.sqrt(vb)
-        base = Yb if skeleton_honest is None else skeleton_honest[k]
+        chain = getattr(self, "_chain", None)
+        mb, vb = self.skeleton_gp_.cv_[part]  # vb: the deployed GP's σ at poses it did not see, what its radii scale
+        if chain is not None:
+            mb = chain[part][0]
+        base = skeleton_res[k] if skeleton_honest is None else skeleton_honest[k]
+        # a new pose's skeleton residual is the honest one, not the in-sample one the GP was fitted
+        # to: its corrected error is that residual less the GP's K-fold prediction
+        e, s = (1 - w) * (base - mb), (1 - w) * np.sqrt(vb)
         if self.model_gp_ is not None:
             ma, va = self.model_gp_.cv_[part]
             e, s = e + w * (model_res[k] - ma), s + w * np.sqrt(va)
