@@ -98,12 +98,6 @@ def _frames_numpy(frames: dict, label, resolve, n: int) -> np.ndarray:
     return np.asarray([frames[x] for x in labels], dtype=np.float64).reshape(-1, 4, 4)
 
 
-def _position_rmse(model: GeometricModel, meas: Measurements) -> float:
-    """Position RMSE (mm) of a geometric model on a campaign."""
-    P, _ = model.pose(meas.q, meas.session, meas.target)
-    return float(np.sqrt(np.mean(np.sum((P - meas.position) ** 2, axis=-1))))
-
-
 MIN_VALIDATION_POSES = 20
 """A network branch is kept on at least this many validation poses. Below ~20 pairs the
 Wilcoxon test has almost no power (its smallest one-sided p-value is 2⁻ⁿ, and a few lucky poses

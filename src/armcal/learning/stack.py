@@ -139,7 +139,7 @@ class ResidualStack:
     def _chain_cv(self, q, fold, dP, dpsi) -> tuple[tuple, dict]:
         """The skeleton + GP chain held out, per fold k of a K-fold identification: the honest
         residuals ``(dP (N, 3), dpsi or None)`` (each row's from the skeleton identified without
-        its fold) and ``{part: (mean, var)}``, each row's prediction by a GP (the member's
+        its fold) and ``{part: mean (N, 3)}``, each row's prediction by a GP (the member's
         settings, hyper-parameters refitted) on the other rows' residuals of that same skeleton.
         A row's corrected error is then what a new pose would meet: neither the skeleton nor the
         GP saw it. (The radii still scale the deployed GP's own K-fold σ, which is what they
@@ -147,14 +147,13 @@ class ResidualStack:
         fold = np.asarray(fold)
         n = len(q)
         honest = [np.asarray(dP)[fold, np.arange(n)], None if dpsi is None else np.asarray(dpsi)[fold, np.arange(n)]]
-        chain = {p: (np.empty((n, 3)), np.empty((n, 3))) for p in self._parts()}
+        chain = {p: np.empty((n, 3)) for p in self._parts()}
         for f in np.unique(fold):
             i, o = fold != f, fold == f
             gp = ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp | {"cv_folds": 0}))
             gp.fit(q[i], np.asarray(dP)[f][i], None if dpsi is None or not self.orientation_ else np.asarray(dpsi)[f][i])
-            mp, mr, sp, sr = gp.predict(q[o], return_std=True)
-            for part, m, sd in zip(self._parts(), (mp, mr), (sp, sr)):
-                chain[part][0][o], chain[part][1][o] = m, sd**2
+            for part, m in zip(self._parts(), gp.predict(q[o])):
+                chain[part][o] = m
         return tuple(honest), chain
 
     def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows, skeleton_honest=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -165,7 +164,7 @@ class ResidualStack:
         chain = getattr(self, "_chain", None)
         mb, vb = self.skeleton_gp_.cv_[part]  # vb: the deployed GP's σ at poses it did not see, what its radii scale
         if chain is not None:
-            mb = chain[part][0]
+            mb = chain[part]
         base = skeleton_res[k] if skeleton_honest is None else skeleton_honest[k]
         # a new pose's skeleton residual is the honest one, not the in-sample one the GP was fitted
         # to: its corrected error is that residual less the GP's K-fold prediction
