@@ -83,7 +83,8 @@ def _uncertainty_text(cal) -> str:
         return f"uncertainty: none ({info.get('reason') or 'not asked for'})"
     if info.get("model") == "residual_stack":
         w, applied = info.get("weight") or {}, info.get("applied") or {}
-        share = ", ".join(f"{k} {'applied, networks weight ' + format(v, '.2f') if applied.get(k) else 'not applied (no gain on the validation split)'}" for k, v in w.items())
+        where = "on the validation split" if "validation" in str(info.get("fitted_on")) else "in K-fold on every pose"
+        share = ", ".join(f"{k} {'applied, networks weight ' + format(v, '.2f') if applied.get(k) else f'not applied (no gain {where})'}" for k, v in w.items())
         return f"residual GP stack: {share}; chosen and its 95 % radii calibrated on {info.get('n_scale')} honest poses"
     return f"uncertainty: Gaussian-process 95 % radii fitted on {info.get('n_poses')} poses ({info.get('fitted_on')})"
 
