@@ -136,6 +136,7 @@ def test_cli_writes_a_joint_file_that_simulate_and_read_joint_file_read(capsys, 
     assert main(["plan", "--robot", ROBOT, "--n", "12", "--pool", "300", "--passes", "2", "--out", str(out), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["n_new"] == 12 and doc["planned"]["log_det"] > doc["random"]["log_det"]
+    assert doc["joint_errors"] == "none"  # auto: 12 poses are too few for the joint errors' 60 unknowns
     q, _ = read_joint_file(out)
     assert q.shape == (12, 6)
     truth = tmp_path / "s.csv"
@@ -233,3 +234,15 @@ def test_cli_criterion_d_and_bad_criterion(capsys, tmp_path):
     assert doc["criterion"] == "d" and doc["log_det_history"] == sorted(doc["log_det_history"])
     with pytest.raises(ArmcalError, match="criterion must be one of"):
         d.PlanSettings(criterion="a")
+
+
+def test_cli_plans_for_the_joint_errors_calibrate_may_fit(capsys, tmp_path):
+    """The default (auto) plans for harmonics + gravity when the poses are enough to identify
+    them, as calibrate's cross-validated default may fit them; an explicit kind is kept."""
+    out = tmp_path / "p.csv"
+    assert main(["plan", "--robot", ROBOT, "--n", "25", "--pool", "300", "--passes", "1", "--out", str(out), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["joint_errors"] == "all" and any(p.startswith("δq") for p in doc["parameters"]) and "joint errors all" in doc["mode"]
+    assert main(["plan", "--robot", ROBOT, "--n", "25", "--pool", "300", "--passes", "1", "--joint-errors", "none", "--out", str(out), "--force", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["joint_errors"] == "none" and not any(p.startswith("δq") for p in doc["parameters"])

@@ -84,10 +84,10 @@ def cmd_plan(args) -> int:
     q = np.degrees(plan.q) if args.joint_units == "deg" else plan.q
     write_table(pd.DataFrame({c: q[:, i] for i, c in enumerate(JOINT_COLUMNS)}), args.out)
     record_output(args.out, "joints")
-    mode = "position only" if args.position_only else "full pose"
+    mode = ("position only" if args.position_only else "full pose") + f", joint errors {plan.joint_errors}"
     if args.json:
         doc = {
-            "robot": robot.name, "mode": mode, "criterion": plan.criterion, "out": str(args.out), "n_new": len(plan.q), "n_existing": len(plan.existing),
+            "robot": robot.name, "mode": mode, "joint_errors": plan.joint_errors, "criterion": plan.criterion, "out": str(args.out), "n_new": len(plan.q), "n_existing": len(plan.existing),
             "parameters": plan.parameters, "held": plan.held, "n_candidates": plan.n_candidates, "n_admissible": plan.n_admissible,
             "planned": plan.planned.to_dict(), "random": plan.random.to_dict(), "criterion_history": plan.history,
             **({"log_det_history": plan.history} if plan.criterion == "d" else {}),
@@ -113,7 +113,7 @@ def register(sub) -> None:
         help="i: lowest mean position prediction variance over the admissible poses (the expected test RMSE; default); d: largest log det of the information",
     )
     p.add_argument("--position-only", action="store_true", help="plan for a position-only campaign (3 equations a pose)")
-    p.add_argument("--joint-errors", choices=("none", "harmonics", "gravity", "all"), default="none", help="joint-error model identified with the DH parameters (as calibrate --joint-errors)")
+    p.add_argument("--joint-errors", choices=("auto", "none", "harmonics", "gravity", "all"), default="auto", help="joint-error model identified with the DH parameters (as calibrate --joint-errors); default auto: harmonics + gravity, which calibrate's default fits where the poses support them, unless the poses are too few to identify them (then none)")
     p.add_argument("--tool", type=_numbers(3, "x,y,z in mm"), help="target position in the flange frame, x,y,z mm (default: the robot file's tool)")
     p.add_argument("--tracker", type=_numbers(3, "x,y,z in mm"), help="tracker position in the robot base frame, x,y,z mm")
     p.add_argument("--max-distance", type=float, help="with --tracker: the target at most this far from the tracker (mm)")
