@@ -222,3 +222,13 @@ def test_a_one_session_model_refuses_data_that_mix_its_session_with_another():
         cal.score(meas)
     renamed = replace(one, session=np.full(one.n, "campaign-2", dtype=object))
     assert cal.score(renamed)["position_mm"]["rmse"] == pytest.approx(cal.score(one)["position_mm"]["rmse"], rel=1e-12)
+
+
+def test_networks_on_a_small_split_still_cross_validate_the_joint_errors(campaign):
+    """keep_better=False trains the networks whatever the split: with too few validation poses
+    for the joint-error choice, the skeleton's is made by K-fold on the training split alone."""
+    train, _ = campaign
+    cal = Calibrator("staubli_tx2_90l", keep_better=False, params=FAST, seed=0).fit(train.subset(np.arange(40)))
+    choice = cal.joint_error_choice_
+    assert choice["chosen"] == "all" and choice["folds"] == 5 and "on all 34 poses" in choice["reason"]
+    assert cal.networks_ is not None

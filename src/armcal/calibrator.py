@@ -370,6 +370,9 @@ class Calibrator:
         if joint_errors not in (None, "auto"):
             res = identify(meas, robot, "lm", {**opts, "joint_errors": joint_errors})
             return res.model, res
+        if val is None or val.n < MIN_VALIDATION_POSES:  # networks trained anyway (keep_better=False): K-fold on the training split
+            res = self._kfold_joint_errors(robot, meas, 0 if val is None else val.n)
+            return res.model, res
         return self._auto_joint_errors(robot, meas, val, opts)
 
     def _auto_joint_errors(self, robot, train, val, opts) -> tuple[GeometricModel, IdentificationResult]:
