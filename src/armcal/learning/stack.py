@@ -87,7 +87,7 @@ class ResidualStack:
     def _member(self) -> ResidualGP:
         return ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp))
 
-    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_honest=None, skeleton_folds=None) -> "ResidualStack":
+    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_folds=None) -> "ResidualStack":
         """Fit on joint angles q (N, 6) rad.
 
         Args:
@@ -97,16 +97,14 @@ class ResidualStack:
             skeleton_res: the same for the skeleton.
             honest_rows: rows of q whose networks residuals are honest (not trained on); the
                 weights and the radius scale are set on them. Required with ``model_res``.
-            skeleton_honest: for a stack without networks, the skeleton's honest residuals
-                ``(dP, dpsi or None)`` (K-fold: each row from a skeleton fitted without it), the
-                reference its correction must beat; default ``skeleton_res`` (fair where the
-                skeleton has few parameters for its poses).
             skeleton_folds: for a stack without networks, ``(fold (N,), dP (K, N, 3), dpsi (K,
                 N, 3) or None)``: the base-frame residuals at every row of the K skeletons of a
                 K-fold identification, skeleton k identified without the rows of fold k. The
                 honest residuals are then those of each row's own fold, and the correction is
                 judged by the whole chain held out: fold k's GP fitted on fold k's skeleton
                 residuals of the other rows, predicting fold k's rows (:meth:`_chain_cv`).
+                Default None: the skeleton's own residuals are the reference (fair where it has
+                few parameters for its poses).
         """
         q = np.asarray(q, dtype=np.float64)
         if int((STACK_GP | self.gp).get("cv_folds", 5)) < 2:
@@ -114,13 +112,9 @@ class ResidualStack:
         self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
         self.model_gp_ = None
         self.orientation_ = skeleton_res[1] is not None
-        self._chain = None
         if model_res is None:
             self.weight_ = {p: 0.0 for p in self._parts()}
-            if skeleton_folds is not None:
-                skeleton_honest, self._chain = self._chain_cv(q, *skeleton_folds)
-            self._decide(None, skeleton_res, np.arange(len(q)), skeleton_honest)
-            self._chain = None
+            self._decide(None, skeleton_res, np.arange(len(q)), None if skeleton_folds is None else self._chain_cv(q, *skeleton_folds))
             return self
         if honest_rows is None or len(honest_rows) == 0:
             raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
@@ -156,18 +150,16 @@ class ResidualStack:
                 chain[part][o] = m
         return tuple(honest), chain
 
-    def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows, skeleton_honest=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _honest_errors(self, part: str, k: int, model_res, skeleton_res, rows, chain=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At ``rows``: the stacked correction's honest errors (N, 3), the uncorrected model's
         (N, 3), and the stack's per-axis predictive σ (N, 3), from the members' K-fold predictions
-        (for a skeleton-only stack with folds, the chain's: :meth:`_chain_cv`)."""
+        (``chain``, for a skeleton-only stack with folds: :meth:`_chain_cv`'s honest residuals and
+        GP means replace the skeleton's own residuals and its GP's K-fold means)."""
         w = self.weight_[part]
-        chain = getattr(self, "_chain", None)
         mb, vb = self.skeleton_gp_.cv_[part]  # vb: the deployed GP's σ at poses it did not see, what its radii scale
+        base = skeleton_res[k]
         if chain is not None:
-            mb = chain[part]
-        base = skeleton_res[k] if skeleton_honest is None else skeleton_honest[k]
-        # a new pose's skeleton residual is the honest one, not the in-sample one the GP was fitted
-        # to: its corrected error is that residual less the GP's K-fold prediction
+            base, mb = chain[0][k], chain[1][part]
         e, s = (1 - w) * (base - mb), (1 - w) * np.sqrt(vb)
         if self.model_gp_ is not None:
             ma, va = self.model_gp_.cv_[part]
@@ -175,13 +167,13 @@ class ResidualStack:
             base = model_res[k]
         return e[rows], base[rows], s[rows]
 
-    def _decide(self, model_res, skeleton_res, rows: np.ndarray, skeleton_honest=None) -> None:
+    def _decide(self, model_res, skeleton_res, rows: np.ndarray, chain=None) -> None:
         """``applied_`` (the rule of the module: applied where it lowers the mean honest error), then ``r95_scale_`` and ``honest_``
         on the errors of the pose each part gives (corrected or not), at ``rows``."""
         self.applied_, self.r95_scale_, self.honest_ = {}, {}, {}
         self.n_scale_ = int(len(rows))
         for k, part in enumerate(self._parts()):
-            e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows, skeleton_honest)
+            e, base, s = self._honest_errors(part, k, model_res, skeleton_res, rows, chain)
             ne, nb = np.linalg.norm(e, axis=1), np.linalg.norm(base, axis=1)
             self.applied_[part] = bool(ne.mean() < nb.mean())
             err = ne if self.applied_[part] else nb
