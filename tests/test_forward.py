@@ -136,3 +136,41 @@ def test_numpy_twin_with_dropout_layers_in_eval_mode():
     assert np.abs(T - ref)[:, :3, 3].max() < 1e-9 and np.abs(T - ref)[:, :3, :3].max() < 1e-12
     nets.train()
     assert model.forward_numpy(q, np.eye(4)) is None  # dropout active: the torch pass
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+@pytest.mark.parametrize("kind", ["harmonics", "gravity", "all"])
+def test_joint_error_numpy_twin_matches_torch(convention, kind):
+    from armcal.model.joint_errors import JointErrorModel
+
+    robot = _robot(convention)
+    joints = JointErrorModel.for_kind(kind, robot)
+    rng = np.random.default_rng(7)
+    joints.coefficients = rng.normal(0.0, 1e-3, joints.coefficients.shape)
+    q = rng.uniform(-3.0, 3.0, (5, 6))
+    ref = joints.delta_q(torch.as_tensor(q)).numpy()
+    assert np.abs(ref).max() > 1e-4  # visible joint errors
+    np.testing.assert_allclose(joints.delta_q_numpy(q), ref, rtol=0, atol=1e-15)
+    module = joints.module()
+    np.testing.assert_allclose(module.forward_numpy(q), module(torch.as_tensor(q)).numpy(), rtol=0, atol=1e-15)
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+def test_numpy_pass_of_a_model_with_joint_errors_matches_torch(convention):
+    from armcal.model.joint_errors import JointErrorModel
+
+    _, nets = _model(convention)
+    robot = _robot(convention)
+    joints = JointErrorModel.for_kind("all", robot)
+    joints.coefficients = np.random.default_rng(8).normal(0.0, 1e-3, joints.coefficients.shape)
+    model = HybridForward(robot, joints, nets, {"position": "network", "orientation": "network"}, JointRegion(np.zeros(6), np.full(6, 1.2)))
+    q = np.random.default_rng(9).uniform(-1.0, 1.0, (3, 6))
+    tool = np.eye(4)
+    tool[:3, 3] = [0.0, 5.0, 100.0]
+    T = model.forward_numpy(q, tool)
+    assert T is not None  # the joint-error model no longer sends a few poses down the torch pass
+    with torch.inference_mode():
+        ref = model(torch.as_tensor(q), torch.as_tensor(tool)).numpy()
+        plain = HybridForward(robot, None, nets, {"position": "network", "orientation": "network"}, JointRegion(np.zeros(6), np.full(6, 1.2)))(torch.as_tensor(q), torch.as_tensor(tool)).numpy()
+    assert np.abs(ref - plain)[:, :3, 3].max() > 0.1  # the joint errors move the pose
+    assert np.abs(T - ref)[:, :3, 3].max() < 1e-9 and np.abs(T - ref)[:, :3, :3].max() < 1e-12

@@ -1223,7 +1223,8 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
         return T
 
     def skeleton(q, idx):
-        return _skeleton_jacobian(geo.effective_q(q).detach().numpy(), dh, conv, tools_np[idx.numpy()])
+        qe = geo.effective_q_numpy(q.numpy()) if len(q) <= FEW_ROWS else geo.effective_q(q).detach().numpy()
+        return _skeleton_jacobian(qe, dh, conv, tools_np[idx.numpy()])
 
     def model(q, idx):
         lab = labels[idx.numpy()]

@@ -247,9 +247,11 @@ class HybridForward(nn.Module):
         (per-op overhead, not arithmetic, dominates one pose: several times faster). The same
         maths; agrees with :meth:`forward` to ~1e-12 mm (tests/test_networks.py).
 
-        Returns None where it does not apply — no skeleton, a joint-error model, networks in
-        training mode, or a pose outside the trained region (faded corrections) — and the
-        caller runs :meth:`forward`. Shapes as :meth:`forward`, as arrays (mm, rad).
+        Returns None where it does not apply — no skeleton, networks in training mode, or a
+        pose outside the trained region (faded corrections) — and the caller runs
+        :meth:`forward`. A joint-error model runs as its NumPy twin
+        (:meth:`~armcal.model.joint_errors.JointErrorTerms.forward_numpy`). Shapes as
+        :meth:`forward`, as arrays (mm, rad).
         """
         pose = self.pose_numpy(q, tool, base)
         if pose is None:
@@ -265,7 +267,7 @@ class HybridForward(nn.Module):
         ``with_skeleton``: ``(P_t, R_t, P, R)``, the skeleton's pose first (no ``base``: the
         residual stack's few-pose pass combines the two)."""
         nets = self.networks
-        if not self.skeleton or self.joint_errors is not None or (nets is not None and nets.training):
+        if not self.skeleton or (nets is not None and nets.training):
             return None
         fast = self.__dict__.get("_numpy_pass")
         if fast is None:
@@ -274,7 +276,8 @@ class HybridForward(nn.Module):
             d = np.remainder(q - fast.center + math.pi, 2 * math.pi) - math.pi
             if (np.abs(d) > fast.half_width).any():  # outside: the corrections fade (torch path)
                 return None
-        T = _chain_numpy(q, fast.theta0, fast.parts) @ tool
+        qe = q if self.joint_errors is None else self.joint_errors.forward_numpy(q)  # where the arm really sits
+        T = _chain_numpy(qe, fast.theta0, fast.parts) @ tool
         P, R = T[:, :3, 3], T[:, :3, :3]
         P_t, R_t = P, R
         if fast.use_nets:

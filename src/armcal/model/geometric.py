@@ -72,6 +72,10 @@ class GeometricModel:
         """Where the arm really is for commanded joints q (rad): ``q + δq(q)`` (q itself without a joint model)."""
         return q if self.joints is None else q + self.joints.delta_q(q)
 
+    def effective_q_numpy(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`effective_q` in NumPy float64 for a few rows (q (N, n) rad, an array)."""
+        return q if self.joints is None else q + self.joints.delta_q_numpy(q)
+
     def resolve_sessions(self, session, n: int) -> np.ndarray:
         return _resolve(session, self.bases, "session", n)
 

@@ -17,6 +17,7 @@ they are differentiable in ``q`` and independent of the parameters being identif
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,9 +25,9 @@ import torch
 from torch import nn
 
 from armcal.errors import ArmcalError
-from armcal.geometry.kinematics import chain_frames, joint_axis_frames, link_constants
+from armcal.geometry.kinematics import chain_frames, forward_kinematics_numpy, joint_axis_frames, link_constants
 
-__all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "joint_error_features", "joint_error_delta"]
+__all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "joint_error_features", "joint_error_delta", "joint_error_delta_numpy"]
 
 JOINT_ERROR_KINDS = ("none", "harmonics", "gravity", "all")
 HARMONICS = (1, 2)
@@ -109,6 +110,12 @@ class JointErrorModel:
         w = torch.as_tensor(self.coefficients if coefficients is None else coefficients, dtype=q.dtype)
         return joint_error_delta(q, self.features(q), w, torch.as_tensor(self.joint_index))
 
+    def delta_q_numpy(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`delta_q` in NumPy float64 for a few rows (:func:`joint_error_delta_numpy`):
+        (N, n) δq (rad) at commanded joints q (N, n) rad."""
+        return joint_error_delta_numpy(np.asarray(q, dtype=np.float64), self.reference_dh, self.convention, "harmonics" in self.kinds,
+                                       "gravity" in self.kinds, np.asarray(self.gravity, dtype=np.float64), self.coefficients, self.joint_index)
+
     def module(self) -> "JointErrorTerms":
         """This model as a TorchScript-able ``torch.nn.Module``: ``q (N, n) rad → q + δq(q)``."""
         return JointErrorTerms(self)
@@ -179,6 +186,58 @@ def joint_error_delta(q: torch.Tensor, features: torch.Tensor, coefficients: tor
     return torch.zeros_like(q).index_add(1, joint_index, features * coefficients)
 
 
+@functools.lru_cache(maxsize=8)
+def _gravity_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(joint, point) index of each gravity feature, in :func:`joint_error_features`' order: joint j
+    with every point p = j+1 … n+1 (frame origins 1…n, then the tool lever point)."""
+    pairs = [(j, p) for j in range(n) for p in range(j + 1, n + 2)]
+    return np.array([j for j, _ in pairs], dtype=np.int64), np.array([p for _, p in pairs], dtype=np.int64)
+
+
+def joint_error_delta_numpy(q: np.ndarray, reference_dh: np.ndarray, convention: str, harmonics: bool, gravity: bool,
+                            gravity_dir: np.ndarray, coefficients: np.ndarray, joint_index: np.ndarray) -> np.ndarray:
+    """(N, n) δq (rad) at commanded joints q (N, n) rad: :func:`joint_error_features` and
+    :func:`joint_error_delta` in NumPy float64, the same features in the same order (the reference
+    chain by :func:`~armcal.geometry.kinematics.forward_kinematics_numpy`), for a few rows where
+    torch's per-operation cost is most of the time (one pose: ~40 torch operations, ~6 ms on the
+    shared 2-core machine; this pass ~0.2 ms). Each gravity torque is the triple product
+    ``(z_j × (p − o_j)) · ĝ`` written as ``(p − o_j) · (ĝ × z_j)``, and the features reach their
+    joints through one (K, n) product: both agree with the torch pass to float rounding
+    (~1e-19 rad, tests/test_forward.py)."""
+    n = q.shape[1]
+    K = len(joint_index)
+    onto = np.zeros((K, n))
+    onto[np.arange(K), joint_index] = coefficients  # feature k's coefficient in its joint's column
+    delta, k0 = 0.0, 0
+    if harmonics:
+        kq = q[:, :, None] * np.asarray(HARMONICS, dtype=np.float64)  # (N, n, orders)
+        phi = np.empty(kq.shape + (2,))
+        np.sin(kq, out=phi[..., 0])
+        np.cos(kq, out=phi[..., 1])
+        k0 = n * len(HARMONICS) * 2
+        delta = phi.reshape(len(q), k0) @ onto[:k0]  # features j-major, then order, then sin / cos
+    if gravity:
+        _, links = forward_kinematics_numpy(q, reference_dh, convention, return_links=True)  # (N, n, 4, 4) frames 1…n
+        points = np.empty((len(q), n + 2, 3))
+        points[:, 0] = 0.0
+        points[:, 1 : n + 1] = links[:, :, :3, 3]
+        points[:, n + 1] = links[:, -1, :3, 3] + TOOL_LEVER_MM * links[:, -1, :3, 2]
+        if convention == "modified":  # joint i turns about z of frame i
+            axis, origin = links[:, :, :3, 2], links[:, :, :3, 3]
+        else:  # about z of frame i − 1, the base frame for joint 1
+            axis, origin = np.empty((len(q), n, 3)), np.empty((len(q), n, 3))
+            axis[:, 0], origin[:, 0] = (0.0, 0.0, 1.0), 0.0
+            axis[:, 1:], origin[:, 1:] = links[:, :-1, :3, 2], links[:, :-1, :3, 3]
+        g = np.asarray(gravity_dir, dtype=np.float64)
+        skew = np.array([[0.0, -g[2], g[1]], [g[2], 0.0, -g[0]], [-g[1], g[0], 0.0]])  # ĝ × v = skew · v
+        jj, pp = _gravity_pairs(n)
+        gz = axis @ skew.T  # (N, n, 3) ĝ × z_j
+        tau = np.add.reduce((points[:, pp] - origin[:, jj]) * gz[:, jj], axis=-1) * 1e-3  # metres
+        phi = np.where(np.abs(tau) < 1e-12, 0.0, tau)  # a point on the joint's own axis: exact zero
+        delta = delta + phi @ onto[k0:]
+    return delta if k0 or gravity else np.zeros_like(q)
+
+
 class JointErrorTerms(nn.Module):
     """A :class:`JointErrorModel` as buffers (float64): ``forward(q) = q + δq(q)`` (rad), TorchScript-able."""
 
@@ -195,6 +254,13 @@ class JointErrorTerms(nn.Module):
         self.gravity = "gravity" in model.kinds
         self.orders = list(HARMONICS)
         self.tool_lever_mm = TOOL_LEVER_MM
+
+    @torch.jit.unused
+    def forward_numpy(self, q: np.ndarray) -> np.ndarray:
+        """:meth:`forward` in NumPy float64 for a few rows (:func:`joint_error_delta_numpy`; the
+        buffers read as views, so in-place updates are seen): ``q + δq(q)`` (N, n) rad."""
+        return q + joint_error_delta_numpy(q, self.reference_dh.numpy(), self.convention, self.harmonics, self.gravity,
+                                           self.gravity_dir.numpy(), self.coefficients.numpy(), self.joint_index.numpy())
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, self.harmonics, self.gravity, self.gravity_dir, self.orders, self.tool_lever_mm)
