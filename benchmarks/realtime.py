@@ -135,6 +135,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from armcal.model.joint_errors import HARMONICS, TOOL_LEVER_MM
+
 
 def loadavg() -> str:
     try:
@@ -173,11 +175,13 @@ def _mlp(x: np.ndarray, layers) -> np.ndarray:
 
 
 class NumpyForward:
-    """``T_base_target`` (N, 4, 4) mm of a hybrid model (standard or modified DH, no joint-error
-    model), written with NumPy only from the model's DH table, tool, scalers and weights."""
+    """``T_base_target`` (N, 4, 4) mm of a hybrid model (standard or modified DH, with or without
+    a joint-error model), written with NumPy only from the model's DH table, joint-error
+    coefficients, tool, scalers and weights."""
 
     def __init__(self, cal, target=None):
         geo = cal.geometric_
+        self.joints = geo.joints
         self.dh = geo.robot.dh_table().numpy()
         self.convention = geo.robot.convention
         self.tool = np.asarray(next(iter(geo.tools.values())) if target is None else geo.tools[target])
@@ -193,15 +197,18 @@ class NumpyForward:
         self.region = None if cal.region_ is None else (cal.region_.center, cal.region_.half_width)
         self.stack = None if getattr(cal, "stack_", None) is None else _StackReference(cal.stack_)
 
-    def _fk(self, q: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _frames(q: np.ndarray, dh: np.ndarray, convention: str) -> list[np.ndarray]:
+        """The cumulative link frames ``T_base_i`` (N, 4, 4), i = 1…n, of the DH table ``dh``."""
         n = len(q)
         T = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-        for i, (a, alpha, d, theta, beta) in enumerate(self.dh):
+        frames = []
+        for i, (a, alpha, d, theta, beta) in enumerate(dh):
             th = q[:, i] + theta
             ct, st = np.cos(th), np.sin(th)
             ca, sa, cb, sb = math.cos(alpha), math.sin(alpha), math.cos(beta), math.sin(beta)
             L = np.zeros((n, 4, 4))
-            if self.convention == "standard":  # Rz(θ)·Tz(d)·Tx(a)·Rx(α)·Ry(β)
+            if convention == "standard":  # Rz(θ)·Tz(d)·Tx(a)·Rx(α)·Ry(β)
                 Rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
                 Ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
                 Rz = np.zeros((n, 3, 3))
@@ -218,10 +225,39 @@ class NumpyForward:
                 L[:, :3, 3] = Rx @ np.array([a, 0.0, 0.0]) + R[:, :, 2] * d
             L[:, 3, 3] = 1.0
             T = T @ L
-        return T @ self.tool
+            frames.append(T)
+        return frames
+
+    def _fk(self, q: np.ndarray) -> np.ndarray:
+        return self._frames(q, self.dh, self.convention)[-1] @ self.tool
+
+    def _joint_delta(self, q: np.ndarray) -> np.ndarray:
+        """(N, n) δq (rad) of the joint-error model (armcal.model.joint_errors), its features in
+        their order: sin/cos of k·q_j, then the gravity torque ``(z_j × (p − o_j)) · ĝ`` (m) of
+        each point p downstream of joint j on the reference table's frames; each feature times
+        its coefficient, added onto its joint."""
+        J = self.joints
+        n, cols = q.shape[1], []
+        if "harmonics" in J.kinds:
+            kq = q[:, :, None] * np.asarray(HARMONICS, dtype=np.float64)  # (N, n, orders)
+            cols.append(np.stack([np.sin(kq), np.cos(kq)], axis=-1).reshape(len(q), -1))
+        if "gravity" in J.kinds:
+            frames = np.stack(self._frames(q, J.reference_dh, J.convention), axis=1)  # (N, n, 4, 4)
+            points = np.concatenate([np.zeros((len(q), 1, 3)), frames[:, :, :3, 3], (frames[:, -1, :3, 3] + TOOL_LEVER_MM * frames[:, -1, :3, 2])[:, None]], axis=1)
+            eye = np.broadcast_to(np.eye(4), (len(q), 1, 4, 4))
+            axes = frames if J.convention == "modified" else np.concatenate([eye, frames[:, :-1]], axis=1)
+            jj = np.array([j for j in range(n) for p in range(j + 1, n + 2)])
+            pp = np.array([p for j in range(n) for p in range(j + 1, n + 2)])
+            z, o = axes[:, :, :3, 2][:, jj], axes[:, :, :3, 3][:, jj]  # (N, pairs, 3) the axis of joint j and a point on it
+            tau = (np.cross(z, points[:, pp] - o) * 1e-3) @ np.asarray(J.gravity, dtype=np.float64)
+            cols.append(np.where(np.abs(tau) < 1e-12, 0.0, tau))
+        phi = np.concatenate(cols, axis=1)
+        delta = np.zeros_like(q)
+        np.add.at(delta, (slice(None), J.joint_index), phi * J.coefficients)
+        return delta
 
     def __call__(self, q: np.ndarray) -> np.ndarray:
-        T = self._fk(q)
+        T = self._fk(q if self.joints is None else q + self._joint_delta(q))  # the arm sits at q + δq(q)
         P, R = T[:, :3, 3], T[:, :3, :3]
         P_t, R_t = P, R
         sc = np.stack([np.sin(q), np.cos(q)], axis=-1).reshape(len(q), -1)
@@ -299,7 +335,7 @@ class _StackReference:
 # ----------------------------------------------------------------------------------------------
 
 
-def _model(path, residual_gp: bool = False, poses: int = 400):
+def _model(path, residual_gp: bool = False, poses: int = 400, joint_errors: str = "none"):
     from armcal.calibrator import Calibrator, load
     from armcal.model.robot import load_robot
     from armcal.simulate import simulate
@@ -308,7 +344,7 @@ def _model(path, residual_gp: bool = False, poses: int = 400):
         return load(path)
     robot = load_robot("staubli_tx2_90l")
     meas, _ = simulate(robot, "realistic", poses, seed=1)
-    return Calibrator(robot, method="hybrid", params={"max_epochs": 1}, identification={"joint_errors": "none"}, keep_better=False, residual_gp=residual_gp).fit(meas)
+    return Calibrator(robot, method="hybrid", params={"max_epochs": 1}, identification={"joint_errors": joint_errors}, keep_better=False, residual_gp=residual_gp).fit(meas)
 
 
 def main(argv=None) -> int:
@@ -321,13 +357,15 @@ def main(argv=None) -> int:
     ap.add_argument("--compensation-only", action="store_true", help="only the compensation figures (skips the predict / TorchScript ones)")
     ap.add_argument("--residual-gp", action="store_true", help="fit the model armcal calibrate fits: the hybrid and its residual stack (the GP means and radii scale with the training poses: see --poses)")
     ap.add_argument("--poses", type=int, default=400, help="simulated poses of the fitted model (default 400; 70 %% train its networks and GPs)")
+    ap.add_argument("--joint-errors", default="none", choices=("none", "harmonics", "gravity", "all"),
+                    help="joint-error model of the fitted model (default none, as in the rounds above; 'all' is what armcal calibrate keeps on the realistic simulation of the paper's robot)")
     args = ap.parse_args(argv)
 
     from armcal.export import export_torchscript
     from armcal.simulate import sample_joints
 
     warnings.filterwarnings("ignore", category=DeprecationWarning)
-    cal = _model(args.model, args.residual_gp, args.poses)
+    cal = _model(args.model, args.residual_gp, args.poses, args.joint_errors)
     robot = cal.geometric_.robot
     rng = np.random.default_rng(0)
     q1 = sample_joints(robot, 1, rng)
