@@ -134,3 +134,24 @@ def test_so3_exp_numpy_matches_torch_near_zero_and_beyond():
     v = np.concatenate([rng.normal(size=(20, 3)), 1e-7 * rng.normal(size=(5, 3)), np.zeros((1, 3)), [[np.pi - 1e-9, 0.0, 0.0]]])
     np.testing.assert_allclose(so3_exp_numpy(v), so3_exp(torch.as_tensor(v)).numpy(), atol=1e-14)
     assert so3_exp_numpy(v[0]).shape == (3, 3) and so3_exp_numpy(v.reshape(3, 9, 3)).shape == (3, 9, 3, 3)
+
+
+@pytest.mark.parametrize("name", ["staubli_tx2_90l", "ur10"])
+def test_polished_attempts_carry_the_frames_of_their_solutions(name):
+    """The skeleton polish hands on the link frames of its last pass where that pass was at the
+    solutions: the flags read from them are those configuration_flags computes."""
+    from armcal.compensate import _solve_ik_pairs
+    from armcal.model.configuration import configuration_family, flags_from_frames
+
+    robot = load_robot(name)
+    family = configuration_family(robot)
+    rng = np.random.default_rng(8)
+    q_true = rng.uniform(-2.5, 2.5, (3, 6))
+    T = forward_kinematics(torch.as_tensor(q_true), robot.dh_table(), robot.convention)
+    starts = (q_true + rng.normal(0.0, 0.01, q_true.shape))[:, None, :]  # one start a row, close by
+    a = _solve_ik_pairs(robot, T.numpy(), torch.eye(4, dtype=torch.float64).expand(3, 4, 4), starts, np.arange(3), np.zeros(3, dtype=np.int64),
+                        orientation=True, max_iterations=50, tol_mm=1e-6, tol_deg=1e-6, orientation_weight=1000.0)
+    assert a.converged.all() and a.frames is not None
+    _, L = forward_kinematics(torch.as_tensor(a.q), robot.dh_table(), robot.convention, return_links=True)
+    np.testing.assert_allclose(a.frames[:, :, :3, 3], L[..., :3, 3].numpy(), atol=1e-6)  # the frames of the solutions (2π turns aside)
+    np.testing.assert_array_equal(flags_from_frames(a.q, a.frames[:, 4, :3, 3], a.frames[:, 0, :3, 0], family), configuration_flags(a.q, robot, family))

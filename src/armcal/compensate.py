@@ -484,6 +484,7 @@ class _IKAttempts:
     inside: np.ndarray  # within the joint limits
     position_mm: np.ndarray
     orientation_deg: np.ndarray
+    frames: np.ndarray | None = None  # (pairs, n, 4, 4) link frames of the solve's last pass where it was at q (turns of 2π aside): their flags need no chain of their own
 
 
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
@@ -527,11 +528,13 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
         max_iterations=max_iterations,
         max_step=0.5,
     )
-    qk = _wrap_into_limits(sol.q.numpy(), lim, start)
+    q_sol = sol.q.numpy()
+    qk = _wrap_into_limits(q_sol, lim, start)
     inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
     pk = _norm(sol.e_p.numpy())
     rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r.numpy()))
-    return _IKAttempts(rows_f, k_f, qk, sol.converged.numpy(), inside, pk, rk)
+    at_q = bool(last) and len(last["i"]) == len(rows_f) and np.array_equal(last["q"], q_sol)  # the last pass was every pair, at its solution
+    return _IKAttempts(rows_f, k_f, qk, sol.converged.numpy(), inside, pk, rk, last["frames"] if at_q else None)
 
 
 @dataclass
@@ -936,7 +939,10 @@ class _Jobs:
         if family is None:
             same = np.ones(len(jf), dtype=bool)
         else:
-            flags = configuration_flags(qk, robot, family)
+            if a.frames is None:
+                flags = configuration_flags(qk, robot, family)
+            else:  # the flags are those of q (a turn of 2π changes none), from the frames of its pass
+                flags = flags_from_frames(qk, a.frames[:, 4, :3, 3], a.frames[:, 0, :3, 0], family)
             if landed:
                 jf, same = self._job_of(self.rows[jf], flags)
             else:

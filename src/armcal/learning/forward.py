@@ -19,7 +19,9 @@ Everything is float64 except the MLPs (their own dtype). The module compiles wit
 Speed (issue #12): for one pose per-op overhead, not arithmetic, sets the time, so up to
 FEW_POSES poses take fewer operations (:func:`chain_end`; the fade weight only where a pose
 lies outside the region), and :meth:`HybridForward.forward_numpy` runs the same pass in NumPy
-around the same torch MLP calls, with the arrays it reads taken once (``_NumpyPass``).
+around the same torch MLP calls, with the arrays it reads taken once (``_NumpyPass``), and the
+joint-error model's NumPy twin (a model with joint errors, the default on an arm with gear
+errors, used to fall back to the torch pass for every pose: ~5× slower for one).
 """
 
 from __future__ import annotations
