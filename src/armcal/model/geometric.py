@@ -85,7 +85,10 @@ class GeometricModel:
     def _stack(self, frames: dict, labels: np.ndarray) -> torch.Tensor:
         names = list(frames)
         stack = torch.as_tensor(np.stack([frames[k] for k in names]))
-        index = torch.as_tensor(np.array([names.index(x) for x in labels], dtype=np.int64))
+        if len(names) == 1:  # every (resolved) label is the one frame: no per-row lookup (list.index cost ~1 µs a row)
+            return stack.expand(len(labels), 4, 4).clone()
+        lookup = {k: i for i, k in enumerate(names)}
+        index = torch.as_tensor(np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels)))
         return stack[index]
 
     def tool_matrices(self, target, n: int) -> torch.Tensor:
