@@ -44,6 +44,10 @@ And with armcal calibrate's model (``--served-only --methods default``: the hybr
 GP stack, load ~0.9, 55 s to fit): 1000 of 1000 served, configuration kept, landed mean / max
 0.0018 / 0.0042 mm (on this simulation the stack keeps the skeleton's pose, which is at the noise
 floor, and adds its radii), 1.05 s for the 1,000 targets with their pos_r95_mm.
+After the joint-error model's NumPy twin and the edge rows' nearest-first polish (the same day,
+``--served-only --methods default lm``; the default model kept its joint errors ``all``): 1000 of
+1000 served for both, configuration kept, landed mean / max 0.0018 / 0.0042 mm (default) and
+0.142 / 0.360 mm (lm), as before; the default model's 1,000 targets with their pos_r95_mm in 0.72 s.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 

@@ -174,3 +174,20 @@ def test_numpy_pass_of_a_model_with_joint_errors_matches_torch(convention):
         plain = HybridForward(robot, None, nets, {"position": "network", "orientation": "network"}, JointRegion(np.zeros(6), np.full(6, 1.2)))(torch.as_tensor(q), torch.as_tensor(tool)).numpy()
     assert np.abs(ref - plain)[:, :3, 3].max() > 0.1  # the joint errors move the pose
     assert np.abs(T - ref)[:, :3, 3].max() < 1e-9 and np.abs(T - ref)[:, :3, :3].max() < 1e-12
+
+
+def test_a_calibrated_model_with_joint_errors_predicts_a_few_poses_as_a_batch():
+    """Calibrator.predict of a model with joint errors: a few poses (the NumPy pass) land where the
+    same poses do inside a batch (the torch pass)."""
+    from armcal.calibrator import Calibrator
+    from armcal.simulate import sample_joints, simulate
+
+    robot = load_robot("staubli_tx2_90l")
+    meas, _ = simulate(robot, "realistic", 200, seed=3)
+    cal = Calibrator(robot, method="lm", identification={"joint_errors": "all"}).fit(meas)
+    assert cal.geometric_.joints is not None and np.abs(cal.geometric_.joints.coefficients).max() > 0
+    q = sample_joints(robot, FEW_POSES + 4, np.random.default_rng(10))
+    P_few, R_few = cal.predict(q[:3])
+    P_all, R_all = cal.predict(q)
+    np.testing.assert_allclose(P_few, P_all[:3], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(R_few, R_all[:3], rtol=0, atol=1e-12)
