@@ -442,3 +442,31 @@ def test_rigid_registration_weights_ignore_an_outlier_and_avoid_reflections():
     # Mirror images of the points: the best proper rotation, never a reflection.
     Tm = rigid_registration(src, src * np.array([1.0, 1.0, -1.0]))
     assert np.linalg.det(Tm[:3, :3]) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_polar_rotation_is_the_svd_layer_without_an_svd_per_matrix():
+    """special_procrustes without autograd (inference) runs the scaled Newton polar iteration: the
+    same rotations as its twin, the signed SVD, on near-rotations (what a residual network gives),
+    ill-conditioned matrices, a negative determinant and a singular matrix (those two by the SVD)."""
+    from armcal.geometry.rotations import _polar_rotation, _signed_svd
+
+    rng = np.random.default_rng(20)
+    near = np.eye(3) + 1e-3 * rng.normal(size=(50, 3, 3))
+    wide = _distinct_sv_matrices(20, rng)  # singular values 0.5…3.6: far from a rotation
+    negative = _distinct_sv_matrices(5, rng, negative_det=True)
+    singular = np.diag([1.0, 1.0, 0.0])[None]
+    for M in (near, wide, np.concatenate([near[:5], negative, singular, wide[:5]])):
+        Mt = torch.tensor(M)
+        U, _, Vh = _signed_svd(Mt)
+        R = _polar_rotation(Mt)
+        np.testing.assert_allclose(R.numpy(), (U @ Vh).numpy(), atol=1e-12)
+        np.testing.assert_allclose(np.linalg.det(R.numpy()), 1.0, atol=1e-12)
+    with torch.no_grad():  # special_procrustes takes it without a graph, the SVD layer with one
+        np.testing.assert_allclose(special_procrustes(torch.tensor(near)).numpy(), _polar_rotation(torch.tensor(near)).numpy(), atol=0)
+    M = torch.tensor(near, requires_grad=True)
+    U, _, Vh = _signed_svd(M.detach())
+    np.testing.assert_allclose(special_procrustes(M).detach().numpy(), (U @ Vh).numpy(), atol=0)
+    f32 = torch.tensor(near[:10], dtype=torch.float32)
+    U, _, Vh = _signed_svd(f32)
+    assert _polar_rotation(f32).dtype == torch.float32
+    np.testing.assert_allclose(_polar_rotation(f32).numpy(), (U @ Vh).numpy(), atol=1e-6)

@@ -308,6 +308,42 @@ def _signed_svd(M: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tens
     return U * sign[..., None, :], S * sign, Vh
 
 
+_POLAR_STEPS = 30  # Newton steps at most; a near-rotation (a residual network's output) needs 4–6
+
+
+def _polar_rotation(M: torch.Tensor) -> torch.Tensor:
+    """The proper rotation closest to each ``M`` (N, 3, 3) by the scaled Newton iteration for the
+    orthogonal polar factor (Higham 1986), ``X ← (γX + X⁻ᵀ/γ)/2`` with ``γ = |det X|^(−1/3)``,
+    ``X⁻ᵀ`` from the cofactors (three cross products): a few batched elementwise operations in
+    place of one LAPACK SVD per matrix (~11 µs each on the shared 2-core machine, most of a
+    batched prediction). For ``det M > 0`` the polar factor is the special Procrustes rotation
+    ``U·Vᵀ`` (eq. 13) itself, to rounding (~1e-15); rows with ``det M ≤ 0``, or not converged
+    in _POLAR_STEPS steps, take :func:`_signed_svd`. No autograd (inference only)."""
+    eps = torch.finfo(M.dtype).eps
+    X = M
+    first = None
+    done = torch.zeros(M.shape[0], dtype=torch.bool)
+    for _ in range(_POLAR_STEPS):
+        x0, x1, x2 = X[:, 0], X[:, 1], X[:, 2]
+        cof = torch.stack([torch.linalg.cross(x1, x2), torch.linalg.cross(x2, x0), torch.linalg.cross(x0, x1)], dim=1)
+        det = (x0 * cof[:, 0]).sum(-1)
+        if first is None:
+            first = det
+        gamma = det.abs().pow(-1.0 / 3.0)[:, None, None]
+        X_new = 0.5 * (gamma * X + cof / (det[:, None, None] * gamma))
+        done = (X_new - X).abs().amax(dim=(-1, -2)) <= 64.0 * eps
+        X = X_new
+        if bool(done.all()):
+            break
+    positive = first > 0 if first is not None else done  # (no step taken: done is all False)
+    bad = ~(done & positive & torch.isfinite(X).all(dim=-1).all(dim=-1))
+    if bool(bad.any()):
+        U, _, Vh = _signed_svd(M[bad])
+        X = X.clone()
+        X[bad] = U @ Vh
+    return X
+
+
 class _SpecialProcrustes(torch.autograd.Function):
     """Nearest rotation ``U·diag(1, 1, det(UV^T))·V^T`` with the stable polar-factor gradient.
 
@@ -355,6 +391,8 @@ def special_procrustes(M: torch.Tensor) -> torch.Tensor:
         U, _, Vh = _signed_svd(M)
         return U @ Vh
     shape = M.shape
+    if not (torch.is_grad_enabled() and M.requires_grad):  # inference: no backward needed, no SVD per matrix
+        return _polar_rotation(M.reshape(-1, 3, 3)).reshape(shape)
     return _SpecialProcrustes.apply(M.reshape(-1, 3, 3)).reshape(shape)
 
 
