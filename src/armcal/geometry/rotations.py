@@ -377,7 +377,10 @@ def special_procrustes(M: torch.Tensor) -> torch.Tensor:
     """Differentiable SVD orthogonalisation (eq. 13): the proper rotation closest to ``M``.
 
     ``ΔR = U·V^T``, or ``U·diag(1, 1, −1)·V^T`` where ``det(U·V^T) = −1``, so ``det(ΔR) = +1``.
-    The backward pass is stable at repeated singular values (see ``_SpecialProcrustes``). Under
+    The backward pass is stable at repeated singular values (see ``_SpecialProcrustes``). Without
+    autograd (a prediction) the same rotation comes from the scaled Newton polar iteration
+    (:func:`_polar_rotation`, the signed SVD its twin and its fallback): batched, several times
+    faster than an SVD per matrix. Under
     ``torch.jit.script`` (which cannot compile a custom autograd Function) it runs the same forward
     without that backward: compiled modules use it for inference.
 
