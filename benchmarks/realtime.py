@@ -117,6 +117,45 @@ hybrid that day (load 1.4–1.65): predict 0.588 ms a pose (0.68× the reference
 0.763 ms, 43,547 poses/s batched, compensation 7.68 ms a target and 2,237 targets/s. The
 absolute goals are those of a quieter machine; the ratios to the reference are the firmer figures.
 
+Fourth round (2026-12-16, the same ~3× slower machine; "before" is 14d1986, run alternately with
+the "after" code, load 0.3–1.3; ``--targets 10000 --batch 100000 --repeat 5``, two runs each
+unless one figure is shown). The default model of ``armcal calibrate`` on an arm with gear
+errors keeps a joint-error model (harmonics + gravity: ``all`` on the realistic simulation), and
+such a model sent every prediction of a few poses down the torch pass: ``--joint-errors all``
+now fits that model, and the joint-error features got a NumPy twin. Batched, the SVD layer of
+an inference pass is the scaled Newton polar iteration instead of one LAPACK SVD per matrix
+(the same rotations to 5e-15)::
+
+    ==========================================  ========================  ========================
+    figure                                      before                    after
+    ==========================================  ========================  ========================
+    joint errors "all": predict, 1 pose         5.09–5.51 ms, 2.9–3.8×    0.87–0.91 ms, 0.33–0.62×
+    joint errors "all": TorchScript, 1 pose     2.05–3.08 ms              1.83–2.06 ms (unchanged path)
+    joint errors "all": 100000 poses, 2 thr.    39,576–41,241/s           66,817/s (one run)
+    joint errors "all": compensate, 1 target    19.3–36.7 ms              7.7–10.5 ms
+    joint errors "all": 10000 targets           4,555–5,360/s             5,811–6,226/s
+    no joint errors: predict, 1 pose            0.56–0.69 ms, 0.73–0.90×  0.56–0.57 ms, 0.71–0.76×
+    no joint errors: 100000 poses, 2 threads    49,087–55,313/s           64,370/s (one run)
+    no joint errors: compensate, 1 target       7.1–10.5 ms               6.9–12.9 ms
+    no joint errors: 10000 targets              4,193–5,293/s             4,684–5,038/s
+    ==========================================  ========================  ========================
+
+(ratios to the NumPy reference of the same model, which with joint errors evaluates them too:
+1.46–2.66 ms a pose, 0.76–0.79 ms without; the one-target rows are the noisiest: in one process,
+alternately, the same code gave 7.1–10.4 ms a target.) In one process, the SVD layer alone (the iteration
+switched off and on, load 1.2–1.4): 100,000 poses 32,354–48,627 → 76,134–78,875/s without joint
+errors and 30,054–40,183 → 44,843–60,065/s with them. The compensation's batches gained from
+the edge rows' nearest-first polish too (2,000 targets of the joint-error model, alternate
+processes: 3,582–4,682 → 3,907–5,605/s); the one-target time of a model without joint errors
+did not move measurably (the cuts there, one chain fewer per target, are below the machine's
+noise). In reference units the one target is ~9.3× the NumPy pose (7.1 / 0.76 ms): on the
+machine of the first rounds (0.242 ms) that is ~2.3 ms, still above the 2 ms goal.
+
+``armcal calibrate``'s model of such an arm, the stack with joint errors (``--residual-gp --poses
+2000 --joint-errors all --targets 1000 --batch 20000``, one run each, load 0.8–1.1): predict
+10.7 → 0.94 ms a pose (7.3× → 0.61× the reference), 23,503 → 44,399 poses/s batched,
+compensation 43.2 → 14.2 ms a target with its radius and 2,033 → 2,250 targets/s.
+
 What a stack costs: its GPs condition on every training pose, so a pose's mean costs O(n) and its
 radius O(n²) (a triangular solve per GP part: ~3.5 ms per part at n = 2,000 here); batched
 prediction is bound by the (poses × n) Matérn kernels of the four GP parts. A real-time caller
