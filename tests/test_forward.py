@@ -191,3 +191,46 @@ def test_a_calibrated_model_with_joint_errors_predicts_a_few_poses_as_a_batch():
     P_all, R_all = cal.predict(q)
     np.testing.assert_allclose(P_few, P_all[:3], rtol=0, atol=1e-9)
     np.testing.assert_allclose(R_few, R_all[:3], rtol=0, atol=1e-12)
+
+
+def _joint_error_features_loop(q, dh, convention, harmonics, gravity, g, orders, lever_mm):
+    """The loop twin of joint_error_features: one column per feature, in feature order."""
+    from armcal.geometry.kinematics import joint_axis_frames
+
+    cols, n = [], dh.shape[0]
+    if harmonics:
+        for j in range(n):
+            for k in orders:
+                cols += [torch.sin(k * q[:, j]), torch.cos(k * q[:, j])]
+    if gravity:
+        links = torch.stack(chain_frames(q, dh, link_constants(dh, convention), convention), dim=1)
+        frames = torch.cat([torch.eye(4, dtype=q.dtype).expand(q.shape[0], 1, 4, 4), links], dim=1)
+        points = [frames[:, p, :3, 3] for p in range(n + 1)] + [frames[:, n, :3, 3] + lever_mm * frames[:, n, :3, 2]]
+        axes = joint_axis_frames(links, convention)
+        for j in range(n):
+            for p in range(j + 1, n + 2):
+                tau = (torch.linalg.cross(axes[:, j, :3, 2], points[p] - axes[:, j, :3, 3]) * 1e-3) @ g
+                cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
+    return torch.stack(cols, dim=-1)
+
+
+@pytest.mark.parametrize("convention", ["standard", "modified"])
+@pytest.mark.parametrize("kinds", [(True, False), (False, True), (True, True)])
+def test_joint_error_features_match_their_loop_twin_in_values_gradients_and_torchscript(convention, kinds):
+    from armcal.model.joint_errors import HARMONICS, TOOL_LEVER_MM, joint_error_features
+
+    dh = _robot(convention).dh_table().to(torch.float64)
+    g = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
+    q = torch.tensor(np.random.default_rng(11).uniform(-3.0, 3.0, (4, 6)), requires_grad=True)
+    args = (dh, convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM)
+    fast = joint_error_features(q, dh, link_constants(dh, convention), convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM)
+    slow = _joint_error_features_loop(q, *args)
+    assert fast.shape == slow.shape
+    np.testing.assert_allclose(fast.detach().numpy(), slow.detach().numpy(), rtol=0, atol=1e-15)
+    w = torch.tensor(np.random.default_rng(12).normal(size=fast.shape[1]))
+    (g_fast,) = torch.autograd.grad((fast * w).sum(), q)
+    (g_slow,) = torch.autograd.grad((slow * w).sum(), q)
+    np.testing.assert_allclose(g_fast.numpy(), g_slow.numpy(), rtol=0, atol=1e-13)
+    scripted = torch.jit.script(joint_error_features)
+    np.testing.assert_allclose(scripted(q.detach(), dh, link_constants(dh, convention), convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM).numpy(),
+                               slow.detach().numpy(), rtol=0, atol=1e-15)

@@ -158,27 +158,38 @@ def joint_error_features(
         harmonics, gravity: which feature groups; ``orders`` the harmonic orders (:data:`HARMONICS`).
         gravity_dir: (3,) unit gravity in the robot base frame; ``tool_lever_mm`` :data:`TOOL_LEVER_MM`.
     """
-    cols: list[torch.Tensor] = []
+    blocks: list[torch.Tensor] = []
     n = reference_dh.shape[0]
-    if harmonics:
-        for j in range(n):
-            for k in orders:
-                cols += [torch.sin(k * q[:, j]), torch.cos(k * q[:, j])]
+    N = q.shape[0]
+    if harmonics:  # sin, cos of k·q_j: joint-major, then order, then sin / cos
+        kq = q.unsqueeze(-1) * torch.tensor(orders, dtype=q.dtype, device=q.device)  # (N, n, orders)
+        blocks.append(torch.stack([torch.sin(kq), torch.cos(kq)], dim=-1).reshape(N, -1))
     if gravity:
         links = torch.stack(chain_frames(q, reference_dh, reference_links, convention), dim=1)  # (N, n, 4, 4)
-        eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(q.shape[0], 1, 4, 4)
+        eye = torch.eye(4, dtype=q.dtype, device=q.device).expand(N, 1, 4, 4)
         frames = torch.cat([eye, links], dim=1)  # frame 0 (base) .. frame n (flange)
-        points = [frames[:, p, :3, 3] for p in range(n + 1)]
-        points.append(frames[:, n, :3, 3] + tool_lever_mm * frames[:, n, :3, 2])
+        tip = frames[:, n, :3, 3] + tool_lever_mm * frames[:, n, :3, 2]
+        points = torch.cat([frames[:, :, :3, 3], tip.unsqueeze(1)], dim=1)  # (N, n + 2, 3): origins 0…n, the tool lever point
         axes = joint_axis_frames(links, convention)  # (N, n, 4, 4): z = joint axis, origin on it
-        for j in range(n):
-            axis, origin = axes[:, j, :3, 2], axes[:, j, :3, 3]
+        jj: list[int] = []
+        pp: list[int] = []
+        for j in range(n):  # joint j with every point downstream of it, in feature order
             for p in range(j + 1, n + 2):
-                lever = torch.linalg.cross(axis, points[p] - origin) * 1e-3  # metres
-                tau = lever @ gravity_dir
-                # a point on the joint's own axis has no lever: exact zero, not rounding noise
-                cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
-    return torch.stack(cols, dim=-1)
+                jj.append(j)
+                pp.append(p)
+        # the torque (z_j × (p − o_j)) · ĝ = p · c_j − o_j · c_j with c_j = ĝ × z_j: one (n + 2, 3)·(3, n)
+        # product of points and c's per pose, then the pairs picked out (a cross product per pair
+        # is ~40 operations for one pose, and slower in a batch)
+        g = gravity_dir
+        skew = torch.stack([torch.stack([g[0] * 0.0, -g[2], g[1]]), torch.stack([g[2], g[0] * 0.0, -g[0]]), torch.stack([-g[1], g[0], g[0] * 0.0])])
+        c = axes[:, :, :3, 2] @ skew.transpose(0, 1)  # (N, n, 3) ĝ × z_j
+        pc = torch.bmm(points, c.transpose(1, 2)).reshape(N, -1)  # (N, (n + 2)·n): p · c_j
+        oc = (axes[:, :, :3, 3] * c).sum(-1)  # (N, n): o_j · c_j
+        flat = torch.tensor([p * n + j for j, p in zip(jj, pp)], dtype=torch.long, device=q.device)
+        tau = (pc.index_select(1, flat) - oc.index_select(1, torch.tensor(jj, dtype=torch.long, device=q.device))) * 1e-3  # metres
+        # a point on the joint's own axis has no lever: exact zero, not rounding noise
+        blocks.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
+    return torch.cat(blocks, dim=-1)
 
 
 def joint_error_delta(q: torch.Tensor, features: torch.Tensor, coefficients: torch.Tensor, joint_index: torch.Tensor) -> torch.Tensor:
