@@ -130,7 +130,7 @@ an inference pass is the scaled Newton polar iteration instead of one LAPACK SVD
     figure                                      before                    after
     ==========================================  ========================  ========================
     joint errors "all": predict, 1 pose         5.09–5.51 ms, 2.9–3.8×    0.87–0.91 ms, 0.33–0.62×
-    joint errors "all": TorchScript, 1 pose     2.05–3.08 ms              1.83–2.06 ms (unchanged path)
+    joint errors "all": TorchScript, 1 pose     2.05–3.08 ms, 1.3–1.9×    1.18 ms, 0.82× (one run)
     joint errors "all": 100000 poses, 2 thr.    39,576–41,241/s           66,817/s (one run)
     joint errors "all": compensate, 1 target    19.3–36.7 ms              7.7–10.5 ms
     joint errors "all": 10000 targets           4,555–5,360/s             5,811–6,226/s
@@ -149,7 +149,9 @@ the edge rows' nearest-first polish too (2,000 targets of the joint-error model,
 processes: 3,582–4,682 → 3,907–5,605/s); the one-target time of a model without joint errors
 did not move measurably (the cuts there, one chain fewer per target, are below the machine's
 noise). In reference units the one target is ~9.3× the NumPy pose (7.1 / 0.76 ms): on the
-machine of the first rounds (0.242 ms) that is ~2.3 ms, still above the 2 ms goal.
+machine of the first rounds (0.242 ms) that is ~2.3 ms, still above the 2 ms goal. The
+TorchScript row is after the joint-error features went batched (a few operations instead of
+~130 per-feature ones; 1.83–2.06 ms with the per-feature ones).
 
 ``armcal calibrate``'s model of such an arm, the stack with joint errors (``--residual-gp --poses
 2000 --joint-errors all --targets 1000 --batch 20000``, one run each, load 0.8–1.1): predict
