@@ -180,8 +180,8 @@ def joint_error_features(
         # the torque (z_j × (p − o_j)) · ĝ = p · c_j − o_j · c_j with c_j = ĝ × z_j: one (n + 2, 3)·(3, n)
         # product of points and c's per pose, then the pairs picked out (a cross product per pair
         # is ~40 operations for one pose, and slower in a batch)
-        g = gravity_dir
-        skew = torch.stack([torch.stack([g[0] * 0.0, -g[2], g[1]]), torch.stack([g[2], g[0] * 0.0, -g[0]]), torch.stack([-g[1], g[0], g[0] * 0.0])])
+        g, zero = gravity_dir, torch.zeros_like(gravity_dir[0])
+        skew = torch.stack([torch.stack([zero, -g[2], g[1]]), torch.stack([g[2], zero, -g[0]]), torch.stack([-g[1], g[0], zero])])  # ĝ × v = skew · v
         c = axes[:, :, :3, 2] @ skew.transpose(0, 1)  # (N, n, 3) ĝ × z_j
         pc = torch.bmm(points, c.transpose(1, 2)).reshape(N, -1)  # (N, (n + 2)·n): p · c_j
         oc = (axes[:, :, :3, 3] * c).sum(-1)  # (N, n): o_j · c_j
@@ -210,8 +210,8 @@ def joint_error_delta_numpy(q: np.ndarray, reference_dh: np.ndarray, convention:
     """(N, n) δq (rad) at commanded joints q (N, n) rad: :func:`joint_error_features` and
     :func:`joint_error_delta` in NumPy float64, the same features in the same order (the reference
     chain by :func:`~armcal.geometry.kinematics.forward_kinematics_numpy`), for a few rows where
-    torch's per-operation cost is most of the time (one pose: ~40 torch operations, ~6 ms on the
-    shared 2-core machine; this pass ~0.2 ms). Each gravity torque is the triple product
+    torch's per-operation cost is most of the time (one pose on the shared 2-core machine: the
+    torch features ~1 ms, this pass ~0.3 ms). Each gravity torque is the triple product
     ``(z_j × (p − o_j)) · ĝ`` written as ``(p − o_j) · (ĝ × z_j)``, and the features reach their
     joints through one (K, n) product: both agree with the torch pass to float rounding
     (~1e-19 rad, tests/test_forward.py)."""
