@@ -211,9 +211,9 @@ def joint_error_delta_numpy(q: np.ndarray, reference_dh: np.ndarray, convention:
     :func:`joint_error_delta` in NumPy float64, the same features in the same order (the reference
     chain by :func:`~armcal.geometry.kinematics.forward_kinematics_numpy`), for a few rows where
     torch's per-operation cost is most of the time (one pose on the shared 2-core machine: the
-    torch features ~1 ms, this pass ~0.3 ms). Each gravity torque is the triple product
-    ``(z_j × (p − o_j)) · ĝ`` written as ``(p − o_j) · (ĝ × z_j)``, and the features reach their
-    joints through one (K, n) product: both agree with the torch pass to float rounding
+    torch features ~1 ms, this pass ~0.3 ms). Each gravity torque is written as the torch pass
+    writes it, ``p · c_j − o_j · c_j`` with ``c_j = ĝ × z_j``, and the features reach their
+    joints through one (K, n) product: it agrees with the torch pass to float rounding
     (~1e-19 rad, tests/test_forward.py)."""
     n = q.shape[1]
     K = len(joint_index)
@@ -242,8 +242,10 @@ def joint_error_delta_numpy(q: np.ndarray, reference_dh: np.ndarray, convention:
         g = np.asarray(gravity_dir, dtype=np.float64)
         skew = np.array([[0.0, -g[2], g[1]], [g[2], 0.0, -g[0]], [-g[1], g[0], 0.0]])  # ĝ × v = skew · v
         jj, pp = _gravity_pairs(n)
-        gz = axis @ skew.T  # (N, n, 3) ĝ × z_j
-        tau = np.add.reduce((points[:, pp] - origin[:, jj]) * gz[:, jj], axis=-1) * 1e-3  # metres
+        c = axis @ skew.T  # (N, n, 3) ĝ × z_j
+        pc = (points @ np.swapaxes(c, 1, 2)).reshape(len(q), -1)  # (N, (n + 2)·n): p · c_j
+        oc = np.add.reduce(origin * c, axis=-1)  # (N, n): o_j · c_j
+        tau = (pc[:, pp * n + jj] - oc[:, jj]) * 1e-3  # metres
         phi = np.where(np.abs(tau) < 1e-12, 0.0, tau)  # a point on the joint's own axis: exact zero
         delta = delta + phi @ onto[k0:]
     return delta if k0 or gravity else np.zeros_like(q)
