@@ -491,7 +491,6 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
     dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
-    idx = torch.as_tensor(rows_f)
     tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
     start = np.ascontiguousarray(starts[rows_f, k_f])
 
@@ -499,20 +498,18 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
 
     def forward(q, i):  # forward_kinematics with a tool, the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            q_np, i_np = q.numpy(), i.numpy()
-            T, frames = forward_kinematics_numpy(q_np, dh, conv, tools_np[i_np], return_links=True)
-            last.update(q=q_np.copy(), i=i_np.copy(), T=T, frames=frames)
+            T, frames = forward_kinematics_numpy(q, dh, conv, tools_np[i], return_links=True)
+            last.update(q=q.copy(), i=i.copy(), T=T, frames=frames)
             return T
-        return chain_frames(q, dh, links, conv)[-1] @ tool_t[idx[i]]
+        return chain_frames(torch.from_numpy(q), dh, links, conv)[-1] @ tool_t[torch.as_tensor(rows_f[i])]
 
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            q_np, i_np = q.numpy(), i.numpy()
-            if last and np.array_equal(last["i"], i_np) and np.array_equal(last["q"], q_np):  # the pose just evaluated: one chain fewer
+            if last and np.array_equal(last["i"], i) and np.array_equal(last["q"], q):  # the pose just evaluated: one chain fewer
                 return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv)
-            return skeleton_jacobian_numpy(q_np, dh, conv, tools_np[i_np])[1]
-        frames = chain_frames(q, dh, links, conv)
-        T = frames[-1] @ tool_t[idx[i]]
+            return skeleton_jacobian_numpy(q, dh, conv, tools_np[i])[1]
+        frames = chain_frames(torch.from_numpy(q), dh, links, conv)
+        T = frames[-1] @ tool_t[torch.as_tensor(rows_f[i])]
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
 
     sol = solve_poses(
@@ -528,13 +525,13 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
         max_iterations=max_iterations,
         max_step=0.5,
     )
-    q_sol = sol.q.numpy()
+    q_sol = sol.q
     qk = _wrap_into_limits(q_sol, lim, start)
     inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
-    pk = _norm(sol.e_p.numpy())
-    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r.numpy()))
+    pk = _norm(sol.e_p)
+    rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r))
     at_q = bool(last) and len(last["i"]) == len(rows_f) and np.array_equal(last["q"], q_sol)  # the last pass was every pair, at its solution
-    return _IKAttempts(rows_f, k_f, qk, sol.converged.numpy(), inside, pk, rk, last["frames"] if at_q else None)
+    return _IKAttempts(rows_f, k_f, qk, sol.converged, inside, pk, rk, last["frames"] if at_q else None)
 
 
 @dataclass
@@ -1222,22 +1219,21 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
     one_tool = bool(len(labels)) and bool(np.all(labels == next(iter(geo.tools))))  # every row the model's first target: predict_base's default
 
     def forward(q, idx):  # solve_poses' forward passes need no autograd: predict_base, the same numbers as forward_base
-        lab = labels[idx.numpy()]
-        q_np = q.numpy()
-        if not np.isfinite(q_np).all():  # non-finite joints: NaN poses, as forward_base gives (the NumPy pass's SVD would raise)
-            return cal.forward_base(q, lab)
-        P, R = cal.predict_base(q_np, None if one_tool else lab)  # None: no labels to resolve (~10 µs a call)
+        lab = labels[idx]
+        if not np.isfinite(q).all():  # non-finite joints: NaN poses, as forward_base gives (the NumPy pass's SVD would raise)
+            return cal.forward_base(torch.from_numpy(q), lab)
+        P, R = cal.predict_base(q, None if one_tool else lab)  # None: no labels to resolve (~10 µs a call)
         T = np.zeros((len(P), 4, 4))
         T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = R, P, 1.0
         return T
 
     def skeleton(q, idx):
-        qe = geo.effective_q_numpy(q.numpy()) if len(q) <= FEW_ROWS else geo.effective_q(q).detach().numpy()
-        return _skeleton_jacobian(qe, dh, conv, tools_np[idx.numpy()])
+        qe = geo.effective_q_numpy(q) if len(q) <= FEW_ROWS else geo.effective_q(torch.from_numpy(q)).detach().numpy()
+        return _skeleton_jacobian(qe, dh, conv, tools_np[idx])
 
     def model(q, idx):
-        lab = labels[idx.numpy()]
-        return model_jacobian(lambda x: cal.forward_base(x, lab), q)[1]
+        lab = labels[idx]
+        return model_jacobian(lambda x: cal.forward_base(x, lab), torch.from_numpy(q))[1]
 
     primary, fallback = {"model": (model, None), "skeleton": (skeleton, None), "auto": (skeleton, model)}[jacobian]
     return forward, primary, fallback
@@ -1258,13 +1254,13 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
                 weight=float(s.orientation_weight), tol_mm=float(s.tol_mm), tol_rad=math.radians(s.tol_deg),
                 max_iterations=int(s.max_iterations), max_step=0.2,
             )
-            out.q[rows] = sol.q.numpy()
-            out.e_mm[rows] = _norm(sol.e_p.numpy())
+            out.q[rows] = sol.q
+            out.e_mm[rows] = _norm(sol.e_p)
             if sol.e_r is not None:
-                out.e_deg[rows] = np.degrees(_norm(sol.e_r.numpy()))
-            out.iterations[rows] = sol.iterations.numpy()
-            out.converged[rows] = sol.converged.numpy()
-            out.n_exact += int(np.count_nonzero(sol.exact_rows.numpy()))
+                out.e_deg[rows] = np.degrees(_norm(sol.e_r))
+            out.iterations[rows] = sol.iterations
+            out.converged[rows] = sol.converged
+            out.n_exact += int(np.count_nonzero(sol.exact_rows))
     return out
 
 

@@ -29,6 +29,7 @@ Units: mm and rad; float64 throughout. Only :mod:`armcal.geometry` is used.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -190,12 +191,14 @@ def dls_step(J: torch.Tensor, e: torch.Tensor, lam: torch.Tensor) -> torch.Tenso
     Returns:
         (N, n) joint steps (rad).
     """
-    xp = np if isinstance(J, np.ndarray) else torch
     m = J.shape[-2]
     Jt = J.swapaxes(-1, -2)
-    A = J @ Jt + lam[:, None, None] * xp.eye(m, dtype=J.dtype)
-    y = xp.linalg.solve(A, e[..., None])
-    return (Jt @ y)[..., 0]
+    if isinstance(J, np.ndarray):
+        A = J @ Jt
+        A.reshape(A.shape[:-2] + (m * m,))[..., :: m + 1] += lam[..., None]  # + λ I on the diagonal, in place: the same sums without an identity product
+        return (Jt @ np.linalg.solve(A, e[..., None]))[..., 0]
+    A = J @ Jt + lam[:, None, None] * torch.eye(m, dtype=J.dtype)
+    return (Jt @ torch.linalg.solve(A, e[..., None]))[..., 0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -204,7 +207,7 @@ def dls_step(J: torch.Tensor, e: torch.Tensor, lam: torch.Tensor) -> torch.Tenso
 
 @dataclass
 class PoseSolution:
-    """Result of :func:`solve_poses` (N rows).
+    """Result of :func:`solve_poses` (N rows, NumPy arrays).
 
     Attributes:
         q: (N, n) the last accepted joints (rad).
@@ -215,12 +218,12 @@ class PoseSolution:
         exact_rows: (N,) the row switched to the ``exact`` Jacobian.
     """
 
-    q: torch.Tensor
-    e_p: torch.Tensor
-    e_r: torch.Tensor | None
-    iterations: torch.Tensor
-    converged: torch.Tensor
-    exact_rows: torch.Tensor
+    q: np.ndarray
+    e_p: np.ndarray
+    e_r: np.ndarray | None
+    iterations: np.ndarray
+    converged: np.ndarray
+    exact_rows: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -286,21 +289,16 @@ def _array(x) -> np.ndarray:
     return x.detach().numpy() if isinstance(x, torch.Tensor) else np.asarray(x, dtype=np.float64)
 
 
-def _calls(fn):
-    """``fn(q, idx)`` of the public tensor interface, called with NumPy ``q`` and ``idx`` (shared
-    memory, no copies) and returning a NumPy array."""
-    return lambda q, idx: _array(fn(torch.from_numpy(q), torch.from_numpy(idx)))
-
-
 def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, tol_rad, max_iterations, max_step) -> PoseSolution:
     """Batched Levenberg–Marquardt on ``e(q) = [P* − P; w·Log(R*·Rᵀ)]`` (see the module docstring).
 
     The iteration runs in NumPy float64 (a few rows cost microseconds per operation, not torch's
-    tens); the callbacks get and may return tensors (sharing the arrays' memory).
+    tens), and so do its callbacks' arguments: a torch pose function wraps them with
+    ``torch.from_numpy`` (shared memory, no copy).
 
     Args:
-        forward: ``forward(q, idx) → T (rows, 4, 4)`` evaluates the rows ``idx`` (a long tensor)
-            at joints ``q`` (rows, n), a tensor or an array.
+        forward: ``forward(q, idx) → T (rows, 4, 4)`` evaluates the rows ``idx`` (an int64
+            array) at joints ``q`` (rows, n), a float64 array; T an array or a tensor.
         jacobian: ``jacobian(q, idx) → J (rows, 6, n)``, the Jacobian used by default.
         exact: the same signature, or None: the Jacobian a row switches to when a step fails or
             contracts slowly while its error is above ten times the tolerance.
@@ -311,45 +309,46 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
         max_iterations: most steps per row.
         max_step: cap on the largest joint change of one step (rad).
     Returns:
-        :class:`PoseSolution` (tensors).
+        :class:`PoseSolution` (NumPy arrays).
     """
     goal = _Goal(weight, tol_mm, tol_rad)
-    forward, jacobian, exact = _calls(forward), _calls(jacobian), None if exact is None else _calls(exact)
     q0, P_des, R_des = np.array(_array(q0)), _array(P_des), None if R_des is None else _array(R_des)
+    rows = np.arange(q0.shape[0])
     with torch.no_grad():  # the forward passes need no graph (an autograd Jacobian enables its own)
-        T = forward(q0, np.arange(q0.shape[0]))
+        T = _array(forward(q0, rows))
         e_p, e_r = pose_residual(P_des, R_des, T)
         s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
+        met = goal.met(s.e_p, s.e_r)
         for _ in range(max_iterations):
-            active = np.flatnonzero(~goal.met(s.e_p, s.e_r) & ~s.stalled)
+            active = rows[~met & ~s.stalled]
             if active.size == 0:
                 break
             qa = s.q[active]
             J = _row_jacobians(s, active, qa, jacobian, exact)
             dq = _capped_step(J, s, active, weight, max_step)
             q_new = qa + dq
-            T_new = forward(q_new, active)
+            T_new = _array(forward(q_new, active))
             ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
             _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
-    t = torch.from_numpy
-    return PoseSolution(t(s.q), t(s.e_p), None if s.e_r is None else t(s.e_r), t(s.iters), t(goal.met(s.e_p, s.e_r)), t(s.use_exact))
+            met[active] = goal.met(s.e_p[active], None if s.e_r is None else s.e_r[active])
+    return PoseSolution(s.q, s.e_p, s.e_r, s.iters, met, s.use_exact)
 
 
 def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> np.ndarray:
     """(rows, 6, n) Jacobians of the active rows: the exact one where a row uses it, else the default."""
     ex = s.use_exact[active]
     if exact is None or not ex.any():
-        return jacobian(qa, active)
+        return _array(jacobian(qa, active))
     J = np.empty((active.size, 6, qa.shape[1]))
     # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed after a
     # failed step: autograd through the whole model costs ~ten forward passes
     redo = ex & ~s.cache_ok[active]
     if redo.any():
-        s.J_cache[active[redo]] = exact(qa[redo], active[redo])
+        s.J_cache[active[redo]] = _array(exact(qa[redo], active[redo]))
         s.cache_ok[active[redo]] = True
     J[ex] = s.J_cache[active[ex]]
     if not ex.all():
-        J[~ex] = jacobian(qa[~ex], active[~ex])
+        J[~ex] = _array(jacobian(qa[~ex], active[~ex]))
     return J
 
 
@@ -360,12 +359,20 @@ def _capped_step(J: np.ndarray, s: _RowState, active, weight: float, max_step: f
     if s.e_r is None:
         J = J[:, :3]
     else:
-        J = J * np.array([[1.0], [1.0], [1.0], [weight], [weight], [weight]])  # the orientation rows × weight (a new array)
+        J = J * _row_weights(weight)  # the orientation rows × weight (a new array)
         e = np.concatenate([e, weight * s.e_r[active]], axis=-1)
     scale = np.add.reduce(J * J, axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
     dq = dls_step(J, e, s.lam[active] * scale)
     biggest = np.maximum.reduce(np.abs(dq), axis=-1, keepdims=True)
     return dq * np.minimum(max_step / np.maximum(biggest, 1e-300), 1.0)
+
+
+@lru_cache(maxsize=16)
+def _row_weights(weight: float) -> np.ndarray:
+    """(6, 1) the factors of the weighted system's rows: 1 for position, ``weight`` for orientation (read-only, kept per weight)."""
+    out = np.array([[1.0], [1.0], [1.0], [weight], [weight], [weight]])
+    out.flags.writeable = False
+    return out
 
 
 def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact: bool) -> None:

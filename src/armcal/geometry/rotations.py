@@ -152,12 +152,16 @@ def rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
     ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
     below 1e-4 rad, the axis from the symmetric part near π): the IK solver's residual and the few-pose passes in NumPy."""
     R = R_meas @ np.swapaxes(R_pred, -1, -2)
-    cos = np.minimum(np.maximum((np.trace(R, axis1=-2, axis2=-1) - 1.0) * 0.5, -1.0), 1.0)
-    w = 0.5 * (R[..., _SKEW_I, _SKEW_J] - R[..., _SKEW_J, _SKEW_I])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
+    Rf = R.reshape(R.shape[:-2] + (9,))  # row-major entries: the basic indexing below costs a fraction of np.trace's and 2-D fancy indexing's
+    cos = (Rf[..., 0] + Rf[..., 4] + Rf[..., 8] - 1.0) * 0.5  # the trace summed in np.trace's order
+    cos = np.minimum(np.maximum(cos, -1.0), 1.0)
+    w = 0.5 * (Rf[..., _SKEW_HI] - Rf[..., _SKEW_LO])  # sin θ · axis: (R21 − R12, R02 − R20, R10 − R01) / 2
     sin = np.sqrt(np.add.reduce(w * w, axis=-1))
     theta = np.arctan2(sin, cos)
     small, near_pi = theta < 1e-4, cos < -0.99
     if not near_pi.any():  # the common case: no axis from the symmetric part
+        if not small.any():  # nor a series
+            return w * (theta / sin)[..., None]
         scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin))
         return w * scale[..., None]
     scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | near_pi, 1.0, sin))
@@ -172,6 +176,7 @@ def rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
 
 
 _SKEW_I, _SKEW_J = np.array([2, 0, 1]), np.array([1, 2, 0])  # the entries (i, j) of the skew part that give the rotation vector
+_SKEW_HI, _SKEW_LO = 3 * _SKEW_I + _SKEW_J, 3 * _SKEW_J + _SKEW_I  # the same entries of the flattened matrix: R21, R02, R10 and R12, R20, R01
 
 
 def rotation_error(R_meas: torch.Tensor, R_pred: torch.Tensor) -> torch.Tensor:
