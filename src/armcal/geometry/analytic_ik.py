@@ -204,14 +204,25 @@ def _reflect(x: np.ndarray) -> np.ndarray:
     """``x`` with the part past ±1 folded back inside: ``±(2 − |x|)`` where ``|x| > 1``, so the two
     branches of a solution just out of reach start on either side of the edge, as far from it as
     the point lies beyond (float noise for an ideal arm, a little more for a near-ideal one)."""
-    return np.where(np.abs(x) > 1.0, np.sign(x) * np.clip(2.0 - np.abs(x), -1.0, 1.0), x)
+    ax = np.abs(x)
+    past = ax > 1.0
+    if not past.any():  # the common case: nothing to fold (np.clip alone costs more than the rest)
+        return x
+    return np.where(past, np.sign(x) * np.clip(2.0 - ax, -1.0, 1.0), x)
 
 
 def _acos_pair(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(±acos c)`` stacked on a new last axis (..., 2) (past ±1: :func:`_reflect`) and whether
     ``|c| ≤ 1`` within float noise."""
     a = np.arccos(_reflect(c))
-    return np.stack([a, -a], axis=-1), np.abs(c) <= 1.0 + _EDGE
+    return _pair(a, -a), np.abs(c) <= 1.0 + _EDGE
+
+
+def _pair(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``np.stack([a, b], axis=-1)`` for two arrays of one shape, without np.stack's Python overhead."""
+    out = np.empty(np.shape(a) + (2,))
+    out[..., 0], out[..., 1] = a, b
+    return out
 
 
 def _shoulder(p: np.ndarray, s1: float, lateral: float, edge_mm: float):
@@ -222,7 +233,7 @@ def _shoulder(p: np.ndarray, s1: float, lateral: float, edge_mm: float):
     strict = rho >= abs(lateral) * (1.0 - _EDGE)
     k = np.arcsin(_reflect(s1 * lateral / np.where(rho > 0, rho, 1.0)))
     psi = np.arctan2(p[..., 1], p[..., 0])
-    return np.stack([psi + k, psi + math.pi - k], axis=-1), strict | (rho >= abs(lateral) - edge_mm), strict
+    return _pair(psi + k, psi + math.pi - k), strict | (rho >= abs(lateral) - edge_mm), strict
 
 
 def _two_link(x: np.ndarray, y: np.ndarray, a2: float, link: tuple[float, float], edge_mm: float):
@@ -236,8 +247,10 @@ def _two_link(x: np.ndarray, y: np.ndarray, a2: float, link: tuple[float, float]
     ok = strict | ((r <= abs(a2) + L + edge_mm) & (r >= abs(abs(a2) - L) - edge_mm))
     theta3 = e - phi
     theta2 = np.arctan2(y, x)[..., None] - np.arctan2(L * np.sin(e), a2 + L * np.cos(e))
-    two = np.ones(2, dtype=bool)
-    return theta2, theta3, ok[..., None] & two, strict[..., None] & two
+    return theta2, theta3, ok[..., None] & _TWO, strict[..., None] & _TWO
+
+
+_TWO = np.ones(2, dtype=bool)  # broadcasts a flag over a pair of branches
 
 
 def _in_frame1(v: np.ndarray, theta1: np.ndarray, dh: np.ndarray, point: bool) -> np.ndarray:
@@ -248,7 +261,9 @@ def _in_frame1(v: np.ndarray, theta1: np.ndarray, dh: np.ndarray, point: bool) -
     u1 = -s * v[..., 0] + c * v[..., 1]
     u2 = v[..., 2] - (d1 if point else 0.0)
     ca, sa = math.cos(alpha1), math.sin(alpha1)
-    return np.stack([u0, ca * u1 + sa * u2, -sa * u1 + ca * u2], axis=-1)
+    out = np.empty(np.shape(u0) + (3,))
+    out[..., 0], out[..., 1], out[..., 2] = u0, ca * u1 + sa * u2, -sa * u1 + ca * u2
+    return out
 
 
 def _wrist(M: np.ndarray, alpha4: float, alpha5: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -274,15 +289,15 @@ def _spherical(W: np.ndarray, dh: np.ndarray, edge_mm: float) -> tuple[np.ndarra
     t1, ok1, st1 = _shoulder(p, s1, dh[1, 2] + dh[2, 2], edge_mm)
     p1 = _in_frame1(p[..., None, :], t1, dh, point=True)  # (..., 2, 3)
     t2, t3, ok3, st3 = _two_link(p1[..., 0], p1[..., 1], dh[1, 0], (dh[2, 0], -s3 * dh[3, 2]), edge_mm)  # (..., 2, 2)
-    t1b = np.broadcast_to(t1[..., None], t2.shape)
+    t1b = t1[..., None]  # (..., 2, 1): broadcast over the elbow
     R03 = (_link(t1b, *dh[0, [0, 1, 2]]) @ _link(t2, *dh[1, [0, 1, 2]]) @ _link(t3, *dh[2, [0, 1, 2]]))[..., :3, :3]
     M = np.swapaxes(R03, -1, -2) @ W[..., None, None, :3, :3]
     t4, t5, t6 = _wrist(M, dh[3, 1], dh[4, 1])  # (..., 2, 2, 2)
     theta = np.empty(t4.shape + (6,))
     theta[..., 0], theta[..., 1], theta[..., 2] = t1b[..., None], t2[..., None], t3[..., None]  # broadcast over the wrist
     theta[..., 3], theta[..., 4], theta[..., 5] = t4, t5, t6
-    ok = np.broadcast_to(ok1[..., None, None, None] & ok3[..., None], t4.shape)
-    strict = np.broadcast_to(st1[..., None, None, None] & st3[..., None], t4.shape)
+    ok = ok1[..., None, None, None] & ok3[..., None] & _TWO  # (..., 2, 2, 2)
+    strict = st1[..., None, None, None] & st3[..., None] & _TWO
     return theta.reshape(theta.shape[:-4] + (8, 6)), ok.reshape(ok.shape[:-3] + (8,)), strict.reshape(ok.shape[:-3] + (8,))
 
 
@@ -343,6 +358,6 @@ def analytic_ik(arm: AnalyticArm, T_base_flange, edge_mm: float = 0.0, return_ed
     theta, ok, strict = (_spherical if arm.structure == "spherical_wrist" else _ur)(W, dh, float(edge_mm))
     q = theta - dh[:, 3]
     q = q - 2.0 * math.pi * np.ceil((q - math.pi) / (2.0 * math.pi))
-    ok = ok & np.all(np.isfinite(q), axis=-1)
+    ok = ok & np.isfinite(q).all(axis=-1)
     q = np.where(ok[..., None], q, np.nan)
     return (q, ok, ok & ~strict) if return_edge else (q, ok)
