@@ -299,7 +299,7 @@ def _skeleton_jacobian(q: np.ndarray, dh, convention: str, tool=None) -> np.ndar
 
 def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> np.ndarray:
     """(N,) the 6×6 Jacobian (orientation rows × 1000 mm/rad) has σ_min / σ_max below ``ratio``."""
-    ok = np.all(np.isfinite(q), axis=1)
+    ok = np.isfinite(q).all(axis=1)
     out = np.zeros(len(q), dtype=bool)
     if ok.any():
         J = _skeleton_jacobian(q[ok], dh, convention)
@@ -491,7 +491,8 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
     dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
-    tools_np, T_np = tool_t.numpy()[rows_f], np.asarray(T_des)[rows_f]
+    tool_all = tool_t.numpy() if isinstance(tool_t, torch.Tensor) else np.asarray(tool_t, dtype=np.float64)  # (rows, 4, 4), a tensor or an array
+    tools_np, T_np = tool_all[rows_f], np.asarray(T_des)[rows_f]
     start = np.ascontiguousarray(starts[rows_f, k_f])
 
     last = {}  # the NumPy pass's latest (q, rows, T, link frames): the Jacobian at an accepted step reuses them
@@ -501,7 +502,7 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
             T, frames = forward_kinematics_numpy(q, dh, conv, tools_np[i], return_links=True)
             last.update(q=q.copy(), i=i.copy(), T=T, frames=frames)
             return T
-        return chain_frames(torch.from_numpy(q), dh, links, conv)[-1] @ tool_t[torch.as_tensor(rows_f[i])]
+        return chain_frames(torch.from_numpy(q), dh, links, conv)[-1] @ torch.from_numpy(tools_np[i])
 
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
@@ -509,7 +510,7 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
                 return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv)
             return skeleton_jacobian_numpy(q, dh, conv, tools_np[i])[1]
         frames = chain_frames(torch.from_numpy(q), dh, links, conv)
-        T = frames[-1] @ tool_t[torch.as_tensor(rows_f[i])]
+        T = frames[-1] @ torch.from_numpy(tools_np[i])
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
 
     sol = solve_poses(
@@ -527,7 +528,7 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     )
     q_sol = sol.q
     qk = _wrap_into_limits(q_sol, lim, start)
-    inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
+    inside = ((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL)).all(axis=1)
     pk = _norm(sol.e_p)
     rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r))
     at_q = bool(last) and len(last["i"]) == len(rows_f) and np.array_equal(last["q"], q_sol)  # the last pass was every pair, at its solution
@@ -787,12 +788,14 @@ def _eval_mode(cal):
             net.train(True)
 
 
-def _tool_stack(geo, labels: np.ndarray) -> torch.Tensor:
-    """(N, 4, 4) ``T_flange_target`` of each row's target label (mm)."""
+def _tool_stack(geo, labels: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) ``T_flange_target`` of each row's target label (mm), a new float64 array."""
     names = list(geo.tools)
-    stack = torch.as_tensor(np.stack([np.asarray(geo.tools[k], dtype=np.float64) for k in names]))
+    if len(names) == 1:  # every (resolved) label is the one tool
+        return np.repeat(np.asarray(geo.tools[names[0]], dtype=np.float64)[None], len(labels), axis=0)
+    stack = np.stack([np.asarray(geo.tools[k], dtype=np.float64) for k in names])
     index = {k: i for i, k in enumerate(names)}
-    return stack[torch.as_tensor(np.array([index[x] for x in labels], dtype=np.int64))]
+    return stack[np.fromiter((index[x] for x in labels), dtype=np.int64, count=len(labels))]
 
 
 def _row_labels(value, default, n: int, what: str) -> np.ndarray:
@@ -825,7 +828,7 @@ class _Verdicts:
         return np.flatnonzero(self.status == Status.OK.value)
 
 
-def _refuse_out_of_reach(P_des: np.ndarray, dh, tools: torch.Tensor, verdicts: _Verdicts) -> np.ndarray:
+def _refuse_out_of_reach(P_des: np.ndarray, dh, tools: np.ndarray, verdicts: _Verdicts) -> np.ndarray:
     """(N,) rows whose desired position lies beyond the arm's reach bound, refused as unreachable."""
     dist = _norm(P_des)
     bound = reach_bound(dh, tools)
@@ -902,6 +905,7 @@ class _Jobs:
     outside: np.ndarray  # (J,) the configuration's solution exists, but not inside the limits
     closest: np.ndarray  # (J,) smallest position error of any attempt (mm)
     beyond: np.ndarray  # (J,) the closed form has no solution for the row's pose at all
+    _codes: tuple | None = field(default=None, repr=False)  # (codes, sort order, sorted codes) of the jobs, for _job_of
 
     @classmethod
     def of(cls, requested: np.ndarray) -> "_Jobs":
@@ -931,7 +935,7 @@ class _Jobs:
         jf = jobs[a.rows]
         ref = home[self.rows[jf]]
         qk = _wrap_into_limits(a.q, lim, ref)
-        inside = np.all((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL), axis=1)
+        inside = ((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL)).all(axis=1)
         np.minimum.at(self.closest, jf, a.position_mm)
         if family is None:
             same = np.ones(len(jf), dtype=bool)
@@ -943,7 +947,7 @@ class _Jobs:
             if landed:
                 jf, same = self._job_of(self.rows[jf], flags)
             else:
-                same = np.all(flags == self.config[jf], axis=1)
+                same = (flags == self.config[jf]).all(axis=1)
         good = a.converged & same
         take = np.flatnonzero(good & inside)
         d = _norm(qk[take] - ref[take])
@@ -956,13 +960,23 @@ class _Jobs:
 
     def _job_of(self, rows: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(job of each (row, flags) pair — 0 where there is none —, whether there is one)."""
-        key = lambda r, f: r * 27 + ((f.astype(np.int64) + 1) * np.array([9, 3, 1])).sum(-1)  # noqa: E731
-        codes = key(self.rows, self.config)
-        order = np.argsort(codes, kind="stable")
-        want = key(rows, flags)
-        pos = np.clip(np.searchsorted(codes[order], want), 0, len(codes) - 1)
-        job = order[pos]
-        return np.where(codes[job] == want, job, 0), codes[job] == want
+        if self._codes is None:  # the jobs never change: their codes and sort order once
+            codes = _job_codes(self.rows, self.config)
+            order = np.argsort(codes, kind="stable")
+            self._codes = (codes, order, codes[order])
+        codes, order, sorted_codes = self._codes
+        want = _job_codes(rows, flags)
+        job = order[np.minimum(np.searchsorted(sorted_codes, want), len(codes) - 1)]
+        hit = codes[job] == want
+        return np.where(hit, job, 0), hit
+
+
+def _job_codes(rows: np.ndarray, flags: np.ndarray) -> np.ndarray:
+    """(J,) one integer per (row, configuration flags (J, 3) of −1/0/+1) pair."""
+    return rows * 27 + ((flags.astype(np.int64) + 1) * _FLAG_WEIGHTS).sum(-1)
+
+
+_FLAG_WEIGHTS = np.array([9, 3, 1])
 
 
 def _first_of_groups(groups: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -1060,10 +1074,10 @@ def _analytic_jobs(arm: AnalyticArm, robot, family, T_flange, T_t, tool_t, jobs:
     hard = edge.any(axis=1)
     ref = np.repeat(home, N_SOLUTIONS, axis=0)
     qw = _wrap_into_limits(np.nan_to_num(q8).reshape(-1, 6), lim, ref).reshape(q8.shape)
-    inside = np.all((qw >= lim[:, 0] - _LIMIT_TOL) & (qw <= lim[:, 1] + _LIMIT_TOL), axis=-1)
+    inside = ((qw >= lim[:, 0] - _LIMIT_TOL) & (qw <= lim[:, 1] + _LIMIT_TOL)).all(axis=-1)
     flags = configuration_flags(qw, robot, family)  # (n, 8, 3)
-    match = ok8[jobs.rows] & np.all(flags[jobs.rows] == jobs.config[:, None, :], axis=-1)  # (J, 8)
-    singular = np.any(ok8[..., None] & (flags == 0), axis=(1, 2))  # a candidate on a singularity matches no configuration
+    match = ok8[jobs.rows] & (flags[jobs.rows] == jobs.config[:, None, :]).all(axis=-1)  # (J, 8)
+    singular = (ok8[..., None] & (flags == 0)).any(axis=(1, 2))  # a candidate on a singularity matches no configuration
     has = match.any(axis=1)
     branch = np.argmax(match, axis=1)  # the job's candidate (one branch per configuration)
     starts = qw[jobs.rows]  # (J, 8, 6)
@@ -1097,7 +1111,7 @@ def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.
     at its first solution in its configuration (or, with named flags, one outside the limits).
     Returns the number of seeds per job."""
     starts = _job_seeds(robot, family, T_flange, jobs.rows[todo], jobs.config[todo], home, orientation, s)
-    T_s, tool_s = T_t[torch.as_tensor(todo)], tool_t[torch.as_tensor(todo)]
+    T_s, tool_s = T_t[todo], tool_t[todo]
     S = starts.shape[1]
     left, k = np.arange(todo.size), 0  # indices into todo
     while left.size and k < S:
@@ -1123,7 +1137,7 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     Args:
         robot: the model's skeleton; family: its configuration family (None: any solution).
         T_des: (N, 4, 4) desired ``T_base_target`` (mm; rotations ignored when not ``orientation``).
-        tools: (N, 4, 4) tensor ``T_flange_target``; requested: (N, 3) flags (0 = free); home (6,) rad.
+        tools: (N, 4, 4) ``T_flange_target`` (mm); requested: (N, 3) flags (0 = free); home (6,) rad.
     Returns:
         ``(q, status, text)``: (N, 6) joints (NaN where none) and, for rows without, the refusal
         status (``joint_limits`` when a solution of the configuration exists only outside the
@@ -1136,11 +1150,11 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     Tn = np.asarray(T_des, dtype=np.float64).copy()
     if not orientation:
         Tn[:, :3, :3] = np.eye(3)
-    T_flange = Tn @ np.linalg.inv(tools.numpy())
+    T_flange = Tn @ np.linalg.inv(tools)
     if not orientation:
         T_flange[:, :3, 3] = Tn[:, :3, 3]
     jobs = _Jobs.of(requested)
-    T_t, tool_t = torch.as_tensor(Tn[jobs.rows]), tools[torch.as_tensor(jobs.rows)]
+    T_t, tool_t = Tn[jobs.rows], tools[jobs.rows]
     arm = _analytic_arm(robot) if orientation and family is not None else None
     todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
     S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size else 0
@@ -1167,11 +1181,11 @@ def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requ
     """Fill in ``q_start`` (N, 6) where it is missing (or not finite) with the geometric IK of the
     skeleton in the requested configuration nearest to home; refuse the rows it cannot solve.
     Returns the (N,) rows it filled in."""
-    rows = np.flatnonzero(~far & ~np.all(np.isfinite(q_start), axis=1))
+    rows = np.flatnonzero(~far & ~np.isfinite(q_start).all(axis=1))
     filled = np.zeros(len(q_start), dtype=bool)
     if not rows.size:
         return filled
-    q, status, text = _configured_ik(robot, family, T_des[rows], orientation, tools[torch.as_tensor(rows)], requested[rows], home, s)
+    q, status, text = _configured_ik(robot, family, T_des[rows], orientation, tools[rows], requested[rows], home, s)
     ok = np.isfinite(q[:, 0])
     q_start[rows[ok]] = q[ok]
     filled[rows[ok]] = True
@@ -1243,12 +1257,11 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
     """Solve the rows ``rows_all`` from their starts, ``chunk_size`` rows at a time."""
     n = len(P_des)
     out = _Solved(q_start.copy(), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool))
-    tools_np = tools.numpy()
     chunk = int(s.chunk_size)
     with _eval_mode(cal):
         for c0 in range(0, rows_all.size, chunk):
             rows = rows_all[c0 : c0 + chunk]
-            forward, primary, fallback = _model_functions(cal, tgt[rows], tools_np[rows], s.jacobian)
+            forward, primary, fallback = _model_functions(cal, tgt[rows], tools[rows], s.jacobian)
             sol = solve_poses(
                 forward, primary, fallback, q_start[rows], P_des[rows], None if R_des is None else R_des[rows],
                 weight=float(s.orientation_weight), tol_mm=float(s.tol_mm), tol_rad=math.radians(s.tol_deg),
@@ -1294,7 +1307,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
     signs, landed = _signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
     flipped = signs[: r.size] != signs[r.size :]
-    outside = np.any((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL), axis=1)
+    outside = ((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL)).any(axis=1)
     e_deg0 = np.where(np.isnan(e_deg), 0.0, e_deg)  # position-only rows: no orientation error (nan_to_num's comparisons, without its checks)
     far_off = (e_mm > s.unreachable_mm) | (e_deg0 > s.unreachable_deg)
     singular = np.zeros(r.size, dtype=bool)
@@ -1326,7 +1339,7 @@ def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: n
     else:
         landed = configuration_flags(np.nan_to_num(q), robot, family) if landed is None else landed[r.size :]
         other = ~matches_configuration(landed, requested[r])
-        fin = np.all(np.isfinite(q), axis=1)
+        fin = np.isfinite(q).all(axis=1)
         sol.keep_flags(r[fin], landed[fin])
 
     def config_changed(j):
@@ -1365,7 +1378,7 @@ def _uncertain_rule(cal, q: np.ndarray, tgt: np.ndarray, s: CompensationSettings
     if s.max_r95_mm is None:
         return []
     r95 = np.full(len(q), np.nan)
-    fin = np.all(np.isfinite(q), axis=1)
+    fin = np.isfinite(q).all(axis=1)
     if fin.any():
         r95[fin] = cal.pose_uncertainty(q[fin], target=tgt[fin], orientation=False)["pos_r95_mm"]
     return [_Rule(Status.UNCERTAIN, r95 > s.max_r95_mm, lambda j: f"95 % position uncertainty {r95[j]:.3g} mm is above the limit of {s.max_r95_mm:g} mm (max_r95_mm)")]
@@ -1441,7 +1454,7 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     if not r.size:
         return
     robot = cal.geometric_.robot
-    q_ik, _, _ = _configured_ik(robot, family, T_des[r], R_des is not None, tools[torch.as_tensor(r)], req[r], q_start[r], s)
+    q_ik, _, _ = _configured_ik(robot, family, T_des[r], R_des is not None, tools[r], req[r], q_start[r], s)
     r, q_ik = r[np.isfinite(q_ik[:, 0])], q_ik[np.isfinite(q_ik[:, 0])]
     if not r.size:
         return
@@ -1510,7 +1523,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     far = _refuse_out_of_reach(P_des, _dh_table(robot), tools, verdicts)
     T_des = _desired_poses(P_des, R_des)
     q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
-    given = np.all(np.isfinite(q_start), axis=1)
+    given = np.isfinite(q_start).all(axis=1)
     req = np.zeros((n, 3), dtype=np.int8) if requested is None else np.array(requested, dtype=np.int8)
     if family is not None and given.any():
         start_flags = configuration_flags(q_start[given], robot, family)
@@ -1526,7 +1539,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
         sol.q[solve_rows] = _wrap_into_limits(sol.q[solve_rows], _limits(robot), q_start[solve_rows])  # a turn of 2π is the same joint position
         _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family), solve_rows, verdicts)
         _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol, solve_rows, verdicts, s)
-    shown = np.all(np.isfinite(sol.q), axis=1)
+    shown = np.isfinite(sol.q).all(axis=1)
     config = np.full(n, "", dtype=object)
     if family is not None and shown.any():
         config[shown] = configuration_names(sol.flags(np.flatnonzero(shown), robot, family), family)
@@ -1683,7 +1696,7 @@ def intended_poses(cal, q_program, *, nominal_robot=None, target=None) -> np.nda
     if q.ndim != 2 or q.shape[1] != nominal.n_joints:
         raise DataError(f"joint program: expected an (N, {nominal.n_joints}) array of joint angles in rad, found shape {q.shape}")
     tgt = cal.geometric_.resolve_targets(_row_labels(target, next(iter(cal.geometric_.tools)), len(q), "target"), len(q))
-    tools = _tool_stack(cal.geometric_, tgt)
+    tools = torch.from_numpy(_tool_stack(cal.geometric_, tgt))
     return forward_kinematics(torch.as_tensor(q), nominal.dh_table(), nominal.convention, tool=tools).numpy()
 
 

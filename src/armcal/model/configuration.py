@@ -184,4 +184,4 @@ def parse_configuration(text, family: str | None) -> np.ndarray:
 def matches_configuration(flags, requested) -> np.ndarray:
     """(...,) ``flags`` (..., 3) agree with ``requested`` (..., 3) on every flag it fixes (non-zero)."""
     f, r = np.asarray(flags), np.asarray(requested)
-    return np.all((r == 0) | (f == r), axis=-1)
+    return ((r == 0) | (f == r)).all(axis=-1)

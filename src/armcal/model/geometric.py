@@ -91,6 +91,17 @@ class GeometricModel:
         index = torch.as_tensor(np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels)))
         return stack[index]
 
+    @staticmethod
+    def _stack_numpy(frames: dict, labels: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) float64 frames of the (resolved) labels for NumPy callers: :meth:`_stack`
+        without torch (one frame: a read-only broadcast view)."""
+        if len(frames) == 1:
+            return np.broadcast_to(np.asarray(next(iter(frames.values())), dtype=np.float64), (len(labels), 4, 4))
+        names = list(frames)
+        lookup = {k: i for i, k in enumerate(names)}
+        stack = np.stack([np.asarray(frames[k], dtype=np.float64) for k in names])
+        return stack[np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels))]
+
     def tool_matrices(self, target, n: int) -> torch.Tensor:
         """(N, 4, 4) ``T_flange_target`` of each row."""
         return self._stack(self.tools, self.resolve_targets(target, n))
@@ -117,7 +128,7 @@ class GeometricModel:
             ``(P (N, 3) mm, R (N, 3, 3) or None)`` in the robot base frame.
         """
         P_meas = np.asarray(P_meas, dtype=np.float64)
-        B = self.base_matrices(session, len(P_meas)).numpy()
+        B = self._stack_numpy(self.bases, self.resolve_sessions(session, len(P_meas)))
         Rb = B[:, :3, :3].transpose(0, 2, 1)
         P = np.einsum("nij,nj->ni", Rb, P_meas - B[:, :3, 3])
         R = None if R_meas is None else Rb @ np.asarray(R_meas, dtype=np.float64)
@@ -126,7 +137,7 @@ class GeometricModel:
     def to_tracker(self, P_base, R_base=None, session=None) -> tuple[np.ndarray, np.ndarray | None]:
         """The inverse of :meth:`to_base`: robot-base-frame poses into the session's tracker frame (mm)."""
         P_base = np.asarray(P_base, dtype=np.float64)
-        B = self.base_matrices(session, len(P_base)).numpy()
+        B = self._stack_numpy(self.bases, self.resolve_sessions(session, len(P_base)))
         P = np.einsum("nij,nj->ni", B[:, :3, :3], P_base) + B[:, :3, 3]
         R = None if R_base is None else B[:, :3, :3] @ np.asarray(R_base, dtype=np.float64)
         return P, R
