@@ -73,7 +73,7 @@ import math
 import time
 from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -309,18 +309,19 @@ def _near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> n
     return out
 
 
-_TABLES: dict = {}  # id(robot) → (robot, its DH table, its limits): a Robot is frozen, so neither ever changes
+_TABLES: dict = {}  # id(robot) → (robot, its DH table, its limits, its reach bound): a Robot is frozen, so none ever changes
 
 
 def _robot_tables(robot) -> tuple:
-    """``(robot, robot.dh_table() (n, 5), robot.limits() (n, 2) rad)``, built once per robot object."""
+    """``(robot, robot.dh_table() (n, 5), robot.limits() (n, 2) rad, the arm's reach bound without a tool (mm))``, built once per robot object."""
     hit = _TABLES.get(id(robot))
     if hit is None or hit[0] is not robot:  # the robot is held, so its id is not reused while cached
         if len(_TABLES) >= 16:
             _TABLES.pop(next(iter(_TABLES)))
         lim = robot.limits()
         lim.flags.writeable = False
-        hit = _TABLES[id(robot)] = (robot, robot.dh_table(), lim)
+        dh = robot.dh_table()
+        hit = _TABLES[id(robot)] = (robot, dh, lim, reach_bound(dh))
     return hit
 
 
@@ -345,6 +346,9 @@ def _norm(x: np.ndarray) -> np.ndarray:
 def _wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Move each joint by multiples of 2π (−2…2 turns) into its limits where possible, nearest to
     ``ref`` (the fewest turns first on a tie); a joint with no turn inside its limits stays."""
+    d = q - ref
+    if ((q >= lim[:, 0] - _LIMIT_TOL) & (q <= lim[:, 1] + _LIMIT_TOL) & (d < math.pi) & (d > -math.pi)).all():
+        return q + _TURNS[2]  # the common case: every joint inside and within half a turn of ref, which every other turn is farther from
     cand = q[..., None] + _TURNS  # (..., 6, 5)
     inside = (cand >= lim[:, :1] - _LIMIT_TOL) & (cand <= lim[:, 1:] + _LIMIT_TOL)
     dist = np.where(inside, np.abs(cand - np.asarray(ref)[..., None]), np.inf)
@@ -828,10 +832,10 @@ class _Verdicts:
         return np.flatnonzero(self.status == Status.OK.value)
 
 
-def _refuse_out_of_reach(P_des: np.ndarray, dh, tools: np.ndarray, verdicts: _Verdicts) -> np.ndarray:
-    """(N,) rows whose desired position lies beyond the arm's reach bound, refused as unreachable."""
+def _refuse_out_of_reach(P_des: np.ndarray, robot, tools: np.ndarray, verdicts: _Verdicts) -> np.ndarray:
+    """(N,) rows whose desired position lies beyond the arm's reach bound (:func:`reach_bound`), refused as unreachable."""
     dist = _norm(P_des)
-    bound = reach_bound(dh, tools)
+    bound = _robot_tables(robot)[3] + _norm(tools[:, :3, 3])
     far = dist > bound
     for i in np.flatnonzero(far):
         verdicts.refuse(i, Status.UNREACHABLE, f"target {dist[i]:.1f} mm from the robot base, beyond the arm's reach ({bound[i]:.1f} mm)")
@@ -1289,10 +1293,10 @@ def _model_jitter(cal, q: np.ndarray, labels: np.ndarray, step: float = 1e-12, k
     return torch.stack([dp, torch.rad2deg(dr)], dim=-1).numpy()
 
 
-@dataclass(frozen=True)
-class _Rule:
+class _Rule(NamedTuple):
     """One refusal check over the solved rows: the status it gives, the rows it hits, and the
-    reason text of row j (an index into the solved rows)."""
+    reason text of row j (an index into the solved rows). (A named tuple: seven are built per
+    call, and a frozen dataclass's fields cost a Python call each.)"""
 
     status: Status
     hit: np.ndarray
@@ -1386,11 +1390,14 @@ def _uncertain_rule(cal, q: np.ndarray, tgt: np.ndarray, s: CompensationSettings
 
 def _apply_rules(rules: list[_Rule], r: np.ndarray, verdicts: _Verdicts) -> None:
     """Refuse each solved row ``r[j]`` by the first rule that hits it."""
-    taken = np.zeros(r.size, dtype=bool)
-    for rule in rules:
-        for j in np.flatnonzero(rule.hit & ~taken):
-            verdicts.refuse(r[j], rule.status, rule.explain(j))
-        taken |= rule.hit
+    hits = np.array([rule.hit for rule in rules], dtype=bool).reshape(len(rules), r.size)  # (rules, rows)
+    hit = hits.any(axis=0)
+    if not hit.any():  # the common case: every row passes
+        return
+    first = hits.argmax(axis=0)  # the first rule that hits each row
+    for j in np.flatnonzero(hit):
+        rule = rules[first[j]]
+        verdicts.refuse(r[j], rule.status, rule.explain(j))
 
 
 def _home(cal, home) -> np.ndarray:
@@ -1520,7 +1527,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     n = len(P_des)
     tools = _tool_stack(geo, tgt)
     verdicts = _Verdicts(n)
-    far = _refuse_out_of_reach(P_des, _dh_table(robot), tools, verdicts)
+    far = _refuse_out_of_reach(P_des, robot, tools, verdicts)
     T_des = _desired_poses(P_des, R_des)
     q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
     given = np.isfinite(q_start).all(axis=1)

@@ -402,6 +402,9 @@ def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact
         s.use_exact[active[slow]] = True
     # a row whose cost has not dropped by 1 % in _PATIENCE steps in a row has stalled
     gain = better & (c_new < 0.99 * c_old)
+    if every and gain.all():  # the common step: every row gained, its λ went down: none stalls
+        s.no_gain[active] = 0
+        return
     s.no_gain[active[~gain]] += 1
     s.no_gain[active[gain]] = 0
     s.stalled |= (s.lam > _LAMBDA_STALL) | (s.no_gain >= _PATIENCE)
