@@ -234,15 +234,19 @@ class _Goal:
     tol_mm: float
     tol_rad: float
 
-    def cost(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
-        c = _sumsq(e_p)
-        return c if e_r is None else c + self.weight * self.weight * _sumsq(e_r)
-
     def met(self, e_p: np.ndarray, e_r: np.ndarray | None) -> np.ndarray:
         ok = np.sqrt(_sumsq(e_p)) <= self.tol_mm
         if e_r is not None:
             ok &= np.sqrt(_sumsq(e_r)) <= self.tol_rad
         return ok
+
+    def evaluate(self, e_p: np.ndarray, e_r: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """``(cost, met)`` of the residuals: :meth:`cost` and :meth:`met` from one pass of sums."""
+        sp = _sumsq(e_p)
+        if e_r is None:
+            return sp, np.sqrt(sp) <= self.tol_mm
+        sr = _sumsq(e_r)
+        return sp + self.weight * self.weight * sr, (np.sqrt(sp) <= self.tol_mm) & (np.sqrt(sr) <= self.tol_rad)
 
 
 def _sumsq(x: np.ndarray) -> np.ndarray:
@@ -317,8 +321,8 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
     with torch.no_grad():  # the forward passes need no graph (an autograd Jacobian enables its own)
         T = _array(forward(q0, rows))
         e_p, e_r = pose_residual(P_des, R_des, T)
-        s = _RowState.start(q0, e_p, e_r, goal.cost(e_p, e_r), exact is not None)
-        met = goal.met(s.e_p, s.e_r)
+        cost, met = goal.evaluate(e_p, e_r)
+        s = _RowState.start(q0, e_p, e_r, cost, exact is not None)
         for _ in range(max_iterations):
             active = rows[~met & ~s.stalled]
             if active.size == 0:
@@ -329,8 +333,9 @@ def solve_poses(forward, jacobian, exact, q0, P_des, R_des, *, weight, tol_mm, t
             q_new = qa + dq
             T_new = _array(forward(q_new, active))
             ep_new, er_new = pose_residual(P_des[active], None if R_des is None else R_des[active], T_new)
-            _update(s, active, q_new, ep_new, er_new, goal, exact is not None)
-            met[active] = goal.met(s.e_p[active], None if s.e_r is None else s.e_r[active])
+            c_new, met_new = goal.evaluate(ep_new, er_new)
+            better = _update(s, active, q_new, ep_new, er_new, c_new, goal, exact is not None)
+            met[active] = met_new & better  # a rejected step leaves its row unmet, as it was (active)
     return PoseSolution(s.q, s.e_p, s.e_r, s.iters, met, s.use_exact)
 
 
@@ -360,7 +365,10 @@ def _capped_step(J: np.ndarray, s: _RowState, active, weight: float, max_step: f
         J = J[:, :3]
     else:
         J = J * _row_weights(weight)  # the orientation rows × weight (a new array)
-        e = np.concatenate([e, weight * s.e_r[active]], axis=-1)
+        e_w = np.empty((active.size, 6))
+        e_w[:, :3] = e
+        np.multiply(s.e_r[active], weight, out=e_w[:, 3:])
+        e = e_w
     scale = np.add.reduce(J * J, axis=(-1, -2)) / m  # mean diagonal of J Jᵀ: λ is relative to it
     dq = dls_step(J, e, s.lam[active] * scale)
     biggest = np.maximum.reduce(np.abs(dq), axis=-1, keepdims=True)
@@ -375,10 +383,9 @@ def _row_weights(weight: float) -> np.ndarray:
     return out
 
 
-def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact: bool) -> None:
-    """Accept the steps that lowered the cost, adapt λ, switch slow rows to the exact Jacobian
-    and mark the rows that stalled."""
-    c_new = goal.cost(ep_new, er_new)
+def _update(s: _RowState, active, q_new, ep_new, er_new, c_new, goal: _Goal, with_exact: bool) -> np.ndarray:
+    """Accept the steps that lowered the cost (``c_new``: their cost), adapt λ, switch slow rows
+    to the exact Jacobian and mark the rows that stalled. Returns the accepted steps (a mask over ``active``)."""
     c_old = s.cost[active]
     better = c_new < c_old
     s.iters[active] += 1
@@ -404,7 +411,8 @@ def _update(s: _RowState, active, q_new, ep_new, er_new, goal: _Goal, with_exact
     gain = better & (c_new < 0.99 * c_old)
     if every and gain.all():  # the common step: every row gained, its λ went down: none stalls
         s.no_gain[active] = 0
-        return
+        return better
     s.no_gain[active[~gain]] += 1
     s.no_gain[active[gain]] = 0
     s.stalled |= (s.lam > _LAMBDA_STALL) | (s.no_gain >= _PATIENCE)
+    return better

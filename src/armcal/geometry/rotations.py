@@ -151,7 +151,7 @@ def rotation_error_numpy(R_meas: np.ndarray, R_pred: np.ndarray) -> np.ndarray:
     """NumPy float64 twin of :func:`armcal.geometry.rotations.rotation_error`,
     ``Log(R_meas · R_predᵀ)`` (..., 3) rad, the same formulas as its ``so3_log`` (Taylor series
     below 1e-4 rad, the axis from the symmetric part near π): the IK solver's residual and the few-pose passes in NumPy."""
-    R = R_meas @ np.swapaxes(R_pred, -1, -2)
+    R = R_meas @ R_pred.swapaxes(-1, -2)
     Rf = R.reshape(R.shape[:-2] + (9,))  # row-major entries: the basic indexing below costs a fraction of np.trace's and 2-D fancy indexing's
     cos = (Rf[..., 0] + Rf[..., 4] + Rf[..., 8] - 1.0) * 0.5  # the trace summed in np.trace's order
     cos = np.minimum(np.maximum(cos, -1.0), 1.0)
