@@ -491,6 +491,11 @@ class _IKAttempts:
     frames: np.ndarray | None = None  # (pairs, n, 4, 4) link frames of the solve's last pass where it was at q (turns of 2π aside): their flags need no chain of their own
 
 
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """``np.array_equal`` of two arrays, without its Python-level conversions (several calls a target)."""
+    return a.shape == b.shape and bool((a == b).all())
+
+
 def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
     """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
     dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
@@ -510,7 +515,7 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
 
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            if last and np.array_equal(last["i"], i) and np.array_equal(last["q"], q):  # the pose just evaluated: one chain fewer
+            if last and _same(last["i"], i) and _same(last["q"], q):  # the pose just evaluated: one chain fewer
                 return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv)
             return skeleton_jacobian_numpy(q, dh, conv, tools_np[i])[1]
         frames = chain_frames(torch.from_numpy(q), dh, links, conv)
@@ -535,7 +540,7 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
     inside = ((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL)).all(axis=1)
     pk = _norm(sol.e_p)
     rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(_norm(sol.e_r))
-    at_q = bool(last) and len(last["i"]) == len(rows_f) and np.array_equal(last["q"], q_sol)  # the last pass was every pair, at its solution
+    at_q = bool(last) and len(last["i"]) == len(rows_f) and _same(last["q"], q_sol)  # the last pass was every pair, at its solution
     return _IKAttempts(rows_f, k_f, qk, sol.converged, inside, pk, rk, last["frames"] if at_q else None)
 
 
