@@ -404,9 +404,10 @@ def _update(s: _RowState, active, q_new, ep_new, er_new, c_new, goal: _Goal, wit
     if with_exact:
         # a step that fails or leaves most of the error, while the error is still well above
         # the tolerance (near it, float noise of the model, not the Jacobian, limits the gain)
-        e_r = None if s.e_r is None else s.e_r[active] / 10.0
-        slow = (~better | (c_new > _SLOW * c_old)) & ~goal.met(s.e_p[active] / 10.0, e_r)
-        s.use_exact[active[slow]] = True
+        poor = ~better | (c_new > _SLOW * c_old)
+        if poor.any():  # (the common step: every row gained well, none switches)
+            e_r = None if s.e_r is None else s.e_r[active] / 10.0
+            s.use_exact[active[poor & ~goal.met(s.e_p[active] / 10.0, e_r)]] = True
     # a row whose cost has not dropped by 1 % in _PATIENCE steps in a row has stalled
     gain = better & (c_new < 0.99 * c_old)
     if every and gain.all():  # the common step: every row gained, its λ went down: none stalls
