@@ -922,7 +922,7 @@ class _Jobs:
         req = np.asarray(requested, dtype=np.int8).reshape(-1, 3)
         if not req.any():  # nothing requested: every configuration of every row (what the mask below gives)
             n_all = len(_ALL_CONFIGURATIONS)
-            rows, configs = np.repeat(np.arange(len(req), dtype=np.int64), n_all), np.tile(_ALL_CONFIGURATIONS, (len(req), 1))
+            rows, configs = np.repeat(np.arange(len(req), dtype=np.int64), n_all), np.repeat(_ALL_CONFIGURATIONS[None], len(req), axis=0).reshape(-1, 3)  # (np.tile's Python costs more)
         else:
             fits = np.all((req[:, None, :] == 0) | (req[:, None, :] == _ALL_CONFIGURATIONS), axis=-1)  # (N, 8)
             rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
@@ -992,6 +992,8 @@ def _first_of_groups(groups: np.ndarray, values: np.ndarray) -> np.ndarray:
     """Indices of the smallest value of each group (the first one on a tie), one per group present."""
     if groups.size <= 1:
         return np.arange(groups.size, dtype=np.int64)
+    if (groups == groups[0]).all() and not np.isnan(values).any():  # one group (one target's jobs): argmin is the first smallest, as the stable sort's
+        return np.array([np.argmin(values)], dtype=np.int64)
     order = np.lexsort((values, groups))
     g = groups[order]
     return order[np.r_[True, g[1:] != g[:-1]]]
@@ -1036,7 +1038,22 @@ _ANALYTIC_ARMS: dict = {}  # skeleton key → AnalyticArm or None; a few models 
 
 def _analytic_arm(robot) -> AnalyticArm | None:
     """The closed-form structure of this skeleton (:func:`armcal.geometry.analytic_ik.fit_structure`),
-    looked up once per DH table and convention."""
+    looked up once per DH table and convention (and once per robot object: a Robot is frozen)."""
+    hit = _ARM_OF.get(id(robot))
+    if hit is not None and hit[0] is robot:
+        return hit[1]
+    if len(_ARM_OF) >= 16:
+        _ARM_OF.pop(next(iter(_ARM_OF)))
+    arm = _analytic_arm_of_table(robot)
+    _ARM_OF[id(robot)] = (robot, arm)  # the robot is held, so its id is not reused while cached
+    return arm
+
+
+_ARM_OF: dict = {}  # id(robot) → (robot, its AnalyticArm or None)
+
+
+def _analytic_arm_of_table(robot) -> AnalyticArm | None:
+    """:func:`_analytic_arm` by the DH table's bytes: robots with equal tables share their structure."""
     dh = _dh_table(robot).numpy()
     key = (dh.tobytes(), dh.shape, robot.convention)
     if key not in _ANALYTIC_ARMS:
@@ -1239,7 +1256,7 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
     with target ``labels`` and tools (rows, 4, 4) mm."""
     geo = cal.geometric_
     dh, conv = _dh_table(geo.robot), geo.robot.convention
-    one_tool = bool(len(labels)) and bool(np.all(labels == next(iter(geo.tools))))  # every row the model's first target: predict_base's default
+    one_tool = bool(len(labels)) and (len(geo.tools) == 1 or bool((labels == next(iter(geo.tools))).all()))  # every row the model's first target: predict_base's default
 
     def forward(q, idx):  # solve_poses' forward passes need no autograd: predict_base, the same numbers as forward_base
         lab = labels[idx]
