@@ -158,6 +158,45 @@ TorchScript row is after the joint-error features went batched (a few operations
 10.7 → 0.94 ms a pose (7.3× → 0.61× the reference), 23,503 → 44,399 poses/s batched,
 compensation 43.2 → 14.2 ms a target with its radius and 2,033 → 2,250 targets/s.
 
+Fifth round (2026-12-16, the same machine; one-target compensation). Runs minutes apart could
+not tell a 20 % change from the machine's drift, so ``benchmarks/ab_compensate.py`` measures it:
+one worker process per source tree, pinned to one core, the workers taking turns block by block
+(30 single targets of this benchmark's sampling, or its 10,000 targets at once). "r2" is ce4116b,
+the code of the second round's "after" column; "before" is 873e52a (the fourth round). What went,
+all inside the solve's fixed cost per call (~150 NumPy calls of a few µs each for one row): the
+solver's callbacks take and give NumPy arrays (no tensor wrapping), its cost and tolerance test
+from one pass of sums, the switch to the exact Jacobian tested only after a poor step, the
+rotation log by flat indexing, λ added on the diagonal in place; the compensation's tools and
+tracker→base mapping without torch, the closed form without ``np.stack`` / ``np.clip``, reductions
+as array methods, the 2π wrap returning at once where every joint is inside its limits and within
+half a turn of home, the refusal rules applied as one mask, one target's nearest job by argmin, the
+reach bound and closed-form structure kept per robot. Each change gives the same joints,
+statuses and reasons bit for bit on 1,180 compensations (single targets, position-only, with start
+joints, requested configurations, 100- and 400-row batches; with and without joint errors)::
+
+    =========================================  ======================  ======================  ======================
+    figure (best / 2nd decile of the blocks'   r2                      before                  after
+    bests / median of their medians)
+    =========================================  ======================  ======================  ======================
+    1 target, no joint errors                  7.91 / 8.11 / 12.80 ms  7.89 / 8.20 / 13.43 ms  5.96 / 6.21 / 10.15 ms
+    1 target, joint errors "all"               —                       12.75 / 13.19 / 16.17   10.37 / 10.76 / 12.88
+    10,000 targets, no joint errors            3.19 s (3,138/s)        2.83 s (3,534/s)        2.59 s (3,866/s)
+    10,000 targets, joint errors "all"         —                       2.43 s                  2.26 s
+    =========================================  ======================  ======================  ======================
+
+After / r2, per round (median): one target 0.78 (0.76 in the run before the last commit, 0.77–0.81
+in earlier runs of intermediate commits), 10,000 targets 0.82 (0.72 in an earlier run); after /
+before with joint errors: 0.82 and 0.94. r2 compensated one target in 2.48–2.96 ms at best (2.37–2.39
+ms in a quiet stretch) and 8,370–10,880 targets/s on the machine of the first rounds. Scaled by these
+ratios, the code now would take ~1.8–2.3 ms a target there (~1.85 ms against the quiet stretch) and
+compensate ~10,200–15,000 targets/s: the 2 ms goal is met only at the low end of that estimate, and
+I could not measure it there. The scaling assumes the work scales alike; on this machine the two
+model passes a target needs (~0.7 ms each here, 0.16 ms there) slowed more than the Python-level
+bookkeeping, so their share is smaller there than the 25 % it is here. Where one target's ~6 ms go
+now: the model's two passes ~1.4 ms, the model's solve beside them ~0.9 ms, the skeleton polish
+~0.8 ms, the closed form ~0.5 ms and its candidates' flags ~0.15 ms, the jobs' bookkeeping ~0.4
+ms, the refusal checks ~0.4 ms, the frames and result ~0.3 ms.
+
 What a stack costs: its GPs condition on every training pose, so a pose's mean costs O(n) and its
 radius O(n²) (a triangular solve per GP part: ~3.5 ms per part at n = 2,000 here); batched
 prediction is bound by the (poses × n) Matérn kernels of the four GP parts. A real-time caller
