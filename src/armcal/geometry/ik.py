@@ -21,7 +21,7 @@ rest of the arm where it was), per-row adaptive ``λ`` relative to the mean diag
 row that gain less than 1 %) and a cap on the largest joint step. Rows that meet the tolerances
 leave the batch; the rest go on, so one hard row never holds up the others. The iteration runs in
 NumPy (one target costs a few dozen small operations a step: microseconds each, where torch's
-cost tens); the pose functions may be torch (autograd) or NumPy.
+cost tens); the pose functions get NumPy arrays and may compute in torch (autograd) or NumPy.
 
 Units: mm and rad; float64 throughout. Only :mod:`armcal.geometry` is used.
 """
@@ -241,7 +241,7 @@ class _Goal:
         return ok
 
     def evaluate(self, e_p: np.ndarray, e_r: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """``(cost, met)`` of the residuals: :meth:`cost` and :meth:`met` from one pass of sums."""
+        """``(cost, met)`` of the residuals: the cost ``‖e_p‖² + w²·‖e_r‖²`` and :meth:`met`, from one pass of sums."""
         sp = _sumsq(e_p)
         if e_r is None:
             return sp, np.sqrt(sp) <= self.tol_mm
