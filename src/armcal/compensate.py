@@ -797,16 +797,6 @@ def _eval_mode(cal):
             net.train(True)
 
 
-def _tool_stack(geo, labels: np.ndarray) -> np.ndarray:
-    """(N, 4, 4) ``T_flange_target`` of each row's target label (mm), a new float64 array."""
-    names = list(geo.tools)
-    if len(names) == 1:  # every (resolved) label is the one tool
-        return np.repeat(np.asarray(geo.tools[names[0]], dtype=np.float64)[None], len(labels), axis=0)
-    stack = np.stack([np.asarray(geo.tools[k], dtype=np.float64) for k in names])
-    index = {k: i for i, k in enumerate(names)}
-    return stack[np.fromiter((index[x] for x in labels), dtype=np.int64, count=len(labels))]
-
-
 def _row_labels(value, default, n: int, what: str) -> np.ndarray:
     """(n,) object array of text labels from one label or one per row (``value``, else
     ``default``, else armcal's default label for ``what``, "session" or "target")."""
@@ -1547,7 +1537,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     robot = geo.robot
     family = configuration_family(robot)
     n = len(P_des)
-    tools = _tool_stack(geo, tgt)
+    tools = geo.tool_matrices_numpy(tgt, n)
     verdicts = _Verdicts(n)
     far = _refuse_out_of_reach(P_des, robot, tools, verdicts)
     T_des = _desired_poses(P_des, R_des)
@@ -1725,7 +1715,7 @@ def intended_poses(cal, q_program, *, nominal_robot=None, target=None) -> np.nda
     if q.ndim != 2 or q.shape[1] != nominal.n_joints:
         raise DataError(f"joint program: expected an (N, {nominal.n_joints}) array of joint angles in rad, found shape {q.shape}")
     tgt = cal.geometric_.resolve_targets(_row_labels(target, next(iter(cal.geometric_.tools)), len(q), "target"), len(q))
-    tools = torch.from_numpy(_tool_stack(cal.geometric_, tgt))
+    tools = cal.geometric_.tool_matrices(tgt, len(q))
     return forward_kinematics(torch.as_tensor(q), nominal.dh_table(), nominal.convention, tool=tools).numpy()
 
 

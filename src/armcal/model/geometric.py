@@ -82,28 +82,25 @@ class GeometricModel:
     def resolve_targets(self, target, n: int) -> np.ndarray:
         return _resolve(target, self.tools, "target", n)
 
-    def _stack(self, frames: dict, labels: np.ndarray) -> torch.Tensor:
-        names = list(frames)
-        stack = torch.as_tensor(np.stack([frames[k] for k in names]))
-        if len(names) == 1:  # every (resolved) label is the one frame: no per-row lookup (list.index cost ~1 µs a row)
-            return stack.expand(len(labels), 4, 4).clone()
-        lookup = {k: i for i, k in enumerate(names)}
-        index = torch.as_tensor(np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels)))
-        return stack[index]
-
     @staticmethod
-    def _stack_numpy(frames: dict, labels: np.ndarray) -> np.ndarray:
-        """(N, 4, 4) float64 frames of the (resolved) labels for NumPy callers: :meth:`_stack`
-        without torch (one frame: a read-only broadcast view)."""
+    def _stack(frames: dict, labels: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) float64 frames of the (resolved) labels, read-only (one frame: a broadcast
+        view, no per-row lookup)."""
         if len(frames) == 1:
             return np.broadcast_to(np.asarray(next(iter(frames.values())), dtype=np.float64), (len(labels), 4, 4))
         names = list(frames)
         lookup = {k: i for i, k in enumerate(names)}
         stack = np.stack([np.asarray(frames[k], dtype=np.float64) for k in names])
-        return stack[np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels))]
+        out = stack[np.fromiter((lookup[x] for x in labels), dtype=np.int64, count=len(labels))]
+        out.flags.writeable = False
+        return out
 
     def tool_matrices(self, target, n: int) -> torch.Tensor:
-        """(N, 4, 4) ``T_flange_target`` of each row."""
+        """(N, 4, 4) ``T_flange_target`` of each row, a new tensor."""
+        return torch.from_numpy(np.array(self.tool_matrices_numpy(target, n)))
+
+    def tool_matrices_numpy(self, target, n: int) -> np.ndarray:
+        """:meth:`tool_matrices` as a read-only NumPy array (mm), for NumPy callers."""
         return self._stack(self.tools, self.resolve_targets(target, n))
 
     def base_target(self, q, target=None) -> torch.Tensor:
@@ -113,8 +110,8 @@ class GeometricModel:
         return forward_kinematics(self.effective_q(q), self.robot.dh_table(), self.robot.convention, tool=tools)
 
     def base_matrices(self, session, n: int) -> torch.Tensor:
-        """(N, 4, 4) ``T_meas_base`` of each row."""
-        return self._stack(self.bases, self.resolve_sessions(session, n))
+        """(N, 4, 4) ``T_meas_base`` of each row, a new tensor."""
+        return torch.from_numpy(np.array(self._stack(self.bases, self.resolve_sessions(session, n))))
 
     def to_base(self, P_meas, R_meas=None, session=None) -> tuple[np.ndarray, np.ndarray | None]:
         """Poses mapped from the tracker (measurement) frame into the robot base frame of their
@@ -128,7 +125,7 @@ class GeometricModel:
             ``(P (N, 3) mm, R (N, 3, 3) or None)`` in the robot base frame.
         """
         P_meas = np.asarray(P_meas, dtype=np.float64)
-        B = self._stack_numpy(self.bases, self.resolve_sessions(session, len(P_meas)))
+        B = self._stack(self.bases, self.resolve_sessions(session, len(P_meas)))
         Rb = B[:, :3, :3].transpose(0, 2, 1)
         P = np.einsum("nij,nj->ni", Rb, P_meas - B[:, :3, 3])
         R = None if R_meas is None else Rb @ np.asarray(R_meas, dtype=np.float64)
@@ -137,7 +134,7 @@ class GeometricModel:
     def to_tracker(self, P_base, R_base=None, session=None) -> tuple[np.ndarray, np.ndarray | None]:
         """The inverse of :meth:`to_base`: robot-base-frame poses into the session's tracker frame (mm)."""
         P_base = np.asarray(P_base, dtype=np.float64)
-        B = self._stack_numpy(self.bases, self.resolve_sessions(session, len(P_base)))
+        B = self._stack(self.bases, self.resolve_sessions(session, len(P_base)))
         P = np.einsum("nij,nj->ni", B[:, :3, :3], P_base) + B[:, :3, 3]
         R = None if R_base is None else B[:, :3, :3] @ np.asarray(R_base, dtype=np.float64)
         return P, R
