@@ -1023,34 +1023,20 @@ def _job_seeds(robot, family, T_flange, rows, configs, home, orientation: bool, 
     return starts
 
 
-_ANALYTIC_ARMS: dict = {}  # skeleton key → AnalyticArm or None; a few models per process at most
+_ANALYTIC_ARMS: dict = {}  # id(robot) → (robot, its AnalyticArm or None); a few models per process at most
 
 
 def _analytic_arm(robot) -> AnalyticArm | None:
-    """The closed-form structure of this skeleton (:func:`armcal.geometry.analytic_ik.fit_structure`),
-    looked up once per DH table and convention (and once per robot object: a Robot is frozen)."""
-    hit = _ARM_OF.get(id(robot))
+    """The closed-form structure of this skeleton (:func:`armcal.geometry.analytic_ik.fit_structure`,
+    ~0.2 ms), fitted once per robot object (a Robot is frozen)."""
+    hit = _ANALYTIC_ARMS.get(id(robot))
     if hit is not None and hit[0] is robot:
         return hit[1]
-    if len(_ARM_OF) >= 16:
-        _ARM_OF.pop(next(iter(_ARM_OF)))
-    arm = _analytic_arm_of_table(robot)
-    _ARM_OF[id(robot)] = (robot, arm)  # the robot is held, so its id is not reused while cached
+    if len(_ANALYTIC_ARMS) >= _SEED_TABLES_MAX:
+        _ANALYTIC_ARMS.pop(next(iter(_ANALYTIC_ARMS)))
+    arm = fit_structure(_dh_table(robot).numpy(), robot.convention)
+    _ANALYTIC_ARMS[id(robot)] = (robot, arm)  # the robot is held, so its id is not reused while cached
     return arm
-
-
-_ARM_OF: dict = {}  # id(robot) → (robot, its AnalyticArm or None)
-
-
-def _analytic_arm_of_table(robot) -> AnalyticArm | None:
-    """:func:`_analytic_arm` by the DH table's bytes: robots with equal tables share their structure."""
-    dh = _dh_table(robot).numpy()
-    key = (dh.tobytes(), dh.shape, robot.convention)
-    if key not in _ANALYTIC_ARMS:
-        if len(_ANALYTIC_ARMS) >= _SEED_TABLES_MAX:
-            _ANALYTIC_ARMS.pop(next(iter(_ANALYTIC_ARMS)))
-        _ANALYTIC_ARMS[key] = fit_structure(dh, robot.convention)
-    return _ANALYTIC_ARMS[key]
 
 
 def _ik_pairs(robot, T_t, tool_t, starts, jf, kf, orientation: bool, s: CompensationSettings) -> _IKAttempts:
