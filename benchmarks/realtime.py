@@ -492,22 +492,16 @@ def main(argv=None) -> int:
     return _print(cal, robot, err_mm, err_ts, rows)
 
 
-def timings(fn, repeat: int) -> list[float]:
-    """Wall times (s) of ``repeat`` calls of ``fn()`` after one warm-up call."""
-    fn()
-    out = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return out
-
-
 def _compensation_rows(cal, robot, rng, args, row) -> None:
     """One target (best and median of max(--repeat, 30) calls) and ``--targets`` targets (best and
     median of 3 calls), each solved from the geometric IK (no start joints), called on one torch
     thread as a real-time caller would: the compensation runs on one thread anyway, and from a
-    caller on two, each call first switches torch's pool (~1 ms on the loaded 2-core machine)."""
+    caller on two, each call first switches torch's pool (~1 ms on the loaded 2-core machine).
+
+    Each compensation call is timed right after the NumPy reference on the same poses (one pose:
+    the best of 20 calls; the targets: one call), so both meet the machine in the same moment;
+    "vs numpy" is the ratio of the bests (and of the medians): how many reference poses one
+    target costs, a figure that moves far less with the machine's load than either time."""
     if not args.targets:
         return
     torch.set_num_threads(1)
@@ -519,12 +513,32 @@ def _compensation_rows(cal, robot, rng, args, row) -> None:
     qc = sample_joints(robot, args.targets, rng)
     Pc, Rc = cal.predict(qc)
     many, one = Targets(Pc, Rc), Targets(Pc[:1], Rc[:1])
-    t1 = timings(lambda: compensate_poses(cal, one), max(args.repeat, 30))
-    row("compensate, 1 target, best", min(t1), 1, None, "≤2 ms")
-    row("compensate, 1 target, median", float(np.median(t1)), 1, None, "≤2 ms")
-    tn = timings(lambda: compensate_poses(cal, many), 3)
-    row(f"compensate, {args.targets} targets, best", min(tn), args.targets, None, "≥10,000/s")
-    row(f"compensate, {args.targets} targets, median", float(np.median(tn)), args.targets, None, "≥10,000/s")
+    ref = NumpyForward(cal)
+    r1, t1 = _interleaved(lambda: ref(qc[:1]), lambda: compensate_poses(cal, one), max(args.repeat, 30), inner=20)
+    row("compensate, 1 target, best", min(t1), 1, min(r1), "≤2 ms")
+    row("compensate, 1 target, median", float(np.median(t1)), 1, float(np.median(r1)), "≤2 ms")
+    rn, tn = _interleaved(lambda: ref(qc), lambda: compensate_poses(cal, many), 3)
+    row(f"compensate, {args.targets} targets, best", min(tn), args.targets, min(rn), "≥10,000/s")
+    row(f"compensate, {args.targets} targets, median", float(np.median(tn)), args.targets, float(np.median(rn)), "≥10,000/s")
+
+
+def _interleaved(reference, fn, repeat: int, inner: int = 1) -> tuple[list[float], list[float]]:
+    """Wall times (s) of ``repeat`` rounds, each the reference (best of ``inner`` calls) then one
+    call of ``fn()``, after one warm-up call of each: ``(reference times, fn times)``."""
+    reference()
+    fn()
+    ref_t, out = [], []
+    for _ in range(repeat):
+        ref_t.append(min(_wall(reference) for _ in range(inner)))
+        out.append(_wall(fn))
+    return ref_t, out
+
+
+def _wall(fn) -> float:
+    """Wall time (s) of one call of ``fn()``."""
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
 
 
 def _print(cal, robot, err_mm, err_ts, rows) -> int:
