@@ -504,6 +504,73 @@ def test_requested_configuration_is_kept(lm_cal, robot):
     np.testing.assert_allclose(res3.q, res.q, atol=1e-9)
 
 
+def _stretched(robot, n, seed):
+    """Joints inside the limits (margin 0.8) with the elbow almost stretched (q3 ≈ 0, σ 0.3°): the
+    edge of the workspace, where the skeleton's reach ends within micrometres of the model's."""
+    rng = np.random.default_rng(seed)
+    lim = robot.limits()
+    q = 0.8 * lim[:, 0] + 0.8 * (lim[:, 1] - lim[:, 0]) * rng.random((n, 6))
+    q[:, 2] = math.radians(0.3) * rng.standard_normal(n)
+    return q
+
+
+def _served_where_the_model_reaches(cal, P, R, res):
+    """Every target served, the model landing on it, in the configuration the column names."""
+    assert res.ok.all(), [r for r in res.reason if r]
+    P2, R2 = cal.predict(res.q)
+    assert np.linalg.norm(P2 - P, axis=1).max() <= 1.01e-4
+    assert _angle_deg(R2, R).max() <= 1.01e-5
+    assert res.configuration.tolist() == _config(res.q, cal.geometric_.robot).tolist()
+
+
+def test_poses_just_past_the_skeletons_reach_are_served(hybrid_cal, robot):
+    """Poses the model reaches with the arm stretched: its corrections carry some of them just
+    past the skeleton's workspace, so the skeleton's IK has no solution (armcal refused three of
+    these forty as unreachable); its nearest approach starts the model's solve instead."""
+    q = _stretched(robot, 40, seed=0)
+    P, R = hybrid_cal.predict(q)
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
+    _served_where_the_model_reaches(hybrid_cal, P, R, res)
+    geo = hybrid_cal.geometric_
+    dh, conv = geo.robot.dh_table(), geo.robot.convention
+    tool = torch.as_tensor(np.array(geo.tool_matrices_numpy(res.target, len(q))))
+    T = forward_kinematics(torch.as_tensor(res.q_start), dh, conv, tool=tool).numpy()
+    P_base, _ = hybrid_cal.predict_base(q)
+    miss = np.linalg.norm(T[:, :3, 3] - P_base, axis=1)
+    past = miss > 1e-3
+    assert past.sum() >= 2  # those starts are no skeleton solution: the skeleton does not reach the pose
+    # the same poses 0.5 mm farther past the skeleton's edge: within unreachable_mm of its approach, so
+    # the model's solve tries, but beyond the model's reach too: the skeleton's refusal, and no joints
+    out = (P_base - T[:, :3, 3])[past] / miss[past, None]
+    B = geo.bases[next(iter(geo.bases))]
+    P_far = P[past] + 0.5 * out @ B[:3, :3].T
+    far = compensate_poses(hybrid_cal, Targets(position=P_far, rotation=R[past]))
+    assert set(far.status) == {"unreachable"}, far.reason
+    assert all("geometric IK found no joints" in r for r in far.reason)
+    assert np.isnan(far.q).all() and np.isnan(far.q_start).all() and np.isnan(far.residual_mm).all()
+
+
+def test_a_free_configuration_falls_back_to_the_next_one(hybrid_cal, robot, monkeypatch):
+    """With the configuration left free, a pose the model cannot reach in the skeleton's
+    configuration nearest to home (next to the stretched elbow) is served in another one; a
+    requested configuration is never traded."""
+    q = _stretched(robot, 40, seed=2)
+    P, R = hybrid_cal.predict(q)
+    res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
+    _served_where_the_model_reaches(hybrid_cal, P, R, res)
+    monkeypatch.setattr("armcal.compensate._retry_other_configurations", lambda *a, **k: None)
+    first = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
+    lost = ~first.ok
+    assert lost.sum() >= 2  # refused in the nearest configuration alone
+    assert (first.configuration[first.ok] == res.configuration[first.ok]).all()
+    monkeypatch.undo()
+    want = first.configuration.copy()
+    want[lost] = _config(first.q_start[lost], robot)  # the configuration that failed, now requested
+    asked = compensate_poses(hybrid_cal, Targets(position=P, rotation=R), configuration=want)
+    assert (asked.configuration[asked.ok] == want[asked.ok]).all()
+    assert not asked.ok[lost].any()
+
+
 def test_nearest_to_home_with_turns_of_360(lm_cal, robot):
     q = _joints(robot, 3, seed=21)
     q[:, 5] = math.radians(120.0)  # joint 6 (±270°): 120° and −240° are the same joint position

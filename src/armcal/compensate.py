@@ -22,6 +22,10 @@ really is for joints q. Compensation inverts it: for each desired pose it finds 
   structure (:mod:`armcal.geometry.analytic_ik`, all eight solutions, polished on the skeleton by
   a few damped least-squares steps), else — and next to the workspace edge or a singularity,
   where the closed form of the nearest ideal structure is unsure — numerically from seeds.
+  Where the skeleton does not reach a pose the model does (next to a singularity its workspace
+  ends within the model's corrections of the model's), the skeleton's nearest approach starts
+  the solve; where the configuration is left free and the model cannot serve the pose in the
+  nearest one, the others are tried (docs/configurations.md).
 
 Solver settings are a :class:`CompensationSettings`; the solver itself — damped least squares /
 Levenberg–Marquardt on ``e = [P* − P(q) (mm); w · Log(R*·R(q)ᵀ) (rad)]`` (``w`` =
@@ -46,7 +50,8 @@ why in ``reason``:
 * ``unreachable`` — the desired position is farther from the base than the arm's reach bound
   (sum of the link lengths ``√(a² + d²)`` plus the tool offset); or, with no start joints, the
   geometric IK found no solution in the requested configuration (the closed form has none, or
-  none from any seed); or the solve stalled at more than
+  none from any seed) and its nearest approach, where it came within ``unreachable_mm``, did not
+  lead the model's solve there either; or the solve stalled at more than
   ``unreachable_mm`` / ``unreachable_deg`` from the target.
 * ``not_converged`` — closer than that, but not within ``tol_mm`` / ``tol_deg`` after
   ``max_iterations``.
@@ -652,7 +657,8 @@ class CompensationResult:
     Attributes:
         q: (N, 6) joints (rad) at which the model predicts the desired pose; for refused rows the
             last iterate (NaN where there was no start at all).
-        q_start: (N, 6) the start joints (given, program, or geometric IK; NaN where none).
+        q_start: (N, 6) the start joints (given, program, or geometric IK — where the skeleton
+            does not reach the pose, its nearest approach; NaN where none).
         status: (N,) one of :data:`STATUSES` (the values of :class:`Status`).
         reason: (N,) why a row was refused ("" for ``ok``).
         residual_mm: (N,) the solver's position residual ``‖P* − P(q)‖`` (mm) by the model's own
@@ -904,6 +910,8 @@ class _Jobs:
     outside: np.ndarray  # (J,) the configuration's solution exists, but not inside the limits
     closest: np.ndarray  # (J,) smallest position error of any attempt (mm)
     beyond: np.ndarray  # (J,) the closed form has no solution for the row's pose at all
+    near: np.ndarray  # (J, 6) the in-limit attempt that did not converge with the smallest position error (rad; NaN: none)
+    near_mm: np.ndarray  # (J,) its position error (mm; inf: none)
     _codes: tuple | None = field(default=None, repr=False)  # (codes, sort order, sorted codes) of the jobs, for _job_of
 
     @classmethod
@@ -918,7 +926,7 @@ class _Jobs:
             rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
             rows, configs = rows.astype(np.int64), _ALL_CONFIGURATIONS[k]
         j = len(rows)
-        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool))
+        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool), np.full((j, 6), np.nan), np.full(j, np.inf))
 
     def done(self, family) -> np.ndarray:
         """(J,) jobs that need no more starts: solved, or (with named flags) known to lie outside the limits."""
@@ -936,6 +944,7 @@ class _Jobs:
         qk = _wrap_into_limits(a.q, lim, ref)
         inside = ((qk >= lim[:, 0] - _LIMIT_TOL) & (qk <= lim[:, 1] + _LIMIT_TOL)).all(axis=1)
         np.minimum.at(self.closest, jf, a.position_mm)
+        self._keep_near(jf, qk, inside, a.position_mm, a.converged)
         if family is None:
             same = np.ones(len(jf), dtype=bool)
         else:
@@ -956,6 +965,19 @@ class _Jobs:
         better = ~np.isfinite(kept) | (d < kept)
         self.found[jf[take[better]]] = qk[take[better]]
         self.outside[jf[good & ~inside]] = True
+
+    def _keep_near(self, jf: np.ndarray, qk: np.ndarray, inside: np.ndarray, mm: np.ndarray, converged: np.ndarray) -> None:
+        """Keep, per job, the in-limit attempt that did not converge nearest the pose (the start
+        of the model's solve where the skeleton has no solution: see :func:`_configured_ik`);
+        attempts that converged are solutions (or lie outside the limits), so the common call,
+        where all did, costs one reduction."""
+        if converged.all():
+            return
+        cand = np.flatnonzero(~converged & inside & (mm < self.near_mm[jf]))
+        if not cand.size:
+            return
+        cand = cand[_first_of_groups(jf[cand], mm[cand])]
+        self.near[jf[cand]], self.near_mm[jf[cand]] = qk[cand], mm[cand]
 
     def _job_of(self, rows: np.ndarray, flags: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(job of each (row, flags) pair — 0 where there is none —, whether there is one)."""
@@ -1125,7 +1147,7 @@ def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.
     return S
 
 
-def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, home, s: CompensationSettings):
+def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, home, s: CompensationSettings, *, search: bool = True):
     """Joints of the geometric (skeleton) model for each desired pose in the requested
     configuration, nearest to ``home`` (each joint moved by turns of 2π into its limits, nearest
     to home).
@@ -1140,10 +1162,18 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
         robot: the model's skeleton; family: its configuration family (None: any solution).
         T_des: (N, 4, 4) desired ``T_base_target`` (mm; rotations ignored when not ``orientation``).
         tools: (N, 4, 4) ``T_flange_target`` (mm); requested: (N, 3) flags (0 = free); home (6,) rad.
+        search: False skips the numerical search after the closed form (a second chance, for
+            rows whose first IK has run it already: its seeds cost ~0.1 s for a few rows next
+            to an edge); arms without a closed form search anyway.
     Returns:
-        ``(q, status, text)``: (N, 6) joints (NaN where none) and, for rows without, the refusal
-        status (``joint_limits`` when a solution of the configuration exists only outside the
-        limits, else ``unreachable``) and a reason fragment.
+        ``(q, status, text, near)``: (N, 6) joints (NaN where none) and, for rows without, the
+        refusal status (``joint_limits`` when a solution of the configuration exists only outside
+        the limits, else ``unreachable``), a reason fragment and ``near`` (N, 6): the in-limit
+        attempt that came nearest the pose, where it came within ``s.unreachable_mm`` (NaN
+        elsewhere, and on rows with a solution). Next to a singularity — the arm stretched, the
+        wrist centre on the shoulder's cylinder — the skeleton's workspace ends within micrometres
+        of the pose, and the model's corrections can carry a pose the model reaches just past it:
+        the skeleton then has no solution, but its nearest approach starts the model's solve.
     """
     n = len(T_des)
     home = np.broadcast_to(np.asarray(home, dtype=np.float64), (n, 6))
@@ -1159,15 +1189,19 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     T_t, tool_t = Tn[jobs.rows], tools[jobs.rows]
     arm = _analytic_arm(robot) if orientation and family is not None else None
     todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
-    S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size else 0
+    S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size and (search or arm is None) else 0
     q = np.full((n, 6), np.nan)
     got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
     got = got[_first_of_groups(jobs.rows[got], _norm(jobs.found[got] - home[jobs.rows[got]]))]
     q[jobs.rows[got]] = jobs.found[got]  # each row's solution nearest to home
     status = np.full(n, Status.OK.value, dtype=object)
     text = np.full(n, "", dtype=object)
+    near = np.full((n, 6), np.nan)
     for i in np.flatnonzero(~np.isfinite(q[:, 0])):
         mine = jobs.rows == i
+        j = np.flatnonzero(mine)[np.argmin(jobs.near_mm[mine])]
+        if jobs.near_mm[j] <= s.unreachable_mm:
+            near[i] = jobs.near[j]
         if jobs.outside[mine].any():
             status[i], text[i] = Status.JOINT_LIMITS.value, "the pose's joint solution in the requested configuration lies outside the joint limits"
         elif jobs.beyond[mine].all():
@@ -1176,24 +1210,68 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
         else:
             status[i] = Status.UNREACHABLE.value
             text[i] = f"the geometric IK found no joints in the requested configuration from {S} seeds (closest {jobs.closest[mine].min():.3g} mm)"
-    return q, status, text
+    return q, status, text, near
 
 
-def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requested, home, far, s: CompensationSettings, verdicts: _Verdicts) -> np.ndarray:
+def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requested, home, far, s: CompensationSettings, verdicts: _Verdicts) -> tuple[np.ndarray, "_Withheld"]:
     """Fill in ``q_start`` (N, 6) where it is missing (or not finite) with the geometric IK of the
-    skeleton in the requested configuration nearest to home; refuse the rows it cannot solve.
-    Returns the (N,) rows it filled in."""
+    skeleton in the requested configuration nearest to home — or, where the skeleton has no
+    solution but came within ``unreachable_mm`` of the pose inside the limits, its nearest
+    approach (:func:`_configured_ik`: the model's solve decides); refuse the rows it cannot start.
+    Returns the (N,) rows it filled in and the skeleton's refusal of each row started from an
+    approach (:class:`_Withheld`), for :func:`_compensate_on` to give back where the model's solve
+    does not serve it either."""
     rows = np.flatnonzero(~far & ~np.isfinite(q_start).all(axis=1))
     filled = np.zeros(len(q_start), dtype=bool)
     if not rows.size:
-        return filled
-    q, status, text = _configured_ik(robot, family, T_des[rows], orientation, tools[rows], requested[rows], home, s)
-    ok = np.isfinite(q[:, 0])
-    q_start[rows[ok]] = q[ok]
+        return filled, _Withheld.none()
+    q, status, text, near = _configured_ik(robot, family, T_des[rows], orientation, tools[rows], requested[rows], home, s)
+    found = np.isfinite(q[:, 0])
+    ok = found | np.isfinite(near[:, 0])
+    q_start[rows[ok]] = np.where(found[ok, None], q[ok], near[ok])
     filled[rows[ok]] = True
     for j in np.flatnonzero(~ok):
         verdicts.refuse(rows[j], Status(status[j]), str(text[j]))
-    return filled
+    approach = np.flatnonzero(ok & ~found)
+    return filled, _Withheld(rows[approach], status[approach], text[approach])
+
+
+@dataclass
+class _Withheld:
+    """Refusals of the skeleton's IK withheld while the model's solve tries the rows from the
+    skeleton's nearest approach: (rows, status values, reason texts)."""
+
+    rows: np.ndarray
+    status: np.ndarray
+    text: np.ndarray
+
+    @classmethod
+    def none(cls) -> "_Withheld":
+        return cls(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=object), np.zeros(0, dtype=object))
+
+    def mask(self, n: int) -> np.ndarray | None:
+        """(n,) the rows started from an approach (None: none)."""
+        if not self.rows.size:
+            return None
+        out = np.zeros(n, dtype=bool)
+        out[self.rows] = True
+        return out
+
+    def give_back(self, verdicts: _Verdicts, q_start: np.ndarray, sol: "_Solved") -> np.ndarray:
+        """Rows the model did not serve either keep the skeleton's refusal, and no joints, as
+        before the approach; returns those rows."""
+        if not self.rows.size:
+            return self.rows
+        refused = verdicts.status[self.rows] != Status.OK.value
+        lost = self.rows[refused]
+        for i, st, text in zip(lost, self.status[refused], self.text[refused]):
+            verdicts.refuse(i, Status(st), str(text))
+        q_start[lost] = sol.q[lost] = np.nan
+        sol.e_mm[lost] = sol.e_deg[lost] = np.nan
+        sol.iterations[lost], sol.converged[lost] = 0, False
+        if sol.has_landed is not None:
+            sol.has_landed[lost] = False
+        return lost
 
 
 @dataclass
@@ -1205,7 +1283,7 @@ class _Solved:
     e_deg: np.ndarray
     iterations: np.ndarray
     converged: np.ndarray
-    n_exact: int = 0  # rows that used the model's Jacobian
+    exact: np.ndarray  # (N,) the row's solve used the model's Jacobian
     landed: np.ndarray | None = None  # (N, 3) configuration flags of q where the refusal rules found them
     has_landed: np.ndarray | None = None  # (N,) rows whose ``landed`` holds the flags of their q
 
@@ -1258,7 +1336,7 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
 def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s: CompensationSettings) -> _Solved:
     """Solve the rows ``rows_all`` from their starts, ``chunk_size`` rows at a time."""
     n = len(P_des)
-    out = _Solved(q_start.copy(), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool))
+    out = _Solved(q_start.copy(), np.full(n, np.nan), np.full(n, np.nan), np.zeros(n, dtype=np.int64), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
     chunk = int(s.chunk_size)
     with _eval_mode(cal):
         for c0 in range(0, rows_all.size, chunk):
@@ -1275,7 +1353,7 @@ def _solve_rows(cal, P_des, R_des, q_start, tgt, tools, rows_all: np.ndarray, s:
                 out.e_deg[rows] = np.degrees(_norm(sol.e_r))
             out.iterations[rows] = sol.iterations
             out.converged[rows] = sol.converged
-            out.n_exact += int(np.count_nonzero(sol.exact_rows))
+            out.exact[rows] = True if s.jacobian == "model" else sol.exact_rows
     return out
 
 
@@ -1301,14 +1379,21 @@ class _Rule(NamedTuple):
     explain: Callable[[int], str]
 
 
-def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings, requested: np.ndarray, family) -> list[_Rule]:
-    """The refusal rules of the solved rows ``r``, in the order they are checked (module docstring)."""
+def _refusal_rules(cal, q_start: np.ndarray, tgt: np.ndarray, sol: _Solved, r: np.ndarray, s: CompensationSettings, requested: np.ndarray, family,
+                   approach: np.ndarray | None = None) -> list[_Rule]:
+    """The refusal rules of the solved rows ``r``, in the order they are checked (module docstring).
+    ``approach`` (N,) marks rows started from the skeleton's nearest approach to a pose it does
+    not reach (:func:`_configured_ik`): that start lies on the edge of the skeleton's workspace,
+    a singularity, where the sign of ``det J`` is float noise — no branch to keep — so those
+    rows skip the flip test (the move limit and the requested configuration still hold)."""
     robot = cal.geometric_.robot
     dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
     signs, landed = _signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
     flipped = signs[: r.size] != signs[r.size :]
+    if approach is not None:
+        flipped &= ~approach[r]
     outside = ((q < lim[:, 0] - _LIMIT_TOL) | (q > lim[:, 1] + _LIMIT_TOL)).any(axis=1)
     e_deg0 = np.where(np.isnan(e_deg), 0.0, e_deg)  # position-only rows: no orientation error (nan_to_num's comparisons, without its checks)
     far_off = (e_mm > s.unreachable_mm) | (e_deg0 > s.unreachable_deg)
@@ -1459,29 +1544,85 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     if not r.size:
         return
     robot = cal.geometric_.robot
-    q_ik, _, _ = _configured_ik(robot, family, T_des[r], R_des is not None, tools[r], req[r], q_start[r], s)
-    r, q_ik = r[np.isfinite(q_ik[:, 0])], q_ik[np.isfinite(q_ik[:, 0])]
+    q_ik, _, _, near = _configured_ik(robot, family, T_des[r], R_des is not None, tools[r], req[r], q_start[r], s, search=False)
+    found = np.isfinite(q_ik[:, 0])
+    q_ik = np.where(found[:, None], q_ik, near)
+    has = np.isfinite(q_ik[:, 0])
+    r, q_ik, approach = r[has], q_ik[has], ~found[has]
     if not r.size:
         return
     start2 = q_start.copy()
     start2[r] = q_ik
+    near_start = np.zeros(len(q_start), dtype=bool)
+    near_start[r[approach]] = True
     s2 = replace(s, jacobian="model")
     sol2 = _solve_rows(cal, P_des, R_des, start2, tgt, tools, r, s2)
     sol2.q[r] = _wrap_into_limits(sol2.q[r], _limits(robot), start2[r])
     v2 = _Verdicts(len(q_start))
     judge = np.where(given[:, None], q_start, start2)  # moves and flips counted from the given start joints where there are some
-    _apply_rules(_refusal_rules(cal, judge, tgt, sol2, r, s2, req, family), r, v2)
+    _apply_rules(_refusal_rules(cal, judge, tgt, sol2, r, s2, req, family, near_start & ~given), r, v2)
     won = r[v2.status[r] == Status.OK.value]
-    for name in ("q", "e_mm", "e_deg", "iterations", "converged"):
-        getattr(sol, name)[won] = getattr(sol2, name)[won]
-    if sol.has_landed is not None:
-        sol.has_landed[won] = False  # their q changed
-    if sol2.has_landed is not None:
-        fresh = won[sol2.has_landed[won]]
-        sol.keep_flags(fresh, sol2.landed[fresh])
-    sol.n_exact += len(won)
+    _adopt(sol, won, sol2, won)
     q_start[won] = judge[won]
     verdicts.status[won], verdicts.reason[won] = Status.OK.value, ""
+
+
+def _adopt(sol: _Solved, rows: np.ndarray, other: _Solved, idx: np.ndarray) -> None:
+    """Take the solves ``other[idx]`` of a retry for the rows ``rows`` of ``sol``."""
+    for name in ("q", "e_mm", "e_deg", "iterations", "converged", "exact"):
+        getattr(sol, name)[rows] = getattr(other, name)[idx]
+    if sol.has_landed is not None:
+        sol.has_landed[rows] = False  # their q changed
+    if other.has_landed is not None:
+        fresh = other.has_landed[idx]
+        sol.keep_flags(rows[fresh], other.landed[idx[fresh]])
+
+
+_OTHER_TRIED = (*_RETRIED, Status.JOINT_LIMITS.value)
+
+
+def _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol: _Solved, rows: np.ndarray, verdicts: _Verdicts, home: np.ndarray, s: CompensationSettings) -> None:
+    """Last chance for solved rows without start joints that are still refused (stalled, not
+    converged, off their branch or out of the limits) where the request leaves a choice: the
+    nearest-to-home configuration is where the skeleton's IK started them, but next to a
+    singularity or a joint limit the model may reach the pose only in another one (the
+    skeleton's configurations lie micrometres apart there, the model's corrections are not the
+    same on both sides). Every other full configuration the request allows is started from the
+    skeleton's IK in it (or its nearest approach), all at once, with the first solve's settings; every
+    rule is checked against that configuration, and the passing solution nearest to home is
+    served. The others keep their first refusal. (The model's Jacobian only where a step
+    fails, as in the first solve: its autograd costs ~20 ms a call for a few rows.)"""
+    if family is None:
+        return
+    r = rows[~given[rows] & np.isin(verdicts.status[rows], _OTHER_TRIED)]
+    if not r.size:
+        return
+    robot = cal.geometric_.robot
+    jobs = _Jobs.of(req[r])
+    other = ~(jobs.config == configuration_flags(q_start[r], robot, family)[jobs.rows]).all(axis=1)
+    jr, configs = jobs.rows[other], jobs.config[other]
+    if not jr.size:
+        return
+    src = r[jr]  # the row of each candidate
+    q_ik, _, _, near = _configured_ik(robot, family, T_des[src], R_des is not None, tools[src], configs, home, s, search=False)
+    found = np.isfinite(q_ik[:, 0])
+    q_ik = np.where(found[:, None], q_ik, near)
+    has = np.isfinite(q_ik[:, 0])
+    src, configs, start, approach = src[has], configs[has], q_ik[has], ~found[has]
+    if not src.size:
+        return
+    m = np.arange(len(src))
+    sol2 = _solve_rows(cal, P_des[src], None if R_des is None else R_des[src], start, tgt[src], tools[src], m, s)
+    sol2.q = _wrap_into_limits(sol2.q, _limits(robot), start)
+    v2 = _Verdicts(len(src))
+    _apply_rules(_refusal_rules(cal, start, tgt[src], sol2, m, s, configs, family, approach), m, v2)
+    ok = np.flatnonzero(v2.status == Status.OK.value)
+    if not ok.size:
+        return
+    ok = ok[_first_of_groups(src[ok], _norm(sol2.q[ok] - home))]  # each row's passing solution nearest to home
+    _adopt(sol, src[ok], sol2, ok)
+    q_start[src[ok]] = start[ok]
+    verdicts.status[src[ok]], verdicts.reason[src[ok]] = Status.OK.value, ""
 
 
 _THREADS = 1  # torch threads of a compensation: its ops are small; two threads ran it ~7x slower on the loaded 2-core machine
@@ -1533,7 +1674,8 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     if family is not None and given.any():
         start_flags = configuration_flags(q_start[given], robot, family)
         req[given] = np.where(req[given] == 0, start_flags, req[given])
-    filled = _start_from_ik(robot, family, T_des, R_des is not None, tools, q_start, req, _home(cal, home), far, s, verdicts)
+    home_q = _home(cal, home)
+    filled, withheld = _start_from_ik(robot, family, T_des, R_des is not None, tools, q_start, req, home_q, far, s, verdicts)
     source = np.full(n, "target" if R_des is not None else "none", dtype=object)
     if R_des is None:  # position only: minimum-norm steps from the start keep its orientation but for what the position needs
         source[given] = "start"
@@ -1542,8 +1684,10 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
     sol = _solve_rows(cal, P_des, R_des, q_start, tgt, tools, solve_rows, s)
     if solve_rows.size:
         sol.q[solve_rows] = _wrap_into_limits(sol.q[solve_rows], _limits(robot), q_start[solve_rows])  # a turn of 2π is the same joint position
-        _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family), solve_rows, verdicts)
+        _apply_rules(_refusal_rules(cal, q_start, tgt, sol, solve_rows, s, req, family, withheld.mask(n)), solve_rows, verdicts)
         _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol, solve_rows, verdicts, s)
+        _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, tools, sol, solve_rows, verdicts, home_q, s)
+        source[withheld.give_back(verdicts, q_start, sol)] = "target" if R_des is not None else "none"
     shown = np.isfinite(sol.q).all(axis=1)
     config = np.full(n, "", dtype=object)
     if family is not None and shown.any():
@@ -1564,7 +1708,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
         orientation_source=source,
         pos_r95_mm=_pos_r95(cal, sol.q, tgt, ok) if s.uncertainty else None,
         seconds=time.perf_counter() - t0,
-        info={"jacobian": s.jacobian, "rows_with_model_jacobian": sol.n_exact, "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
+        info={"jacobian": s.jacobian, "rows_with_model_jacobian": int(np.count_nonzero(sol.exact)), "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
               "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family},
     )
 
