@@ -1227,6 +1227,10 @@ def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requ
         return filled, _Withheld.none()
     q, status, text, near = _configured_ik(robot, family, T_des[rows], orientation, tools[rows], requested[rows], home, s)
     found = np.isfinite(q[:, 0])
+    if found.all():  # the common call: the skeleton solved every row
+        q_start[rows] = q
+        filled[rows] = True
+        return filled, _Withheld.none()
     ok = found | np.isfinite(near[:, 0])
     q_start[rows[ok]] = np.where(found[ok, None], q[ok], near[ok])
     filled[rows[ok]] = True
@@ -1594,7 +1598,11 @@ def _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given
     fails, as in the first solve: its autograd costs ~20 ms a call for a few rows.)"""
     if family is None:
         return
-    r = rows[~given[rows] & np.isin(verdicts.status[rows], _OTHER_TRIED)]
+    st = verdicts.status[rows]
+    refused = st != Status.OK.value
+    if not refused.any():  # the common call: every row served
+        return
+    r = rows[refused & ~given[rows] & np.isin(st, _OTHER_TRIED)]
     if not r.size:
         return
     robot = cal.geometric_.robot
