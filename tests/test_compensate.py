@@ -694,3 +694,24 @@ def test_pos_r95_column_only_where_the_model_gives_one(lm_cal, robot, monkeypatc
     np.testing.assert_allclose(quick[[f"q{i}" for i in range(1, 7)]].to_numpy(), df[[f"q{i}" for i in range(1, 7)]].to_numpy())
     with pytest.raises(ArmcalError, match="max_r95_mm"):
         compensate_poses(lm_cal, Targets(position=P, rotation=R, q=q), uncertainty=False, max_r95_mm=1.0)
+
+
+def test_central_difference_jacobian_matches_autograd(hybrid_cal, robot):
+    """The model's Jacobian by central differences of its prediction (what compensation uses)
+    agrees with autograd through the skeleton and the networks, and with the analytic skeleton
+    Jacobian for a plain DH chain."""
+    from armcal.geometry.ik import central_difference_jacobian
+
+    q = _joints(robot, 4, seed=30)
+    _, J_ad = model_jacobian(lambda x: hybrid_cal.forward_base(x), torch.as_tensor(q))
+    J_cd = central_difference_jacobian(lambda x: hybrid_cal.predict_base(x), q)
+    assert J_cd.shape == (4, 6, 6)
+    np.testing.assert_allclose(J_cd, J_ad.numpy(), atol=1e-6 * np.abs(J_ad.numpy()).max())
+    dh = robot.dh_table()
+
+    def chain(x):
+        T = forward_kinematics(torch.as_tensor(x), dh, robot.convention).numpy()
+        return T[:, :3, 3], T[:, :3, :3]
+
+    _, J_geo = skeleton_jacobian(torch.as_tensor(q), dh, robot.convention)
+    np.testing.assert_allclose(central_difference_jacobian(chain, q), J_geo.numpy(), atol=1e-5, rtol=0)

@@ -32,9 +32,11 @@ Levenberg–Marquardt on ``e = [P* − P(q) (mm); w · Log(R*·R(q)ᵀ) (rad)]``
 ``orientation_weight`` mm/rad), batched, per-row adaptive damping — is
 :func:`armcal.geometry.ik.solve_poses`.
 
-Jacobian (``jacobian=``): ``"model"`` is the model's own 6×6 Jacobian by autograd through the
-skeleton and the residual networks (:meth:`Calibrator.forward_base`: six reverse passes over
-the batch; the SVD layer of the orientation branch has a backward but no forward-mode rule);
+Jacobian (``jacobian=``): ``"model"`` is the model's own 6×6 Jacobian, by central differences
+of its prediction (:func:`armcal.geometry.ik.central_difference_jacobian`, step 1e-4 rad: all
+twelve steps of a row in one :meth:`Calibrator.predict_base` call; within ~4e-9 of the largest
+entry of autograd's through the skeleton and the residual networks, which cost six reverse
+passes over the batch: 5–8× as much for one row, as much for a thousand);
 ``"skeleton"`` is the analytic geometric Jacobian of the model's DH skeleton (at ``q + δq(q)`` where the
 model has a joint-error model, whose own slope is left out), a quasi-Newton
 approximation whose error is the networks' (and joint-error model's) own slope, some 1e-3 of the
@@ -90,7 +92,15 @@ from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
 from armcal._threads import limit_threads
 from armcal.geometry.analytic_ik import N_SOLUTIONS, AnalyticArm, analytic_ik, fit_structure
-from armcal.geometry.ik import geometric_jacobian, jacobian_from_links_numpy, model_jacobian, skeleton_jacobian, skeleton_jacobian_numpy, solve_poses
+from armcal.geometry.ik import (
+    central_difference_jacobian,
+    geometric_jacobian,
+    jacobian_from_links_numpy,
+    model_jacobian,
+    skeleton_jacobian,
+    skeleton_jacobian_numpy,
+    solve_poses,
+)
 from armcal.geometry.kinematics import FEW_ROWS, chain_frames, forward_kinematics, forward_kinematics_numpy, link_constants
 from armcal.geometry.rotations import rotation_error
 from armcal.model.robot import Frame
@@ -183,7 +193,7 @@ class CompensationSettings:
     max_joint_change_deg: float = 20.0  # a compensation moves joints by hundredths of a degree; 20° is another solution
     jacobian: str = "auto"
     orientation_weight: float = 1000.0  # 1 rad weighs as 1 m: the reach of a metre-sized arm
-    chunk_size: int = 16384  # a few hundred MB of autograd graph at most
+    chunk_size: int = 16384  # rows per solve: the model's Jacobian predicts twelve poses per row (~200,000 at most)
     unreachable_mm: float = 1.0  # a stall a millimetre away is not numerical: the pose is out of reach
     unreachable_deg: float = 1.0
     ik_seeds: int | tuple = 32
@@ -1329,9 +1339,12 @@ def _model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: st
         qe = geo.effective_q_numpy(q) if len(q) <= FEW_ROWS else geo.effective_q(torch.from_numpy(q)).detach().numpy()
         return _skeleton_jacobian(qe, dh, conv, tools_np[idx])
 
-    def model(q, idx):
+    def model(q, idx):  # central differences of predict_base: one call for all 2n steps (autograd: 5-8x slower for one row)
         lab = labels[idx]
-        return model_jacobian(lambda x: cal.forward_base(x, lab), torch.from_numpy(q))[1]
+        if not np.isfinite(q).all():
+            return model_jacobian(lambda x: cal.forward_base(x, lab), torch.from_numpy(q))[1]
+        steps = None if one_tool else np.repeat(lab, 2 * q.shape[1])
+        return central_difference_jacobian(lambda x: cal.predict_base(x, steps), q)
 
     primary, fallback = {"model": (model, None), "skeleton": (skeleton, None), "auto": (skeleton, model)}[jacobian]
     return forward, primary, fallback
@@ -1594,8 +1607,7 @@ def _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given
     same on both sides). Every other full configuration the request allows is started from the
     skeleton's IK in it (or its nearest approach), all at once, with the first solve's settings; every
     rule is checked against that configuration, and the passing solution nearest to home is
-    served. The others keep their first refusal. (The model's Jacobian only where a step
-    fails, as in the first solve: its autograd costs ~20 ms a call for a few rows.)"""
+    served. The others keep their first refusal."""
     if family is None:
         return
     st = verdicts.status[rows]

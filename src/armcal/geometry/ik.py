@@ -9,7 +9,8 @@ DH tables and pose functions ``q → T``.
 * :func:`geometric_jacobian`, :func:`skeleton_jacobian` — the analytic Jacobian of a revolute DH
   chain (:func:`skeleton_jacobian_numpy`: its NumPy twin for a few rows; :func:`jacobian_from_links_numpy`: the
   same from link frames already at hand); :func:`model_jacobian` — the same layout for any differentiable pose function, by autograd
-  (its naive twin in the tests: finite differences).
+  (its naive twin in the tests: finite differences); :func:`central_difference_jacobian` — the
+  same for any pose function by central differences, all ``2n`` steps in one call.
 * :func:`dls_step` — the damped least-squares step ``Δq = Jᵀ(J Jᵀ + λ I)⁻¹ e``.
 * :func:`solve_poses` — batched Levenberg–Marquardt over many rows at once, returning a
   :class:`PoseSolution`.
@@ -44,6 +45,7 @@ __all__ = [
     "skeleton_jacobian_numpy",
     "jacobian_from_links_numpy",
     "model_jacobian",
+    "central_difference_jacobian",
     "dls_step",
     "solve_poses",
     "PoseSolution",
@@ -178,6 +180,37 @@ def model_jacobian(forward, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor
         except RuntimeError:  # an op without a batching rule: six plain passes
             J = torch.stack([torch.autograd.grad(out[:, k].sum(), q, retain_graph=True)[0] for k in range(6)], dim=1)
     return T.detach(), J
+
+
+def central_difference_jacobian(pose, q: np.ndarray, step: float = 1e-4) -> np.ndarray:
+    """(N, 6, n) Jacobian of a row-wise pose function by central differences, in the layout of
+    :func:`geometric_jacobian`: rows ``∂P/∂q`` (mm/rad) and ``ω`` with
+    ``Log(R(q + h·e_k)·R(q − h·e_k)ᵀ) / 2h`` (rad/rad).
+
+    All ``2n`` steps of every row go through ``pose`` in one call of ``2n·N`` rows: a pose
+    function with a fixed cost per call (a calibrated model's NumPy pass: ~1 ms for one row's
+    twelve poses) pays it once, where autograd through the model pays six reverse passes
+    (:func:`model_jacobian`: 7–15 ms for one row on the loaded 2-core machine). With
+    ``step = 1e-4`` rad it agreed with autograd to ~4e-9 of the largest entry on the hybrid
+    models of ``benchmarks/realtime.py`` (truncation ~h², float32 network noise ~1e-8/h).
+
+    Args:
+        pose: ``pose(q (M, n) rad) → (P (M, 3) mm, R (M, 3, 3))``, NumPy arrays, each row
+            depending only on its own joints.
+        q: (N, n) joint angles (rad).
+        step: h (rad).
+    Returns:
+        (N, 6, n) NumPy float64.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    N, n = q.shape
+    eye = np.eye(n) * step
+    P, R = pose((q[:, None, :] + np.concatenate([eye, -eye])[None]).reshape(-1, n))  # (N·2n, ...): +h then −h per joint
+    P, R = np.asarray(P).reshape(N, 2, n, 3), np.asarray(R).reshape(N, 2, n, 3, 3)
+    J = np.empty((N, 6, n))
+    J[:, :3] = np.swapaxes(P[:, 0] - P[:, 1], 1, 2) / (2.0 * step)
+    J[:, 3:] = np.swapaxes(rotation_error_numpy(R[:, 0], R[:, 1]), 1, 2) / (2.0 * step)
+    return J
 
 
 def dls_step(J: torch.Tensor, e: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
@@ -346,7 +379,7 @@ def _row_jacobians(s: _RowState, active, qa, jacobian, exact) -> np.ndarray:
         return _array(jacobian(qa, active))
     J = np.empty((active.size, 6, qa.shape[1]))
     # the model's Jacobian is kept while its steps succeed (Newton–chord) and recomputed after a
-    # failed step: autograd through the whole model costs ~ten forward passes
+    # failed step: it costs ~ten forward passes (autograd through the whole model, or twelve steps)
     redo = ex & ~s.cache_ok[active]
     if redo.any():
         s.J_cache[active[redo]] = _array(exact(qa[redo], active[redo]))
