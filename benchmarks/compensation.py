@@ -28,6 +28,8 @@ What it does, for each calibration method:
    joints they came from; the compensated joints are played on the virtual arm's truth
    (:func:`armcal.simulate.play`, noise-free) and where they land is compared with the target.
    Every such target must be served (no refusal); figures: served, mean and max landed error.
+   ``--served-full N`` adds the same for N targets from joints anywhere inside the limits (no
+   margin, no singularity filter), the configuration left free.
 
 Target: achieved error (noise-free) within 1.2× the model's noise-free forward error.
 
@@ -48,6 +50,14 @@ After the joint-error model's NumPy twin and the edge rows' nearest-first polish
 ``--served-only --methods default lm``; the default model kept its joint errors ``all``): 1000 of
 1000 served for both, configuration kept, landed mean / max 0.0018 / 0.0042 mm (default) and
 0.142 / 0.360 mm (lm), as before; the default model's 1,000 targets with their pos_r95_mm in 0.72 s.
+With the fallbacks for targets next to a singularity (the same day, ``--served-only --methods
+default lm --served-full 10000``): the served check as before (1000 of 1000 for both, landed mean /
+max 0.0018 / 0.0042 mm and 0.142 / 0.360 mm); over the whole joint range the default model served
+9,999 of 10,000 (the code before: 9,998; the one left has the elbow exactly stretched, q3 = −0.0°,
+and stops at 0.00068 mm, tolerance 0.0001 mm), landed mean / max 0.0017 / 0.0045 mm; lm served
+9,988 before and after: its 12 refusals are poses of the true arm with the elbow stretched that the
+lm model, the skeleton alone, does not reach (its nearest approach 0.03–0.06 mm away): out of the
+calibrated model's reach, and refused as such.
 All figures: position mm, orientation deg; the machine's load average is printed beside the timings.
 """
 
@@ -151,6 +161,25 @@ def served(cal, robot, truth, n: int, seed: int) -> dict:
     return {"n": n, "served": int(ok.sum()), "refused": res.summary()["refused"], "configuration_kept": kept, "landed": err, "seconds": res.seconds}
 
 
+def served_full(cal, robot, truth, n: int, seed: int) -> dict:
+    """The same closed loop for targets from joints anywhere inside the limits
+    (:func:`armcal.simulate.sample_joints`: no margin, no singularity filter — stretched elbows,
+    the wrist centre on the shoulder's cylinder, wrist flips included), compensated with the
+    configuration left free (next to a singularity the configuration the joints came from is
+    float noise). A refusal of such a target is armcal's failure: the arm reaches every one."""
+    q_t = sample_joints(robot, n, np.random.default_rng([seed, 56]))
+    P_d, R_d = true_pose(truth, q_t)
+    res = compensate_poses(cal, Targets(position=P_d, rotation=R_d), frame="tracker")
+    ok = res.ok
+    landed = play(truth, res.q[ok], noise=False)
+    err = _errors(P_d[ok], R_d[ok], landed.position, landed.rotation)
+    print(f"  whole joint range: served {int(ok.sum())} of {n}; {res.summary_line()}")
+    for i in np.flatnonzero(~ok)[:5]:
+        print(f"    {res.status[i]}: {res.reason[i]}  (q_t = {np.round(np.degrees(q_t[i]), 1).tolist()} deg)")
+    print(_line("whole-range targets, landed (truth, noise-free)", err))
+    return {"n": n, "served": int(ok.sum()), "refused": res.summary()["refused"], "landed": err, "seconds": res.seconds}
+
+
 def run(method: str, args, robot, meas, truth, test) -> dict:
     print(f"\n== {method} ==", flush=True)
     t0 = time.perf_counter()
@@ -160,6 +189,8 @@ def run(method: str, args, robot, meas, truth, test) -> dict:
     print(f"  calibrated on {meas.n} poses in {time.perf_counter() - t0:.1f} s; kept {cal.kept_}; joint errors {getattr(cal, 'joint_error_choice_', None)}", flush=True)
     out = {"method": method, "fit_seconds": cal.fit_seconds_}
     out["served"] = served(cal, robot, truth, args.served, args.seed)
+    if args.served_full:
+        out["served_full"] = served_full(cal, robot, truth, args.served_full, args.seed)
     if args.served_only:
         return out
 
@@ -225,6 +256,7 @@ def main(argv=None) -> int:
     ap.add_argument("--joint-errors", default=None, help="identification joint_errors option (default: the calibrator's)")
     ap.add_argument("--served", type=int, default=1000, help="reachable targets of the closed-loop 'served' check")
     ap.add_argument("--served-only", action="store_true", help="calibrate, run the 'served' check, and stop")
+    ap.add_argument("--served-full", type=int, default=0, help="targets of the same check over the whole joint range, configuration free (default 0: skipped)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a busy 2-core CPU)")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")

@@ -197,6 +197,19 @@ now: the model's two passes ~1.4 ms, the model's solve beside them ~0.9 ms, the 
 ~0.8 ms, the closed form ~0.5 ms and its candidates' flags ~0.15 ms, the jobs' bookkeeping ~0.4
 ms, the refusal checks ~0.4 ms, the frames and result ~0.3 ms.
 
+Sixth round (2026-12-16, the same machine, slower still: the NumPy reference took 0.76–1.53 ms a
+pose, 3–6× the first rounds' 0.242 ms). The compensation rows got their own reference: each call
+is timed right after the NumPy reference on the same poses (one pose: the best of 20 calls), so
+both meet the machine in the same moments, and "vs numpy" says how many reference poses a target
+costs. Over six runs one target cost 7.6–9.0 reference poses at best (6.8–10.6 ms), and 10,000
+targets 6.3–7.8× the reference's pass over the same 10,000 poses. At the first rounds' 0.242 ms a
+pose that is ~1.8–2.2 ms a target: the 2 ms goal is still not shown. The same day compensation
+began to serve the targets next to a singularity that it refused (docs/configurations.md); against
+5cfc623 in ``benchmarks/ab_compensate.py``: one target 0.97 (per-round median: the fallbacks cost
+nothing where every row is served), 10,000 targets 1.02–1.08 without joint errors and 1.10 with
+them (this benchmark's 10,000 hold 6 and 2 such targets, refused before, served now; 1.17 before
+the model's exact Jacobian went from autograd to central differences).
+
 What a stack costs: its GPs condition on every training pose, so a pose's mean costs O(n) and its
 radius O(n²) (a triangular solve per GP part: ~3.5 ms per part at n = 2,000 here); batched
 prediction is bound by the (poses × n) Matérn kernels of the four GP parts. A real-time caller
