@@ -715,3 +715,26 @@ def test_central_difference_jacobian_matches_autograd(hybrid_cal, robot):
 
     _, J_geo = skeleton_jacobian(torch.as_tensor(q), dh, robot.convention)
     np.testing.assert_allclose(central_difference_jacobian(chain, q), J_geo.numpy(), atol=1e-5, rtol=0)
+
+
+def test_position_only_targets_next_to_a_joint_limit(lm_cal, robot):
+    """Position-only targets whose joints lie within 1° of the limit of joint 2 or 3: the damped
+    least-squares search knows no limits and its solutions can land just past one (armcal refused
+    two of these sixty as joint_limits); clamped and solved again with that joint held, each is
+    served inside the limits."""
+    lim = robot.limits()
+    qs = []
+    for j in (1, 2):
+        rng = np.random.default_rng(2)
+        q = 0.8 * lim[:, 0] + 0.8 * (lim[:, 1] - lim[:, 0]) * rng.random((30, 6))
+        upper = rng.random(30) >= 0.5
+        q[:, j] = np.where(upper, lim[j, 1], lim[j, 0]) - np.where(upper, 1.0, -1.0) * np.radians(rng.random(30))
+        qs.append(q)
+    q = np.concatenate(qs)
+    P, _ = lm_cal.predict(q)
+    res = compensate_poses(lm_cal, Targets(position=P))
+    assert res.ok.all(), [r for r in res.reason if r]
+    assert ((res.q >= lim[:, 0] - 1e-9) & (res.q <= lim[:, 1] + 1e-9)).all()
+    P2, _ = lm_cal.predict(res.q)
+    assert np.linalg.norm(P2 - P, axis=1).max() <= 1.01e-4
+    assert set(res.orientation_source) == {"nominal_ik"}

@@ -511,8 +511,10 @@ def _same(a: np.ndarray, b: np.ndarray) -> bool:
     return a.shape == b.shape and bool((a == b).all())
 
 
-def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight) -> _IKAttempts:
-    """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once."""
+def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, max_iterations, tol_mm, tol_deg, orientation_weight, frozen=None) -> _IKAttempts:
+    """Solve row ``rows_f[j]`` from its start ``k_f[j]`` for every pair j, all at once;
+    ``frozen`` (pairs, n) bool holds those joints of a pair where they start (their Jacobian
+    columns zeroed: the damped step is the minimum-norm one of the other joints)."""
     dh, conv, lim = _dh_table(robot), robot.convention, _limits(robot)
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
     tool_all = tool_t.numpy() if isinstance(tool_t, torch.Tensor) else np.asarray(tool_t, dtype=np.float64)  # (rows, 4, 4), a tensor or an array
@@ -536,6 +538,14 @@ def _solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, m
         frames = chain_frames(torch.from_numpy(q), dh, links, conv)
         T = frames[-1] @ torch.from_numpy(tools_np[i])
         return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
+
+    if frozen is not None:
+        free = ~np.asarray(frozen, dtype=bool)
+        unfrozen = jacobian
+
+        def jacobian(q, i):
+            J = unfrozen(q, i)
+            return (J.numpy() if isinstance(J, torch.Tensor) else J) * free[i][:, None, :]
 
     sol = solve_poses(
         forward,
@@ -922,6 +932,7 @@ class _Jobs:
     beyond: np.ndarray  # (J,) the closed form has no solution for the row's pose at all
     near: np.ndarray  # (J, 6) the in-limit attempt that did not converge with the smallest position error (rad; NaN: none)
     near_mm: np.ndarray  # (J,) its position error (mm; inf: none)
+    over: np.ndarray  # (J, 6) a solution of the job's configuration outside the limits (rad; NaN: none), for _clamped_jobs
     _codes: tuple | None = field(default=None, repr=False)  # (codes, sort order, sorted codes) of the jobs, for _job_of
 
     @classmethod
@@ -936,7 +947,7 @@ class _Jobs:
             rows, k = np.nonzero(fits)  # row by row, each row's in the order of _full_configurations
             rows, configs = rows.astype(np.int64), _ALL_CONFIGURATIONS[k]
         j = len(rows)
-        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool), np.full((j, 6), np.nan), np.full(j, np.inf))
+        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool), np.full((j, 6), np.nan), np.full(j, np.inf), np.full((j, 6), np.nan))
 
     def done(self, family) -> np.ndarray:
         """(J,) jobs that need no more starts: solved, or (with named flags) known to lie outside the limits."""
@@ -974,7 +985,9 @@ class _Jobs:
         kept = _norm(self.found[jf[take]] - ref[take])
         better = ~np.isfinite(kept) | (d < kept)
         self.found[jf[take[better]]] = qk[take[better]]
-        self.outside[jf[good & ~inside]] = True
+        beyond_limits = good & ~inside
+        self.outside[jf[beyond_limits]] = True
+        self.over[jf[beyond_limits]] = qk[beyond_limits]
 
     def _keep_near(self, jf: np.ndarray, qk: np.ndarray, inside: np.ndarray, mm: np.ndarray, converged: np.ndarray) -> None:
         """Keep, per job, the in-limit attempt that did not converge nearest the pose (the start
@@ -1157,6 +1170,31 @@ def _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs: _Jobs, todo: np.
     return S
 
 
+_CLAMP_ROUNDS = 3  # clamp, re-solve: a free joint the re-solve pushes past its own limit is clamped in the next round
+
+
+def _clamped_jobs(robot, family, T_t, tool_t, jobs: _Jobs, home: np.ndarray, s: CompensationSettings) -> None:
+    """Position-only rows whose solutions all lie outside the joint limits: three equations, six
+    joints, so other solutions lie inside where the position needs a joint next to its limit (the
+    damped least-squares search knows no limits, and its solutions land just past it). Each such
+    solution is clamped into the limits and the position solved again with the clamped joints held
+    there; a joint the re-solve pushes past its own limit is clamped in the next round."""
+    lim = _limits(robot)
+    for _ in range(_CLAMP_ROUNDS):
+        solved = np.zeros(int(jobs.rows.max()) + 1 if jobs.rows.size else 0, dtype=bool)
+        solved[jobs.rows[np.isfinite(jobs.found[:, 0])]] = True
+        todo = np.flatnonzero(np.isfinite(jobs.over[:, 0]) & ~solved[jobs.rows])
+        if not todo.size:
+            return
+        over = jobs.over[todo]
+        start = np.clip(over, lim[:, 0], lim[:, 1])
+        jobs.over[todo] = np.nan
+        a = _solve_ik_pairs(robot, T_t[todo], tool_t[todo], start[:, None, :], np.arange(todo.size), np.zeros(todo.size, dtype=np.int64),
+                            orientation=False, max_iterations=100, tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG,
+                            orientation_weight=float(s.orientation_weight), frozen=start != over)
+        jobs.take(a, todo, robot, family, home)
+
+
 def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, home, s: CompensationSettings, *, search: bool = True):
     """Joints of the geometric (skeleton) model for each desired pose in the requested
     configuration, nearest to ``home`` (each joint moved by turns of 2π into its limits, nearest
@@ -1200,6 +1238,8 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     arm = _analytic_arm(robot) if orientation and family is not None else None
     todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
     S = _numerical_jobs(robot, family, T_flange, T_t, tool_t, jobs, todo, home, orientation, s) if todo.size and (search or arm is None) else 0
+    if not orientation:
+        _clamped_jobs(robot, family, T_t, tool_t, jobs, home, s)
     q = np.full((n, 6), np.nan)
     got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
     got = got[_first_of_groups(jobs.rows[got], _norm(jobs.found[got] - home[jobs.rows[got]]))]
