@@ -1281,13 +1281,13 @@ def _start_from_ik(robot, family, T_des, orientation: bool, tools, q_start, requ
         q_start[rows] = q
         filled[rows] = True
         return filled, _Withheld.none()
-    ok = found | np.isfinite(near[:, 0])
-    q_start[rows[ok]] = np.where(found[ok, None], q[ok], near[ok])
+    starts, ok, approach = _ik_or_approach(q, near)
+    q_start[rows[ok]] = starts
     filled[rows[ok]] = True
     for j in np.flatnonzero(~ok):
         verdicts.refuse(rows[j], Status(status[j]), str(text[j]))
-    approach = np.flatnonzero(ok & ~found)
-    return filled, _Withheld(rows[approach], status[approach], text[approach])
+    j = np.flatnonzero(ok)[approach]  # the rows started from an approach
+    return filled, _Withheld(rows[j], status[j], text[j])
 
 
 @dataclass
@@ -1602,10 +1602,8 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
         return
     robot = cal.geometric_.robot
     q_ik, _, _, near = _configured_ik(robot, family, T_des[r], R_des is not None, tools[r], req[r], q_start[r], s, search=False)
-    found = np.isfinite(q_ik[:, 0])
-    q_ik = np.where(found[:, None], q_ik, near)
-    has = np.isfinite(q_ik[:, 0])
-    r, q_ik, approach = r[has], q_ik[has], ~found[has]
+    q_ik, has, approach = _ik_or_approach(q_ik, near)
+    r = r[has]
     if not r.size:
         return
     start2 = q_start.copy()
@@ -1622,6 +1620,15 @@ def _retry_from_ik(cal, family, T_des, P_des, R_des, q_start, given, req, tgt, t
     _adopt(sol, won, sol2, won)
     q_start[won] = judge[won]
     verdicts.status[won], verdicts.reason[won] = Status.OK.value, ""
+
+
+def _ik_or_approach(q: np.ndarray, near: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The starts of :func:`_configured_ik`'s joints ``q`` and approaches ``near`` (N, 6):
+    ``(starts, has, approach)``, the skeleton's solution or else its nearest approach for the rows
+    that have either (``has`` (N,)), and which of those are approaches."""
+    found = np.isfinite(q[:, 0])
+    has = found | np.isfinite(near[:, 0])
+    return np.where(found[:, None], q, near)[has], has, ~found[has]
 
 
 def _adopt(sol: _Solved, rows: np.ndarray, other: _Solved, idx: np.ndarray) -> None:
@@ -1665,10 +1672,8 @@ def _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given
         return
     src = r[jr]  # the row of each candidate
     q_ik, _, _, near = _configured_ik(robot, family, T_des[src], R_des is not None, tools[src], configs, home, s, search=False)
-    found = np.isfinite(q_ik[:, 0])
-    q_ik = np.where(found[:, None], q_ik, near)
-    has = np.isfinite(q_ik[:, 0])
-    src, configs, start, approach = src[has], configs[has], q_ik[has], ~found[has]
+    start, has, approach = _ik_or_approach(q_ik, near)
+    src, configs = src[has], configs[has]
     if not src.size:
         return
     m = np.arange(len(src))
