@@ -57,3 +57,54 @@ def find_series_c() -> Path | None:
         if cand.is_file():
             return cand
     return None
+
+
+KR6_LIKE_TOML = """
+# a KUKA KR 6 R900-like arm (standard DH): shoulder offset a1, elbow offset a3, spherical wrist;
+# no configuration family, so no named flags
+name = "kr6_like"
+convention = "standard"
+home = [0.0, -90.0, 90.0, 0.0, 45.0, 0.0]
+[[joint]]
+a = 25.0
+alpha = -90.0
+d = 400.0
+theta = 0.0
+min = -170.0
+max = 170.0
+[[joint]]
+a = 455.0
+alpha = 0.0
+d = 0.0
+theta = 0.0
+min = -190.0
+max = 45.0
+[[joint]]
+a = 35.0
+alpha = -90.0
+d = 0.0
+theta = -90.0
+min = -120.0
+max = 156.0
+[[joint]]
+a = 0.0
+alpha = 90.0
+d = 420.0
+theta = 0.0
+min = -185.0
+max = 185.0
+[[joint]]
+a = 0.0
+alpha = -90.0
+d = 0.0
+theta = 0.0
+min = -120.0
+max = 120.0
+[[joint]]
+a = 0.0
+alpha = 0.0
+d = 80.0
+theta = 0.0
+min = -350.0
+max = 350.0
+"""

@@ -738,3 +738,31 @@ def test_position_only_targets_next_to_a_joint_limit(lm_cal, robot):
     P2, _ = lm_cal.predict(res.q)
     assert np.linalg.norm(P2 - P, axis=1).max() <= 1.01e-4
     assert set(res.orientation_source) == {"nominal_ik"}
+
+
+def test_arm_without_configuration_flags_is_served():
+    """An arm with no configuration family (here KUKA-like) is compensated from poses and from
+    positions alone without start joints: the solution nearest home, no configuration text; a
+    requested configuration is one clear error. (The seed table asked such an arm for flags it
+    has none of, so every target without start joints failed.)"""
+    from helpers import KR6_LIKE_TOML
+
+    from armcal.model.robot import parse_robot
+
+    arm = parse_robot(KR6_LIKE_TOML, "kr6_like.toml")
+    meas, _ = simulate(arm, "realistic", 150, seed=4)
+    cal = Calibrator(arm, method="lm", identification={"joint_errors": "none"}).fit(meas)
+    q = _joints(arm, 12, seed=9)
+    P, R = cal.predict(q)
+    for tg in (Targets(position=P, rotation=R), Targets(position=P)):
+        res = compensate_poses(cal, tg)
+        assert (res.status == "ok").all(), res.reason[res.status != "ok"]
+        P2, R2 = cal.predict(res.q)
+        assert np.linalg.norm(P2 - P, axis=1).max() < 1e-4
+        if tg.rotation is not None:
+            assert _angle_deg(R, R2).max() < 1e-5
+        assert (res.configuration == "").all()
+        lim = arm.limits()
+        assert ((res.q >= lim[:, 0] - 1e-9) & (res.q <= lim[:, 1] + 1e-9)).all()
+    with pytest.raises(ArmcalError, match="no configuration family"):
+        compensate_poses(cal, Targets(position=P, rotation=R), configuration="righty")

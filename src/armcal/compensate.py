@@ -884,7 +884,7 @@ class _SeedTable:
 
         self._tree = cKDTree
         self.q = _random_joints(robot, _CONFIG_TABLE, seed)
-        self.flags = configuration_flags(self.q, robot, family)
+        self.flags = configuration_flags(self.q, robot, family) if family is not None else np.zeros((len(self.q), 3), dtype=np.int8)  # no named flags: one pool
         F = forward_kinematics(torch.as_tensor(self.q), robot.dh_table(), robot.convention).numpy()
         self.length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
         self.features = _pose_features(F, orientation, self.length)
@@ -936,10 +936,13 @@ class _Jobs:
     _codes: tuple | None = field(default=None, repr=False)  # (codes, sort order, sorted codes) of the jobs, for _job_of
 
     @classmethod
-    def of(cls, requested: np.ndarray) -> "_Jobs":
-        """Every (row, full configuration) job of the requested flags (N, 3) (0 = free)."""
+    def of(cls, requested: np.ndarray, family: str | None) -> "_Jobs":
+        """Every (row, full configuration) job of the requested flags (N, 3) (0 = free); without
+        named flags (``family`` None) one job per row, of configuration ``(0, 0, 0)``."""
         req = np.asarray(requested, dtype=np.int8).reshape(-1, 3)
-        if not req.any():  # nothing requested: every configuration of every row (what the mask below gives)
+        if family is None:
+            rows, configs = np.arange(len(req), dtype=np.int64), np.zeros((len(req), 3), dtype=np.int8)
+        elif not req.any():  # nothing requested: every configuration of every row (what the mask below gives)
             n_all = len(_ALL_CONFIGURATIONS)
             rows, configs = np.repeat(np.arange(len(req), dtype=np.int64), n_all), np.repeat(_ALL_CONFIGURATIONS[None], len(req), axis=0).reshape(-1, 3)  # (np.tile's Python costs more)
         else:
@@ -1233,7 +1236,7 @@ def _configured_ik(robot, family, T_des, orientation: bool, tools, requested, ho
     T_flange = Tn @ np.linalg.inv(tools)
     if not orientation:
         T_flange[:, :3, 3] = Tn[:, :3, 3]
-    jobs = _Jobs.of(requested)
+    jobs = _Jobs.of(requested, family)
     T_t, tool_t = Tn[jobs.rows], tools[jobs.rows]
     arm = _analytic_arm(robot) if orientation and family is not None else None
     todo = np.flatnonzero(~jobs.done(family)) if arm is None else _analytic_jobs(arm, robot, family, T_flange, T_t, tool_t, jobs, home, s)
@@ -1665,7 +1668,7 @@ def _retry_other_configurations(cal, family, T_des, P_des, R_des, q_start, given
     if not r.size:
         return
     robot = cal.geometric_.robot
-    jobs = _Jobs.of(req[r])
+    jobs = _Jobs.of(req[r], family)
     other = ~(jobs.config == configuration_flags(q_start[r], robot, family)[jobs.rows]).all(axis=1)
     jr, configs = jobs.rows[other], jobs.config[other]
     if not jr.size:
