@@ -73,6 +73,12 @@ the tool of a metre-sized arm, so that with the tracker noise RP_l lands near th
 datasheet repeatability of arms of the TX2-90 class."""
 CUBE_EDGE_OF_REACH = 0.32  # cube edge / reach bound: 400 mm for the TX2-90L (reach 1250 mm)
 CUBE_CENTRE_OF_REACH = 0.48  # cube centre's distance in front of the base / reach bound: 600 mm
+# Where the default cube does not fit the arm (a reach bound is loose for a tall shoulder or
+# offset links), the largest cube that does: edges down to 0.12 of the reach bound, each tried at
+# centres nearer and farther than the default (ISO 9283 §6.2: the cube of maximum volume in the
+# workspace's part of most use).
+_CUBE_EDGES_OF_REACH = (CUBE_EDGE_OF_REACH, 0.28, 0.24, 0.20, 0.16, 0.12)
+_CUBE_CENTRES_OF_REACH = (CUBE_CENTRE_OF_REACH, 0.42, 0.54, 0.36, 0.30)
 PLANE_CORNER_FRACTION = 0.1  # P2–P5 lie 10 % of the plane's diagonal from its corners (§6.2)
 
 
@@ -345,12 +351,16 @@ def truth_frames(truth):
 
 
 def _nominal_robot(truth):
+    """The truth's nominal robot: kept in the truth file, else (older files) the built-in robot of that name."""
     from armcal.model.robot import load_robot
 
+    if truth.nominal_robot is not None:
+        return truth.nominal_robot
     try:
         return load_robot(truth.nominal)
     except ArmcalError:
-        raise ArmcalError(f"the truth's nominal robot {truth.nominal!r} is not a built-in robot; the cube test needs its nominal kinematics") from None
+        raise ArmcalError(f"the truth's nominal robot {truth.nominal!r} is not a built-in robot and this truth file predates keeping "
+                          "it; the cube test needs its nominal kinematics: run armcal simulate again to rewrite the truth file") from None
 
 
 def _play_cycles(truth, q: np.ndarray, cycles: int, session: str, target: str, rng: np.random.Generator, sigma_deg: float, noise: bool):
@@ -426,6 +436,10 @@ def cube_test(truth, model=None, *, cycles: int = 30, seed: int = 0, edge_mm: fl
         edge_mm: cube edge; default 0.32 × the nominal reach bound (400 mm for the TX2-90L).
         centre_mm: (3,) cube centre in the robot base frame; default 0.48 × the reach in front of
             the base (+x) at the height of the shoulder (``d1``): (600, 0, 0) mm for the TX2-90L.
+            Where a default cube's five poses are not all reached by the nominal IK (an arm with
+            a tall shoulder or offset links, whose reach bound is loose), the default is the
+            largest edge of 0.28, 0.24 … 0.12 × the reach bound that fits at a centre of 0.48,
+            0.42, 0.54, 0.36 or 0.30 × it (the first that fits, in that order).
         rpy_deg_cmd: commanded fixed-axis roll, pitch, yaw (deg) of the target, the same at all
             poses; default ``Rx(180°) · R_tool``: the flange's z axis points down (−z of the
             base), whatever the tool's orientation (``R_tool`` of the controller's tool).
@@ -451,17 +465,29 @@ def cube_test(truth, model=None, *, cycles: int = 30, seed: int = 0, edge_mm: fl
         geo = cal.geometric_
     tool = geo.tools[geo.resolve_targets(target, 1)[0]]
     reach = float(reach_bound(nominal.dh_table()))
-    edge = CUBE_EDGE_OF_REACH * reach if edge_mm is None else float(edge_mm)
-    centre = np.array([CUBE_CENTRE_OF_REACH * reach, 0.0, float(nominal.dh_table()[0, 2])]) if centre_mm is None else np.asarray(centre_mm, dtype=np.float64)
-    names, P_cmd = cube_poses(centre, edge)
     if rpy_deg_cmd is None:
         R_one = np.diag([1.0, -1.0, -1.0]) @ tool[:3, :3]  # Rx(180°): the flange points down
     else:
         R_one = rpy_to_matrix(torch.as_tensor(np.radians(rpy_deg_cmd), dtype=torch.float64)).numpy()
-    R_cmd = np.repeat(R_one[None], len(names), axis=0)
-    T_cmd = np.tile(np.eye(4), (len(names), 1, 1))
-    T_cmd[:, :3, :3], T_cmd[:, :3, 3] = R_cmd, P_cmd
-    q_nom = _cube_joints(nominal, T_cmd, tool, seed, names, f"cube edge {edge:.0f} mm at {np.round(centre, 1).tolist()} mm")
+    height = float(nominal.dh_table()[0, 2])
+    edges = _CUBE_EDGES_OF_REACH if edge_mm is None else (None,)
+    centres = _CUBE_CENTRES_OF_REACH if centre_mm is None else (None,)
+    for k, (e, c) in enumerate((e, c) for e in edges for c in centres):
+        edge = e * reach if e is not None else float(edge_mm)
+        centre = np.array([c * reach, 0.0, height]) if c is not None else np.asarray(centre_mm, dtype=np.float64)
+        names, P_cmd = cube_poses(centre, edge)
+        R_cmd = np.repeat(R_one[None], len(names), axis=0)
+        T_cmd = np.tile(np.eye(4), (len(names), 1, 1))
+        T_cmd[:, :3, :3], T_cmd[:, :3, 3] = R_cmd, P_cmd
+        try:
+            q_nom = _cube_joints(nominal, T_cmd, tool, seed, names, f"cube edge {edge:.0f} mm at {np.round(centre, 1).tolist()} mm")
+            break
+        except ArmcalError as exc:
+            if k == len(edges) * len(centres) - 1:
+                if len(edges) * len(centres) > 1:
+                    raise ArmcalError(f"no default cube fits the arm (edges {edges[-1]:.2f}–{edges[0]:.2f} of its reach bound {reach:.0f} mm, "
+                                      f"centres {min(centres):.2f}–{max(centres):.2f} of it in front of the base): give the cube's edge and centre") from None
+                raise exc from None
     rng = np.random.default_rng([int(seed), 9283])
     meas = _play_cycles(truth, q_nom, cycles, session, target, rng, joint_sigma_deg, noise)
     parts = [_rows("nominal", names, P_cmd, R_cmd, q_nom, meas, cycles, session)]

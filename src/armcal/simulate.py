@@ -192,6 +192,10 @@ class Truth:
         gear_phase: (6, 2) ``φ_jk`` (rad).
         noise: the tracker noise model.
         orientation: whether the campaign measures orientation.
+        nominal_robot: the nominal :class:`Robot` itself (its robot-file text in the truth file,
+            ``nominal_toml``), so that a robot from a robot file, not only a built-in one, is
+            known to what plays the truth later (the ISO 9283 cube test commands its nominal
+            kinematics); None in truth files written before it was kept (built-in names only).
     """
 
     protocol: str
@@ -207,6 +211,7 @@ class Truth:
     gear_phase: np.ndarray = field(default_factory=lambda: np.zeros((6, GEAR_HARMONICS)))
     noise: TrackerNoise = field(default_factory=TrackerNoise)
     orientation: bool = True
+    nominal_robot: Robot | None = None
 
     @property
     def sessions(self) -> list[str]:
@@ -238,6 +243,7 @@ class Truth:
                 "orientation_rad": float(self.noise.orientation_rad),
             },
             "orientation": bool(self.orientation),
+            **({} if self.nominal_robot is None else {"nominal_toml": robot_to_toml(self.nominal_robot)}),
         }
 
     @classmethod
@@ -257,6 +263,12 @@ class Truth:
             robot = parse_robot(d["robot_toml"], f"{source}: robot_toml")
         except (RobotFileError, AttributeError, TypeError) as exc:
             raise ArmcalError(f"{source}: the true robot cannot be read ({exc})") from None
+        nominal_robot = None
+        if d.get("nominal_toml") is not None:
+            try:
+                nominal_robot = parse_robot(d["nominal_toml"], f"{source}: nominal_toml")
+            except (RobotFileError, AttributeError, TypeError) as exc:
+                raise ArmcalError(f"{source}: the nominal robot cannot be read ({exc})") from None
         noise = d["noise"]
         if not isinstance(noise, dict) or set(noise) != {"position_mm", "position_mm_per_m", "orientation_rad"}:
             raise ArmcalError(f"{source}: 'noise' must hold position_mm, position_mm_per_m and orientation_rad, found {noise!r}")
@@ -274,6 +286,7 @@ class Truth:
             gear_phase=_array(d["gear_phase_rad"], (6, GEAR_HARMONICS), "gear_phase_rad", source),
             noise=TrackerNoise(**{k: _number(v, f"noise.{k}", source) for k, v in noise.items()}),
             orientation=bool(d["orientation"]),
+            nominal_robot=nominal_robot,
         )
 
 
@@ -518,6 +531,7 @@ def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targe
             bases={DEFAULT_SESSION: robot.base_matrix()},
             tools={DEFAULT_TARGET: robot.tool_matrix()},
             orientation=orientation,
+            nominal_robot=robot,
         )
     true_robot = _realistic_robot(robot, _rng(seed, _S_GEOMETRY))
     rng = _rng(seed, _S_NONGEOMETRIC)
@@ -542,6 +556,7 @@ def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targe
         gear_phase=phase,
         noise=TrackerNoise.laser_tracker(),
         orientation=orientation,
+        nominal_robot=robot,
     )
 
 
