@@ -497,6 +497,50 @@ column = "Probe"
     assert list(m.extra.columns) == ["Stamp"] and list(m.extra["Stamp"]) == ["001"] * n
 
 
+def _series_c_like(n=5, seed=11):
+    """(columns, rows) of a small table in the columns of layout ipa-series-c (rad, mm, deg)."""
+    rng = np.random.default_rng(seed)
+    cols = ["Timestamp", "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",
+            "measurement_x", "measurement_y", "measurement_z", "measurement_rx", "measurement_ry", "measurement_rz"]
+    rows = np.hstack([rng.uniform(-3, 3, (n, 6)), rng.uniform(-900, 900, (n, 3)), Rotation.random(n, rng=rng).as_euler("XYZ", degrees=True)])
+    return cols, rows
+
+
+def test_layout_file_saved_in_another_locale_reads_the_same(tmp_path):
+    """A file of a layout's kind saved with ',' between fields and a decimal point (the layout
+    says ';' and ','): the header splits into the layout's columns only with ',', so that is read."""
+    cols, rows = _series_c_like()
+    german = [";".join(cols)] + [";".join(["2,02011E+13"] + [f"{v:.15g}".replace(".", ",") for v in r]) for r in rows]
+    english = [",".join(cols)] + [",".join(["2.02011E+13"] + [f"{v:.15g}" for v in r]) for r in rows]
+    (tmp_path / "de.csv").write_text("\n".join(german) + "\n")
+    (tmp_path / "en.csv").write_text("\n".join(english) + "\n")
+    de = read_measurements(tmp_path / "de.csv", layout="ipa-series-c")
+    en = read_measurements(tmp_path / "en.csv", layout="ipa-series-c")
+    np.testing.assert_allclose(de.q, rows[:, :6], atol=1e-12)
+    for a in ("q", "position", "rotation"):
+        np.testing.assert_array_equal(getattr(en, a), getattr(de, a))
+    (tmp_path / "tab.csv").write_text("\n".join(line.replace(",", "\t") for line in english) + "\n")
+    np.testing.assert_array_equal(read_measurements(tmp_path / "tab.csv", layout="ipa-series-c").position, de.position)
+
+
+def test_layout_file_without_its_orientation_columns_is_position_only(tmp_path):
+    """None of the layout's orientation columns in the file: position-only measurements, with a
+    warning; some of them missing is an error naming them."""
+    cols, rows = _series_c_like()
+    keep = [i for i, c in enumerate(cols) if not c.startswith("measurement_r")]
+    lines = [";".join(cols[i] for i in keep)] + [";".join(["x"] + [f"{r[i - 1]:.15g}".replace(".", ",") for i in keep[1:]]) for r in rows]
+    (tmp_path / "p.csv").write_text("\n".join(lines) + "\n")
+    with pytest.warns(DataWarning, match="none of the orientation columns of layout ipa-series-c.*position-only"):
+        m = read_measurements(tmp_path / "p.csv", layout="ipa-series-c")
+    assert m.rotation is None and not m.has_orientation
+    np.testing.assert_allclose(m.position, rows[:, 6:9], atol=1e-9)
+    part = [i for i, c in enumerate(cols) if c != "measurement_rz"]
+    lines = [";".join(cols[i] for i in part)] + [";".join(["x"] + [f"{r[i - 1]:.15g}".replace(".", ",") for i in part[1:]]) for r in rows]
+    (tmp_path / "q.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=r"missing required column\(s\) measurement_rz"):
+        read_measurements(tmp_path / "q.csv", layout="ipa-series-c")
+
+
 @pytest.mark.parametrize("seq", ["XYZ", "xyz", "ZYX", "zxz"])
 def test_euler_layout_matches_scipy(tmp_path, seq):
     rng = np.random.default_rng(7)

@@ -103,9 +103,11 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
             sep = ","
             if "," not in header:
                 sep = ";" if ";" in header else ("\t" if "\t" in header else ",")
+        decimal = layout.decimal
+        if not layout.native:
+            sep, decimal = _layout_separator(header, layout, sep, decimal)
         names = [n.strip() for n in next(csv.reader([header], delimiter=sep))]
         _check_duplicates(names, path)
-        decimal = layout.decimal
         try:
             df = pd.read_csv(
                 path,
@@ -128,6 +130,27 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
     if len(df) == 0:
         raise DataError(f"{path}: no data rows below the header; expected one pose a row")
     return df.reset_index(drop=True), decimal
+
+
+_SEPARATORS = (",", ";", "\t")
+
+
+def _layout_separator(header: str, layout: Layout, sep: str, decimal: str) -> tuple[str, str]:
+    """The separator and decimal mark to read a layout's file with: the layout's, unless its
+    header does not split into the layout's joint and position columns with that separator but
+    does with another of ``, ; tab`` (a file of the same kind saved in another locale); then that
+    one, with a decimal point where the new separator is the layout's decimal mark."""
+    need = set(layout.joints) | set(layout.position)
+
+    def splits(s: str) -> bool:
+        return need <= {n.strip() for n in next(csv.reader([header], delimiter=s))}
+
+    if splits(sep):
+        return sep, decimal
+    for other in _SEPARATORS:
+        if other != sep and splits(other):
+            return other, "." if other == decimal else decimal
+    return sep, decimal
 
 
 def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str) -> np.ndarray:

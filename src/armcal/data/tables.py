@@ -16,6 +16,7 @@ give a :class:`armcal.data.checks.DataWarning`. Outputs are written atomically.
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,7 @@ import torch
 
 from armcal._io import atomic_path
 from armcal.data import _columns as col
+from armcal.data.checks import DataWarning
 from armcal.data.layout import JOINT_COLUMNS, POSITION_COLUMNS, QUAT_COLUMNS, Layout, load_layout
 from armcal.data.measurements import Measurements
 from armcal.errors import DataError
@@ -78,6 +80,11 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     else:
         form, ocols = lay.orientation, lay.orientation_columns
         session, target = lay.session, lay.target
+        rest = list(lay.joints) + list(lay.position) + [c for c in (session, target) if c]
+        if form != "none" and not any(c in df.columns for c in ocols) and all(c in df.columns for c in rest):  # the same kind of file, measured without orientation
+            warnings.warn(DataWarning(f"{path}: none of the orientation columns of layout {lay.name} ({', '.join(ocols)}) is in the file; "
+                                      "read as position-only measurements"), stacklevel=2)
+            form, ocols = "none", ()
     used = list(lay.joints) + list(lay.position) + list(ocols) + [c for c in (session, target) if c]
     if not lay.native:
         col.require_columns(df, used, path, f"layout {lay.name}")
