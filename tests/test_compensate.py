@@ -419,6 +419,12 @@ def test_cli_bad_inputs_are_one_line_errors(tmp_path, model_dir, capsys):
     pd.DataFrame({"q1": [0.0], "q2": [0.0]}).to_csv(prog, index=False)
     assert armcal(["compensate", str(model_dir), str(prog), "--joints", "--out", str(tmp_path / "o.csv")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    far = tmp_path / "far.csv"  # tracker-frame coordinates read as base-frame ones: a frame mix-up, nothing written
+    pd.DataFrame({"x": [2500.0, 2600.0], "y": [-3000.0, -3100.0], "z": [200.0, 250.0]}).to_csv(far, index=False)
+    assert armcal(["compensate", str(model_dir), str(far), "--out", str(tmp_path / "o.csv")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "every target lies beyond the arm's reach" in err and "--frame tracker" in err and len(err.splitlines()) == 1
+    assert not (tmp_path / "o.csv").exists()
 
 
 def test_several_sessions_need_a_session_label():

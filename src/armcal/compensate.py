@@ -1777,7 +1777,7 @@ def _compensate_on(cal, P_des, R_des, q_start, sess, tgt, s: CompensationSetting
         pos_r95_mm=_pos_r95(cal, sol.q, tgt, ok) if s.uncertainty else None,
         seconds=time.perf_counter() - t0,
         info={"jacobian": s.jacobian, "rows_with_model_jacobian": int(np.count_nonzero(sol.exact)), "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
-              "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family},
+              "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family, "rows_beyond_reach": int(np.count_nonzero(far))},
     )
 
 

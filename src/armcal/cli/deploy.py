@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from armcal._io import output_dir, record_output
 from armcal.cli.options import check_out, force_opt, label_column
+from armcal.errors import ArmcalError
 
 __all__ = ["register", "cmd_compensate", "cmd_export"]
 
@@ -62,6 +63,10 @@ def cmd_compensate(args) -> int:
         res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object,
                                configuration=args.configuration, home=_home_rad(args.home), max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95)
         extra = targets.extra
+        n = len(res.status)
+        if n and res.info.get("rows_beyond_reach") == n:  # a frame mix-up, not a program: write nothing
+            hint = "are they in the tracker frame of the calibration data? pass --frame tracker" if args.frame == "base" else f"check the targets' frame (--frame {args.frame})"
+            raise ArmcalError(f"{args.targets}: every target lies beyond the arm's reach from its base ({res.reason[0]}); {hint}")
     write_compensation(res, args.out, extra=extra)
     record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
@@ -76,7 +81,6 @@ def cmd_export(args) -> int:
     from pathlib import Path
 
     from armcal.calibrator import load
-    from armcal.errors import ArmcalError
 
     cal = load(args.model)  # the model's own errors (and a frame it lacks) before the output's
     for kind, name, frames in (("target", args.target, cal.geometric_.tools), ("session", args.session, cal.geometric_.bases)):
