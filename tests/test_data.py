@@ -541,6 +541,30 @@ def test_layout_file_without_its_orientation_columns_is_position_only(tmp_path):
         read_measurements(tmp_path / "q.csv", layout="ipa-series-c")
 
 
+def test_empty_orientation_columns_are_position_only(tmp_path):
+    """Orientation columns present but empty in every row (a position-only campaign written in a
+    6-DoF template) read as position-only, with a warning; one empty cell among values is an error."""
+    df, _, pos, rot = _campaign(n=6)
+    quat = _with_quat(df, rot)
+    for c in ("qw", "qx", "qy", "qz"):
+        quat[c] = np.nan
+    quat.to_csv(tmp_path / "m.csv", index=False)
+    with pytest.warns(DataWarning, match=r"orientation columns \(qw, qx, qy, qz\) are empty in every row"):
+        m = read_measurements(tmp_path / "m.csv")
+    assert m.rotation is None and "qw" not in m.extra.columns
+    np.testing.assert_allclose(m.position, pos)
+    cols, rows = _series_c_like()
+    lines = [";".join(cols)] + [";".join(["x"] + [f"{v:.15g}".replace(".", ",") for v in r[:9]] + ["", "", ""]) for r in rows]
+    (tmp_path / "s.csv").write_text("\n".join(lines) + "\n")
+    with pytest.warns(DataWarning, match="empty in every row"):
+        assert read_measurements(tmp_path / "s.csv", layout="ipa-series-c").rotation is None
+    one = _with_quat(df, rot)
+    one.loc[2, "qx"] = np.nan
+    one.to_csv(tmp_path / "one.csv", index=False)
+    with pytest.raises(DataError, match=r"column 'qx', row 3: expected a finite number"):
+        read_measurements(tmp_path / "one.csv")
+
+
 @pytest.mark.parametrize("seq", ["XYZ", "xyz", "ZYX", "zxz"])
 def test_euler_layout_matches_scipy(tmp_path, seq):
     rng = np.random.default_rng(7)

@@ -323,6 +323,15 @@ def native_orientation(df: pd.DataFrame, path: Path) -> tuple[str, tuple[str, ..
     return "none", ()
 
 
+def all_empty(df: pd.DataFrame, cols) -> bool:
+    """Every cell of ``cols`` is empty (NaN or blank text)."""
+    for c in cols:
+        s = df[c]
+        if s.notna().any() and (s.dropna().astype(str).str.strip() != "").any():
+            return False
+    return True
+
+
 def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path, decimal: str) -> np.ndarray | None:
     """(N, 3, 3) rotations from the orientation columns ``cols`` of ``form``, or None for ``"none"``."""
     if form == "none":

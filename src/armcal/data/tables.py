@@ -88,6 +88,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     used = list(lay.joints) + list(lay.position) + list(ocols) + [c for c in (session, target) if c]
     if not lay.native:
         col.require_columns(df, used, path, f"layout {lay.name}")
+    if form != "none" and col.all_empty(df, ocols):  # the columns are there, but nothing was measured in them
+        warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
+        form = "none"
     q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path)
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
