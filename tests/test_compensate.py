@@ -564,17 +564,24 @@ def test_a_free_configuration_falls_back_to_the_next_one(hybrid_cal, robot, monk
     P, R = hybrid_cal.predict(q)
     res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
     _served_where_the_model_reaches(hybrid_cal, P, R, res)
-    monkeypatch.setattr("armcal.compensate._retry_other_configurations", lambda *a, **k: None)
+    import armcal.compensate as comp
+
+    fallback = comp._retry_other_configurations
+    monkeypatch.setattr(comp, "_retry_other_configurations", lambda *a, **k: None)
+    monkeypatch.setattr(comp, "_continue_solves", lambda *a, **k: None)  # the nearest configuration's first solve alone
     first = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
     lost = ~first.ok
     assert lost.sum() >= 2  # refused in the nearest configuration alone
     assert (first.configuration[first.ok] == res.configuration[first.ok]).all()
-    monkeypatch.undo()
+    monkeypatch.setattr(comp, "_retry_other_configurations", fallback)
     want = first.configuration.copy()
     want[lost] = _config(first.q_start[lost], robot)  # the configuration that failed, now requested
     asked = compensate_poses(hybrid_cal, Targets(position=P, rotation=R), configuration=want)
     assert (asked.configuration[asked.ok] == want[asked.ok]).all()
-    assert not asked.ok[lost].any()
+    assert not asked.ok[lost].any()  # (without the continuation of stalled solves, which may serve one there: see below)
+    monkeypatch.undo()
+    asked = compensate_poses(hybrid_cal, Targets(position=P, rotation=R), configuration=want)
+    assert (asked.configuration[asked.ok] == want[asked.ok]).all()  # whatever is served keeps the requested configuration
 
 
 def test_nearest_to_home_with_turns_of_360(lm_cal, robot):
@@ -746,18 +753,25 @@ def test_position_only_targets_next_to_a_joint_limit(lm_cal, robot):
     assert set(res.orientation_source) == {"nominal_ik"}
 
 
-def test_arm_without_configuration_flags_is_served():
-    """An arm with no configuration family (here KUKA-like) is compensated from poses and from
-    positions alone without start joints: the solution nearest home, no configuration text; a
-    requested configuration is one clear error. (The seed table asked such an arm for flags it
-    has none of, so every target without start joints failed.)"""
+@pytest.fixture(scope="module")
+def kr6_cal():
+    """An lm model of a KUKA-like arm (no configuration family), fitted on 150 simulated poses."""
     from helpers import KR6_LIKE_TOML
 
     from armcal.model.robot import parse_robot
 
     arm = parse_robot(KR6_LIKE_TOML, "kr6_like.toml")
     meas, _ = simulate(arm, "realistic", 150, seed=4)
-    cal = Calibrator(arm, method="lm", identification={"joint_errors": "none"}).fit(meas)
+    return Calibrator(arm, method="lm", identification={"joint_errors": "none"}).fit(meas)
+
+
+def test_arm_without_configuration_flags_is_served(kr6_cal):
+    """An arm with no configuration family (here KUKA-like) is compensated from poses and from
+    positions alone without start joints: the solution nearest home, no configuration text; a
+    requested configuration is one clear error. (The seed table asked such an arm for flags it
+    has none of, so every target without start joints failed.)"""
+    cal = kr6_cal
+    arm = cal.robot
     q = _joints(arm, 12, seed=9)
     P, R = cal.predict(q)
     for tg in (Targets(position=P, rotation=R), Targets(position=P)):
@@ -772,3 +786,49 @@ def test_arm_without_configuration_flags_is_served():
         assert ((res.q >= lim[:, 0] - 1e-9) & (res.q <= lim[:, 1] + 1e-9)).all()
     with pytest.raises(ArmcalError, match="no configuration family"):
         compensate_poses(cal, Targets(position=P, rotation=R), configuration="righty")
+
+
+def _wrist_centre_near_axis_1(robot, n, seed, offset_mm=1.0):
+    """(n, 6) random joints (rad) with the wrist centre ``offset_mm`` in front of axis 1 (q3 solved
+    for it): programs next to the shoulder singularity of an arm without a shoulder offset."""
+    from scipy.optimize import brentq
+
+    dh, rng, out = robot.dh_table(), np.random.default_rng(seed), []
+
+    def ahead(q):
+        _, links = forward_kinematics(torch.as_tensor(q[None]), dh, robot.convention, return_links=True)
+        return float(links[0, 4, :3, 3] @ links[0, 0, :3, 0]) - offset_mm
+
+    while len(out) < n:
+        q = np.radians(rng.uniform([-150, -150, -100, -170, 20, -300], [150, 30, 140, 170, 100, 300]))
+        grid = np.radians(np.linspace(-110, 150, 40))
+        vals = [ahead(np.r_[q[:2], g, q[3:]]) for g in grid]
+        for a, b, va, vb in zip(grid[:-1], grid[1:], vals[:-1], vals[1:]):
+            if va * vb < 0:
+                q[2] = brentq(lambda g: ahead(np.r_[q[:2], g, q[3:]]), a, b)
+                out.append(q)
+                break
+    return np.array(out)
+
+
+def test_stalled_solves_next_to_a_singularity_go_on(kr6_cal, monkeypatch):
+    """Joint programs with the wrist centre 1 mm from axis 1: the damped steps crawl there, and
+    the first solve's 20 iterations run out while it still gains. The solve goes on from where it
+    stopped; a row it then solves is served if every rule passes, and refused for the rule that
+    fails if one does (a joint moved more than 20°), not as a stall."""
+    import armcal.compensate as comp
+
+    cal = kr6_cal
+    q = _wrist_centre_near_axis_1(cal.robot, 16, seed=0)
+    res = compensate_program(cal, q)
+    monkeypatch.setattr(comp, "_continue_solves", lambda *a, **k: None)
+    first = compensate_program(cal, q)
+    assert res.ok.sum() >= first.ok.sum() + 3, (res.ok.sum(), first.ok.sum())  # 13 against 9 here
+    assert (res.ok | ~first.ok).all()  # nothing served before is refused now
+    P, R = cal.predict_base(res.q[res.ok])
+    assert np.linalg.norm(P - res.desired_base[res.ok, :3, 3], axis=1).max() < 1e-4  # the nominal program's intent, met
+    assert _angle_deg(R, res.desired_base[res.ok, :3, :3]).max() < 1e-4
+    moved = np.degrees(np.abs(np.remainder(res.q[res.ok] - q[res.ok] + math.pi, 2 * math.pi) - math.pi))
+    assert moved.max() <= 20.0
+    for st, why in zip(res.status[~res.ok], res.reason[~res.ok]):
+        assert st in ("branch_change", "unreachable") and (st != "branch_change" or "moved" in why)
