@@ -17,7 +17,7 @@ from armcal.cli import main as armcal
 from armcal.export import FILE_NAMES, export_robot_toml, export_torchscript, to_urdf, urdf_joint_origins, write_urdf
 from armcal.model.geometric import GeometricModel
 from armcal.geometry.kinematics import forward_kinematics_naive
-from armcal.model.robot import Joint, Robot, load_robot
+from armcal.model.robot import Joint, Robot, load_robot, robot_to_toml
 from armcal.geometry.rotations import pose_from_xyz_rpy
 from armcal.simulate import sample_joints, simulate
 
@@ -271,6 +271,40 @@ def test_ur_kinematics_chain_is_the_identified_skeleton(tmp_path, ur_model):
         ref = forward_kinematics_naive(q, robot.dh_table().numpy(), robot.convention)  # T_base_flange, mm
         assert np.abs(T[:3, 3] * 1000.0 - ref[:3, 3]).max() < 1e-6  # mm
         assert np.abs(T[:3, :3] - ref[:3, :3]).max() < 1e-9
+
+
+# ur_description's ur5e/default_kinematics.yaml (Universal Robots' ROS description), as published
+_UR5E_DEFAULT_KINEMATICS = {
+    "shoulder": (0, 0, 0.1625, 0, 0, 0),
+    "upper_arm": (0, 0, 0, 1.570796327, 0, 0),
+    "forearm": (-0.425, 0, 0, 0, 0, 0),
+    "wrist_1": (-0.3922, 0, 0.1333, 0, 0, 0),
+    "wrist_2": (0, -0.0997, -2.044881182297852e-11, 1.570796327, 0, 0),
+    "wrist_3": (0, 0.0996, -2.042830148012698e-11, 1.570796326589793, 3.141592653589793, 3.141592653589793),
+}
+
+
+def test_ur_kinematics_of_the_nominal_arm_is_ur_descriptions_default(tmp_path):
+    """The nominal UR5e's file holds ur_description's own default kinematics, joint by joint (so
+    every link frame, and its meshes, sits where the description puts it); a UR from a robot file
+    without a configuration key is a UR by its name."""
+    yaml = pytest.importorskip("yaml")
+    from armcal.export import to_ur_kinematics
+
+    robot = load_robot("ur5e")
+    meas, _ = simulate(robot, "paper", 60, seed=1)
+    cal = Calibrator(robot, method="nominal").fit(meas)
+    kin = yaml.safe_load(to_ur_kinematics(cal))["kinematics"]
+    for name, (x, y, z, roll, pitch, yaw) in _UR5E_DEFAULT_KINEMATICS.items():
+        e = kin[name]
+        assert [e["x"], e["y"], e["z"]] == pytest.approx([x, y, z], abs=1e-9), name
+        np.testing.assert_allclose(_rpy(e["roll"], e["pitch"], e["yaw"])[:3, :3], _rpy(roll, pitch, yaw)[:3, :3], atol=1e-9, err_msg=name)
+    text = robot_to_toml(robot).replace('configuration = "ur"\n', "").replace('name = "ur5e"', 'name = "ur5e_cell_3"')
+    (tmp_path / "arm.toml").write_text(text)
+    arm = load_robot(tmp_path / "arm.toml")
+    assert arm.configuration is None
+    cal2 = Calibrator(arm, method="nominal").fit(meas)
+    assert yaml.safe_load(to_ur_kinematics(cal2))["kinematics"] == kin
 
 
 def test_ur_kinematics_refuses_other_robots(tmp_path, hybrid, capsys):

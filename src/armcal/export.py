@@ -33,10 +33,12 @@ Controller formats (geometric only; each file states how much of the model's acc
 
 * :func:`to_ur_kinematics` — the ``ur_description`` kinematics file the UR ROS drivers read through
   ``kinematics_params`` (``kinematics:`` → ``shoulder … wrist_3`` with ``x, y, z`` m and
-  ``roll, pitch, yaw`` rad, plus ``hash``). Each entry is the joint origin of
-  :func:`urdf_joint_origins` (the same factorisation as the URDF export), with the last row's
-  ``Tz(d_n)`` moved in front of ``Rz(q_6)`` (they commute), so that ``wrist_3_link`` *is* armcal's
-  DH flange frame whenever the last row has no ``a``, ``alpha``, ``beta`` (a UR's). Frames:
+  ``roll, pitch, yaw`` rad, plus ``hash``). Each entry is a joint origin of
+  :func:`ur_joint_origins`: the DH chain factored as ur_description factors it (each row's
+  ``Tz(d_i)`` in front of its own ``Rz(q_i)``; for the nominal UR5e the file *is*
+  ur_description's ``default_kinematics.yaml``), so every link frame, and with it the meshes and
+  collision shapes, lies where the description puts it, and ``wrist_3_link`` *is* armcal's DH
+  flange frame whenever the last row has no ``a``, ``alpha``, ``beta`` (a UR's). Frames:
   the file's chain starts at ``base_link_inertia`` — ur_description's ``base_link`` rotated by
   180° about z, the controller's ``base`` frame — which is armcal's robot base frame (DH frame 0),
   so ``T_base_flange(q) = Π Trans·RPY·Rz(q_i)`` with no further transform (``T_base_link_base =
@@ -289,23 +291,41 @@ def accuracy_note(cal, heldout: dict | None = None) -> str:
 
 
 def ur_joint_origins(dh, convention: str) -> tuple[list[np.ndarray], np.ndarray]:
-    """:func:`urdf_joint_origins` with the last row's ``Tz(d_n)`` moved before ``Rz(q_n)`` (it
-    commutes with it): ``(origins, rest)``, ``rest`` the fixed transform (mm) from the last joint
-    frame (UR: ``wrist_3_link``) to the DH flange — the identity when the last row has no a, alpha
-    or beta, as on every UR."""
-    origins, flange = urdf_joint_origins(dh, convention)
-    dz = axis_translation(2, float(flange[2, 3]))  # flange = Tz(d_n)·(Tx(a_n)·Rx(α_n)·Ry(β_n) or I): its z offset is d_n
-    origins[-1] = origins[-1] @ dz
-    return origins, np.linalg.inv(dz) @ flange
+    """The chain of :func:`urdf_joint_origins` factored as ur_description factors it: each row's
+    ``Tz(d_i)`` (which commutes with ``Rz(q_i)``) sits in front of its own joint's rotation, so
+    joint i's frame lies on axis i at the height of its link's ``d_i``. For standard DH,
+    ``O_i = Tx(a_{i-1})·Rx(α_{i-1})·Ry(β_{i-1})·Tz(d_i)·Rz(θ_i)`` (``O_1 = Tz(d_1)·Rz(θ_1)``),
+    and ``rest = Tx(a_n)·Rx(α_n)·Ry(β_n)`` the fixed transform (mm) from the last joint frame (UR:
+    ``wrist_3_link``) to the DH flange, the identity on every UR. For the nominal UR5e this gives
+    ur_description's ``default_kinematics.yaml`` (shoulder z = d1, wrist_1 (a3, 0, d4), wrist_2
+    y = −d5, wrist_3 y = d6), so every link frame — and its meshes — sits where ur_description puts
+    it, moved only by the identified deviations. Returns ``(origins, rest)``."""
+    dh = np.asarray(dh.numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
+    origins = []
+    if convention == "standard":
+        prev = np.eye(4)
+        for a, alpha, d, theta, beta in dh:
+            origins.append(prev @ axis_translation(2, d) @ axis_rotation(2, theta))
+            prev = axis_translation(0, a) @ axis_rotation(0, alpha) @ axis_rotation(1, beta)
+        return origins, prev
+    if convention == "modified":
+        for a, alpha, d, theta, beta in dh:
+            origins.append(axis_rotation(0, alpha) @ axis_translation(0, a) @ axis_rotation(1, beta) @ axis_rotation(2, theta) @ axis_translation(2, d))
+        return origins, np.eye(4)
+    raise ArmcalError(f"unknown DH convention {convention!r}: expected standard or modified")
 
 
 def _is_ur(cal) -> bool:
+    """The model's arm is a UR: its configuration family is ``"ur"`` (the robot file's key, or a
+    name ``ur<digit>…``, as :func:`armcal.model.configuration.configuration_family` reads it)."""
+    from armcal.model.configuration import configuration_family
+
     robots = [cal.geometric_.robot]
     try:
         robots.append(cal.nominal_robot())
     except ArmcalError:
         pass
-    return any(r.configuration == "ur" for r in robots) and cal.geometric_.robot.n_joints == 6
+    return any(configuration_family(r) == "ur" for r in robots) and cal.geometric_.robot.n_joints == 6
 
 
 def to_ur_kinematics(cal, heldout: dict | None = None) -> str:
