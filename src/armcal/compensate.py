@@ -25,7 +25,8 @@ really is for joints q. Compensation inverts it: for each desired pose it finds 
   Where the skeleton does not reach a pose the model does (next to a singularity its workspace
   ends within the model's corrections of the model's), the skeleton's nearest approach starts
   the solve; where the configuration is left free and the model cannot serve the pose in the
-  nearest one, the others are tried (docs/configurations.md).
+  nearest one, the others are tried; a solve that stalls next to a singularity goes on from
+  where it stopped, for ten times the iterations, before it is refused (docs/configurations.md).
 
 Solver settings are a :class:`CompensationSettings`; the solver itself — damped least squares /
 Levenberg–Marquardt on ``e = [P* − P(q) (mm); w · Log(R*·R(q)ᵀ) (rad)]`` (``w`` =
