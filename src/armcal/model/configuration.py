@@ -168,7 +168,9 @@ def parse_configuration(text, family: str | None) -> np.ndarray:
     if not text:
         return flags
     if family not in FAMILIES:
-        raise ArmcalError(f"a configuration ({text!r}) was asked for, but the robot has no configuration family (set configuration = \"staubli\" or \"ur\" in its robot file)")
+        raise ArmcalError(f"a configuration ({text!r}) was asked for, but the robot has no configuration family: armcal names the configurations "
+                          "of Staubli and UR arms (configuration = \"staubli\" or \"ur\" in such an arm's robot file); for another arm leave the "
+                          "configuration out (the solution nearest --home) or give start joints q1…q6, whose configuration is kept")
     lookup = {n: (k, 1 if j == 0 else -1) for k, pair in enumerate(FAMILIES[family]) for j, n in enumerate(pair)}
     for word in text.replace(",", " ").split():
         if word.lower() not in lookup:
