@@ -251,6 +251,7 @@ BAD_FILES = {
     "tool-unknown-key": (lambda t: t + "\n[tool]\nxyz = [0, 0, 1]\nquat = [1, 0, 0, 0]\n", "[tool]: unknown key(s) quat"),
     "base-rpy-nan": (lambda t: t + "\n[base]\nrpy = [0, nan, 0]\n", "[base].rpy: expected three finite numbers"),
     "empty-name": (lambda t: t.replace('name = "test_arm"', 'name = ""'), "name must be a non-empty string"),
+    "unknown-family": (lambda t: t.replace('name = "test_arm"', 'name = "test_arm"\nconfiguration = "kuka"'), "configuration 'kuka' is not a family armcal knows (staubli, ur)"),
 }
 
 

@@ -204,6 +204,12 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
     configuration = doc.get("configuration")
     if configuration is not None and (not isinstance(configuration, str) or not configuration):
         raise RobotFileError(f"{source}: configuration must be a non-empty string (e.g. \"staubli\" or \"ur\"), found {configuration!r}")
+    if configuration is not None:
+        from armcal.model.configuration import FAMILIES
+
+        if configuration not in FAMILIES:
+            raise RobotFileError(f"{source}: configuration {configuration!r} is not a family armcal knows ({', '.join(FAMILIES)}); "
+                                 "leave the key out for another arm (no named configurations: the solution nearest home)")
     home = doc.get("home")
     if home is not None:
         if not isinstance(home, list) or len(home) != 6 or not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in home):
