@@ -263,3 +263,9 @@ def test_cube_test_of_an_arm_from_a_robot_file(tmp_path, capsys):
     assert P1[2] == pytest.approx(400.0)  # at the shoulder's height
     rep = iso9283_report(df, truth_frames(truth))["nominal"]
     assert set(rep) == {"P1", "P2", "P3", "P4", "P5"} and all(0.01 < r.AP_P < 5.0 for r in rep.values())
+    from armcal.errors import ArmcalError
+
+    with pytest.raises(ArmcalError, match=r"no cube fits the arm \(edges 3000–3000 mm, centres 417–751 mm in front of the base"):  # a given edge, tried at every default centre
+        cube_test(truth, cycles=2, edge_mm=3000.0)
+    with pytest.raises(ArmcalError, match="reaches no joints within the limits for .*choose a smaller cube"):  # both given: that cube's own reason
+        cube_test(truth, cycles=2, edge_mm=3000.0, centre_mm=[600.0, 0.0, 400.0])

@@ -1701,9 +1701,9 @@ def _continue_solves(cal, family, P_des, R_des, q_start, req, tgt, tools, sol: _
                      approach: np.ndarray) -> None:
     """Last chance for rows still refused as stalled or not converged within ``unreachable_mm`` /
     ``unreachable_deg`` of their pose, where they stopped next to a singularity (the skeleton's
-    Jacobian σ_min / σ_max below 2e-3; elsewhere ``max_iterations`` is the budget): there the damped steps crawl (a pose 1 mm
-    from the shoulder's axis needs q1 to turn by ~0.1 rad per 0.1 mm across it), and the first
-    solve's iterations run out while it still gains. The solve goes on from where it stopped, on
+    Jacobian σ_min / σ_max below 2e-3; elsewhere ``max_iterations`` is the budget): there the
+    damped steps crawl (a pose 1 mm from the shoulder's axis needs q1 to turn by ~0.1 rad per
+    0.1 mm across it), and the first solve's iterations run out while it still gains. The solve goes on from where it stopped, on
     the model's own Jacobian, for ``_CONTINUE_FACTOR`` × the iterations; every rule is checked again
     from the row's start joints (moves, ``det J`` flips, the configuration), and a row that passes is
     served (``approach`` (N,): rows started from the skeleton's nearest approach, as for

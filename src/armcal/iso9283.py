@@ -470,11 +470,10 @@ def cube_test(truth, model=None, *, cycles: int = 30, seed: int = 0, edge_mm: fl
     else:
         R_one = rpy_to_matrix(torch.as_tensor(np.radians(rpy_deg_cmd), dtype=torch.float64)).numpy()
     height = float(nominal.dh_table()[0, 2])
-    edges = _CUBE_EDGES_OF_REACH if edge_mm is None else (None,)
-    centres = _CUBE_CENTRES_OF_REACH if centre_mm is None else (None,)
-    for k, (e, c) in enumerate((e, c) for e in edges for c in centres):
-        edge = e * reach if e is not None else float(edge_mm)
-        centre = np.array([c * reach, 0.0, height]) if c is not None else np.asarray(centre_mm, dtype=np.float64)
+    edges = [e * reach for e in _CUBE_EDGES_OF_REACH] if edge_mm is None else [float(edge_mm)]
+    centres = [np.array([c * reach, 0.0, height]) for c in _CUBE_CENTRES_OF_REACH] if centre_mm is None else [np.asarray(centre_mm, dtype=np.float64)]
+    failure = None
+    for edge, centre in ((e, c) for e in edges for c in centres):  # the largest edge first, each at every centre
         names, P_cmd = cube_poses(centre, edge)
         R_cmd = np.repeat(R_one[None], len(names), axis=0)
         T_cmd = np.tile(np.eye(4), (len(names), 1, 1))
@@ -483,11 +482,12 @@ def cube_test(truth, model=None, *, cycles: int = 30, seed: int = 0, edge_mm: fl
             q_nom = _cube_joints(nominal, T_cmd, tool, seed, names, f"cube edge {edge:.0f} mm at {np.round(centre, 1).tolist()} mm")
             break
         except ArmcalError as exc:
-            if k == len(edges) * len(centres) - 1:
-                if len(edges) * len(centres) > 1:
-                    raise ArmcalError(f"no default cube fits the arm (edges {edges[-1]:.2f}–{edges[0]:.2f} of its reach bound {reach:.0f} mm, "
-                                      f"centres {min(centres):.2f}–{max(centres):.2f} of it in front of the base): give the cube's edge and centre") from None
-                raise exc from None
+            failure = exc
+    else:
+        if len(edges) * len(centres) == 1:
+            raise failure
+        raise ArmcalError(f"no cube fits the arm (edges {min(edges):.0f}–{max(edges):.0f} mm, centres {min(c[0] for c in centres):.0f}–"
+                          f"{max(c[0] for c in centres):.0f} mm in front of the base, at z = {centres[0][2]:.0f} mm): give the cube's edge and centre")
     rng = np.random.default_rng([int(seed), 9283])
     meas = _play_cycles(truth, q_nom, cycles, session, target, rng, joint_sigma_deg, noise)
     parts = [_rows("nominal", names, P_cmd, R_cmd, q_nom, meas, cycles, session)]
