@@ -523,6 +523,31 @@ def test_layout_file_saved_in_another_locale_reads_the_same(tmp_path):
     np.testing.assert_array_equal(read_measurements(tmp_path / "tab.csv", layout="ipa-series-c").position, de.position)
 
 
+def test_column_names_in_another_case_read_the_same(tmp_path):
+    """A file whose header spells the layout's (or the native format's) column names in another
+    case reads as the original; a name spelt twice is ambiguous and reported missing, and a file
+    read with a layout that does not follow it is told so, not told to pass a layout."""
+    cols, rows = _series_c_like()
+    body = [";".join(["x"] + [f"{v:.15g}".replace(".", ",") for v in r]) for r in rows]
+    (tmp_path / "a.csv").write_text("\n".join([";".join(cols)] + body) + "\n")
+    (tmp_path / "b.csv").write_text("\n".join([";".join(c.upper() for c in cols)] + body) + "\n")
+    a, b = (read_measurements(tmp_path / f, layout="ipa-series-c") for f in ("a.csv", "b.csv"))
+    for attr in ("q", "position", "rotation"):
+        np.testing.assert_array_equal(getattr(b, attr), getattr(a, attr))
+    assert list(b.extra.columns) == ["Timestamp"]
+    twice = [cols[0], "Measurement_X"] + [c.upper() if c == "measurement_x" else c for c in cols[1:]]
+    (tmp_path / "c.csv").write_text("\n".join([";".join(twice)] + [";".join(line.split(";")[:1] + ["1"] + line.split(";")[1:]) for line in body]) + "\n")
+    with pytest.raises(DataError, match=r"missing required column\(s\) measurement_x \(layout ipa-series-c\).*does not follow layout ipa-series-c"):
+        read_measurements(tmp_path / "c.csv", layout="ipa-series-c")
+    df, q_deg, pos, rot = _campaign(n=6)
+    quat = _with_quat(df, rot)
+    quat.to_csv(tmp_path / "n.csv", index=False)
+    quat.rename(columns=str.upper).to_csv(tmp_path / "N.csv", index=False)
+    lower, upper = read_measurements(tmp_path / "n.csv"), read_measurements(tmp_path / "N.csv")
+    for attr in ("q", "position", "rotation"):
+        np.testing.assert_array_equal(getattr(upper, attr), getattr(lower, attr))
+
+
 def test_layout_file_without_its_orientation_columns_is_position_only(tmp_path):
     """None of the layout's orientation columns in the file: position-only measurements, with a
     warning; some of them missing is an error naming them."""

@@ -19,7 +19,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from armcal.data.checks import DataWarning
-from armcal.data.layout import JOINT_COLUMNS, JOINT_UNITS, MATRIX_COLUMNS, QUAT_COLUMNS, Layout, builtin_layouts
+from armcal.data.layout import JOINT_COLUMNS, JOINT_UNITS, MATRIX_COLUMNS, POSITION_COLUMNS, QUAT_COLUMNS, Layout, builtin_layouts
 from armcal.errors import DataError
 from armcal.geometry.rotations import quat_to_matrix
 
@@ -87,7 +87,7 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
         try:
             import pyarrow.parquet as pq
 
-            names = [str(n).strip() for n in pq.read_schema(path).names]
+            names = _match_case([str(n).strip() for n in pq.read_schema(path).names], _wanted(layout, text_cols))
             _check_duplicates(names, path)
             df = pd.read_parquet(path)
         except DataError:
@@ -106,7 +106,7 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
         decimal = layout.decimal
         if not layout.native:
             sep, decimal = _layout_separator(header, layout, sep, decimal)
-        names = [n.strip() for n in next(csv.reader([header], delimiter=sep))]
+        names = _match_case([n.strip() for n in next(csv.reader([header], delimiter=sep))], _wanted(layout, text_cols))
         _check_duplicates(names, path)
         try:
             df = pd.read_csv(
@@ -133,6 +133,31 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
 
 
 _SEPARATORS = (",", ";", "\t")
+_NATIVE_NAMES = JOINT_COLUMNS + POSITION_COLUMNS + QUAT_COLUMNS + MATRIX_COLUMNS + ("session", "target")
+
+
+def _wanted(layout: Layout, text_cols: set[str]) -> list[str]:
+    """The column names a reader looks for: the layout's mapped and text columns (the native
+    format's names for the native layout)."""
+    names = list(_NATIVE_NAMES) if layout.native else layout.mapped_columns() + list(layout.text_columns)
+    return names + sorted(text_cols - set(names))
+
+
+def _match_case(names: list[str], wanted: list[str]) -> list[str]:
+    """``names`` with each name the reader looks for but the file spells in another case
+    (``Measurement_X``, ``Q1``: the same file saved by another tool) given the wanted spelling.
+    A wanted name the file has as written, or in two spellings, is left alone (the latter is
+    then reported as missing)."""
+    have = set(names)
+    by_fold: dict[str, list[int]] = {}
+    for i, n in enumerate(names):
+        by_fold.setdefault(n.casefold(), []).append(i)
+    out = list(names)
+    for w in wanted:
+        hits = by_fold.get(w.casefold(), [])
+        if w not in have and len(hits) == 1:
+            out[hits[0]] = w
+    return out
 
 
 def _layout_separator(header: str, layout: Layout, sep: str, decimal: str) -> tuple[str, str]:
@@ -143,7 +168,7 @@ def _layout_separator(header: str, layout: Layout, sep: str, decimal: str) -> tu
     need = set(layout.joints) | set(layout.position)
 
     def splits(s: str) -> bool:
-        return need <= {n.strip() for n in next(csv.reader([header], delimiter=s))}
+        return need <= set(_match_case([n.strip() for n in next(csv.reader([header], delimiter=s))], sorted(need)))
 
     if splits(sep):
         return sep, decimal
@@ -200,13 +225,14 @@ def _found(df: pd.DataFrame, limit: int = 40) -> str:
     return ", ".join(cols[:limit]) + more
 
 
-def require_columns(df: pd.DataFrame, cols, path: Path, what: str) -> None:
+def require_columns(df: pd.DataFrame, cols, path: Path, what: str, *, layout: Layout | None = None) -> None:
+    """Raise naming the missing columns of ``cols``; the hint names the built-in layouts, or,
+    where the file was read with a (non-native) ``layout``, says that it does not follow it."""
     missing = [c for c in cols if c not in df.columns]
     if missing:
-        raise DataError(
-            f"{path}: missing required column(s) {', '.join(missing)} ({what}); found: {_found(df)}; "
-            + _LAYOUT_HINT.format(", ".join(builtin_layouts()))
-        )
+        hint = (_LAYOUT_HINT.format(", ".join(builtin_layouts())) if layout is None or layout.native else
+                f"the file does not follow layout {layout.name}: compare its header with the layout's columns, or write a layout TOML for it (docs/data-format.md)")
+        raise DataError(f"{path}: missing required column(s) {', '.join(missing)} ({what}); found: {_found(df)}; {hint}")
 
 
 def check_native_joints(df: pd.DataFrame, path: Path) -> None:

@@ -87,7 +87,7 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
             form, ocols = "none", ()
     used = list(lay.joints) + list(lay.position) + list(ocols) + [c for c in (session, target) if c]
     if not lay.native:
-        col.require_columns(df, used, path, f"layout {lay.name}")
+        col.require_columns(df, used, path, f"layout {lay.name}", layout=lay)
     if form != "none" and col.all_empty(df, ocols):  # the columns are there, but nothing was measured in them
         warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
         form = "none"
@@ -114,7 +114,7 @@ def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str |
     """
     path = Path(path)
     lay, units, df, decimal = _open_table(path, joint_units, layout)
-    col.require_columns(df, lay.joints, path, "joint angles" + (" q1…q6" if lay.native else f" of layout {lay.name}"))
+    col.require_columns(df, lay.joints, path, "joint angles" + (" q1…q6" if lay.native else f" of layout {lay.name}"), layout=lay)
     q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path)
     return q, col.extra_columns(df, lay.joints)
 

@@ -102,7 +102,7 @@ def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str 
     else:
         form, ocols = lay.orientation, lay.orientation_columns
         session, target = lay.session, lay.target
-        col.require_columns(df, list(lay.position) + list(ocols) + [c for c in (session, target) if c], path, f"layout {lay.name}")
+        col.require_columns(df, list(lay.position) + list(ocols) + [c for c in (session, target) if c], path, f"layout {lay.name}", layout=lay)
         jcols = list(lay.joints) if all(c in df.columns for c in lay.joints) else []
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
