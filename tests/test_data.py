@@ -374,8 +374,13 @@ def test_radian_warning(tmp_path):
 def test_degree_values_declared_radians_warn(tmp_path):
     df, _, _, _ = _campaign(n=12, orientation=False)
     df.to_csv(tmp_path / "m.csv", index=False)
-    with pytest.warns(DataWarning, match="look like degrees"):
+    with pytest.warns(DataWarning, match=r"look like degrees: pass --joint-units deg"):
         read_measurements(tmp_path / "m.csv", joint_units="rad")
+    cols, rows = _series_c_like(n=12)  # a layout that declares radians: --joint-units does not override it, the layout's units do
+    rows[:, :6] = np.degrees(rows[:, :6])
+    (tmp_path / "s.csv").write_text("\n".join([";".join(cols)] + [";".join(["x"] + [f"{v:.15g}".replace(".", ",") for v in r]) for r in rows]) + "\n")
+    with pytest.warns(DataWarning, match=r"look like degrees: set units = 'deg' under \[joints\] in layout ipa-series-c"):
+        read_measurements(tmp_path / "s.csv", layout="ipa-series-c")
 
 
 def test_metre_warning(tmp_path):

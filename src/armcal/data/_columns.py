@@ -252,15 +252,23 @@ def check_joint_units(joint_units: str) -> str:
     return joint_units
 
 
-def joints_to_rad(values: np.ndarray, units: str, path: Path) -> np.ndarray:
-    """Joint values in file units → rad, warning when they do not look like ``units``."""
+def joints_to_rad(values: np.ndarray, units: str, path: Path, layout: Layout | None = None) -> np.ndarray:
+    """Joint values in file units → rad, warning when they do not look like ``units``; the
+    warning's advice names the ``layout``'s ``[joints] units`` where the layout declares them
+    (``--joint-units`` does not override a layout's)."""
     n = len(values)
+
+    def fix(other: str) -> str:
+        if layout is not None and layout.joint_units is not None:
+            return f"set units = '{other}' under [joints] in layout {layout.name} (a copy of it, for a built-in one) if so"
+        return f"pass --joint-units {other} (joint_units='{other}') if so"
+
     peak = float(np.abs(values).max()) if n else 0.0
     if units == "deg":
         if n >= 10 and 0.0 < peak <= 2 * math.pi:
             warnings.warn(
                 f"{path}: all {n} rows have joint values within ±2π (largest |q| = {peak:.3g}) although the joint units are degrees, "
-                "so the arm would hardly have moved; they look like radians: pass --joint-units rad (joint_units='rad') if so",
+                "so the arm would hardly have moved; they look like radians: " + fix("rad"),
                 DataWarning,
                 stacklevel=3,
             )
@@ -268,7 +276,7 @@ def joints_to_rad(values: np.ndarray, units: str, path: Path) -> np.ndarray:
     if peak > 2 * math.pi * 1.001:
         warnings.warn(
             f"{path}: joint values up to |q| = {peak:.4g} although the joint units are radians (more than one turn); "
-            "they look like degrees: pass --joint-units deg (joint_units='deg') if so",
+            "they look like degrees: " + fix("deg"),
             DataWarning,
             stacklevel=3,
         )

@@ -91,7 +91,7 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     if form != "none" and col.all_empty(df, ocols):  # the columns are there, but nothing was measured in them
         warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
         form = "none"
-    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path)
+    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay)
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
     return Measurements(
@@ -115,7 +115,7 @@ def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str |
     path = Path(path)
     lay, units, df, decimal = _open_table(path, joint_units, layout)
     col.require_columns(df, lay.joints, path, "joint angles" + (" q1…q6" if lay.native else f" of layout {lay.name}"), layout=lay)
-    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path)
+    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay)
     return q, col.extra_columns(df, lay.joints)
 
 

@@ -106,7 +106,7 @@ def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str 
         jcols = list(lay.joints) if all(c in df.columns for c in lay.joints) else []
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
-    q = col.joints_to_rad(col.numeric_columns(df, jcols, path, decimal), units, path) if jcols else None
+    q = col.joints_to_rad(col.numeric_columns(df, jcols, path, decimal), units, path, lay) if jcols else None
     configuration = _configuration_column(df)
     used = list(lay.position) + list(ocols) + jcols + [c for c in (session, target) if c] + ([CONFIGURATION_COLUMN] if configuration is not None else [])
     return Targets(
