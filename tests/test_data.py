@@ -553,6 +553,33 @@ def test_column_names_in_another_case_read_the_same(tmp_path):
         np.testing.assert_array_equal(getattr(upper, attr), getattr(lower, attr))
 
 
+def test_rows_with_lost_readings_are_an_error_or_left_out(tmp_path):
+    """An empty measurement cell is an error that says how to go on; with missing='skip' the row
+    is left out with a warning naming it, and every later message and ``file_row`` still counts
+    the file's rows."""
+    df, q_deg, pos, rot = _campaign(n=12)
+    quat = _with_quat(df, rot)
+    quat.loc[2, "x"] = np.nan  # file rows 3 and 6 lost their readings
+    quat.loc[5, "qw"] = np.nan
+    quat.to_csv(tmp_path / "m.csv", index=False)
+    with pytest.raises(DataError, match=r"column 'x', row 3: expected a finite number, found an empty cell or NaN; fill it in or remove the row \(or pass --skip-missing"):
+        read_measurements(tmp_path / "m.csv")
+    with pytest.warns(DataWarning, match=r"2 of 12 rows have an empty measurement cell and are left out \(rows 3, 6\)"):
+        m = read_measurements(tmp_path / "m.csv", missing="skip")
+    keep = np.setdiff1d(np.arange(12), [2, 5])
+    np.testing.assert_allclose(m.position, pos[keep])
+    np.testing.assert_allclose(m.rotation, rot.as_matrix()[keep], atol=1e-12)
+    assert [m.file_row(i) for i in range(3)] == [1, 2, 4] and m.subset([2, 3]).file_row(1) == 5
+    quat.loc[8, ["qw", "qx", "qy", "qz"]] = [2.0, 0.0, 0.0, 0.0]  # a bad quaternion after the rows left out: named by its file row
+    quat.to_csv(tmp_path / "m.csv", index=False)
+    with pytest.warns(DataWarning), pytest.raises(DataError, match=r"row 9: quaternion"):
+        read_measurements(tmp_path / "m.csv", missing="skip")
+    quat.loc[:, "x"] = np.nan
+    quat.to_csv(tmp_path / "m.csv", index=False)
+    with pytest.raises(DataError, match="every row has an empty cell"):
+        read_measurements(tmp_path / "m.csv", missing="skip")
+
+
 def test_layout_file_without_its_orientation_columns_is_position_only(tmp_path):
     """None of the layout's orientation columns in the file: position-only measurements, with a
     warning; some of them missing is an error naming them."""

@@ -65,6 +65,15 @@ def test_evaluate_says_in_sample_and_writes_residuals(tmp_path, capsys, campaign
     assert "in-sample" not in out and "training poses" not in out
     r = pd.read_csv(tmp_path / "r.csv")
     assert list(r.columns) == ["row", "position_mm", "orientation_deg", "outlier"] and len(r) == test.n
+    lost = pd.read_csv(tmp_path / "test.csv")
+    lost.loc[[1, 4], "y"] = np.nan  # two readings the tracker lost: left out with --skip-missing, the rest keep their file rows
+    lost.to_csv(tmp_path / "lost.csv", index=False)
+    assert main(["evaluate", str(tmp_path / "m"), str(tmp_path / "lost.csv")]) != 0
+    capsys.readouterr()
+    run(capsys, "evaluate", tmp_path / "m", tmp_path / "lost.csv", "--skip-missing", "--residuals", tmp_path / "r2.csv")
+    r2 = pd.read_csv(tmp_path / "r2.csv")
+    assert r2["row"].tolist() == [i + 1 for i in range(test.n) if i not in (1, 4)]
+    np.testing.assert_allclose(r2["position_mm"].to_numpy(), r["position_mm"].drop(index=[1, 4]).to_numpy())
     prov = json.loads((tmp_path / "m" / "model.json").read_text())["provenance"]
     assert prov["data_file"].endswith("train.csv") and prov["command"].startswith("armcal") and len(prov["data_sha256"]) == 64
 

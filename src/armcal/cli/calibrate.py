@@ -205,7 +205,7 @@ def _write_residuals(cal, meas, args) -> None:
     from armcal.data.tables import write_table
 
     e = cal.pose_errors(meas)
-    cols = {"row": range(1, meas.n + 1), "position_mm": e["position_mm"]}
+    cols = {"row": [meas.file_row(i) for i in range(meas.n)], "position_mm": e["position_mm"]}  # the file's rows (--skip-missing leaves some out)
     if e["orientation_deg"] is not None:
         cols["orientation_deg"] = e["orientation_deg"]
     cols["outlier"] = e["outlier"]

@@ -197,7 +197,8 @@ def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str) -> np.ndar
             raw = s.iloc[rows[0]]
             found = "an empty cell or NaN" if raw is None or (not isinstance(raw, str) and pd.isna(raw)) or str(raw).strip() == "" else repr(str(raw).strip())
             more = f" ({len(rows) - 1} more bad row(s) in this column)" if len(rows) > 1 else ""
-            raise DataError(f"{path}: column {c!r}, row {rows[0] + 1}: expected a finite number, found {found}{more}")
+            hint = "; fill it in or remove the row (or pass --skip-missing, missing='skip', to leave out rows with an empty measurement cell)" if found.startswith("an empty") else ""
+            raise DataError(f"{path}: column {c!r}, row {file_row(df, rows[0])}: expected a finite number, found {found}{more}{hint}")
         out[:, k] = vals
     return out
 
@@ -210,7 +211,7 @@ def column_labels(df: pd.DataFrame, col: str | None, path: Path) -> np.ndarray |
     s = df[col]
     missing = s.isna().to_numpy() | (s.astype(str).str.strip() == "").to_numpy()
     if missing.any():
-        raise DataError(f"{path}: column {col!r}, row {int(np.flatnonzero(missing)[0]) + 1}: empty; expected a name for every row")
+        raise DataError(f"{path}: column {col!r}, row {file_row(df, int(np.flatnonzero(missing)[0]))}: empty; expected a name for every row")
     vals = []
     for v in s:
         if isinstance(v, float) and v.is_integer():
@@ -309,20 +310,20 @@ def _project_rotations(M: np.ndarray) -> np.ndarray:
     return U @ Vt
 
 
-def _quaternions_to_matrix(quat_wxyz: np.ndarray, path: Path, cols) -> np.ndarray:
+def _quaternions_to_matrix(quat_wxyz: np.ndarray, path: Path, cols, rows: np.ndarray) -> np.ndarray:
     norm = np.linalg.norm(quat_wxyz, axis=1)
     bad = np.abs(norm - 1.0) > QUAT_TOL
     if bad.any():
         r = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{path}: row {r + 1}: quaternion ({', '.join(cols)}) has norm {norm[r]:.6g}; expected a unit quaternion "
+            f"{path}: row {rows[r] + 1}: quaternion ({', '.join(cols)}) has norm {norm[r]:.6g}; expected a unit quaternion "
             f"(|‖q‖ − 1| ≤ {QUAT_TOL:g}), {int(bad.sum())} row(s) affected"
         )
     q = quat_wxyz / norm[:, None]
     return quat_to_matrix(torch.as_tensor(q)).numpy()
 
 
-def _matrices_to_rotation(flat: np.ndarray, path: Path) -> np.ndarray:
+def _matrices_to_rotation(flat: np.ndarray, path: Path, rows: np.ndarray) -> np.ndarray:
     M = flat.reshape(-1, 3, 3)
     err = np.linalg.norm(np.swapaxes(M, 1, 2) @ M - np.eye(3), axis=(1, 2))
     det = np.linalg.det(M)
@@ -330,7 +331,7 @@ def _matrices_to_rotation(flat: np.ndarray, path: Path) -> np.ndarray:
     if bad.any():
         r = int(np.flatnonzero(bad)[0])
         raise DataError(
-            f"{path}: row {r + 1}: r11…r33 is not a rotation matrix (‖RᵀR − I‖ = {err[r]:.3g}, det = {det[r]:.4g}); "
+            f"{path}: row {rows[r] + 1}: r11…r33 is not a rotation matrix (‖RᵀR − I‖ = {err[r]:.3g}, det = {det[r]:.4g}); "
             f"expected orthonormal rows (‖RᵀR − I‖ ≤ {ORTHO_TOL:g}) and det = +1, row-major r11 r12 r13 r21 …; "
             f"{int(bad.sum())} row(s) affected"
         )
@@ -357,6 +358,23 @@ def native_orientation(df: pd.DataFrame, path: Path) -> tuple[str, tuple[str, ..
     return "none", ()
 
 
+def empty_cells(df: pd.DataFrame, cols) -> np.ndarray:
+    """(N,) the rows with an empty cell (NaN or blank text) in any of ``cols``."""
+    out = np.zeros(len(df), dtype=bool)
+    for c in cols:
+        s = df[c]
+        out |= s.isna().to_numpy()
+        if not pd.api.types.is_numeric_dtype(s):
+            out |= (s.astype(str).str.strip() == "").to_numpy()
+    return out
+
+
+def file_row(df: pd.DataFrame, i: int) -> int:
+    """The 1-based data row of the file that row ``i`` of ``df`` came from (its index: rows left
+    out by ``--skip-missing`` keep the numbers of the rest)."""
+    return int(df.index[i]) + 1
+
+
 def all_empty(df: pd.DataFrame, cols) -> bool:
     """Every cell of ``cols`` is empty (NaN or blank text)."""
     for c in cols:
@@ -374,9 +392,9 @@ def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path
     if form == "quaternion":
         order = layout.quat_order
         wxyz = vals[:, [order.index(k) for k in "wxyz"]]
-        return _quaternions_to_matrix(wxyz, path, cols)
+        return _quaternions_to_matrix(wxyz, path, cols, df.index.to_numpy())
     if form == "matrix":
-        return _matrices_to_rotation(vals, path)
+        return _matrices_to_rotation(vals, path, df.index.to_numpy())
     return Rotation.from_euler(layout.euler_sequence, vals, degrees=layout.euler_units == "deg").as_matrix()
 
 

@@ -39,7 +39,7 @@ def check_joint_limits(meas: Measurements, robot) -> int:
     count = int(rows.sum())
     if count:
         per = ", ".join(f"joint {j + 1} ({int(out[:, j].sum())} rows)" for j in range(out.shape[1]) if out[:, j].any())
-        first = int(np.flatnonzero(rows)[0]) + 1
+        first = meas.file_row(int(np.flatnonzero(rows)[0]))
         warnings.warn(
             f"{meas.source}: {count} of {len(q)} rows have joints outside the limits of robot {getattr(robot, 'name', '?')!r}: {per}; "
             f"first at row {first}; check the joint units or the robot file",

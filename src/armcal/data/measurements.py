@@ -40,6 +40,8 @@ class Measurements:
         target: (N,) str, the measured target of each row (one tool frame each).
         extra: the other columns of the input file, kept untouched (index 0..N-1).
         source: where the rows came from (a path or a description).
+        meta: how the file was read (layout, units, orientation form); ``file_rows``: the
+            1-based file row of each pose, where rows of the file were left out.
     """
 
     q: np.ndarray
@@ -94,8 +96,20 @@ class Measurements:
             session=self.session[idx],
             target=self.target[idx],
             extra=None if self.extra is None else self.extra.iloc[idx].reset_index(drop=True),
-            meta=dict(self.meta),
+            meta=self._meta_of(idx),
         )
+
+    def _meta_of(self, idx: np.ndarray) -> dict:
+        """``meta`` of the rows ``idx``: the file rows (``file_rows``) of those rows."""
+        meta = dict(self.meta)
+        if "file_rows" in meta:
+            meta["file_rows"] = np.asarray(meta["file_rows"])[idx]
+        return meta
+
+    def file_row(self, i: int) -> int:
+        """The 1-based row of the file that pose ``i`` came from (``i + 1`` unless rows were left out)."""
+        rows = self.meta.get("file_rows")
+        return int(rows[i]) if rows is not None else int(i) + 1
 
     def position_only(self) -> "Measurements":
         """The same rows without orientation."""

@@ -35,7 +35,7 @@ def concat_measurements(*parts: Measurements) -> Measurements:
         target=np.concatenate([p.target for p in parts]),
         extra=extra,
         source=parts[0].source,
-        meta=dict(parts[0].meta),
+        meta={k: v for k, v in parts[0].meta.items() if k != "file_rows"},  # file rows of one part mean nothing in the whole
     )
 
 

@@ -54,7 +54,7 @@ def _open_table(path: Path, joint_units: str, layout) -> tuple[Layout, str, pd.D
     return lay, units, df, decimal
 
 
-def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None) -> Measurements:
+def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None, missing: str = "error") -> Measurements:
     """Read a measurement campaign (CSV or Parquet) into internal units.
 
     Args:
@@ -63,6 +63,10 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
             layout declares its own.
         layout: None for the native armcal format, a built-in layout name (see
             :func:`armcal.data.layout.builtin_layouts`) or the path of a layout TOML.
+        missing: ``"error"`` (default): an empty cell in a joint, position or orientation column
+            raises, naming it; ``"skip"``: rows with such a cell (a reading the tracker lost) are
+            left out, with a warning that names them. Messages keep counting the file's rows, and
+            ``meta["file_rows"]`` holds the 1-based file row of each pose kept.
     Returns:
         :class:`Measurements` with q in rad, position in mm, rotation (N, 3, 3) or None.
     Raises:
@@ -91,9 +95,11 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     if form != "none" and col.all_empty(df, ocols):  # the columns are there, but nothing was measured in them
         warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
         form = "none"
+    df, kept = _skip_missing(df, list(lay.joints) + list(lay.position) + list(ocols), path, missing)
     q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay)
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
+    meta = {"file_rows": kept} if kept is not None else {}
     return Measurements(
         q=q,
         position=position,
@@ -102,8 +108,31 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         target=col.column_labels(df, target, path),
         extra=col.extra_columns(df, used),
         source=str(path),
-        meta={"layout": lay.name, "native": lay.native, "joint_units": units, "orientation": form, "quat_order": lay.quat_order, "euler_sequence": lay.euler_sequence, "euler_units": lay.euler_units},
+        meta={"layout": lay.name, "native": lay.native, "joint_units": units, "orientation": form, "quat_order": lay.quat_order, "euler_sequence": lay.euler_sequence, "euler_units": lay.euler_units, **meta},
     )
+
+
+MISSING = ("error", "skip")
+
+
+def _skip_missing(df: pd.DataFrame, cols: list[str], path: Path, missing: str) -> tuple[pd.DataFrame, np.ndarray | None]:
+    """``df`` without the rows that have an empty cell in ``cols`` where ``missing`` is
+    ``"skip"`` (their index, the file's row numbers, kept), and the 1-based file rows of those
+    kept (None where none was left out)."""
+    if missing not in MISSING:
+        raise DataError(f"missing: expected one of {', '.join(MISSING)}, found {missing!r}")
+    if missing == "error":
+        return df, None
+    gone = col.empty_cells(df, cols)
+    if not gone.any():
+        return df, None
+    if gone.all():
+        raise DataError(f"{path}: every row has an empty cell in its joint, position or orientation columns; nothing is left to read")
+    rows = np.flatnonzero(gone) + 1
+    shown = ", ".join(map(str, rows[:20])) + (" …" if rows.size > 20 else "")
+    warnings.warn(DataWarning(f"{path}: {rows.size} of {len(df)} rows have an empty measurement cell and are left out (rows {shown})"), stacklevel=3)
+    kept = df.loc[~gone]
+    return kept, kept.index.to_numpy() + 1
 
 
 def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None) -> tuple[np.ndarray, pd.DataFrame]:
