@@ -639,6 +639,35 @@ def test_euler_layout_matches_scipy(tmp_path, seq):
     np.testing.assert_allclose(m.q, np.radians(df[Q_COLS].to_numpy()), atol=1e-12)
 
 
+def test_rotation_vector_layout(tmp_path):
+    """form = 'rotvec' reads a UR controller's rx, ry, rz (axis × angle, rad) for measurements and
+    targets; its units must be given, and vectors that look like the other unit warn."""
+    rng = np.random.default_rng(8)
+    rot = Rotation.random(12, rng=rng)
+    df = pd.DataFrame(rng.uniform(-90, 90, (12, 6)), columns=Q_COLS)
+    df[["x", "y", "z"]] = rng.uniform(-900, 900, (12, 3))
+    df[["rx", "ry", "rz"]] = rot.as_rotvec()
+    df.to_csv(tmp_path / "m.csv", index=False)
+    base = f'[joints]\ncolumns = {Q_COLS!r}\n[orientation]\nform = "rotvec"\ncolumns = ["rx", "ry", "rz"]\n'.replace("'", '"')
+    (tmp_path / "rad.toml").write_text(base + 'units = "rad"\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = read_measurements(tmp_path / "m.csv", layout=tmp_path / "rad.toml")
+        t = read_target_file(tmp_path / "m.csv", layout=tmp_path / "rad.toml")
+    np.testing.assert_allclose(m.rotation, rot.as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(t.rotation, rot.as_matrix(), atol=1e-12)
+    (tmp_path / "deg.toml").write_text(base + 'units = "deg"\n')
+    with pytest.warns(DataWarning, match=r"rotation vectors \(rx, ry, rz\) up to .* deg long; they look like radians: set units = 'rad'"):
+        read_measurements(tmp_path / "m.csv", layout=tmp_path / "deg.toml")
+    df[["rx", "ry", "rz"]] = rot.as_rotvec(degrees=True) * 3  # some vectors longer than a turn
+    df.to_csv(tmp_path / "d.csv", index=False)
+    with pytest.warns(DataWarning, match="they look like degrees: set units = 'deg'"):
+        read_measurements(tmp_path / "d.csv", layout=tmp_path / "rad.toml")
+    (tmp_path / "none.toml").write_text(base)
+    with pytest.raises(DataError, match="units is required for form = 'rotvec'"):
+        read_measurements(tmp_path / "m.csv", layout=tmp_path / "none.toml")
+
+
 @pytest.mark.parametrize(
     "text, expect",
     [

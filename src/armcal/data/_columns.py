@@ -384,6 +384,22 @@ def all_empty(df: pd.DataFrame, cols) -> bool:
     return True
 
 
+def _check_rotvec_units(vals: np.ndarray, layout: Layout, path: Path) -> None:
+    """Warn where rotation vectors do not look like their declared units: angles over a turn
+    read as radians, or every angle within π read as degrees (a campaign turning the target by
+    less than 3.2° in all)."""
+    angle = np.sqrt(np.add.reduce(vals * vals, axis=1))
+    peak = float(angle.max()) if len(angle) else 0.0
+    if layout.euler_units == "rad" and peak > 2 * math.pi * 1.001:
+        other = "deg"
+    elif layout.euler_units == "deg" and len(angle) >= 10 and 0.0 < peak <= math.pi * 1.001:
+        other = "rad"
+    else:
+        return
+    warnings.warn(DataWarning(f"{path}: rotation vectors ({', '.join(layout.orientation_columns)}) up to {peak:.4g} {layout.euler_units} long; "
+                              f"they look like {'degrees' if other == 'deg' else 'radians'}: set units = '{other}' under [orientation] in layout {layout.name} if so"), stacklevel=4)
+
+
 def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path, decimal: str) -> np.ndarray | None:
     """(N, 3, 3) rotations from the orientation columns ``cols`` of ``form``, or None for ``"none"``."""
     if form == "none":
@@ -395,6 +411,9 @@ def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path
         return _quaternions_to_matrix(wxyz, path, cols, df.index.to_numpy())
     if form == "matrix":
         return _matrices_to_rotation(vals, path, df.index.to_numpy())
+    if form == "rotvec":
+        _check_rotvec_units(vals, layout, path)
+        return Rotation.from_rotvec(vals, degrees=layout.euler_units == "deg").as_matrix()
     return Rotation.from_euler(layout.euler_sequence, vals, degrees=layout.euler_units == "deg").as_matrix()
 
 

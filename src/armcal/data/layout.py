@@ -25,8 +25,8 @@ QUAT_COLUMNS = ("qw", "qx", "qy", "qz")
 MATRIX_COLUMNS = tuple(f"r{i}{j}" for i in range(1, 4) for j in range(1, 4))
 JOINT_UNITS = ("deg", "rad")
 
-_ORIENTATION_FORMS = ("none", "quaternion", "matrix", "euler")
-_ORIENTATION_WIDTH = {"quaternion": 4, "matrix": 9, "euler": 3}
+_ORIENTATION_FORMS = ("none", "quaternion", "matrix", "euler", "rotvec")
+_ORIENTATION_WIDTH = {"quaternion": 4, "matrix": 9, "euler": 3, "rotvec": 3}
 
 
 @dataclass(frozen=True)
@@ -40,12 +40,13 @@ class Layout:
         joint_units: ``"deg"``, ``"rad"`` or None (then the caller's ``joint_units`` applies).
         position: the three position columns x, y, z.
         position_units: ``"mm"`` or ``"m"``.
-        orientation: ``"none"``, ``"quaternion"``, ``"matrix"`` or ``"euler"``.
-        orientation_columns: 4 (quaternion, in ``quat_order``), 9 (matrix, row-major) or
-            3 (Euler angles, in the order of ``euler_sequence``) column names.
+        orientation: ``"none"``, ``"quaternion"``, ``"matrix"``, ``"euler"`` or ``"rotvec"``.
+        orientation_columns: 4 (quaternion, in ``quat_order``), 9 (matrix, row-major),
+            3 (Euler angles, in the order of ``euler_sequence``) or 3 (rotation vector: the
+            axis times the angle, as UR controllers write a pose's rx, ry, rz) column names.
         quat_order: order of the quaternion columns, a permutation of ``"wxyz"``.
         euler_sequence: scipy sequence, upper case intrinsic (``"XYZ"``), lower case extrinsic.
-        euler_units: ``"deg"`` or ``"rad"``.
+        euler_units: ``"deg"`` or ``"rad"``: the angles of form ``"euler"`` or ``"rotvec"``.
         session, target: optional column names.
         text_columns: columns kept as text in ``extra`` (never parsed as numbers).
         native: True for the armcal format (column detection by name, separator sniffing).
@@ -189,10 +190,16 @@ def _orientation_keys(doc: dict, src: str) -> dict:
             raise DataError(f"{src}: [orientation] sequence must be a scipy Euler sequence such as 'XYZ' (intrinsic) or 'xyz' (extrinsic), found {seq!r}") from None
         kw["euler_sequence"] = seq
         kw["euler_units"] = _choice(ori.get("units", "deg"), ("deg", "rad"), f"{src}: [orientation] units")
+    elif form == "rotvec":  # no default: UR controllers write radians, most other tools degrees
+        if "units" not in ori:
+            raise DataError(f"{src}: [orientation] units is required for form = 'rotvec': 'rad' (as UR controllers write rx, ry, rz) or 'deg'")
+        if "sequence" in ori:
+            raise DataError(f"{src}: [orientation] sequence is for form = 'euler' only, found it with form = 'rotvec'")
+        kw["euler_units"] = _choice(ori["units"], ("deg", "rad"), f"{src}: [orientation] units")
     else:
         for key in ("sequence", "units"):
             if key in ori:
-                raise DataError(f"{src}: [orientation] {key} is for form = 'euler' only, found it with form = {form!r}")
+                raise DataError(f"{src}: [orientation] {key} is for form = 'euler' or 'rotvec' only, found it with form = {form!r}")
     return kw
 
 
