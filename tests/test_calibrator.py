@@ -201,6 +201,31 @@ def test_small_campaign_chooses_joint_errors_by_kfold(campaign):
     assert kept["chosen"] == "none" and kept["none"]["cv_rmse_mm"] < 0.05
 
 
+def test_a_joint_error_candidate_that_fails_is_not_chosen(campaign, monkeypatch):
+    """The automatic joint-error choice tries ``all`` (and ``gravity``) beside ``none``: a
+    candidate whose identification fails (here made to stop at the iteration limit) is left out
+    and recorded, on the validation split and in the K-fold choice; the calibration goes on."""
+    import armcal.calibrator as calibrator_module
+    from armcal.errors import PoorFitError
+
+    real = calibrator_module.identify
+
+    def all_fails(meas, robot, method, options):
+        if dict(options).get("joint_errors") == "all":
+            raise PoorFitError("the 'lm' identification stopped after 104 iterations without converging")
+        return real(meas, robot, method, options)
+
+    monkeypatch.setattr(calibrator_module, "identify", all_fails)
+    train, test = campaign
+    small = Calibrator("staubli_tx2_90l", seed=0).fit(train.subset(np.arange(40)))  # K-fold: `all` wins there when it fits (test above)
+    choice = small.joint_error_choice_
+    assert choice["chosen"] in ("none", "gravity") and "without converging" in choice["all"]["failed"] and "gravity" in choice
+    split = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, seed=1).fit(train)  # the validation split
+    choice = split.joint_error_choice_
+    assert choice["chosen"] in ("none", "gravity") and "without converging" in choice["all"]["failed"] and "validation_rmse_mm" in choice["none"]
+    assert split.score(test)["position_mm"]["rmse"] < 0.5
+
+
 def test_tiny_campaign_does_not_cross_validate():
     from helpers import tracker_campaign
 

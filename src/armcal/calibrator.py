@@ -378,20 +378,36 @@ class Calibrator:
     def _auto_joint_errors(self, robot, train, val, opts) -> tuple[GeometricModel, IdentificationResult]:
         """The LM skeleton with the joint-error model that the validation split supports (the
         rules of :meth:`_choose_joint_errors`, on the validation poses' errors)."""
-        fits = {}
+        fits, failed = {}, {}
         for kind in self._joint_error_candidates(fits):
-            res = identify(train, robot, "lm", {**opts, "joint_errors": kind})
-            fits[kind] = (res, position_errors(val.position, res.model.pose(val.q, val.session, val.target)[0]))
-        best = self._choose_joint_errors(fits, "validation_rmse_mm")
+            res = self._candidate_fit(train, robot, opts, kind, failed)
+            if res is not None:
+                fits[kind] = (res, position_errors(val.position, res.model.pose(val.q, val.session, val.target)[0]))
+        best = self._choose_joint_errors(fits, "validation_rmse_mm", failed)
         return fits[best][0].model, fits[best][0]
+
+    @staticmethod
+    def _candidate_fit(data, robot, opts, kind: str, failed: dict) -> IdentificationResult | None:
+        """The LM skeleton with joint-error model ``kind``, or None where a kind beyond ``none``
+        does not converge or fit (its reason goes into ``failed``): a candidate of the automatic
+        choice that fails is not chosen, it does not end the calibration. On 1,941 position-only
+        Series C poses ``all`` stopped at the iteration limit (the harmonics were barely
+        identifiable without orientation) and took the whole default calibration with it."""
+        try:
+            return identify(data, robot, "lm", {**opts, "joint_errors": kind})
+        except ArmcalError as exc:
+            if kind == "none":
+                raise
+            failed[kind] = {"failed": str(exc)}
+            return None
 
     @staticmethod
     def _joint_error_candidates(fits: dict):
         """The joint-error kinds tried, in order: none, all (harmonics + gravity), and gravity alone
-        only when ``all`` (once in ``fits``) is too ill-conditioned to be chosen."""
+        only when ``all`` (once tried) is too ill-conditioned to be chosen, or failed."""
         yield "none"
         yield "all"
-        if fits["all"][0].condition_number > AUTO_MAX_CONDITION:
+        if "all" not in fits or fits["all"][0].condition_number > AUTO_MAX_CONDITION:
             yield "gravity"
 
     def _choose_joint_errors(self, fits: dict, label: str, extra: dict | None = None) -> str:
@@ -426,20 +442,17 @@ class Calibrator:
         if data.n < MIN_VALIDATION_POSES:
             self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; only {data.n} poses for a K-fold choice (needs {MIN_VALIDATION_POSES})"}
             return identify(data, robot, "lm", {**opts, "joint_errors": "none"})
-        fits = {}
+        fits, failed = {}, {}
         for kind in self._joint_error_candidates(fits):
-            try:
-                res = identify(data, robot, "lm", {**opts, "joint_errors": kind})
-            except ArmcalError:
-                if kind == "none":
-                    raise
-                break
+            res = self._candidate_fit(data, robot, opts, kind, failed)
+            if res is None:
+                continue
             held = self._kfold_residuals(data, kind) if kind == "none" or res.condition_number <= AUTO_MAX_CONDITION else None
             fits[kind] = (res, None if held is None else held["honest"])
         if fits["none"][1] is None:
             self.joint_error_choice_ = {"chosen": "none", "reason": f"{why}; a fold of {data.n} poses is too small to identify the skeleton"}
             return fits["none"][0]
-        best = self._choose_joint_errors(fits, "cv_rmse_mm", {"folds": KFOLD_FOLDS, "reason": f"{why}: chosen by {KFOLD_FOLDS}-fold cross-validation on all {data.n} poses"})
+        best = self._choose_joint_errors(fits, "cv_rmse_mm", failed | {"folds": KFOLD_FOLDS, "reason": f"{why}: chosen by {KFOLD_FOLDS}-fold cross-validation on all {data.n} poses"})
         return fits[best][0]
 
     def _skeleton_base(self, q, target) -> tuple[np.ndarray, np.ndarray]:

@@ -114,7 +114,9 @@ def _identification_text(cal) -> str:
     choice = cal.joint_error_choice_
     if choice:
         how = f"{choice['folds']}-fold cross-validation on every pose" if "folds" in choice else choice.get("reason") or "on the validation split"
-        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto': {how})")
+        failed = [k for k, v in choice.items() if isinstance(v, dict) and "failed" in v]
+        left = f"; {', '.join(failed)} left out: its identification failed" if failed else ""
+        lines.append(f"joint-error model: {choice['chosen']} (chosen by 'auto': {how}{left})")
     lines.append(f"{'parameter':<28} {'value':>14} {'std':>11}  unit")
     for p in res.parameters:
         if p.status == "identified":
