@@ -580,6 +580,8 @@ def test_rows_with_lost_readings_are_an_error_or_left_out(tmp_path):
     quat.to_csv(tmp_path / "m.csv", index=False)
     with pytest.raises(DataError, match=r"column 'x', row 3: expected a finite number, found an empty cell or NaN; fill it in or remove the row \(or pass --skip-missing"):
         read_measurements(tmp_path / "m.csv")
+    with pytest.raises(DataError, match=r"row 3: expected a finite number, found an empty cell or NaN; fill it in or remove the row$"):
+        read_target_file(tmp_path / "m.csv")  # targets are not measurements: no rows are left out of a program
     with pytest.warns(DataWarning, match=r"2 of 12 rows have an empty measurement cell and are left out \(rows 3, 6\)"):
         m = read_measurements(tmp_path / "m.csv", missing="skip")
     keep = np.setdiff1d(np.arange(12), [2, 5])

@@ -312,5 +312,5 @@ def register(sub) -> None:
     p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
     p.add_argument("--no-r95", action="store_true", help="leave out each pose's 95 %% uncertainty radii (written by default when the model has them: pos_r95_mm, and rot_r95_deg for a model with orientation)")
     force_opt(p)
-    data_opts(p)
+    data_opts(p, measurements=False)  # joints alone: a row per input row, none left out
     p.set_defaults(func=cmd_predict)

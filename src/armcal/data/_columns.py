@@ -178,8 +178,9 @@ def _layout_separator(header: str, layout: Layout, sep: str, decimal: str) -> tu
     return sep, decimal
 
 
-def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str) -> np.ndarray:
-    """(N, len(cols)) float64 of ``cols``; the first non-finite or non-numeric cell raises."""
+def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str, *, skippable: bool = False) -> np.ndarray:
+    """(N, len(cols)) float64 of ``cols``; the first non-finite or non-numeric cell raises
+    (``skippable``: the message of an empty cell names ``--skip-missing``, for a reader that has it)."""
     out = np.empty((len(df), len(cols)), dtype=np.float64)
     for k, c in enumerate(cols):
         s = df[c]
@@ -197,7 +198,9 @@ def numeric_columns(df: pd.DataFrame, cols, path: Path, decimal: str) -> np.ndar
             raw = s.iloc[rows[0]]
             found = "an empty cell or NaN" if raw is None or (not isinstance(raw, str) and pd.isna(raw)) or str(raw).strip() == "" else repr(str(raw).strip())
             more = f" ({len(rows) - 1} more bad row(s) in this column)" if len(rows) > 1 else ""
-            hint = "; fill it in or remove the row (or pass --skip-missing, missing='skip', to leave out rows with an empty measurement cell)" if found.startswith("an empty") else ""
+            hint = ""
+            if found.startswith("an empty"):
+                hint = "; fill it in or remove the row" + (" (or pass --skip-missing, missing='skip', to leave out rows with an empty measurement cell)" if skippable else "")
             raise DataError(f"{path}: column {c!r}, row {file_row(df, rows[0])}: expected a finite number, found {found}{more}{hint}")
         out[:, k] = vals
     return out
@@ -400,11 +403,11 @@ def _check_rotvec_units(vals: np.ndarray, layout: Layout, path: Path) -> None:
                               f"they look like {'degrees' if other == 'deg' else 'radians'}: set units = '{other}' under [orientation] in layout {layout.name} if so"), stacklevel=4)
 
 
-def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path, decimal: str) -> np.ndarray | None:
+def read_rotations(df: pd.DataFrame, layout: Layout, form: str, cols, path: Path, decimal: str, *, skippable: bool = False) -> np.ndarray | None:
     """(N, 3, 3) rotations from the orientation columns ``cols`` of ``form``, or None for ``"none"``."""
     if form == "none":
         return None
-    vals = numeric_columns(df, cols, path, decimal)
+    vals = numeric_columns(df, cols, path, decimal, skippable=skippable)
     if form == "quaternion":
         order = layout.quat_order
         wxyz = vals[:, [order.index(k) for k in "wxyz"]]

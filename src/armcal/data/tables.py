@@ -96,9 +96,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
         form = "none"
     df, kept = _skip_missing(df, list(lay.joints) + list(lay.position) + list(ocols), path, missing)
-    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay)
-    position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
-    rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
+    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal, skippable=True), units, path, lay)
+    position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal, skippable=True), lay.position_units, path)
+    rotation = col.read_rotations(df, lay, form, ocols, path, decimal, skippable=True)
     meta = {"file_rows": kept} if kept is not None else {}
     return Measurements(
         q=q,
