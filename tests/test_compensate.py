@@ -656,6 +656,25 @@ def test_position_only_orientation_source(lm_cal, robot):
     assert set(full.orientation_source) == {"target"}
 
 
+def test_pose_targets_on_a_position_only_model_warn(robot, campaign):
+    """A position-only model never identified its tool orientation: pose targets are served, with
+    a warning that their orientations go through the robot file's tool rotation; position-only
+    targets are not warned about."""
+    import warnings
+
+    from armcal.data import DataWarning
+
+    meas, _ = campaign
+    cal = Calibrator(robot, method="lm", identification={"joint_errors": "none"}).fit(meas.subset(np.arange(120)).position_only())
+    q = _joints(robot, 3, seed=31)
+    P, R = cal.predict(q)
+    with pytest.warns(DataWarning, match="the 3 targets carry orientations, but the model is position-only"):
+        assert compensate_poses(cal, Targets(position=P, rotation=R)).ok.all()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DataWarning)
+        assert compensate_poses(cal, Targets(position=P)).ok.all()
+
+
 def test_target_file_layout_and_cli_frames(tmp_path, lm_cal, robot, capsys):
     from armcal.data.targets import read_target_file
 

@@ -79,6 +79,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
+import warnings
 from dataclasses import asdict, dataclass, field, fields, replace
 from enum import Enum
 from typing import Callable, NamedTuple
@@ -88,6 +89,7 @@ import pandas as pd
 import torch
 
 from armcal.calibrator import Calibrator, NoUncertaintyError, load
+from armcal.data.checks import DataWarning
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET
 from armcal.data.tables import write_table
 from armcal.errors import ArmcalError, DataError
@@ -1943,6 +1945,11 @@ def compensate_poses(cal, targets, *, session=None, frame="tracker", work_object
     P, R, q = _target_arrays(targets)
     n = len(P)
     geo = cal.geometric_
+    if R is not None and getattr(cal, "orientation_", True) is False:
+        warnings.warn(DataWarning(
+            f"the {n} targets carry orientations, but the model is position-only (its tool orientation was never identified): "
+            "their orientations are reached through the robot file's tool rotation, not a calibrated one; "
+            "targets without orientation columns keep each start's orientation instead"), stacklevel=2)
     labels = _row_labels(session, targets.session, n, "session")
     P_base, R_base, sess = _frame_poses(cal, P, R, labels, session, frame, work_object)
     tgt = geo.resolve_targets(_row_labels(None, targets.target, n, "target"), n)
