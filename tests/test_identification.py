@@ -234,3 +234,36 @@ def test_lm_identifies_gear_harmonics_and_gravity_compliance():
     by = {p.name: p for p in full.parameters}
     assert by["δq3.gravity@frame3"].status == "fixed" and by["δq6.gravity@frame6"].status == "fixed"
     assert np.abs(full.model.joints.coefficients).max() < 1.0
+
+
+class _Crawl:
+    """A one-parameter problem whose steps move 1 % of the way: r = [x − 1, c]; the cost's
+    relative fall per step is ~0.02·(x − 1)²/c², tiny when c is large (a crawl that has settled)."""
+
+    def __init__(self, c: float):
+        self.params, self.x, self.c = [object()], 0.0, c
+
+    def jacobian(self):
+        return torch.tensor([self.x - 1.0, self.c], dtype=torch.float64), torch.tensor([[1.0], [0.0]], dtype=torch.float64)
+
+    def apply(self, delta):
+        return self.x + 0.01 * float(delta[0])
+
+    def cost(self, model=None):
+        x = self.x if model is None else model
+        return 0.5 * ((x - 1.0) ** 2 + self.c**2)
+
+    def set_state(self, model):
+        self.x = model
+
+
+def test_a_run_that_reaches_the_iteration_limit_with_its_cost_settled_says_so():
+    """The iteration limit with the cost settled (its last 10 steps lower it by < 1e-6 of it) is
+    ``settled``, not a failure; with the cost still falling it stays ``max_iterations``."""
+    from armcal.identification.lm import Status, levenberg_marquardt
+
+    settled = levenberg_marquardt(_Crawl(1000.0), [0], max_iterations=100, ftol=1e-12, xtol=1e-12)
+    assert settled.status is Status.SETTLED and settled.iterations == 100
+    assert 0 < settled.costs[-11] - settled.costs[-1] <= 1e-6 * settled.costs[-1]
+    moving = levenberg_marquardt(_Crawl(0.01), [0], max_iterations=100, ftol=1e-12, xtol=1e-12)
+    assert moving.status is Status.MAX_ITERATIONS

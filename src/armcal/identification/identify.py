@@ -428,9 +428,11 @@ def _identify(meas, start, method, options) -> IdentificationResult:
 
 
 def _refuse_poor_fit(res: IdentificationResult, source: str) -> None:
-    """Raise :class:`PoorFitError` for a fit that stopped at the iteration limit or whose RMS
-    residual is beyond ``_POOR_FIT_BOUNDS``. A stall (no step lowers the cost) is a minimum
-    reached to rounding, not a failure."""
+    """Raise :class:`PoorFitError` for a fit that stopped at the iteration limit with its cost
+    still falling, or whose RMS residual is beyond ``_POOR_FIT_BOUNDS``. A stall (no step lowers
+    the cost) is a minimum reached to rounding, and a settled run (the iteration limit, the cost
+    settled: :data:`armcal.identification.lm.SETTLED_REL`) a minimum to measurement precision:
+    neither is a failure."""
     max_mm, max_deg = _POOR_FIT_BOUNDS[res.method]
     rms = f"position RMS {res.rms_position_mm:.3g} mm" + ("" if res.rms_orientation_deg is None else f", orientation RMS {res.rms_orientation_deg:.3g}°")
     bad_r = res.rms_orientation_deg is not None and res.rms_orientation_deg > max_deg

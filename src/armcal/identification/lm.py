@@ -19,12 +19,20 @@ _LAMBDA_START = 1e-3
 _LAMBDA_MIN = 1e-10
 _LAMBDA_MAX = 1e12  # no step found below this damping: the estimate cannot be improved
 _COST_ZERO = 1e-18  # a cost (mm²) below this is an exact fit, not a stall
+SETTLED_STEPS = 10
+SETTLED_REL = 1e-6
+"""A run that reaches ``max_iterations`` while its last SETTLED_STEPS steps together lowered the
+cost by less than SETTLED_REL of it has settled: it crawls along a direction the data barely
+see (on 1,650 position-only Series C poses the joint-error harmonics: 100 steps, each lowering
+the cost by ~1e-9 of it, the cost at 179.6221 mm² to seven digits for the last 40), and the
+estimate is the minimum to far below any measurement's precision."""
 
 
 class Status(str, enum.Enum):
     CONVERGED = "converged"
     MAX_ITERATIONS = "max_iterations"
     STALLED = "stalled"  # no step reduced the cost; the estimate is the best found
+    SETTLED = "settled"  # the iteration limit, with the cost settled (SETTLED_REL): the estimate is the minimum to measurement precision
 
 
 class _Problem(Protocol):
@@ -105,4 +113,7 @@ def levenberg_marquardt(problem: _Problem, free: list[int], *, max_iterations: i
         if (cost - new_cost) <= ftol * max(cost, 1e-300) or small_step:
             run.status = Status.CONVERGED
             break
+    c = run.costs
+    if run.status is Status.MAX_ITERATIONS and len(c) > SETTLED_STEPS and c[-SETTLED_STEPS - 1] - c[-1] <= SETTLED_REL * c[-1]:
+        run.status = Status.SETTLED
     return run
