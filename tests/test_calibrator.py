@@ -226,6 +226,23 @@ def test_a_joint_error_candidate_that_fails_is_not_chosen(campaign, monkeypatch)
     assert split.score(test)["position_mm"]["rmse"] < 0.5
 
 
+def test_a_pose_measured_more_than_once_is_held_out_whole(campaign):
+    """The validation rows a calibrator scores its networks, joint errors and radii on share no
+    pose with the rows it trains on, where poses were measured more than once."""
+    from armcal.data.measurements import pose_groups
+
+    train, _ = campaign
+    rng = np.random.default_rng(4)
+    data = train.subset(np.r_[np.arange(150), rng.integers(0, 150, 150)])  # 150 poses, half of them read twice or more
+    data.q = data.q + rng.uniform(-3e-5, 3e-5, data.q.shape)
+    cal = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "none"}, seed=1, keep_better=False, uncertainty=True).fit(data)
+    groups = pose_groups(data.q)
+    honest = np.asarray(cal._honest_rows, dtype=int)
+    trained = np.setdiff1d(np.arange(data.n), honest)
+    assert honest.size == cal.validation_["n"] > 0
+    assert not set(groups[honest]) & set(groups[trained])
+
+
 def test_tiny_campaign_does_not_cross_validate():
     from helpers import tracker_campaign
 

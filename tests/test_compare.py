@@ -20,7 +20,7 @@ from armcal.experiments.compare import (
 )
 from armcal.data.splits import calibration_split, concat_measurements, experiment_split
 from armcal.data.tables import write_measurements
-from armcal.errors import ArmcalError
+from armcal.errors import ArmcalError, DataError
 from armcal.geometry.metrics import orientation_errors, position_errors
 from armcal.simulate import simulate
 
@@ -52,6 +52,52 @@ def test_calibration_split_gives_the_calibrator_exactly_the_validation_rows(camp
     got_train, got_val = both.split((1.0 - f, f), seed=seed)  # what Calibrator.fit does
     assert _rows(got_val) == _rows(val) and got_val.n == val.n
     assert _rows(got_train) == _rows(train) and got_train.n == train.n
+
+
+def _repeated(campaign, n=120, seed=5):
+    """``n`` rows of ``campaign`` where some poses are measured two to four times (their joints
+    a little encoder noise apart, their positions another tracker reading)."""
+    rng = np.random.default_rng(seed)
+    base = campaign.subset(np.arange(n // 2))
+    rows = np.r_[np.arange(base.n), rng.integers(0, base.n, n - base.n)]
+    out = base.subset(rows)
+    out.q = out.q + rng.uniform(-3e-5, 3e-5, out.q.shape)
+    out.position = out.position + rng.normal(0.0, 0.01, out.position.shape)
+    return out
+
+
+def _poses(m):
+    return {tuple(np.round(q, 3)) for q in m.q}
+
+
+@pytest.mark.parametrize("seed", [0, 3, 8])
+def test_splits_keep_every_pose_on_one_side(campaign, seed):
+    """A pose measured more than once has all its rows in one part of every split: the seeded
+    split, the calibration arrangement that gives a calibrator its validation rows, the K-fold
+    folds and ``armcal split``'s stratified split; without repeats the splits are the rows armcal
+    always drew (a seeded permutation)."""
+    from armcal.data.measurements import pose_folds, pose_groups
+    from armcal.data.splits import stratified_split
+
+    data = _repeated(campaign)
+    groups = pose_groups(data.q)
+    assert groups.max() + 1 == 60 and np.array_equal(groups[:60], np.arange(60))
+    train, val, test = data.split((0.7, 0.15, 0.15), seed=seed)
+    assert not (_poses(train) & _poses(val)) and not (_poses(train) & _poses(test)) and not (_poses(val) & _poses(test))
+    assert train.n + val.n + test.n == data.n and abs(val.n - 18) <= 4
+    both, f = calibration_split(train, val, seed)
+    got_train, got_val = both.split((1.0 - f, f), seed=seed)
+    assert _rows(got_val) == _rows(val) and _rows(got_train) == _rows(train)
+    folds = pose_folds(data.q, 5, seed)
+    assert all(len(set(folds[groups == g])) == 1 for g in range(60)) and set(folds) == set(range(5))
+    tr, te = stratified_split(data, 0.2, seed)
+    assert not (_poses(tr) & _poses(te)) and tr.n + te.n == data.n and abs(te.n - 24) <= 4
+    plain = campaign.subset(np.arange(100))  # no repeats: the old draws, row for row
+    perm = np.random.default_rng(seed).permutation(100)
+    assert [p.q.tolist() for p in plain.split((0.7, 0.3), seed=seed)] == [plain.q[np.sort(perm[:70])].tolist(), plain.q[np.sort(perm[70:])].tolist()]
+    np.testing.assert_array_equal(pose_folds(plain.q, 5, seed), np.random.default_rng(seed).permutation(100) % 5)
+    with pytest.raises(DataError, match="share a pose"):
+        calibration_split(data.subset(np.arange(0, 100)), data.subset(np.arange(60, 120)), seed)
 
 
 def test_a_fitted_calibrator_validates_on_the_validation_part(campaign):

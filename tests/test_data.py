@@ -383,22 +383,6 @@ def test_degree_values_declared_radians_warn(tmp_path):
         read_measurements(tmp_path / "s.csv", layout="ipa-series-c")
 
 
-def test_repeated_poses_warn():
-    """Rows that repeat another row's joints (to 1e-4 rad) are counted and warned about: the
-    held-out checks of a fit treat every row as a pose of its own."""
-    from armcal.data import check_repeated_poses
-
-    df, q_deg, pos, _ = _campaign(n=12, orientation=False)
-    meas = Measurements(q=np.radians(q_deg), position=pos)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        assert check_repeated_poses(meas) == 0
-    q = np.radians(q_deg)
-    q[[3, 7, 9]] = q[0] + np.array([[2e-5], [-3e-5], [5e-5]])  # three more readings of pose 0, encoder noise apart
-    with pytest.warns(DataWarning, match=r"3 of 12 rows repeat the joints of another row \(1 poses measured more than once\)"):
-        assert check_repeated_poses(Measurements(q=q, position=pos)) == 3
-
-
 def test_metre_warning(tmp_path):
     df, _, pos, _ = _campaign(n=12, orientation=False)
     df[["x", "y", "z"]] = pos / 1000.0

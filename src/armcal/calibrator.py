@@ -50,7 +50,7 @@ from armcal.errors import ArmcalError, DataError, ModelFileError
 from armcal.model.geometric import GeometricModel
 from armcal.identification.identify import IdentificationOptions, IdentificationResult, ParameterInfo, Status, identify
 from armcal.data.checks import check_enough_poses
-from armcal.data.measurements import Measurements
+from armcal.data.measurements import Measurements, pose_folds, split_rows
 from armcal.methods import GEOMETRIC_METHODS, METHODS, NETWORK_METHODS, PRIORS
 from armcal._version import __version__
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
@@ -139,11 +139,11 @@ def _generic_unknowns(robot: Robot, kind: str, orientation: bool, joint_errors: 
     return identify(meas, robot, kind, {"joint_errors": joint_errors, "outliers": "keep", "accept_poor_fit": True}).n_identified
 
 
-def _split_rows(n: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row indices of the training and validation parts, exactly as ``Measurements.split`` draws them."""
-    perm = np.random.default_rng(seed).permutation(n)
-    cut = int(np.round((1.0 - val_fraction) * n))
-    return np.sort(perm[:cut]), np.sort(perm[cut:])
+def _split_rows(q: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Row indices of the training and validation parts of the rows of joints ``q``, exactly as
+    ``Measurements.split`` draws them (every pose's rows on one side)."""
+    train, val = split_rows(q, (1.0 - val_fraction, val_fraction), seed)
+    return train, val
 
 
 def robust_outliers(e: np.ndarray, sigma: float = NETWORK_OUTLIER_SIGMA) -> np.ndarray:
@@ -492,7 +492,7 @@ class Calibrator:
         self._honest_rows = None  # rows of data the final model did not train on (the validation split), or None: every inlier row
         self.provenance_ = make_provenance(data, robot, {"robot_sha256": robot_sha256(self.robot)} | (source or {}) if robot_sha256(self.robot) else source)
         self._check_enough_poses(robot, data)
-        n_val = data.n - len(_split_rows(data.n, self.val_fraction, self.seed)[0])
+        n_val = data.n - len(_split_rows(data.q, self.val_fraction, self.seed)[0])
         if self.method == "gp":
             self._fit_gp(robot, data)
         elif self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
@@ -609,7 +609,7 @@ class Calibrator:
         if hit is not None and hit[0].shape == part.q.shape and np.array_equal(hit[0], part.q) and np.array_equal(hit[1], part.position):
             return hit[2]
         opts = self._ident_options()[0]
-        fold = np.random.default_rng(self.seed).permutation(part.n) % KFOLD_FOLDS
+        fold = pose_folds(part.q, KFOLD_FOLDS, self.seed)  # a pose measured more than once: all its rows in one fold
         dP = np.zeros((KFOLD_FOLDS, part.n, 3))
         dpsi = np.zeros((KFOLD_FOLDS, part.n, 3)) if self.orientation_ and part.has_orientation else None
         out = {"fold": fold, "dP": dP, "dpsi": dpsi}
@@ -718,7 +718,7 @@ class Calibrator:
 
         cfg = self.train_config_ = self._train_config()
         train, val = data.split((1.0 - self.val_fraction, self.val_fraction), seed=self.seed)
-        rows_train, rows_val = _split_rows(data.n, self.val_fraction, self.seed)
+        rows_train, rows_val = _split_rows(data.q, self.val_fraction, self.seed)
         self.geometric_, self.identification_ = self._skeleton(robot, train, val)
         sets = []
         for part in (train, val):

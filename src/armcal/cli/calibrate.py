@@ -13,14 +13,13 @@ __all__ = ["register"]
 
 def cmd_calibrate(args) -> int:
     from armcal.calibrator import Calibrator
-    from armcal.data.checks import check_joint_limits, check_repeated_poses
+    from armcal.data.checks import check_joint_limits
     from armcal.model.robot import load_robot
 
     check_out(args, "model", args.data, args.test, args.robot, args.params)
     robot = load_robot(args.robot)
     meas = read_data(args)
     check_joint_limits(meas, robot)
-    check_repeated_poses(meas)
     test = None
     if args.test:
         test = read_data(args, args.test)

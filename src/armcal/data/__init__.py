@@ -27,7 +27,6 @@ _API = {
     "DataWarning": "checks",
     "check_enough_poses": "checks",
     "check_joint_limits": "checks",
-    "check_repeated_poses": "checks",
     "concat_measurements": "splits",
     "calibration_split": "splits",
     "experiment_split": "splits",

@@ -14,10 +14,74 @@ import numpy as np
 if TYPE_CHECKING:  # the annotations only: importing this module stays free of pandas
     import pandas as pd
 
-__all__ = ["Measurements", "DEFAULT_SESSION", "DEFAULT_TARGET", "label_array"]
+__all__ = ["Measurements", "DEFAULT_SESSION", "DEFAULT_TARGET", "POSE_TOL", "label_array", "pose_folds", "pose_groups", "split_rows"]
 
 DEFAULT_SESSION = "default"
 DEFAULT_TARGET = "default"
+POSE_TOL = 1e-4
+"""Rows whose joints (or joint features) all agree within this (rad, 0.006°) are one pose
+measured more than once: a repeated command read back from the encoders differs by less."""
+
+
+def pose_groups(x, tol: float = POSE_TOL) -> np.ndarray:
+    """(N,) the pose of each row of ``x`` (N, F): rows whose values all agree within ``tol``
+    (chained) share one id; ids count 0, 1, … in order of first appearance, so they are
+    ``arange(N)`` where no row repeats another."""
+    x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+    n = len(x)
+    if n < 2:
+        return np.arange(n)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(x).query_pairs(tol, p=np.inf, output_type="ndarray")
+    if not len(pairs):
+        return np.arange(n)
+    _, label = connected_components(coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n)), directed=False)
+    _, first, inverse = np.unique(label, return_index=True, return_inverse=True)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    return rank[inverse]
+
+
+def _pose_order(groups: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A seeded random order of the rows that keeps each pose's rows together:
+    ``rng.permutation(N)`` itself where no row repeats another (the order armcal always drew),
+    else the poses in the order of ``rng.permutation(poses)``, each pose's rows in file order."""
+    n = len(groups)
+    poses = int(groups.max()) + 1 if n else 0
+    if poses == n:
+        return rng.permutation(n)
+    rank = np.empty(poses, dtype=np.int64)
+    rank[rng.permutation(poses)] = np.arange(poses)
+    return np.argsort(rank[groups], kind="stable")
+
+
+def split_rows(q, fractions, seed: int) -> list[np.ndarray]:
+    """Row indices (each sorted) of the parts of a seeded random split of the rows of joints ``q``
+    (N, n) in ``fractions`` (summing to 1), every pose's rows in one part: the cuts fall on the
+    pose boundaries nearest to the fractions (exactly at them where no row repeats another)."""
+    fr = np.asarray(fractions, dtype=float)
+    if np.any(fr < 0) or abs(fr.sum() - 1.0) > 1e-9:
+        raise ValueError(f"split fractions must be non-negative and sum to 1, found {tuple(fractions)}")
+    groups = pose_groups(q)
+    n = len(groups)
+    order = _pose_order(groups, np.random.default_rng(seed))
+    cuts = np.round(np.cumsum(fr)[:-1] * n).astype(int)
+    if n and int(groups.max()) + 1 < n:
+        g = groups[order]
+        bounds = np.flatnonzero(np.r_[True, g[1:] != g[:-1], True])  # where each pose's rows start, and the end
+        cuts = bounds[np.abs(bounds[None, :] - cuts[:, None]).argmin(axis=1)]
+    return [np.sort(p) for p in np.split(order, cuts)]
+
+
+def pose_folds(x, k: int, seed: int) -> np.ndarray:
+    """(N,) the fold (0 … k−1) of each row of ``x`` (joints or joint features, (N, F)) in a seeded
+    K-fold assignment that puts every pose's rows in one fold: ``permutation(N) % k`` where no
+    row repeats another (the folds armcal always drew)."""
+    groups = pose_groups(x)
+    return np.random.default_rng(seed).permutation(int(groups.max()) + 1 if len(groups) else 0)[groups] % k
 
 
 def label_array(labels, n: int, default: str) -> np.ndarray:
@@ -116,10 +180,7 @@ class Measurements:
         return replace(self, rotation=None, meta=dict(self.meta))
 
     def split(self, fractions=(0.7, 0.15, 0.15), seed: int = 0) -> list["Measurements"]:
-        """Seeded random split into parts of the given fractions (they must sum to 1)."""
-        fr = np.asarray(fractions, dtype=float)
-        if np.any(fr < 0) or abs(fr.sum() - 1.0) > 1e-9:
-            raise ValueError(f"split fractions must be non-negative and sum to 1, found {tuple(fractions)}")
-        perm = np.random.default_rng(seed).permutation(self.n)
-        cuts = np.round(np.cumsum(fr)[:-1] * self.n).astype(int)
-        return [self.subset(np.sort(p)) for p in np.split(perm, cuts)]
+        """Seeded random split into parts of the given fractions (they must sum to 1), every
+        pose's rows (a pose measured more than once: :func:`pose_groups`) in one part, so that
+        no part holds out a repeat of another's pose (:func:`split_rows`)."""
+        return [self.subset(p) for p in split_rows(self.q, fractions, seed)]

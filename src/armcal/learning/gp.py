@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from armcal._threads import limit_threads
+from armcal.data.measurements import pose_folds
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.encoding import encode_joints
 
@@ -662,7 +663,7 @@ class ResidualGP:
         k = int(self.cv_folds)
         if k < 2:
             return 1.0
-        folds = np.random.default_rng(self.seed).permutation(part.X.shape[0]) % k
+        folds = pose_folds(np.asarray(part.X), k, self.seed)  # a pose measured more than once: all its rows in one fold
         nested = part.X.shape[0] <= NESTED_CV_MAX
         mean, var = self._nested_cv(part, folds) if nested else part.cv_predict(folds)
         self.cv_[name] = (mean, var)
