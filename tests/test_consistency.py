@@ -172,13 +172,15 @@ def test_fit_stopped_at_the_iteration_limit_is_refused():
 
 
 def test_a_stall_is_not_a_failure():
-    # STALLED: no step lowers the cost, a minimum reached to rounding; only MAX_ITERATIONS means failure
+    # STALLED: no step lowers the cost, a minimum reached to rounding; SETTLED: the iteration limit
+    # with the cost settled, a minimum to measurement precision; only MAX_ITERATIONS means failure
     from armcal.identification.identify import _refuse_poor_fit
 
     robot, _, meas, _ = tracker_campaign(n=150, seed=6, noise_mm=0.02, noise_deg=0.005)
     res = identify(meas, robot, "lm")
-    assert set(Status) == {Status.CONVERGED, Status.STALLED, Status.MAX_ITERATIONS}
+    assert set(Status) == {Status.CONVERGED, Status.STALLED, Status.SETTLED, Status.MAX_ITERATIONS}
     assert _refuse_poor_fit(replace(res, status=Status.STALLED), "x") is None
+    assert _refuse_poor_fit(replace(res, status=Status.SETTLED), "x") is None
     with pytest.raises(PoorFitError, match="without converging"):
         _refuse_poor_fit(replace(res, status=Status.MAX_ITERATIONS), "x")
 
