@@ -139,13 +139,6 @@ def _generic_unknowns(robot: Robot, kind: str, orientation: bool, joint_errors: 
     return identify(meas, robot, kind, {"joint_errors": joint_errors, "outliers": "keep", "accept_poor_fit": True}).n_identified
 
 
-def _split_rows(q: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row indices of the training and validation parts of the rows of joints ``q``, exactly as
-    ``Measurements.split`` draws them (every pose's rows on one side)."""
-    train, val = split_rows(q, (1.0 - val_fraction, val_fraction), seed)
-    return train, val
-
-
 def robust_outliers(e: np.ndarray, sigma: float = NETWORK_OUTLIER_SIGMA) -> np.ndarray:
     """Mask of the errors ``e`` (N,) beyond ``sigma`` robust sigmas (1.4826 · MAD) of their median."""
     e = np.asarray(e, dtype=np.float64)
@@ -492,7 +485,7 @@ class Calibrator:
         self._honest_rows = None  # rows of data the final model did not train on (the validation split), or None: every inlier row
         self.provenance_ = make_provenance(data, robot, {"robot_sha256": robot_sha256(self.robot)} | (source or {}) if robot_sha256(self.robot) else source)
         self._check_enough_poses(robot, data)
-        n_val = data.n - len(_split_rows(data.q, self.val_fraction, self.seed)[0])
+        n_val = len(split_rows(data.q, (1.0 - self.val_fraction, self.val_fraction), self.seed)[1])  # as Measurements.split draws it
         if self.method == "gp":
             self._fit_gp(robot, data)
         elif self.method in ("hybrid", "coupled") and self.prior == "lm" and self.keep_better and n_val < MIN_VALIDATION_POSES:
@@ -717,8 +710,8 @@ class Calibrator:
         from armcal.learning.training import ResidualSet, train_residual_networks
 
         cfg = self.train_config_ = self._train_config()
-        train, val = data.split((1.0 - self.val_fraction, self.val_fraction), seed=self.seed)
-        rows_train, rows_val = _split_rows(data.q, self.val_fraction, self.seed)
+        rows_train, rows_val = split_rows(data.q, (1.0 - self.val_fraction, self.val_fraction), self.seed)  # = data.split(...)
+        train, val = data.subset(rows_train), data.subset(rows_val)
         self.geometric_, self.identification_ = self._skeleton(robot, train, val)
         sets = []
         for part in (train, val):
