@@ -212,7 +212,7 @@ def column_labels(df: pd.DataFrame, col: str | None, path: Path) -> np.ndarray |
     if col is None:
         return None
     s = df[col]
-    missing = s.isna().to_numpy() | (s.astype(str).str.strip() == "").to_numpy()
+    missing = _blank(s)
     if missing.any():
         raise DataError(f"{path}: column {col!r}, row {file_row(df, int(np.flatnonzero(missing)[0]))}: empty; expected a name for every row")
     vals = []
@@ -361,14 +361,19 @@ def native_orientation(df: pd.DataFrame, path: Path) -> tuple[str, tuple[str, ..
     return "none", ()
 
 
+def _blank(s: pd.Series) -> np.ndarray:
+    """(N,) the empty cells of ``s``: NaN, or blank text."""
+    out = s.isna().to_numpy().copy()  # (pandas may hand out a read-only view)
+    if not pd.api.types.is_numeric_dtype(s):
+        out |= (s.astype(str).str.strip() == "").to_numpy()
+    return out
+
+
 def empty_cells(df: pd.DataFrame, cols) -> np.ndarray:
-    """(N,) the rows with an empty cell (NaN or blank text) in any of ``cols``."""
+    """(N,) the rows with an empty cell in any of ``cols``."""
     out = np.zeros(len(df), dtype=bool)
     for c in cols:
-        s = df[c]
-        out |= s.isna().to_numpy()
-        if not pd.api.types.is_numeric_dtype(s):
-            out |= (s.astype(str).str.strip() == "").to_numpy()
+        out |= _blank(df[c])
     return out
 
 
@@ -380,11 +385,7 @@ def file_row(df: pd.DataFrame, i: int) -> int:
 
 def all_empty(df: pd.DataFrame, cols) -> bool:
     """Every cell of ``cols`` is empty (NaN or blank text)."""
-    for c in cols:
-        s = df[c]
-        if s.notna().any() and (s.dropna().astype(str).str.strip() != "").any():
-            return False
-    return True
+    return all(_blank(df[c]).all() for c in cols)
 
 
 def _check_rotvec_units(vals: np.ndarray, layout: Layout, path: Path) -> None:
