@@ -161,7 +161,7 @@ def test_stack_jacobian_is_differentiable(stacked, split):
     _, test = split
     q = torch.as_tensor(test.q[:3]).requires_grad_(True)
     tools = stacked.geometric_.tool_matrices(test.target[:3] if test.target is not None else None, 3)
-    T = stacked._forward()(q, tools)
+    T = stacked.forward_module()(q, tools)
     T[..., :3, 3].sum().backward()
     assert torch.isfinite(q.grad).all() and q.grad.abs().sum() > 0
 

@@ -35,6 +35,7 @@ NETWORK_OUTLIER_SIGMA robust sigmas of the skeleton residual, are left out of th
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import datetime
 import hashlib
@@ -757,6 +758,39 @@ class Calibrator:
     def _fitted(self):
         if not hasattr(self, "geometric_"):
             raise ArmcalError("this Calibrator is not fitted yet: call fit(data) or load(MODEL_DIR)")
+
+    def check_fitted(self) -> "Calibrator":
+        """``self``, fitted; ArmcalError (one line: fit or load first) when it is not."""
+        self._fitted()
+        return self
+
+    @contextlib.contextmanager
+    def inference(self, num_threads: int | None = None):
+        """A block of many small calls (a solver's): the networks in eval mode and, with
+        ``num_threads``, every call of the calibrator (:meth:`predict_base`,
+        :meth:`pose_uncertainty`) on that many torch threads, both restored after the block.
+        Each call pins torch to ``self.num_threads``; switching the pool between 1 and 2 threads
+        on every call of a compensation made one target ~10x slower."""
+        net = getattr(self, "networks_", None)
+        was_training = net is not None and net.training
+        old = self.num_threads
+        if was_training:
+            net.eval()
+        if num_threads is not None and old is not None:  # None: the calibrator leaves torch's threads alone
+            self.num_threads = num_threads
+        try:
+            yield self
+        finally:
+            self.num_threads = old
+            if was_training:
+                net.train(True)
+
+    def forward_module(self) -> torch.nn.Module:
+        """The fitted model as one ``torch.nn.Module``: ``module(q (N, 6) rad, tool (N, 4, 4) mm,
+        base (N, 4, 4) or None) → (N, 4, 4) T_base_target`` (tracker frame with ``base``),
+        float64, differentiable in q. Shared with the calibrator: copy it before changing it."""
+        self._fitted()
+        return self._forward()
 
     def _forward(self) -> HybridForward:
         """The forward model of the fitted state, rebuilt when that state was replaced."""

@@ -96,8 +96,7 @@ def _geometric(model):
     if isinstance(model, GeometricModel):
         return model
     if isinstance(model, Calibrator):
-        model._fitted()
-        return model.geometric_
+        return model.check_fitted().geometric_
     if isinstance(model, Robot):
         return GeometricModel.nominal(model)
     raise ArmcalError(f"expected a GeometricModel, a Calibrator or a Robot to export, found {type(model).__name__}")
@@ -421,7 +420,7 @@ class ExportedModel(nn.Module):
     def __init__(self, cal, target=None, session=None):
         super().__init__()
         geo = cal.geometric_
-        self.model = copy.deepcopy(cal._forward()).eval()
+        self.model = copy.deepcopy(cal.forward_module()).eval()
         for p in self.model.parameters():  # inference only: outputs carry no autograd graph
             p.requires_grad_(False)
         self.register_buffer("tool", torch.as_tensor(_pick(geo.tools, target, "target")[1]))
@@ -456,7 +455,7 @@ def export_torchscript(cal, path, *, target=None, session=None) -> Path:
 
     if not isinstance(cal, Calibrator):
         cal = load(cal)
-    cal._fitted()
+    cal.check_fitted()
     module = ExportedModel(cal, target=target, session=session)
     path = Path(path)
     with warnings.catch_warnings():
