@@ -163,20 +163,21 @@ def test_compensation_takes_the_closed_form_and_falls_back(monkeypatch, name, co
     from dataclasses import replace
 
     from armcal.calibrator import Calibrator
-    from armcal.compensate import _analytic_arm, compensate_poses
+    from armcal.compensate import compensate_poses
+    from armcal.compensate.configured_ik import analytic_arm
     from armcal.data import Targets
     from armcal.simulate import sample_joints, simulate
 
     robot = load_robot(name)
     meas, _ = simulate(robot, "realistic", 150, seed=3)
     cal = Calibrator(robot, method="lm", identification={"joint_errors": "none"}).fit(meas)
-    assert _analytic_arm(cal.geometric_.robot) is not None  # the identified skeleton fits
+    assert analytic_arm(cal.geometric_.robot) is not None  # the identified skeleton fits
     q = sample_joints(robot, 30, np.random.default_rng(1))
     P, R = cal.predict(q)
     res = compensate_poses(cal, Targets(position=P, rotation=R), configuration=config)
-    assert _analytic_arm(replace(cal.geometric_.robot, joints=cal.geometric_.robot.joints[:5])) is None
+    assert analytic_arm(replace(cal.geometric_.robot, joints=cal.geometric_.robot.joints[:5])) is None
     # the same solve with the closed form withheld (the numerical seeding path)
-    monkeypatch.setattr("armcal.compensate._analytic_arm", lambda robot: None)
+    monkeypatch.setattr("armcal.compensate.configured_ik.analytic_arm", lambda robot: None)
     ref = compensate_poses(cal, Targets(position=P, rotation=R), configuration=config)
     assert res.status.tolist() == ref.status.tolist()
     ok = res.ok

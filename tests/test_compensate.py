@@ -564,16 +564,16 @@ def test_a_free_configuration_falls_back_to_the_next_one(hybrid_cal, robot, monk
     P, R = hybrid_cal.predict(q)
     res = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
     _served_where_the_model_reaches(hybrid_cal, P, R, res)
-    import armcal.compensate as comp
+    from armcal.compensate import stages
 
-    fallback = comp._retry_other_configurations
-    monkeypatch.setattr(comp, "_retry_other_configurations", lambda *a, **k: None)
-    monkeypatch.setattr(comp, "_continue_solves", lambda *a, **k: None)  # the nearest configuration's first solve alone
+    fallback = stages.retry_other_configurations
+    monkeypatch.setattr(stages, "retry_other_configurations", lambda *a, **k: None)
+    monkeypatch.setattr(stages, "continue_solves", lambda *a, **k: None)  # the nearest configuration's first solve alone
     first = compensate_poses(hybrid_cal, Targets(position=P, rotation=R))
     lost = ~first.ok
     assert lost.sum() >= 2  # refused in the nearest configuration alone
     assert (first.configuration[first.ok] == res.configuration[first.ok]).all()
-    monkeypatch.setattr(comp, "_retry_other_configurations", fallback)
+    monkeypatch.setattr(stages, "retry_other_configurations", fallback)
     want = first.configuration.copy()
     want[lost] = _config(first.q_start[lost], robot)  # the configuration that failed, now requested
     asked = compensate_poses(hybrid_cal, Targets(position=P, rotation=R), configuration=want)
@@ -835,12 +835,12 @@ def test_stalled_solves_next_to_a_singularity_go_on(kr6_cal, monkeypatch):
     the first solve's 20 iterations run out while it still gains. The solve goes on from where it
     stopped; a row it then solves is served if every rule passes, and refused for the rule that
     fails if one does (a joint moved more than 20°), not as a stall."""
-    import armcal.compensate as comp
+    from armcal.compensate import stages
 
     cal = kr6_cal
     q = _wrist_centre_near_axis_1(cal.robot, 16, seed=0)
     res = compensate_program(cal, q)
-    monkeypatch.setattr(comp, "_continue_solves", lambda *a, **k: None)
+    monkeypatch.setattr(stages, "continue_solves", lambda *a, **k: None)
     first = compensate_program(cal, q)
     assert res.ok.sum() >= first.ok.sum() + 3, (res.ok.sum(), first.ok.sum())  # 13 against 9 here
     assert (res.ok | ~first.ok).all()  # nothing served before is refused now

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from armcal.compensate import _wrap_into_limits
+from armcal.compensate.arm import wrap_into_limits
 from armcal.geometry.ik import dls_step, skeleton_jacobian, skeleton_jacobian_numpy
 from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_numpy, frame_vectors_numpy
 from armcal.geometry.rotations import rotation_error, rotation_error_numpy, so3_exp
@@ -106,7 +106,7 @@ def test_configuration_flags_match_the_torch_frames(name, family, n):
 
 
 def _wrap_loop(q, lim, ref):
-    """The loop twin of _wrap_into_limits: turns −2…2 in order, the first nearest kept."""
+    """The loop twin of wrap_into_limits: turns −2…2 in order, the first nearest kept."""
     out, best = q.copy(), np.full(q.shape, np.inf)
     for k in range(-2, 3):
         cand = q + 2.0 * math.pi * k
@@ -123,8 +123,8 @@ def test_wrap_into_limits_matches_its_loop_twin(shape):
     lim = np.radians([[-180, 180], [-130, 147], [-145, 145], [-270, 270], [-115, 140], [-270, 270]])
     q, ref = rng.uniform(-9, 9, shape + (6,)), rng.uniform(-3, 3, shape + (6,))
     q[..., 0].flat[::3] = np.nan
-    np.testing.assert_array_equal(_wrap_into_limits(q, lim, ref), _wrap_loop(q, lim, ref))
-    np.testing.assert_array_equal(_wrap_into_limits(q, lim, ref[(0,) * len(shape)]), _wrap_loop(q, lim, ref[(0,) * len(shape)]))
+    np.testing.assert_array_equal(wrap_into_limits(q, lim, ref), _wrap_loop(q, lim, ref))
+    np.testing.assert_array_equal(wrap_into_limits(q, lim, ref[(0,) * len(shape)]), _wrap_loop(q, lim, ref[(0,) * len(shape)]))
 
 
 def test_so3_exp_numpy_matches_torch_near_zero_and_beyond():
@@ -140,7 +140,7 @@ def test_so3_exp_numpy_matches_torch_near_zero_and_beyond():
 def test_polished_attempts_carry_the_frames_of_their_solutions(name):
     """The skeleton polish hands on the link frames of its last pass where that pass was at the
     solutions: the flags read from them are those configuration_flags computes."""
-    from armcal.compensate import _solve_ik_pairs
+    from armcal.compensate.skeleton_ik import solve_ik_pairs
     from armcal.model.configuration import configuration_family, flags_from_frames
 
     robot = load_robot(name)
@@ -149,7 +149,7 @@ def test_polished_attempts_carry_the_frames_of_their_solutions(name):
     q_true = rng.uniform(-2.5, 2.5, (3, 6))
     T = forward_kinematics(torch.as_tensor(q_true), robot.dh_table(), robot.convention)
     starts = (q_true + rng.normal(0.0, 0.01, q_true.shape))[:, None, :]  # one start a row, close by
-    a = _solve_ik_pairs(robot, T.numpy(), torch.eye(4, dtype=torch.float64).expand(3, 4, 4), starts, np.arange(3), np.zeros(3, dtype=np.int64),
+    a = solve_ik_pairs(robot, T.numpy(), torch.eye(4, dtype=torch.float64).expand(3, 4, 4), starts, np.arange(3), np.zeros(3, dtype=np.int64),
                         orientation=True, max_iterations=50, tol_mm=1e-6, tol_deg=1e-6, orientation_weight=1000.0)
     assert a.converged.all() and a.frames is not None
     _, L = forward_kinematics(torch.as_tensor(a.q), robot.dh_table(), robot.convention, return_links=True)

@@ -769,8 +769,8 @@ class Calibrator:
         """A block of many small calls (a solver's): the networks in eval mode and, with
         ``num_threads``, every call of the calibrator (:meth:`predict_base`,
         :meth:`pose_uncertainty`) on that many torch threads, both restored after the block.
-        Each call pins torch to ``self.num_threads``; switching the pool between 1 and 2 threads
-        on every call of a compensation made one target ~10x slower."""
+        Each call pins torch to ``self.num_threads``, so a solver that calls it many times on
+        another thread count would switch torch's pool at every call (docs/compensation-notes.md)."""
         net = getattr(self, "networks_", None)
         was_training = net is not None and net.training
         old = self.num_threads
