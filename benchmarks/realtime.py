@@ -448,6 +448,7 @@ def main(argv=None) -> int:
     ap.add_argument("--batch", type=int, default=100_000, help="poses in the batched figure (default 100000)")
     ap.add_argument("--targets", type=int, default=10_000, help="targets in the compensation figure (default 10000; 0 skips it)")
     ap.add_argument("--compensation-only", action="store_true", help="only the compensation figures (skips the predict / TorchScript ones)")
+    ap.add_argument("--start-joints", action="store_true", help="the compensated targets carry start joints (a program's, 0.01 rad off the targets' own): no geometric IK")
     ap.add_argument("--residual-gp", action="store_true", help="fit the model armcal calibrate fits: the hybrid and its residual stack (the GP means and radii scale with the training poses: see --poses)")
     ap.add_argument("--poses", type=int, default=400, help="simulated poses of the fitted model (default 400; 70 %% train its networks and GPs)")
     ap.add_argument("--joint-errors", default="none", choices=("none", "harmonics", "gravity", "all"),
@@ -507,7 +508,8 @@ def main(argv=None) -> int:
 
 def _compensation_rows(cal, robot, rng, args, row) -> None:
     """One target (best and median of max(--repeat, 30) calls) and ``--targets`` targets (best and
-    median of 3 calls), each solved from the geometric IK (no start joints), called on one torch
+    median of 3 calls), each solved from the geometric IK (no start joints; with
+    ``--start-joints`` from joints 0.01 rad off the target's own), called on one torch
     thread as a real-time caller would: the compensation runs on one thread anyway, and from a
     caller on two, each call first switches torch's pool (~1 ms on the loaded 2-core machine).
 
@@ -525,7 +527,8 @@ def _compensation_rows(cal, robot, rng, args, row) -> None:
 
     qc = sample_joints(robot, args.targets, rng)
     Pc, Rc = cal.predict(qc)
-    many, one = Targets(Pc, Rc), Targets(Pc[:1], Rc[:1])
+    q0 = qc + rng.normal(0.0, 0.01, size=qc.shape) if args.start_joints else None  # a program's joints, ~0.6° off
+    many, one = Targets(Pc, Rc, q=q0), Targets(Pc[:1], Rc[:1], q=None if q0 is None else q0[:1])
     ref = NumpyForward(cal)
     r1, t1 = _interleaved(lambda: ref(qc[:1]), lambda: compensate_poses(cal, one), max(args.repeat, 30), inner=20)
     row("compensate, 1 target, best", min(t1), 1, min(r1), "≤2 ms")

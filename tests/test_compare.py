@@ -210,6 +210,9 @@ def test_compare_command_end_to_end(campaign, tmp_path):
     )
     assert all((out / p).stat().st_size > 1000 for p in pngs)
     assert "LM skeleton" in text
+    total = next(line for line in text.splitlines() if line.startswith("total"))
+    assert float(total.split()[1]) == pytest.approx(doc["seconds"], abs=0.01)  # the footer: the comparison's wall time
+    assert doc["seconds"] >= sum(r["train_seconds"] for r in doc["rows"] if r["method"] not in ("svr", "bp", "elman", "gp"))
 
 
 def test_compare_position_only_with_a_test_file(campaign, tmp_path):

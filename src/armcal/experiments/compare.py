@@ -302,7 +302,8 @@ def _fmt(x) -> str:
 
 
 def results_table(comparison: Comparison) -> str:
-    """The printed table: position (mm) and orientation (deg) mean, max, std, RMSE; train s."""
+    """The printed table: position (mm) and orientation (deg) mean, max, std, RMSE; train s; a
+    footer with the total wall time of the comparison (s)."""
     head = f"{'method':<9}{'pos mean':>10}{'pos max':>10}{'pos std':>10}{'pos rmse':>10}{'ori mean':>10}{'ori max':>10}{'ori std':>10}{'ori rmse':>10}{'train s':>9}"
     lines = [
         f"{comparison.robot}: {comparison.n_train} train / {comparison.n_val} validation / {comparison.n_test} test poses (seed {comparison.seed}) — position mm, orientation deg",
@@ -313,6 +314,8 @@ def results_table(comparison: Comparison) -> str:
         p, o = r.report["position_mm"], r.report["orientation_deg"] or {}
         cells = [p["mean"], p["max"], p["std"], p["rmse"], o.get("mean"), o.get("max"), o.get("std"), o.get("rmse")]
         lines.append(f"{r.method:<9}" + "".join(f"{_fmt(c):>10}" for c in cells) + f"{r.train_seconds:>9.2f}")
+    lines.append("-" * len(head))
+    lines.append(f"{'total':<9}{'':>80}{comparison.seconds:>9.2f}  (wall time of the whole comparison: fits, searches and scoring)")
     if any(r.method in BASELINE_METHODS for r in comparison.results):
         lines.append("svr, bp, elman, gp compensate the LM skeleton; their train s include the LM fit")
     return "\n".join(lines)

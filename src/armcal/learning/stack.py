@@ -262,6 +262,9 @@ class ResidualStack:
         return st
 
 
+_MEAN_BLOCK = 128  # query rows per kernel block of a GP mean: its (rows, n) buffer stays in cache through the passes over it (docs/compensation-notes.md)
+
+
 class _MeanGP(torch.nn.Module):
     """The posterior mean of one part of a member (three outputs sharing one kernel) as buffers:
     ``m(x) = k(x, X)·α·std + mean`` on ``x = [sin q, cos q]``, float64."""
@@ -282,11 +285,18 @@ class _MeanGP(torch.nn.Module):
         self.register_buffer("y_mean", t(part.y_mean))
         self.sf2 = float(math.exp(part.log_sf2[0]))
         self.matern = part.kernel == "matern52"
+        self.block = _MEAN_BLOCK
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         a = x * self.inv_ls
-        if not (torch.is_grad_enabled() and x.requires_grad):  # no autograd: the (N, n) kernel in place, ~1.5× faster
-            return (self._kernel_in_place(a) @ self.alpha) * (self.sf2 * self.y_std) + self.y_mean
+        if not (torch.is_grad_enabled() and x.requires_grad):  # no autograd: the kernel in place, _MEAN_BLOCK rows at a time
+            block = self.block
+            if a.shape[0] <= block:
+                return (self._kernel_in_place(a) @ self.alpha) * (self.sf2 * self.y_std) + self.y_mean
+            out = torch.empty((a.shape[0], self.alpha.shape[1]), dtype=a.dtype)
+            for i in range(0, a.shape[0], block):
+                out[i : i + block] = self._kernel_in_place(a[i : i + block]) @ self.alpha
+            return out * (self.sf2 * self.y_std) + self.y_mean
         b = self.X * self.inv_ls
         d2 = ((a * a).sum(-1)[:, None] + (b * b).sum(-1)[None, :] - 2.0 * a @ b.T).clamp_min(0.0)
         if self.matern:
