@@ -308,6 +308,9 @@ def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter:
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
 
+_PREDICT_BLOCK = 512  # query rows per cross-kernel and triangular solve of a batched prediction (docs/performance-notes.md)
+
+
 class _OutputGP:
     """The exact float64 posterior of p independent GPs on the same inputs (one per target column).
 
@@ -361,6 +364,13 @@ class _OutputGP:
         (:meth:`_predict_numpy`: the same formulas, without torch's per-operation cost)."""
         if len(Xs) <= FEW_ROWS:
             return self._predict_numpy(np.asarray(Xs, dtype=np.float64), variance)
+        if len(Xs) > _PREDICT_BLOCK:  # bounded (block, n) cross-kernels, the rows' numbers as in one call
+            parts = [self._predict_torch(Xs[i : i + _PREDICT_BLOCK], variance) for i in range(0, len(Xs), _PREDICT_BLOCK)]
+            return np.concatenate([m for m, _ in parts]), np.concatenate([v for _, v in parts]) if variance else None
+        return self._predict_torch(Xs, variance)
+
+    def _predict_torch(self, Xs, variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`predict` of one block of rows, in torch."""
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
