@@ -250,7 +250,7 @@ def test_vectorised_adam_matches_torch_adam():
             ((ref[m] - target[m]) ** 4).sum().backward()
             opts[m].step()
         g = 4 * (p - target) ** 3
-        B._adam_step(p, g, ea, eas, step, torch.tensor(lrs, dtype=p.dtype)[:, None], torch.tensor(wds, dtype=p.dtype)[:, None])
+        B._adam_step(p, g, ea, eas, step, lr=torch.tensor(lrs, dtype=p.dtype)[:, None], weight_decay=torch.tensor(wds, dtype=p.dtype)[:, None])
     torch.testing.assert_close(p, torch.stack([r.detach() for r in ref]), rtol=1e-10, atol=1e-12)
 
 

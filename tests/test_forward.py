@@ -223,7 +223,7 @@ def test_joint_error_features_match_their_loop_twin_in_values_gradients_and_torc
     g = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
     q = torch.tensor(np.random.default_rng(11).uniform(-3.0, 3.0, (4, 6)), requires_grad=True)
     args = (dh, convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM)
-    fast = joint_error_features(q, dh, link_constants(dh, convention), convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM)
+    fast = joint_error_features(q, dh, link_constants(dh, convention), convention, harmonics=kinds[0], gravity=kinds[1], gravity_dir=g, orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM)
     slow = _joint_error_features_loop(q, *args)
     assert fast.shape == slow.shape
     np.testing.assert_allclose(fast.detach().numpy(), slow.detach().numpy(), rtol=0, atol=1e-15)
@@ -232,5 +232,6 @@ def test_joint_error_features_match_their_loop_twin_in_values_gradients_and_torc
     (g_slow,) = torch.autograd.grad((slow * w).sum(), q)
     np.testing.assert_allclose(g_fast.numpy(), g_slow.numpy(), rtol=0, atol=1e-13)
     scripted = torch.jit.script(joint_error_features)
-    np.testing.assert_allclose(scripted(q.detach(), dh, link_constants(dh, convention), convention, *kinds, g, list(HARMONICS), TOOL_LEVER_MM).numpy(),
+    np.testing.assert_allclose(scripted(q.detach(), dh, link_constants(dh, convention), convention, harmonics=kinds[0], gravity=kinds[1], gravity_dir=g,
+                                    orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM).numpy(),
                                slow.detach().numpy(), rtol=0, atol=1e-15)

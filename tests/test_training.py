@@ -106,7 +106,7 @@ def test_decoupled_training_reduces_residuals_and_records_history():
     tr, va = _split()
     calls = []
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 40})
-    net, hist = fit_residuals(*tr, *va, cfg, progress=lambda *a: calls.append(a))
+    net, hist = fit_residuals(tr, va, config=cfg, progress=lambda *a: calls.append(a))
     pos0, rot0 = _raw_errors(va)
     pos, rot = _errors(net, va)
     assert pos < 0.35 * pos0
@@ -126,7 +126,7 @@ def test_training_leaves_torch_settings_alone():
     threads = torch.get_num_threads()
     state = torch.random.get_rng_state()
     tr, va = _split(40, 16)
-    fit_residuals(*tr, *va, TrainConfig.from_dict({**TINY, "max_epochs": 2, "num_threads": 1}))
+    fit_residuals(tr, va, config=TrainConfig.from_dict({**TINY, "max_epochs": 2, "num_threads": 1}))
     assert torch.get_num_threads() == threads
     assert torch.equal(torch.random.get_rng_state(), state)
 
@@ -138,7 +138,7 @@ def test_early_stopping_restores_the_best_epoch(extra):
     q, Pt, Rt, P, R = va
     va_flip = (q, Pt, Rt, Pt - (P - Pt), R)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 60, "patience": 5, **extra})
-    net, hist = fit_residuals(*tr[:4], None, *va_flip[:4], None, cfg)
+    net, hist = fit_residuals((*tr[:4], None), (*va_flip[:4], None), config=cfg)
     (stage,) = hist["stages"]
     best = stage["best_epoch"]
     assert len(stage["train"]) == best + 5 < 60  # stopped `patience` epochs after the best
@@ -151,9 +151,9 @@ def test_early_stopping_restores_the_best_epoch(extra):
 def test_same_seed_gives_identical_weights_and_other_seeds_differ():
     tr, va = _split(64, 32)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 3, "dropout_pos": 0.1, "dropout_rot": 0.1})
-    a, _ = fit_residuals(*tr, *va, cfg)
-    b, _ = fit_residuals(*tr, *va, cfg)
-    c, _ = fit_residuals(*tr, *va, TrainConfig.from_dict({**cfg.to_dict(), "seed": 1}))
+    a, _ = fit_residuals(tr, va, config=cfg)
+    b, _ = fit_residuals(tr, va, config=cfg)
+    c, _ = fit_residuals(tr, va, config=TrainConfig.from_dict({**cfg.to_dict(), "seed": 1}))
     wa, wb, wc = a.to_arrays(), b.to_arrays(), c.to_arrays()
     assert all(np.array_equal(wa[k], wb[k]) for k in wa)
     assert not np.array_equal(wa["position.net.0.weight"], wc["position.net.0.weight"])
@@ -162,7 +162,7 @@ def test_same_seed_gives_identical_weights_and_other_seeds_differ():
 def test_position_only_training():
     tr, va = _split(96, 48)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 25})
-    net, hist = fit_residuals(*tr[:4], None, *va[:4], None, cfg)
+    net, hist = fit_residuals((*tr[:4], None), (*va[:4], None), config=cfg)
     assert net.orientation is None
     assert [s["name"] for s in hist["stages"]] == ["position"]
     assert _errors(net, va)[0] < 0.5 * _raw_errors(va)[0]
@@ -172,7 +172,7 @@ def test_coupled_mode_trains_both_branches():
     # a large rotation residual so that it matters next to the mm-sized position terms of eq. 17
     tr, va = _split(rot_scale=50.0)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 40})
-    net, hist = fit_residuals(*tr, *va, cfg, mode="coupled")
+    net, hist = fit_residuals(tr, va, config=cfg, mode="coupled")
     (stage,) = hist["stages"]
     assert stage["name"] == "coupled" and stage["loss"] == "L1 pose (mm)"
     pos0, rot0 = _raw_errors(va)
@@ -192,7 +192,7 @@ def test_no_prior_variant_learns_whole_poses():
 
     tr, va = data(192, 1), data(64, 2)
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 40})
-    net, _ = fit_residuals(*tr, *va, cfg)
+    net, _ = fit_residuals(tr, va, config=cfg)
     q, _, _, P, R = va
     spread_p = np.sqrt(np.mean(np.sum((P - P.mean(0)) ** 2, -1)))
     pos, rot = _errors(net, va)
@@ -205,26 +205,26 @@ def test_bad_inputs_raise_data_errors():
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 1})
     q, Pt, Rt, P, R = tr
     with pytest.raises(DataError, match=r"P_train: expected an array of shape \(16, 3\)"):
-        fit_residuals(q, Pt, Rt, P[:10], R, *va, cfg)
+        fit_residuals((q, Pt, Rt, P[:10], R), va, config=cfg)
     bad = P.copy()
     bad[3, 1] = np.nan
     with pytest.raises(DataError, match="NaN"):
-        fit_residuals(q, Pt, Rt, bad, R, *va, cfg)
+        fit_residuals((q, Pt, Rt, bad, R), va, config=cfg)
     with pytest.raises(DataError, match="R_val"):
-        fit_residuals(q, Pt, Rt, P, R, *va[:4], None, cfg)
+        fit_residuals((q, Pt, Rt, P, R), (*va[:4], None), config=cfg)
     with pytest.raises(ArmcalError, match="training mode"):
-        fit_residuals(*tr, *va, cfg, mode="joint")
+        fit_residuals(tr, va, config=cfg, mode="joint")
 
 
 def test_orientation_stage_can_be_shorter():
     tr, va = _split(40, 16)
-    _, hist = fit_residuals(*tr, *va, TrainConfig.from_dict({**TINY, "max_epochs": 3, "max_epochs_rot": 2}))
+    _, hist = fit_residuals(tr, va, config=TrainConfig.from_dict({**TINY, "max_epochs": 3, "max_epochs_rot": 2}))
     assert [len(s["train"]) for s in hist["stages"]] == [3, 2]
 
 
 def test_without_validation_split_the_training_loss_decides():
     tr, _ = _split(40, 16)
-    _, hist = fit_residuals(*tr, config=TrainConfig.from_dict({**TINY, "max_epochs": 4}))
+    _, hist = fit_residuals(tr, config=TrainConfig.from_dict({**TINY, "max_epochs": 4}))
     for s in hist["stages"]:
         assert s["val"] == [] and len(s["train"]) == 4
         assert s["train"][s["best_epoch"] - 1] == min(s["train"])
@@ -234,5 +234,5 @@ def test_paper_l2_weight_decay_does_not_flatten_the_orientation_branch():
     """Table 7's Adam L2 decay (1e-3) on mrad-sized residuals must still let the branch learn."""
     tr, va = _split()
     cfg = TrainConfig.from_dict({**TINY, "max_epochs": 1, "max_epochs_rot": 40, "lr_rot": 3e-3, "weight_decay_rot": 1e-3})
-    net, _ = fit_residuals(*tr, *va, cfg)
+    net, _ = fit_residuals(tr, va, config=cfg)
     assert _errors(net, va)[1] < 0.4 * _raw_errors(va)[1]

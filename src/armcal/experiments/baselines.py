@@ -416,7 +416,7 @@ def _unflatten(flat: torch.Tensor, layout: list[tuple[str, tuple[int, ...]]]) ->
     return out
 
 
-def _adam_step(p, grad, exp_avg, exp_avg_sq, step: int, lr, weight_decay, betas=(0.9, 0.999), eps: float = 1e-8) -> None:
+def _adam_step(p, grad, exp_avg, exp_avg_sq, step: int, *, lr, weight_decay, betas=(0.9, 0.999), eps: float = 1e-8) -> None:
     """One in-place Adam update with per-row learning rate and weight decay.
 
     The update of :class:`torch.optim.Adam` (``amsgrad=False``, coupled L2 weight decay) applied
@@ -495,7 +495,7 @@ def _train_ensemble(
             (grad,) = torch.autograd.grad(loss, flat)
             step += 1
             with torch.no_grad():
-                _adam_step(flat, grad, exp_avg, exp_avg_sq, step, lr, weight_decay)
+                _adam_step(flat, grad, exp_avg, exp_avg_sq, step, lr=lr, weight_decay=weight_decay)
         with torch.no_grad():
             val = _masked_mse(forward(_unflatten(flat, layout), x_val), y_val, val_w)
             improved = active & (val < best_val)

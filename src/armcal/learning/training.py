@@ -351,7 +351,7 @@ def _improved(score: float, best: float, min_delta: float) -> bool:
     return not math.isfinite(best) or score < best - min_delta * abs(best)
 
 
-def _run_stage(name, loss_name, modules, groups, loss_fn, train, val, cfg: TrainConfig, max_epochs: int, gen, progress) -> dict:
+def _run_stage(name, loss_name, modules, groups, loss_fn, train, val, *, cfg: TrainConfig, max_epochs: int, gen, progress) -> dict:
     """Mini-batch training of ``modules`` on ``loss_fn`` with early stopping; restores the best epoch."""
     t0 = time.perf_counter()
     x_tr, tg_tr = train
@@ -484,28 +484,20 @@ def train_residual_networks(
 
 
 def fit_residuals(
-    q_train,
-    Pt_train,
-    Rt_train,
-    P_train,
-    R_train,
-    q_val=None,
-    Pt_val=None,
-    Rt_val=None,
-    P_val=None,
-    R_val=None,
+    train: tuple,
+    val: tuple | None = None,
+    *,
     config: TrainConfig | dict | None = None,
     mode: str = "decoupled",
     progress: Callable[[str, int, int], None] | None = None,
 ) -> tuple[ResidualNetworks, dict]:
-    """:func:`train_residual_networks` with the splits given as loose arrays (``*_train``, then
-    ``*_val`` in the order q, P_skel, R_skel, P_meas, R_meas; all ``*_val`` None for no
-    validation split)."""
-    val_given = [v is not None for v in (q_val, Pt_val, P_val)]
-    if any(val_given) and not all(val_given):
+    """:func:`train_residual_networks` with each split given as a tuple of loose arrays
+    ``(q, P_skel, R_skel, P_meas, R_meas)`` (the orientations None for position only; ``val``
+    None for no validation split)."""
+    val_given = [] if val is None else [val[k] is not None for k in (0, 1, 3)]
+    if val is not None and not all(val_given):
         raise DataError("validation split: give q_val, Pt_val and P_val together (and Rt_val, R_val with orientations), or none of them")
-    val = ResidualSet(q_val, Pt_val, Rt_val, P_val, R_val) if all(val_given) else None
-    return train_residual_networks(ResidualSet(q_train, Pt_train, Rt_train, P_train, R_train), val, config=config, mode=mode, progress=progress)
+    return train_residual_networks(ResidualSet(*train), None if val is None else ResidualSet(*val), config=config, mode=mode, progress=progress)
 
 
 class _Tensors:
@@ -537,7 +529,7 @@ def _param_groups(net: ResidualNetworks, cfg: TrainConfig) -> tuple[dict, dict |
     return pos, rot
 
 
-def _decoupled_stages(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, cfg: TrainConfig, gen, progress) -> list[dict]:
+def _decoupled_stages(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, *, cfg: TrainConfig, gen, progress) -> list[dict]:
     """The paper's two stages: position (L1), then orientation (Frobenius), the other branch frozen."""
     pos_group, rot_group = groups
     _freeze(net.orientation)
@@ -545,7 +537,7 @@ def _decoupled_stages(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None
         _run_stage(
             "position", "L1 (mm)", [net.position], [pos_group],
             lambda x, dP: position_l1_loss(net.position_from_features(x), dP),
-            (x_tr, (tr.dP,)), (x_va, (va.dP,)) if va is not None else None, cfg, cfg.max_epochs, gen, progress,
+            (x_tr, (tr.dP,)), (x_va, (va.dP,)) if va is not None else None, cfg=cfg, max_epochs=cfg.max_epochs, gen=gen, progress=progress,
         )
     ]
     _freeze(net.position)
@@ -554,14 +546,14 @@ def _decoupled_stages(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None
             _run_stage(
                 "orientation", "Frobenius", [net.orientation], [rot_group],
                 lambda x, dR: orientation_frobenius_loss(net.orientation(x), dR),
-                (x_tr, (tr.dR,)), (x_va, (va.dR,)) if va is not None else None, cfg,
-                cfg.max_epochs_rot or cfg.max_epochs, gen, progress,
+                (x_tr, (tr.dR,)), (x_va, (va.dR,)) if va is not None else None, cfg=cfg,
+                max_epochs=cfg.max_epochs_rot or cfg.max_epochs, gen=gen, progress=progress,
             )
         )
     return stages
 
 
-def _coupled_stage(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, cfg: TrainConfig, gen, progress) -> dict:
+def _coupled_stage(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, *, cfg: TrainConfig, gen, progress) -> dict:
     """The coupled ablation (eq. 17): both branches at once on the element-wise L1 pose loss."""
     pos_group, rot_group = groups
     if rot_group is not None:
@@ -578,7 +570,7 @@ def _coupled_stage(net, groups, x_tr, tr: _Tensors, x_va, va: _Tensors | None, c
             return pose_l1_loss(net.position_from_features(x), None, dP, None, None)
 
         train, val = (x_tr, (tr.dP,)), ((x_va, (va.dP,)) if va is not None else None)
-    return _run_stage("coupled", "L1 pose (mm)", modules, opt_groups, loss_fn, train, val, cfg, cfg.max_epochs, gen, progress)
+    return _run_stage("coupled", "L1 pose (mm)", modules, opt_groups, loss_fn, train, val, cfg=cfg, max_epochs=cfg.max_epochs, gen=gen, progress=progress)
 
 
 def _fit(train: ResidualSet, val: ResidualSet | None, cfg: TrainConfig, mode: str, progress):
@@ -601,9 +593,9 @@ def _fit(train: ResidualSet, val: ResidualSet | None, cfg: TrainConfig, mode: st
         x_va = None if va is None else net.features(va.q)
         groups = _param_groups(net, cfg)
         if mode == "decoupled":
-            stages = _decoupled_stages(net, groups, x_tr, tr, x_va, va, cfg, gen, progress)
+            stages = _decoupled_stages(net, groups, x_tr, tr, x_va, va, cfg=cfg, gen=gen, progress=progress)
         else:
-            stages = [_coupled_stage(net, groups, x_tr, tr, x_va, va, cfg, gen, progress)]
+            stages = [_coupled_stage(net, groups, x_tr, tr, x_va, va, cfg=cfg, gen=gen, progress=progress)]
     for p in net.parameters():
         p.requires_grad_(True)
     return net.eval(), stages

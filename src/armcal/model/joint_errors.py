@@ -102,7 +102,8 @@ class JointErrorModel:
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
         g = torch.as_tensor(self.gravity, dtype=q.dtype)
-        return joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, "harmonics" in self.kinds, "gravity" in self.kinds, g, list(HARMONICS), TOOL_LEVER_MM)
+        return joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, harmonics="harmonics" in self.kinds, gravity="gravity" in self.kinds,
+                                    gravity_dir=g, orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM)
 
     def delta_q(self, q: torch.Tensor, coefficients=None) -> torch.Tensor:
         """(N, n) joint errors δq (rad) at commanded joints q (N, n) rad."""
@@ -143,6 +144,7 @@ def joint_error_features(
     reference_dh: torch.Tensor,
     reference_links: torch.Tensor,
     convention: str,
+    *,
     harmonics: bool,
     gravity: bool,
     gravity_dir: torch.Tensor,
@@ -276,5 +278,6 @@ class JointErrorTerms(nn.Module):
                                            self.gravity_dir.numpy(), self.coefficients.numpy(), self.joint_index.numpy())
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
-        phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, self.harmonics, self.gravity, self.gravity_dir, self.orders, self.tool_lever_mm)
+        phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, harmonics=self.harmonics, gravity=self.gravity,
+                                   gravity_dir=self.gravity_dir, orders=self.orders, tool_lever_mm=self.tool_lever_mm)
         return q + joint_error_delta(q, phi, self.coefficients, self.joint_index)
