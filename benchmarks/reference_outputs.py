@@ -136,22 +136,25 @@ def _compensation(out: dict, cals: dict) -> None:
         rng = np.random.default_rng(21)
         n = 10_000 if name == "default" else 1500
         q = sample_joints(robot, n, rng)
-        P, R = cal.predict(q)
+        sess = np.array(["s1", "s2"] * (n // 2), dtype=object) if name == "two_sessions" else None
+        tgt = np.array(["t1", "t2"] * (n // 2), dtype=object) if name == "two_sessions" else None
+        P, R = cal.predict(q, session=sess, target=tgt)
         if name == "default_posonly":
             R = None
-        _result(out, f"comp/{name}/free", compensate_poses(cal, Targets(P, R)))
         m = 400
-        _result(out, f"comp/{name}/base", compensate_poses(cal, Targets(P[:m], None if R is None else R[:m]), frame="base"))
+        cut = lambda a, k=m: None if a is None else a[:k]  # noqa: E731
+        _result(out, f"comp/{name}/free", compensate_poses(cal, Targets(P, R, session=sess, target=tgt)))
+        P_b, R_b = cal.predict_base(q[:m], target=cut(tgt))
+        _result(out, f"comp/{name}/base", compensate_poses(cal, Targets(P_b, None if R is None else R_b, target=cut(tgt)), frame="base"))
         q0 = q[:m] + rng.normal(0.0, 0.01, size=(m, 6))
-        _result(out, f"comp/{name}/start", compensate_poses(cal, Targets(P[:m], None if R is None else R[:m], q=q0)))
-        _result(out, f"comp/{name}/posonly", compensate_poses(cal, Targets(P[:m])))
+        _result(out, f"comp/{name}/start", compensate_poses(cal, Targets(P[:m], cut(R), q=q0, session=cut(sess), target=cut(tgt))))
+        _result(out, f"comp/{name}/posonly", compensate_poses(cal, Targets(P[:m], session=cut(sess), target=cut(tgt))))
         conf = np.array(["righty,epositive,wpositive", "lefty", "", "enegative,wnegative"] * (m // 4), dtype=object)
-        _result(out, f"comp/{name}/configured", compensate_poses(cal, Targets(P[:m], None if R is None else R[:m], configuration=conf)))
-        _result(out, f"comp/{name}/program", compensate_program(cal, q[:m]))
-        far = P[:50] * 3.0
-        _result(out, f"comp/{name}/far", compensate_poses(cal, Targets(far, None if R is None else R[:50])))
+        _result(out, f"comp/{name}/configured", compensate_poses(cal, Targets(P[:m], cut(R), configuration=conf, session=cut(sess), target=cut(tgt))))
+        _result(out, f"comp/{name}/program", compensate_program(cal, q[:m], target=cut(tgt)))
+        _result(out, f"comp/{name}/far", compensate_poses(cal, Targets(P[:50] * 3.0, cut(R, 50), session=cut(sess, 50), target=cut(tgt, 50))))
         if cal.has_uncertainty:
-            _result(out, f"comp/{name}/r95", compensate_poses(cal, Targets(P[:m], None if R is None else R[:m]), max_r95_mm=0.05))
+            _result(out, f"comp/{name}/r95", compensate_poses(cal, Targets(P[:m], cut(R), session=cut(sess), target=cut(tgt)), max_r95_mm=0.05))
     ur, _ = simulate("ur10", "realistic", 200, seed=8)
     ur_cal = Calibrator("ur10", method="lm", identification={"joint_errors": "none"}).fit(ur)
     q = sample_joints(ur_cal.geometric_.robot, 1000, np.random.default_rng(22))
