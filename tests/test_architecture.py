@@ -25,7 +25,8 @@ LAYERS = {
     "armcal.data": 3,
     "armcal.identification": 4,
     "armcal.learning": 4,
-    "armcal.calibrator": 5,
+    "armcal.fitting": 5,  # the stages of Calibrator.fit, beside simulate
+    "armcal.calibrator": 5.5,  # the entry point over its stages: it imports armcal.fitting, never the reverse
     "armcal.simulate": 5,
     "armcal.compensate": 6,
     "armcal.export": 7,

@@ -205,17 +205,17 @@ def test_a_joint_error_candidate_that_fails_is_not_chosen(campaign, monkeypatch)
     """The automatic joint-error choice tries ``all`` (and ``gravity``) beside ``none``: a
     candidate whose identification fails (here made to stop at the iteration limit) is left out
     and recorded, on the validation split and in the K-fold choice; the calibration goes on."""
-    import armcal.calibrator as calibrator_module
+    import armcal.fitting.joint_errors as joint_errors_stage
     from armcal.errors import PoorFitError
 
-    real = calibrator_module.identify
+    real = joint_errors_stage.identify
 
     def all_fails(meas, robot, method, options):
         if dict(options).get("joint_errors") == "all":
             raise PoorFitError("the 'lm' identification stopped after 104 iterations without converging")
         return real(meas, robot, method, options)
 
-    monkeypatch.setattr(calibrator_module, "identify", all_fails)
+    monkeypatch.setattr(joint_errors_stage, "identify", all_fails)  # the joint-error selection's one identify (its docstring)
     train, test = campaign
     small = Calibrator("staubli_tx2_90l", seed=0).fit(train.subset(np.arange(40)))  # K-fold: `all` wins there when it fits (test above)
     choice = small.joint_error_choice_
@@ -237,7 +237,7 @@ def test_a_pose_measured_more_than_once_is_held_out_whole(campaign):
     data.q = data.q + rng.uniform(-3e-5, 3e-5, data.q.shape)
     cal = Calibrator("staubli_tx2_90l", method="hybrid", params=FAST, identification={"joint_errors": "none"}, seed=1, keep_better=False, uncertainty=True).fit(data)
     groups = pose_groups(data.q)
-    honest = np.asarray(cal._honest_rows, dtype=int)
+    honest = np.asarray(cal.honest_rows_, dtype=int)
     trained = np.setdiff1d(np.arange(data.n), honest)
     assert honest.size == cal.validation_["n"] > 0
     assert not set(groups[honest]) & set(groups[trained])
