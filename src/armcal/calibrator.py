@@ -391,7 +391,6 @@ class Calibrator:
         return self.nominal_robot_
 
     # ------------------------------------------------------------------------------------------
-    # ------------------------------------------------------------------------------------------
     def save(self, path, *, heldout: dict | None = None, provenance: dict | None = None) -> Path:
         """Write the model directory (see :mod:`armcal.modelstore`); ``heldout``: optional
         held-out scores stored as ``model.json``'s ``heldout`` entry; ``provenance``: entries

@@ -17,6 +17,7 @@ from armcal.fitting.skeleton import Skeleton
 from armcal.identification.identify import IdentificationResult
 from armcal.learning.forward import JointRegion
 from armcal.learning.gp import ResidualGP
+from armcal.learning.networks import ResidualNetworks
 from armcal.learning.stack import ResidualStack
 from armcal.learning.training import TrainConfig
 from armcal.model.geometric import GeometricModel
@@ -46,7 +47,7 @@ class ModelFit:
     skeleton: Skeleton
     rejected_rows: list
     kept: dict = field(default_factory=dict)
-    networks: object = None
+    networks: ResidualNetworks | None = None
     history: dict | None = None
     region: JointRegion | None = None
     validation: dict | None = None
@@ -70,7 +71,7 @@ class UncertaintyFit:
     stack: ResidualStack | None = None
 
 
-@dataclass
+@dataclass(frozen=True)
 class FittedState:
     """Every fitted attribute of a :class:`~armcal.calibrator.Calibrator`, under its name there.
 
@@ -85,7 +86,7 @@ class FittedState:
     identification_: IdentificationResult | None
     orientation_: bool
     joint_error_choice_: dict | None = None
-    networks_: object = None
+    networks_: ResidualNetworks | None = None
     kept_: dict = field(default_factory=dict)
     history_: dict | None = None
     region_: JointRegion | None = None
