@@ -27,7 +27,7 @@ from armcal.model.robot import Frame
 
 __all__ = ["FRAMES", "compensate_poses", "compensate_program", "intended_poses", "work_object_matrix", "run"]
 
-_THREADS = 1  # torch threads of a compensation: its operations are small (docs/compensation-notes.md)
+_THREADS = 1  # torch threads of a compensation: its operations are small (docs/performance-notes.md)
 
 
 def _calibrator(cal) -> Calibrator:

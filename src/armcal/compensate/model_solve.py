@@ -6,7 +6,7 @@ Jacobian (``jacobian=``): ``"model"`` is the model's own 6×6 Jacobian, by centr
 its prediction (:func:`armcal.geometry.ik.central_difference_jacobian`, step 1e-4 rad: all twelve
 steps of a row in one :meth:`Calibrator.predict_base` call; within ~4e-9 of the largest entry of
 autograd's through the skeleton and the residual networks, which costs six reverse passes over the batch:
-docs/compensation-notes.md); ``"skeleton"`` is the analytic geometric Jacobian of the model's DH skeleton (at
+docs/performance-notes.md); ``"skeleton"`` is the analytic geometric Jacobian of the model's DH skeleton (at
 ``q + δq(q)`` where the model has a joint-error model, whose own slope is left out), a
 quasi-Newton approximation whose error is the networks' (and joint-error model's) own slope, some
 1e-3 of the skeleton's, so each step still gains about three digits for one forward pass instead

@@ -66,7 +66,7 @@ class CompensationSettings:
         uncertainty: write the model's 95 % position radius ``pos_r95_mm`` beside each served row
             (default True, where the model has an uncertainty model); False leaves the column
             out: a real-time caller saves the GP's variance, O(n²) in its n training poses per
-            target (docs/compensation-notes.md).
+            target (docs/performance-notes.md).
     """
 
     max_iterations: int = 20  # the model's own Jacobian meets the tolerances in ≤ 4 steps, the skeleton's gains ~3 digits a step

@@ -262,7 +262,7 @@ class ResidualStack:
         return st
 
 
-_MEAN_BLOCK = 128  # query rows per kernel block of a GP mean: its (rows, n) buffer stays in cache through the passes over it (docs/compensation-notes.md)
+_MEAN_BLOCK = 128  # query rows per kernel block of a GP mean: its (rows, n) buffer stays in cache through the passes over it (docs/performance-notes.md)
 
 
 class _MeanGP(torch.nn.Module):
