@@ -136,3 +136,16 @@ def test_argument_errors_show_the_sub_commands_usage(capsys):
 def test_simulate_paper_protocol_names_the_options(capsys, tmp_path):
     line = one_line_error(capsys, "simulate", "--robot", "staubli_tx2_90l", "--protocol", "paper", "--n", "10", "--sessions", "2", "--out", tmp_path / "x.csv")
     assert "--sessions 2" in line and "n_sessions" not in line
+
+
+def test_negative_number_lists_are_option_values():
+    """``--tracker -4229,-271,282`` (a tracker in the robot's negative half) is the option's value,
+    not an unknown option; a plain negative number and other arguments are left alone."""
+    from armcal.cli.main import _glue_number_lists, build_parser
+
+    argv = ["plan", "--robot", "ur10", "--n", "20", "--tracker", "-4229,-271,282", "--box", "-900,900,-900,900,-5,900", "--margin-deg", "-1", "--out", "p.csv"]
+    args = build_parser().parse_args(_glue_number_lists(argv))
+    assert args.tracker == (-4229.0, -271.0, 282.0) or list(args.tracker) == [-4229.0, -271.0, 282.0]
+    assert list(args.box) == [-900.0, 900.0, -900.0, 900.0, -5.0, 900.0]
+    assert args.margin_deg == -1.0 and args.out == "p.csv"
+    assert _glue_number_lists(["--tracker=-1,2,3", "-1,2,3"]) == ["--tracker=-1,2,3", "-1,2,3"]  # already glued; no option before

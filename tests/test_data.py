@@ -222,6 +222,21 @@ def test_round_trip_in_radians(tmp_path):
     np.testing.assert_allclose(read_measurements(p, joint_units="rad").q, meas.q, atol=1e-12)
 
 
+def test_degrees_read_from_a_file_are_written_as_they_were(tmp_path):
+    """A joint value read as 15.0 deg is written as 15.0, not 14.999999999999998 (degrees → rad →
+    degrees), and the written file reads back to the same radians bit for bit."""
+    src = tmp_path / "in.csv"
+    degs = [15.0, -30.5, 0.1, 33.333, 90.0, 179.99999]
+    pd.DataFrame({**{c: [v] for c, v in zip(Q_COLS, degs)}, "x": [1.0], "y": [2.0], "z": [3.0]}).to_csv(src, index=False)
+    meas = read_measurements(src)
+    assert float(np.degrees(meas.q[0, 0])) != 15.0  # the naive conversion's artefact, which the writer must not show
+    out = tmp_path / "out.csv"
+    write_measurements(meas, out)
+    row = out.read_text().splitlines()[1].split(",")
+    assert row[:6] == ["15.0", "-30.5", "0.1", "33.333", "90.0", "179.99999"]
+    assert np.array_equal(read_measurements(out).q, meas.q)
+
+
 def test_write_poses_columns_and_quaternions(tmp_path):
     rng = np.random.default_rng(5)
     P = rng.uniform(-1000, 1000, (6, 3))

@@ -7,6 +7,7 @@ status 2; data warnings are printed as ``armcal: warning: …`` lines.
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import warnings
 
@@ -33,9 +34,25 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+_NUMBER_LIST = re.compile(r"^-\d[\d.eE+-]*(,\s*[-+]?[\d.][\d.eE+-]*)+$")  # "-4229,-271,282": a value, never an option
+
+
+def _glue_number_lists(argv: list[str]) -> list[str]:
+    """``--opt -4229,-271,282`` as ``--opt=-4229,-271,282``: argparse takes a value that starts
+    with '-' and is not one plain number for an option, and would stop with "expected one
+    argument" (a tracker position or a work object in the robot's negative half)."""
+    out: list[str] = []
+    for a in argv:
+        if _NUMBER_LIST.match(a) and out and out[-1].startswith("--") and "=" not in out[-1]:
+            out[-1] = f"{out[-1]}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv=None) -> int:
     parser = build_parser()
-    args, extra = parser.parse_known_args(argv)
+    args, extra = parser.parse_known_args(_glue_number_lists(list(sys.argv[1:] if argv is None else argv)))
     if extra:
         getattr(args, "_subparser", parser).error(f"unrecognized arguments: {' '.join(extra)}")
 

@@ -256,6 +256,27 @@ def check_joint_units(joint_units: str) -> str:
     return joint_units
 
 
+def rad_to_degrees(q: np.ndarray) -> np.ndarray:
+    """Joint angles (rad) → degrees as a file writes them: each the decimal with the fewest
+    digits (up to 15 decimals) whose ``np.radians`` (what :func:`joints_to_rad` reads) gives back
+    the same float, so a ``15.0`` read and written again is ``15.0``, not
+    ``14.999999999999998``, and reads back bit for bit; ``np.degrees(q)`` where no such decimal
+    exists (NaN stays NaN)."""
+    q = np.asarray(q, dtype=np.float64)
+    flat = q.ravel()
+    deg = np.degrees(flat)
+    out = deg.copy()
+    todo = np.flatnonzero(np.isfinite(deg))
+    for decimals in range(16):
+        if not todo.size:
+            break
+        r = np.round(deg[todo], decimals)
+        hit = np.radians(r) == flat[todo]
+        out[todo[hit]] = r[hit]
+        todo = todo[~hit]
+    return out.reshape(q.shape)
+
+
 def joints_to_rad(values: np.ndarray, units: str, path: Path, layout: Layout | None = None) -> np.ndarray:
     """Joint values in file units → rad, warning when they do not look like ``units``; the
     warning's advice names the ``layout``'s ``[joints] units`` where the layout declares them

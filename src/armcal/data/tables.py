@@ -208,10 +208,11 @@ def write_measurements(meas: Measurements, path: str | Path, joint_units: str = 
     Columns: ``q1…q6`` (``joint_units``, degrees by default), ``x, y, z`` (mm), ``qw, qx, qy,
     qz`` (w first, ``w ≥ 0``) when the campaign has orientation, ``session``, ``target``, then
     the extra columns. Reading the file back with the same ``joint_units`` gives the same
-    campaign to 1e-9.
+    joints (degrees written as the shortest decimal that reads back to the same radians, where
+    one does: a value read from a file is written as it was) and the same poses to 1e-9.
     """
     units = col.check_joint_units(joint_units)
-    q = np.degrees(meas.q) if units == "deg" else np.asarray(meas.q, dtype=np.float64)
+    q = col.rad_to_degrees(meas.q) if units == "deg" else np.asarray(meas.q, dtype=np.float64)
     cols = {c: q[:, i] for i, c in enumerate(JOINT_COLUMNS)}
     cols.update(_pose_columns(meas.position, meas.rotation))
     cols["session"] = np.asarray(meas.session, dtype=object)
