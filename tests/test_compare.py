@@ -215,6 +215,19 @@ def test_compare_command_end_to_end(campaign, tmp_path):
     assert doc["seconds"] >= sum(r["train_seconds"] for r in doc["rows"] if r["method"] not in ("svr", "bp", "elman", "gp"))
 
 
+def test_compare_gp_exact_fits_the_gp_baseline_on_every_pose(campaign, tmp_path):
+    """--gp-exact: the gp baseline's marginal likelihood on every training pose (the default
+    search fits it on a subset of up to 1,000 poses and refines it on every pose)."""
+    write_measurements(campaign.subset(np.arange(200)), tmp_path / "train.csv")
+    out = tmp_path / "gp"
+    rc, _ = _run(["compare", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--out", str(out), "--methods", "lm", "gp", "--fast", "--no-figures", "--gp-exact"])
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    gp = next(r for r in doc["rows"] if r["method"] == "gp")
+    assert gp["best_params"]["hyper_poses"] == doc["n_train"] + doc["n_val"]  # every pose the baseline was fitted on
+    assert gp["position_mm"]["mean"] < next(r for r in doc["rows"] if r["method"] == "lm")["position_mm"]["mean"]
+
+
 def test_compare_position_only_with_a_test_file(campaign, tmp_path):
     po = campaign.position_only()
     write_measurements(po.subset(np.arange(220)), tmp_path / "train.csv")

@@ -154,6 +154,31 @@ def test_subset_hyperparameters_for_large_sets():
     assert e_sub.mean() <= 1.15 * e_full.mean()
 
 
+def test_refining_subset_hyperparameters_on_every_pose_raises_their_likelihood():
+    """refine_iter: the hyper-parameters chosen on a subset, refined on all poses, have a marginal
+    likelihood on all poses at least as good as the subset's own (the refinement starts there);
+    the posterior keeps every pose, and the setting round-trips through the saved state."""
+    from armcal.learning.gp import shared_nll
+
+    import torch
+
+    q, dP = _data(160, 12)
+    kw = dict(seed=0, cv_folds=0, solver="analytic", max_exact=60)
+    sub = ResidualGP(**kw).fit(q, dP)
+    ref = ResidualGP(**kw, refine_iter=10).fit(q, dP)
+    assert sub.n_hyper_ == ref.n_hyper_ == 60 and ref.position_.X.shape[0] == 160
+    X = torch.as_tensor(joint_features(q, "sincos"))
+    Yn = torch.as_tensor((dP - dP.mean(0)) / dP.std(0))
+    theta = lambda gp: np.r_[gp.position_.log_ls[0], gp.position_.log_sf2[0], gp.position_.log_sn2[0]]  # noqa: E731
+    assert not np.allclose(theta(sub), theta(ref))
+    assert shared_nll(theta(ref), X, Yn, "rbf")[0] <= shared_nll(theta(sub), X, Yn, "rbf")[0]
+    assert ResidualGP.from_dict(ref.to_dict(), ref.to_arrays()).refine_iter == 10
+    with pytest.raises(ArmcalError, match="refine_iter"):
+        ResidualGP(refine_iter=5).fit(q, dP)  # the gpytorch solver has no refinement
+    with pytest.raises(ArmcalError, match="refine_iter"):
+        ResidualGP(solver="analytic", refine_iter=-1).fit(q, dP)
+
+
 def test_bad_input_is_refused():
     q, dP = _data(30, 11)
     with pytest.raises(DataError):

@@ -60,11 +60,18 @@ orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it t
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 FEW_ROWS = 16  # up to this many rows a prediction runs in NumPy: torch's per-operation cost would dominate
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
-GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
-"""The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
-of each part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
-(:func:`shared_nll`) from three starting length scales, the best likelihood kept. One start at
-ℓ = 1 found a smooth mode on some Series C splits; the three give the baseline its best chance."""
+GP_EXACT = {"solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 1_000_000, "refine_iter": 0}
+"""The exact search of the ``gp`` method and baseline (``armcal compare --gp-exact``, or
+``Calibrator(method="gp", gp=GP_EXACT)``): the RBF kernel shared by the three outputs of each
+part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
+(:func:`shared_nll`) on every pose from three starting length scales, the best likelihood kept.
+One start at ℓ = 1 found a smooth mode on some Series C splits; the three give the baseline its
+best chance. Each step is O(n³) in the n training poses."""
+GP_METHOD = GP_EXACT | {"max_exact": 1000, "refine_iter": 15}
+"""The ``gp`` method's and the ``gp`` baseline's default search: :data:`GP_EXACT`'s three starts
+on a seeded subset of 1,000 poses, the best refined by 15 L-BFGS steps on every pose; the
+posterior on every pose. Its held-out error against the exact search's is in
+docs/performance-notes.md."""
 BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
 
@@ -294,16 +301,17 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     return value / (N * p), grad / (N * p)
 
 
-def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER) -> np.ndarray:
+def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None) -> np.ndarray:
     """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
     (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
-    ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside)."""
+    ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside), or at
+    ``theta0`` where given."""
     from scipy.optimize import minimize
 
     Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
     F = Xt.shape[1]
     bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
-    theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)]
+    theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)] if theta0 is None else np.asarray(theta0, dtype=np.float64)
     res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
@@ -567,6 +575,10 @@ class ResidualGP:
         solver: ``"gpytorch"`` (GPyTorch's marginal likelihood, the reference) or ``"analytic"``
             (:func:`shared_nll`, the same likelihood with one factorisation per part; shared
             kernels only).
+        refine_iter: with more than ``max_exact`` poses, this many L-BFGS iterations of the
+            marginal likelihood on all poses from the subset's hyper-parameters (0: none; the
+            analytic solver only): the subset finds the mode, the refinement its optimum on
+            every pose, at a few O(n³) steps instead of a whole search.
         starts: initial length scales of the marginal-likelihood search, one run each; the run
             whose hyper-parameters give the best marginal likelihood (on the poses they were
             fitted on) is kept. The likelihood of these residuals is multi-modal:
@@ -578,7 +590,8 @@ class ResidualGP:
     ``n_train_``, ``n_hyper_`` (poses the marginal likelihood saw), ``fit_seconds_``.
     """
 
-    def __init__(self, *, features="sincos", kernels="shared", max_exact=MAX_EXACT, max_iter=MAX_ITER, cv_folds=5, coverage=0.95, seed=0, num_threads=1, kernel="rbf", solver="gpytorch", starts=(1.0,)):
+    def __init__(self, *, features="sincos", kernels="shared", max_exact=MAX_EXACT, max_iter=MAX_ITER, cv_folds=5, coverage=0.95, seed=0, num_threads=1, kernel="rbf", solver="gpytorch", starts=(1.0,), refine_iter=0):
+        self.refine_iter = refine_iter
         self.kernel = kernel
         self.solver = solver
         self.starts = tuple(float(v) for v in starts)
@@ -615,6 +628,10 @@ class ResidualGP:
             raise ArmcalError(f"coverage must be in (0, 1), found {self.coverage}")
         if int(self.max_exact) < 10 or int(self.max_iter) < 1:
             raise ArmcalError(f"max_exact must be >= 10 and max_iter >= 1, found {self.max_exact} and {self.max_iter}")
+        if isinstance(self.refine_iter, bool) or int(self.refine_iter) != self.refine_iter or self.refine_iter < 0:
+            raise ArmcalError(f"refine_iter must be a whole number >= 0, found {self.refine_iter!r}")
+        if self.refine_iter and self.solver != "analytic":
+            raise ArmcalError("refine_iter refines the analytic solver's hyper-parameters: use solver='analytic' or refine_iter=0")
         t0 = time.perf_counter()
         with limit_threads(self.num_threads, blas=True):
             self._fit(q, dP_mm, dpsi_rad)
@@ -661,6 +678,12 @@ class ResidualGP:
             nll = _OutputGP(Xh, Yn, *h, self.kernel).nll_ if len(self.starts) > 1 else 0.0
             if best is None or nll < best:
                 best, hyper = nll, h
+        if self.refine_iter and len(Xh) < len(X):  # from the subset's mode to its optimum on every pose
+            std = Y.std(axis=0)
+            th = fit_shared(X, (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0), kernel=self.kernel, max_iter=int(self.refine_iter),
+                            theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]])
+            F = X.shape[1]
+            hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
         return _OutputGP(X, Y, *hyper, self.kernel)
 
     def _parts(self):
@@ -739,7 +762,7 @@ class ResidualGP:
         return out[0], out[1]
 
     # --------------------------------------------------------------------------------------------
-    _SETTINGS = ("features", "kernels", "max_exact", "max_iter", "cv_folds", "coverage", "seed", "num_threads", "kernel", "solver", "starts")
+    _SETTINGS = ("features", "kernels", "max_exact", "max_iter", "cv_folds", "coverage", "seed", "num_threads", "kernel", "solver", "starts", "refine_iter")
 
     def to_dict(self) -> dict:
         """JSON-able settings and hyper-parameters; the arrays go in :meth:`to_arrays` (npz)."""
