@@ -322,23 +322,24 @@ def test_gp_baseline_fits_the_smooth_field_and_position_only(data):
     assert pred.shape == (100, 6) and pred.dtype == np.float64
     rel = np.sqrt(((pred - yt) ** 2).mean(0)) / yt.std(0)
     assert np.all(rel < 0.2)  # a noise-free smooth field: the GP explains most of it
-    assert set(m.best_params_) == {"position", "orientation", "hyper_poses"} and m.best_params_["hyper_poses"] == len(q) and m.fit_seconds_ > 0
+    assert set(m.best_params_) == {"position", "orientation", "hyper_poses", "refine_iter"} and m.best_params_["hyper_poses"] == len(q) and m.fit_seconds_ > 0
     assert GPBaseline(seed=0, max_iter=10, cv_folds=0).fit(q, y[:, :3]).predict(qt).shape == (100, 3)
     with pytest.raises(ArmcalError, match="not fitted"):
         GPBaseline().predict(qt)
 
 
-def test_gp_baseline_default_search_is_a_refined_subset_and_the_exact_one_stays(data):
-    """The gp baseline's default search (GP_METHOD) fits the hyper-parameters on a subset and
-    refines them on every pose; GP_EXACT searches on every pose. Both condition on every pose."""
+def test_gp_baseline_refined_search_fits_a_subset_and_refines_on_every_pose(data):
+    """GP_REFINED fits the hyper-parameters on a subset and refines them on every pose; the
+    default search (GP_METHOD) fits them on every pose (up to MAX_EXACT). Both condition on
+    every pose."""
     from armcal.experiments.baselines import GPBaseline
-    from armcal.learning.gp import GP_EXACT, GP_METHOD
+    from armcal.learning.gp import GP_METHOD, GP_REFINED
 
     q, y, qt, yt = data
-    assert GP_METHOD["refine_iter"] > 0 and GP_METHOD["max_exact"] < GP_EXACT["max_exact"] and GP_EXACT["refine_iter"] == 0
+    assert GP_REFINED["refine_iter"] > 0 and "refine_iter" not in GP_METHOD
     small = {"max_exact": 60, "max_iter": 20, "cv_folds": 0}
-    sub = GPBaseline(seed=0, **(GP_METHOD | small)).fit(q, y[:, :3])
-    exact = GPBaseline(seed=0, **(GP_EXACT | {"max_iter": 20, "cv_folds": 0})).fit(q, y[:, :3])
+    sub = GPBaseline(seed=0, **(GP_REFINED | small)).fit(q, y[:, :3])
+    exact = GPBaseline(seed=0, **(GP_METHOD | {"max_iter": 20, "cv_folds": 0})).fit(q, y[:, :3])
     assert sub.best_params_["hyper_poses"] == 60 and exact.best_params_["hyper_poses"] == len(q)
     assert sub.gp_.position_.X.shape[0] == exact.gp_.position_.X.shape[0] == len(q)
     e_sub = np.linalg.norm(sub.predict(qt) - yt[:, :3], axis=1).mean()

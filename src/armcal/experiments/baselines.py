@@ -857,6 +857,7 @@ class GPBaseline:
         parts = self.gp_.to_dict()["parts"]
         self.best_params_ = {name: {k: v if isinstance(v, str) else np.round(v, 4).tolist() for k, v in meta.items()} for name, meta in parts.items() if meta is not None}
         self.best_params_["hyper_poses"] = int(self.gp_.n_hyper_)  # poses the marginal likelihood was maximised on (the refinement aside)
+        self.best_params_["refine_iter"] = int(self.gp_.refine_iter)
         return self
 
     def predict(self, q) -> np.ndarray:

@@ -60,18 +60,18 @@ orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it t
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 FEW_ROWS = 16  # up to this many rows a prediction runs in NumPy: torch's per-operation cost would dominate
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
-GP_EXACT = {"solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": 1_000_000, "refine_iter": 0}
-"""The exact search of the ``gp`` method and baseline (``armcal compare --gp-exact``, or
-``Calibrator(method="gp", gp=GP_EXACT)``): the RBF kernel shared by the three outputs of each
-part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
-(:func:`shared_nll`) on every pose from three starting length scales, the best likelihood kept.
-One start at ℓ = 1 found a smooth mode on some Series C splits; the three give the baseline its
-best chance. Each step is O(n³) in the n training poses."""
-GP_METHOD = GP_EXACT | {"max_exact": 1000, "refine_iter": 15}
-"""The ``gp`` method's and the ``gp`` baseline's default search: :data:`GP_EXACT`'s three starts
-on a seeded subset of 1,000 poses, the best refined by 15 L-BFGS steps on every pose; the
-posterior on every pose. Its held-out error against the exact search's is in
-docs/performance-notes.md."""
+GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
+"""The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
+of each part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
+(:func:`shared_nll`) from three starting length scales on up to :data:`MAX_EXACT` poses, the
+best likelihood kept. One start at ℓ = 1 found a smooth mode on some Series C splits; the three
+give the baseline its best chance. Each step is O(n³) in the n poses it sees."""
+GP_REFINED = GP_METHOD | {"max_exact": 1000, "refine_iter": 30}
+"""A faster search, asked for (``armcal compare --gp-fast``, ``Calibrator(method="gp",
+gp=GP_REFINED)``): :data:`GP_METHOD`'s three starts on a seeded subset of 1,000 poses, the best
+by the likelihood on every pose refined there by up to 30 L-BFGS steps; the posterior on every
+pose. Not the default: on one of five fits it missed the exact search's mode
+(docs/performance-notes.md)."""
 BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
 
@@ -575,10 +575,11 @@ class ResidualGP:
         solver: ``"gpytorch"`` (GPyTorch's marginal likelihood, the reference) or ``"analytic"``
             (:func:`shared_nll`, the same likelihood with one factorisation per part; shared
             kernels only).
-        refine_iter: with more than ``max_exact`` poses, this many L-BFGS iterations of the
-            marginal likelihood on all poses from the subset's hyper-parameters (0: none; the
-            analytic solver only): the subset finds the mode, the refinement its optimum on
-            every pose, at a few O(n³) steps instead of a whole search.
+        refine_iter: with more than ``max_exact`` poses, the starts' subset optima are ranked by
+            their marginal likelihood on every pose and the best is refined by this many L-BFGS
+            iterations on every pose (0: none, the subset's likelihood ranks them; the analytic
+            solver only): the subset finds the modes, every pose chooses one and its optimum,
+            at a few O(n³) steps instead of a whole search.
         starts: initial length scales of the marginal-likelihood search, one run each; the run
             whose hyper-parameters give the best marginal likelihood (on the poses they were
             fitted on) is kept. The likelihood of these residuals is multi-modal:
@@ -672,16 +673,21 @@ class ResidualGP:
     def _best_part(self, X, Y, Xh, Yn) -> "_OutputGP":
         """The posterior on all poses of the start (:attr:`starts`) whose hyper-parameters give
         the best marginal likelihood on the poses they were fitted on (Xh, Yn; standardised)."""
+        refine = bool(self.refine_iter) and len(Xh) < len(X)
+        if refine:  # every pose's likelihood chooses among the subset's modes, then refines the best
+            std = Y.std(axis=0)
+            Xt, Ya = torch.as_tensor(X), torch.as_tensor((Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
         best, hyper = None, None
         for start in self.starts:
             h = self._hyperparameters(Xh, Yn, start)
-            nll = _OutputGP(Xh, Yn, *h, self.kernel).nll_ if len(self.starts) > 1 else 0.0
+            if refine:
+                nll = shared_nll(np.r_[h[0][0], h[1][0], h[2][0]], Xt, Ya, self.kernel)[0]
+            else:
+                nll = _OutputGP(Xh, Yn, *h, self.kernel).nll_ if len(self.starts) > 1 else 0.0
             if best is None or nll < best:
                 best, hyper = nll, h
-        if self.refine_iter and len(Xh) < len(X):  # from the subset's mode to its optimum on every pose
-            std = Y.std(axis=0)
-            th = fit_shared(X, (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0), kernel=self.kernel, max_iter=int(self.refine_iter),
-                            theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]])
+        if refine:
+            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]])
             F = X.shape[1]
             hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
         return _OutputGP(X, Y, *hyper, self.kernel)
