@@ -151,6 +151,11 @@ def _storage(url: str, heartbeat_s: int | None = HEARTBEAT_S):
         except (sqlalchemy.exc.OperationalError, sqlalchemy.exc.IntegrityError) as exc:
             last = exc
             time.sleep(0.2 * (attempt + 1))
+        except sqlalchemy.exc.ProgrammingError as exc:  # PostgreSQL: "relation alembic_version already exists", made by the other process
+            if "already exists" not in str(exc):
+                raise ArmcalError(f"--storage {url}: the database refused optuna's tables ({str(exc).splitlines()[0]}); use an empty database or one optuna made") from None
+            last = exc
+            time.sleep(0.2 * (attempt + 1))
         except ImportError as exc:  # optuna re-raises a missing driver as a plain ImportError
             raise ArmcalError(f"--storage {url}: no database driver for it ({exc.__cause__ or exc}); for PostgreSQL: pip install 'armcal[postgres]'") from None
         except (sqlalchemy.exc.ArgumentError, ValueError) as exc:
