@@ -566,6 +566,13 @@ def test_column_names_in_another_case_read_the_same(tmp_path):
     lower, upper = read_measurements(tmp_path / "n.csv"), read_measurements(tmp_path / "N.csv")
     for attr in ("q", "position", "rotation"):
         np.testing.assert_array_equal(getattr(upper, attr), getattr(lower, attr))
+    spaced = [c.replace("_", "  ") if c.startswith("measurement") else c for c in cols]  # a tracker's "measurement  x"
+    (tmp_path / "s.csv").write_text("\n".join([";".join(spaced)] + body) + "\n")
+    layout = tmp_path / "spaced.toml"
+    layout.write_text(resources.files("armcal.data.layouts").joinpath("ipa_series_c.toml").read_text().replace("measurement_", "measurement "))
+    s = read_measurements(tmp_path / "s.csv", layout=layout)  # the layout's one space matches the file's two
+    for attr in ("q", "position", "rotation"):
+        np.testing.assert_array_equal(getattr(s, attr), getattr(a, attr))
 
 
 def test_rows_with_lost_readings_are_an_error_or_left_out(tmp_path):

@@ -143,18 +143,24 @@ def _wanted(layout: Layout, text_cols: set[str]) -> list[str]:
     return names + sorted(text_cols - set(names))
 
 
+def _fold(name: str) -> str:
+    """A column name as the matching compares it: case folded, runs of white space as one space
+    (a tracker's ``X  [mm]`` and a layout's ``X [mm]`` are one name)."""
+    return " ".join(name.split()).casefold()
+
+
 def _match_case(names: list[str], wanted: list[str]) -> list[str]:
-    """``names`` with each name the reader looks for but the file spells in another case
-    (``Measurement_X``, ``Q1``: the same file saved by another tool) given the wanted spelling.
-    A wanted name the file has as written, or in two spellings, is left alone (the latter is
-    then reported as missing)."""
+    """``names`` with each name the reader looks for but the file spells in another case or
+    with other runs of spaces (``Measurement_X``, ``Q1``, ``X  [mm]``: the same file saved by
+    another tool) given the wanted spelling. A wanted name the file has as written, or in two
+    spellings, is left alone (the latter is then reported as missing)."""
     have = set(names)
     by_fold: dict[str, list[int]] = {}
     for i, n in enumerate(names):
-        by_fold.setdefault(n.casefold(), []).append(i)
+        by_fold.setdefault(_fold(n), []).append(i)
     out = list(names)
     for w in wanted:
-        hits = by_fold.get(w.casefold(), [])
+        hits = by_fold.get(_fold(w), [])
         if w not in have and len(hits) == 1:
             out[hits[0]] = w
     return out
