@@ -263,9 +263,11 @@ def test_write_table_formats_and_bad_extension(tmp_path):
     write_table(df, tmp_path / "t.parquet")
     pd.testing.assert_frame_equal(pd.read_csv(tmp_path / "t.csv"), df, check_dtype=False)
     pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "t.parquet"), df, check_dtype=False)
-    with pytest.raises(DataError, match=r"unsupported file type '\.xlsx'"):
+    with pytest.raises(DataError, match=r"writes tables as \.csv or \.parquet"):
         write_table(df, tmp_path / "t.xlsx")
     assert not (tmp_path / "t.xlsx").exists()
+    with pytest.raises(DataError, match=r"unsupported file type '\.xls'"):
+        write_table(df, tmp_path / "t.xls")
 
 
 # --------------------------------------------------------------------------- errors
@@ -280,7 +282,8 @@ def test_missing_file_and_directory(tmp_path):
 
 
 def test_unsupported_extension(tmp_path):
-    assert "unsupported file type '.xlsx'" in _err(tmp_path, "q1\n", name="m.xlsx")
+    assert "unsupported file type '.xls'" in _err(tmp_path, "q1\n", name="m.xls")
+    assert "not a readable spreadsheet" in _err(tmp_path, "q1\n", name="m.xlsx")
 
 
 def test_unreadable_files(tmp_path):
@@ -702,7 +705,7 @@ def test_rotation_vector_layout(tmp_path):
         ('[joints]\ncolumns = ["a","b","c","d","e","f"]\n[orientation]\nform = "quaternion"\ncolumns = ["u","v","w","k"]\norder = "wxyy"\n', "permutation of 'wxyz'"),
         ('[joints]\ncolumns = ["a","b","c","d","e","f"]\n[position]\ncolumns = ["a","y","z"]\n', "mapped to more than one quantity"),
         ("[joints\n", "not valid TOML"),
-        ('name = "x"\n', "[joints] columns is required"),
+        ('name = "x"\n[joints]\nunits = "deg"\n', "[joints] columns is required"),
     ],
 )
 def test_bad_layouts(tmp_path, text, expect):
@@ -717,7 +720,7 @@ def test_bad_layouts(tmp_path, text, expect):
 def test_unknown_layout_name(tmp_path):
     df, _, _, _ = _campaign(n=3, orientation=False)
     df.to_csv(tmp_path / "m.csv", index=False)
-    with pytest.raises(DataError, match=r"neither a built-in layout \(ipa-series-c\)"):
+    with pytest.raises(DataError, match=r"neither a built-in layout \(ipa-series-c, leica, spatial-analyzer\)"):
         read_measurements(tmp_path / "m.csv", layout="fanuc-xyz")
 
 

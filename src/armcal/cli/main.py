@@ -12,7 +12,7 @@ import sys
 import warnings
 
 from armcal._version import __version__
-from armcal.cli import calibrate, deploy, experiments, plan, robots, split, verify
+from armcal.cli import calibrate, deploy, experiments, importing, plan, robots, split, verify
 from armcal.errors import ArmcalError
 
 __all__ = ["main", "build_parser"]
@@ -27,7 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--version", action="version", version=f"armcal {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    for group in (robots, plan, calibrate, split, experiments, deploy, verify):
+    for group in (robots, plan, importing, calibrate, split, experiments, deploy, verify):
         group.register(sub)
     for p in sub.choices.values():  # errors found after the sub-command's own parse (extra arguments)
         p.set_defaults(_subparser=p)  # are reported with its usage, not the top-level one

@@ -7,7 +7,9 @@ The plumbing of :mod:`armcal.data.tables` and :mod:`armcal.data.targets`; not pu
 
 from __future__ import annotations
 
+import codecs
 import csv
+import difflib
 import math
 import re
 import warnings
@@ -31,6 +33,7 @@ accepted matrices are projected onto the nearest rotation."""
 
 _CSV_SUFFIXES = (".csv", ".txt")
 _PARQUET_SUFFIXES = (".parquet", ".pq")
+_SHEET_SUFFIXES = {".xlsx": "openpyxl", ".xlsm": "openpyxl", ".ods": "odf"}
 _LAYOUT_HINT = "pass --layout (layout=) with a built-in layout ({}) or a layout TOML, see docs/data-format.md"
 
 
@@ -43,7 +46,23 @@ def file_kind(path: Path) -> str:
         return "csv"
     if suffix in _PARQUET_SUFFIXES:
         return "parquet"
-    raise DataError(f"{path}: unsupported file type {path.suffix!r}; expected .csv or .txt (CSV), .parquet or .pq (Parquet)")
+    if suffix in _SHEET_SUFFIXES:
+        return "sheet"
+    raise DataError(f"{path}: unsupported file type {path.suffix!r}; expected .csv or .txt (CSV), .parquet or .pq (Parquet), .xlsx or .ods (a spreadsheet's first sheet)")
+
+
+def _read_sheet(path: Path, layout: Layout, text_cols: set[str]) -> pd.DataFrame:
+    """The first sheet of a spreadsheet (.xlsx, .ods), its first row the header; every cell
+    read as text (as a CSV's are), so that the number parsing and its messages are the same."""
+    try:
+        df = pd.read_excel(path, sheet_name=0, header=0, dtype=object, engine=_SHEET_SUFFIXES[path.suffix.lower()])
+    except Exception as exc:  # openpyxl and odfpy raise several types for damaged files
+        raise DataError(f"{path}: not a readable spreadsheet ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
+    names = _match_case([str(n).strip() for n in df.columns], _wanted(layout, text_cols))
+    _check_duplicates(names, path)
+    df.columns = names
+    df = df.dropna(how="all")  # rows a spreadsheet keeps formatted but empty below the table
+    return df.reset_index(drop=True)
 
 
 def _check_file(path: Path) -> None:
@@ -63,16 +82,36 @@ def _check_duplicates(names: list[str], path: Path) -> None:
         raise DataError(f"{path}: duplicate column name(s) {', '.join(map(repr, dup))} in the header; each column needs a unique name")
 
 
-def _header_line(path: Path) -> str:
+def text_encoding(path: Path, layout: Layout) -> str:
+    """The encoding to read the CSV ``path`` with: UTF-8 (a byte-order mark allowed) where the
+    file is valid UTF-8, else the ``layout``'s ``encoding`` where it declares another one (a
+    tracker's export in latin-1); a file that is neither raises, naming the fix."""
     try:
-        with open(path, encoding="utf-8-sig", newline="") as fh:
-            for line in fh:
-                if line.strip():
-                    return line.rstrip("\r\n")
-    except UnicodeDecodeError:
-        raise DataError(f"{path}: cannot read the file as UTF-8 text; expected a CSV table (or use .parquet for Parquet)") from None
+        raw = path.read_bytes()
     except OSError as exc:
         raise DataError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
+    try:
+        raw.decode("utf-8-sig")
+        return "utf-8-sig"
+    except UnicodeDecodeError as exc:
+        where = raw.count(b"\n", 0, exc.start) + 1
+        if codecs.lookup(layout.encoding).name != "utf-8":
+            try:
+                raw.decode(layout.encoding)
+                return layout.encoding
+            except UnicodeDecodeError:
+                raise DataError(f"{path}: cannot read the file as UTF-8 or as {layout.encoding} (layout {layout.name}), line {where}; "
+                                "give the layout the file's encoding (encoding = \"cp1252\", for instance)") from None
+        raise DataError(f"{path}: cannot read the file as UTF-8 text (line {where}: byte 0x{raw[exc.start]:02x}); a tracker export in latin-1 or "
+                        "Windows-1252 reads with a layout that says so (encoding = \"latin-1\", as the built-in leica layout does), "
+                        "or save the file as UTF-8") from None
+
+
+def _header_line(path: Path, encoding: str) -> str:
+    with open(path, encoding=encoding, newline="") as fh:
+        for line in fh:
+            if line.strip():
+                return line.rstrip("\r\n")
     raise DataError(f"{path}: empty file; expected a header line and at least one data row")
 
 
@@ -96,8 +135,11 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
             raise DataError(f"{path}: not a readable Parquet file ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})") from None
         df.columns = names
         decimal = "."
+    elif kind == "sheet":
+        df, decimal = _read_sheet(path, layout, text_cols), "."
     else:
-        header = _header_line(path)
+        encoding = text_encoding(path, layout)
+        header = _header_line(path, encoding)
         sep = layout.separator
         if sep is None:  # native format: ',' unless the header clearly uses ';' or a tab
             sep = ","
@@ -116,15 +158,13 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
                 header=0,
                 names=names,
                 dtype={c: str for c in names if c in text_cols},
-                encoding="utf-8-sig",
+                encoding=encoding,
                 skipinitialspace=True,
             )
         except pd.errors.EmptyDataError:
             raise DataError(f"{path}: empty file; expected a header line and at least one data row") from None
         except pd.errors.ParserError as exc:
             raise DataError(f"{path}: malformed CSV ({str(exc).strip().splitlines()[-1]}); expected {sep!r}-separated fields with the same count on every line") from None
-        except UnicodeDecodeError:
-            raise DataError(f"{path}: cannot read the file as UTF-8 text; expected a CSV table") from None
         except OSError as exc:
             raise DataError(f"{path}: cannot read the file ({exc.strerror or exc})") from None
     if len(df) == 0:
@@ -242,7 +282,22 @@ def require_columns(df: pd.DataFrame, cols, path: Path, what: str, *, layout: La
     if missing:
         hint = (_LAYOUT_HINT.format(", ".join(builtin_layouts())) if layout is None or layout.native else
                 f"the file does not follow layout {layout.name}: compare its header with the layout's columns, or write a layout TOML for it (docs/data-format.md)")
-        raise DataError(f"{path}: missing required column(s) {', '.join(missing)} ({what}); found: {_found(df)}; {hint}")
+        near = nearest_headers(missing, [str(c) for c in df.columns])
+        near = f" ({near})" if near else ""
+        raise DataError(f"{path}: missing required column(s) {', '.join(missing)} ({what}){near}; found: {_found(df)}; {hint}")
+
+
+def nearest_headers(missing, found: list[str]) -> str:
+    """``nearest in the file: 'X [mm]' → 'X[mm]', …`` for each missing name with a close one
+    among ``found`` (compared case-folded, spaces collapsed, and shown quoted, so a space
+    too many or too few is visible); empty where none is close."""
+    folded = {_fold(f): f for f in found}
+    pairs = []
+    for m in missing:
+        hit = difflib.get_close_matches(_fold(m), list(folded), n=1, cutoff=0.75)
+        if hit:
+            pairs.append(f"{m!r} → {folded[hit[0]]!r}")
+    return ("nearest in the file: " + ", ".join(pairs)) if pairs else ""
 
 
 def check_native_joints(df: pd.DataFrame, path: Path) -> None:
@@ -458,3 +513,42 @@ def extra_columns(df: pd.DataFrame, used) -> pd.DataFrame:
     keep = [c for c in df.columns if c not in set(used)]
     return df[keep].reset_index(drop=True).copy()
 
+
+
+# --------------------------------------------------------------------------- kept columns
+
+
+def _time_stamps(s: pd.Series, fmt: str | None, column: str, path: Path) -> np.ndarray:
+    """(N,) ISO 8601 text of the time stamps in ``s`` (``fmt``: a strptime format, None: ISO
+    8601); a leading ``'`` (a spreadsheet's text mark) is dropped; a cell that does not parse
+    raises, naming the row and the format."""
+    txt = pd.Series([None if v is None or (not isinstance(v, str) and pd.isna(v)) else str(v).strip().lstrip("'").strip() for v in s], dtype=object)
+    stamps = pd.to_datetime(txt, format=fmt if fmt else "ISO8601", errors="coerce")
+    bad = np.flatnonzero(stamps.isna().to_numpy() & txt.notna().to_numpy() & (txt.astype(str) != "").to_numpy())
+    if bad.size:
+        raise DataError(f"{path}: column {column!r}, row {int(s.index[bad[0]]) + 1}: time stamp {txt.iloc[bad[0]]!r} does not match the format "
+                        f"{fmt or 'ISO 8601'!r}; fix the cell or the layout's [time] format ({bad.size} row(s) affected)")
+    return np.asarray([None if pd.isna(t) else t.isoformat() for t in stamps], dtype=object)
+
+
+def kept_columns(df: pd.DataFrame, layout: Layout, path: Path, decimal: str) -> pd.DataFrame:
+    """The layout's kept columns under armcal's names (``u95_mm`` in mm, ``time`` as ISO 8601
+    text, the ``keep`` table's), index 0..N-1; a kept column the file lacks is left out, and an
+    uncertainty that is not a positive number raises."""
+    out = {}
+    for name, column in layout.kept_columns():
+        if column not in df.columns:
+            continue
+        if name == "time":
+            out[name] = _time_stamps(df[column], layout.time_format, column, path)
+        elif name == "u95_mm":
+            u = numeric_columns(df, [column], path, decimal)[:, 0]
+            if np.any(u <= 0):
+                r = int(np.flatnonzero(u <= 0)[0])
+                raise DataError(f"{path}: column {column!r}, row {file_row(df, r)}: uncertainty {u[r]:g} mm; expected a positive number (the point's 95 % uncertainty in mm)")
+            out[name] = u
+        else:
+            vals = df[column]
+            num = pd.to_numeric(vals.astype(str).str.replace(decimal, ".", regex=False) if decimal != "." and not pd.api.types.is_numeric_dtype(vals) else vals, errors="coerce")
+            out[name] = num.to_numpy() if not num.isna().any() or vals.isna().equals(num.isna()) else vals.to_numpy(dtype=object)
+    return pd.DataFrame(out, index=range(len(df)))

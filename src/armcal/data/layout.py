@@ -10,6 +10,8 @@ that names its columns, units and orientation form; the built-in ones live in
 
 from __future__ import annotations
 
+import codecs
+import re
 import tomllib
 from dataclasses import dataclass
 from importlib import resources
@@ -50,6 +52,17 @@ class Layout:
         session, target: optional column names.
         text_columns: columns kept as text in ``extra`` (never parsed as numbers).
         native: True for the armcal format (column detection by name, separator sniffing).
+        encoding: the text encoding of a CSV file (``"utf-8"``, ``"latin-1"``, ``"cp1252"``…);
+            a file that is valid UTF-8 is read as UTF-8 whatever the layout says (the same
+            export saved again by an editor).
+        uncertainty: column of each point's expanded 95 % uncertainty (mm), kept as ``u95_mm``.
+        time, time_format: column of each row's time stamp and its ``strptime`` format (None:
+            ISO 8601); kept as ``time`` (ISO 8601). A leading ``'`` (a spreadsheet's text mark)
+            is dropped.
+        keep: ``(name, column)`` pairs: other columns kept under armcal's name
+            (``temperature_c = "Temperature  [°C]"``).
+    A layout without joint columns (``joints == ()``) describes a tracker's export: its rows
+    pair with a robot's joint log through ``armcal import`` (:mod:`armcal.data.importer`).
     """
 
     name: str = "armcal"
@@ -68,31 +81,53 @@ class Layout:
     target: str | None = None
     text_columns: tuple[str, ...] = ()
     native: bool = False
+    encoding: str = "utf-8"
+    uncertainty: str | None = None
+    time: str | None = None
+    time_format: str | None = None
+    keep: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def tracker_only(self) -> bool:
+        """The layout maps a tracker's export (no joint columns)."""
+        return not self.native and not self.joints
+
+    def kept_columns(self) -> list[tuple[str, str]]:
+        """``(armcal name, file column)`` of every column kept beside the pose: the
+        uncertainty (``u95_mm``), the time stamp (``time``) and the ``keep`` table."""
+        out = [("u95_mm", self.uncertainty)] if self.uncertainty else []
+        out += [("time", self.time)] if self.time else []
+        return out + list(self.keep)
 
     def mapped_columns(self) -> list[str]:
-        """The columns mapped to a quantity: joints, position, orientation, session, target."""
+        """The columns mapped to a quantity: joints, position, orientation, session, target,
+        and the kept ones."""
         cols = list(self.joints) + list(self.position) + list(self.orientation_columns)
         cols += [c for c in (self.session, self.target) if c]
-        return cols
+        return cols + [c for _, c in self.kept_columns()]
 
     def columns_read_as_text(self) -> set[str]:
         """Columns read as text: the text columns and the session / target labels (so that a
         label like ``01`` stays ``"01"``)."""
         labels = ("session", "target") if self.native else (self.session, self.target)
-        return set(self.text_columns) | {c for c in labels if c}
+        return set(self.text_columns) | {c for c in labels if c} | ({self.time} if self.time else set())
 
 
 NATIVE_LAYOUT = Layout(native=True)
 """The armcal format: columns found by name (``q1 … q6``, ``x, y, z``, …)."""
 
-_LAYOUT_KEYS = {"name", "description", "separator", "decimal", "text_columns", "joints", "position", "orientation", "session", "target"}
+_LAYOUT_KEYS = {"name", "description", "separator", "decimal", "encoding", "text_columns", "joints", "position", "orientation", "session", "target", "uncertainty", "time", "keep"}
 _SECTION_KEYS = {
     "joints": {"columns", "units"},
     "position": {"columns", "units"},
     "orientation": {"form", "columns", "order", "sequence", "units"},
     "session": {"column"},
     "target": {"column"},
+    "uncertainty": {"column", "units"},
+    "time": {"column", "format"},
 }
+_KEEP_NAME = re.compile(r"[a-z][a-z0-9_]*")
+_RESERVED = {"session", "target", "u95_mm", "time", "source_file", "source_row", "x", "y", "z", "qw", "qx", "qy", "qz"}
 
 
 def builtin_layouts() -> list[str]:
@@ -145,7 +180,9 @@ def _csv_keys(doc: dict, src: str) -> dict:
 
 def _joint_keys(doc: dict, src: str) -> dict:
     joints = _section(doc, "joints", src)
-    if joints is None or "columns" not in joints:
+    if joints is None:
+        return {"joints": ()}  # a tracker's export: its rows pair with a joint log (armcal import)
+    if "columns" not in joints:
         raise DataError(f"{src}: [joints] columns is required (six joint column names, base to flange)")
     kw = {"joints": _names(joints["columns"], 6, f"{src}: [joints] columns")}
     if "units" in joints:
@@ -215,6 +252,45 @@ def _label_keys(doc: dict, src: str) -> dict:
     return kw
 
 
+def _encoding_key(doc: dict, src: str) -> dict:
+    if "encoding" not in doc:
+        return {}
+    enc = doc["encoding"]
+    try:
+        codecs.lookup(enc)
+    except (LookupError, TypeError):
+        raise DataError(f"{src}: encoding must be a text encoding Python knows (e.g. 'utf-8', 'latin-1', 'cp1252'), found {enc!r}") from None
+    return {"encoding": enc}
+
+
+def _kept_keys(doc: dict, src: str) -> dict:
+    """``[uncertainty]``, ``[time]`` and ``[keep]``: the columns kept beside the pose."""
+    kw: dict = {}
+    unc = _section(doc, "uncertainty", src)
+    if unc is not None:
+        if unc.get("units", "mm") != "mm":
+            raise DataError(f"{src}: [uncertainty] units must be 'mm' (the expanded 95 % uncertainty of a point), found {unc.get('units')!r}")
+        kw["uncertainty"] = _names([unc.get("column")], 1, f"{src}: [uncertainty] column")[0]
+    tim = _section(doc, "time", src)
+    if tim is not None:
+        kw["time"] = _names([tim.get("column")], 1, f"{src}: [time] column")[0]
+        fmt = tim.get("format")
+        if fmt is not None and (not isinstance(fmt, str) or "%" not in fmt):
+            raise DataError(f"{src}: [time] format must be a strptime format such as '%d.%m.%Y %H:%M:%S.%f', found {fmt!r}")
+        kw["time_format"] = fmt
+    keep = doc.get("keep")
+    if keep is not None:
+        if not isinstance(keep, dict):
+            raise DataError(f"{src}: [keep] must be a table of name = \"file column\", found {type(keep).__name__}")
+        pairs = []
+        for name, column in keep.items():
+            if not _KEEP_NAME.fullmatch(name) or name in _RESERVED:
+                raise DataError(f"{src}: [keep] name {name!r}: expected a lower-case name such as temperature_c that is not one of armcal's own columns")
+            pairs.append((name, _names([column], 1, f"{src}: [keep] {name}")[0]))
+        kw["keep"] = tuple(pairs)
+    return kw
+
+
 def parse_layout(text: str, source: str = "<layout>") -> Layout:
     """A :class:`Layout` from the text of a layout TOML; raises :class:`DataError` with the reason."""
     try:
@@ -226,7 +302,7 @@ def parse_layout(text: str, source: str = "<layout>") -> Layout:
     if unknown:
         raise DataError(f"{src}: unknown key(s) {', '.join(sorted(unknown))}; expected {', '.join(sorted(_LAYOUT_KEYS))}")
     kw: dict = {"name": str(doc.get("name", Path(source).stem))}
-    for keys in (_csv_keys, _joint_keys, _position_keys, _orientation_keys, _label_keys):
+    for keys in (_csv_keys, _encoding_key, _joint_keys, _position_keys, _orientation_keys, _label_keys, _kept_keys):
         kw.update(keys(doc, src))
     layout = Layout(**kw)
     used = layout.mapped_columns()

@@ -77,6 +77,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     """
     path = Path(path)
     lay, units, df, decimal = _open_table(path, joint_units, layout)
+    if lay.tracker_only:
+        raise DataError(f"{path}: layout {lay.name} describes a tracker's export, which has no joint columns; pair it with the robot's joint log "
+                        "through `armcal import MANIFEST` (armcal.data.importer), see docs/data-format.md")
     if lay.native:
         col.require_columns(df, JOINT_COLUMNS + POSITION_COLUMNS, path, "joints q1…q6 and position x, y, z in mm")
         form, ocols = col.native_orientation(df, path)
@@ -106,13 +109,21 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
         rotation=rotation,
         session=col.column_labels(df, session, path),
         target=col.column_labels(df, target, path),
-        extra=col.extra_columns(df, used),
+        extra=_extra(df, lay, used, path, decimal),
         source=str(path),
         meta={"layout": lay.name, "native": lay.native, "joint_units": units, "orientation": form, "quat_order": lay.quat_order, "euler_sequence": lay.euler_sequence, "euler_units": lay.euler_units, **meta},
     )
 
 
 MISSING = ("error", "skip")
+
+
+def _extra(df: pd.DataFrame, lay: Layout, used: list[str], path: Path, decimal: str) -> pd.DataFrame:
+    """The columns beside the pose: the layout's kept ones under armcal's names (``u95_mm``,
+    ``time``, …) first, then the file's others as they are."""
+    kept = col.kept_columns(df, lay, path, decimal)
+    rest = col.extra_columns(df, used + [c for _, c in lay.kept_columns()])
+    return pd.concat([kept, rest], axis=1) if len(kept.columns) else rest
 
 
 def _skip_missing(df: pd.DataFrame, cols: list[str], path: Path, missing: str) -> tuple[pd.DataFrame, np.ndarray | None]:
@@ -156,6 +167,8 @@ def write_table(df: pd.DataFrame, path: str | Path) -> None:
     (``.parquet``, ``.pq``), without the index; a failure leaves no file behind."""
     path = Path(path)
     kind = col.file_kind(path)
+    if kind == "sheet":
+        raise DataError(f"{path}: armcal reads spreadsheets but writes tables as .csv or .parquet; give the output one of those extensions")
     with atomic_path(path) as tmp:
         if kind == "csv":
             df.to_csv(tmp, index=False)
