@@ -397,3 +397,16 @@ def test_report_help_names_the_meta_keys(capsys):
     help_text = " ".join(capsys.readouterr().out.split())
     for key in META_KEYS:
         assert key in help_text
+
+
+def test_one_before_figure_per_data_set(certificate, tmp_path, capsys):
+    """A model calibrated with --test: its report on that held-out file shows one "before" row
+    (not the stored one beside the report's own), on other data the stored table too."""
+    assert main(["calibrate", str(certificate / "train.csv"), "--robot", "staubli_tx2_90l", "--method", "lm", "--test", str(certificate / "test.csv"), "--out", str(tmp_path / "m")]) == 0
+    capsys.readouterr()
+    test, train = read_measurements(certificate / "test.csv"), read_measurements(certificate / "train.csv")
+    page = build_report(tmp_path / "m", test, tmp_path / "r1", data_path=certificate / "test.csv").read_text(encoding="utf-8")
+    dom = _parse(page)
+    assert page.count("before: frames only") == 1 and "stored" not in dom.tables and "the held-out file of the calibration run" in page
+    dom = _parse(build_report(tmp_path / "m", train, tmp_path / "r2", data_path=certificate / "train.csv").read_text(encoding="utf-8"))
+    assert [r[0] for r in dom.tables["stored"][1:]] == ["before: frames only", "after: lm"]

@@ -64,7 +64,8 @@ def test_evaluate_says_in_sample_and_writes_residuals(tmp_path, capsys, campaign
     out = run(capsys, "evaluate", tmp_path / "m", tmp_path / "test.csv", "--residuals", tmp_path / "r.csv")
     assert "in-sample" not in out and "training poses" not in out
     r = pd.read_csv(tmp_path / "r.csv")
-    assert list(r.columns) == ["row", "position_mm", "orientation_deg", "outlier"] and len(r) == test.n
+    assert list(r.columns) == ["row", "session", "target", "position_mm", "orientation_deg", "outlier", "rejected_in_fit"] and len(r) == test.n
+    assert not r["rejected_in_fit"].any()  # no test pose is a training pose
     lost = pd.read_csv(tmp_path / "test.csv")
     lost.loc[[1, 4], "y"] = np.nan  # two readings the tracker lost: left out with --skip-missing, the rest keep their file rows
     lost.to_csv(tmp_path / "lost.csv", index=False)
@@ -130,6 +131,29 @@ def test_gross_outliers_are_dropped_from_the_network_stage(campaign):
     bad.position[rows] += np.array([3.0, -2.0, 1.0])
     cal = Calibrator("staubli_tx2_90l", params=FAST, identification={"joint_errors": "none"}, val_fraction=0.2).fit(bad)
     assert set(rows) <= set(cal.rejected_rows_)
+
+
+def test_calibrate_report_and_residuals_name_the_files_own_rejected_rows(tmp_path, capsys, campaign):
+    """Rows a campaign file numbers 1, 2, …: with two lost readings left out (--skip-missing)
+    the fit data's indices are not the file's rows; every output names the file's."""
+    from armcal.data.modelstore import rejected_rows_items
+
+    train, _ = campaign
+    write_measurements(train, tmp_path / "train.csv")
+    df = pd.read_csv(tmp_path / "train.csv")
+    df.loc[[0, 2], "x"] = np.nan  # file rows 1 and 3: lost readings
+    bad_rows = [8, 41, 120]  # file rows (1-based) with gross errors
+    df.loc[[r - 1 for r in bad_rows], "y"] += 4.0
+    df.to_csv(tmp_path / "train.csv", index=False)
+    out = run(capsys, "calibrate", tmp_path / "train.csv", "--robot", "staubli_tx2_90l", "--method", "lm", "--skip-missing", "--out", tmp_path / "m")
+    assert "outliers rejected: 3 poses (data file rows 8, 41, 120)" in out
+    meta = json.loads((tmp_path / "m" / "model.json").read_text())
+    assert meta["provenance"]["rejected_file_rows"] == bad_rows
+    assert rejected_rows_items(meta) == [("rejected outlier rows (data file rows)", "3: 8, 41, 120")]
+    run(capsys, "evaluate", tmp_path / "m", tmp_path / "train.csv", "--skip-missing", "--residuals", tmp_path / "r.csv")
+    r = pd.read_csv(tmp_path / "r.csv")
+    assert r.loc[r["rejected_in_fit"], "row"].tolist() == bad_rows and set(r.loc[r["outlier"], "row"]) >= set(bad_rows)
+    assert 1 not in r["row"].tolist() and 3 not in r["row"].tolist()
 
 
 def test_robust_outliers_flags_far_rows_only():

@@ -192,6 +192,7 @@ class Calibrator:
             uncertainty = fit_stack(spec, selector, model, predictor, data)
         elif spec.uncertainty and spec.method != "gp":
             uncertainty = fit_uncertainty(spec, model, predictor, data)
+        provenance["rejected_file_rows"] = sorted(data.file_row(int(i)) for i in model.rejected_rows)  # the data file's own rows (from 1)
         state = FittedState.assemble(robot=spec.robot, orientation=spec.orientation, model=model, uncertainty=uncertainty, train_config_=spec.train_config, provenance_=provenance, fit_seconds_=time.perf_counter() - t0)
         state.apply(self)
         return self
@@ -366,6 +367,16 @@ class Calibrator:
         if not seen:
             return None
         return sum(h in seen for h in pose_fingerprints(data.q))
+
+    def rejected_in_fit(self, data: Measurements) -> np.ndarray | None:
+        """(N,) bool: the rows of ``data`` whose pose (joints to 1e-6 rad) is one the calibration
+        rejected as an outlier, or None for a model saved without the training fingerprints."""
+        prov = getattr(self, "provenance_", None) or {}
+        seen = prov.get("training_poses")
+        if not seen:
+            return None
+        bad = {seen[int(i)] for i in self.rejected_rows_ or [] if int(i) < len(seen)}
+        return np.asarray([h in bad for h in pose_fingerprints(data.q)], dtype=bool)
 
     def refit_base(self, data: Measurements) -> "Calibrator":
         """A copy whose base frames are registered on ``data`` (a new tracker placement)."""

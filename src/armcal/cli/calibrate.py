@@ -109,8 +109,13 @@ def _kept_text(cal, branch: str) -> str:
 def _identification_text(cal) -> str:
     """The identification headline, the identified parameters with their standard deviations,
     the held-fixed parameters (joint-error terms grouped into one line) and the joint-error model."""
+    from armcal.data.modelstore import rows_text
+
     res = cal.identification_
-    lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith(("outliers", "kinematics held"))]
+    lines = res.summary().splitlines()[:1] + [ln for ln in res.summary().splitlines()[1:] if ln.startswith("kinematics held")]
+    rows = (cal.provenance_ or {}).get("rejected_file_rows") or []
+    if rows:  # the model's rejected rows, as the data file numbers them (the identification's own count its training split)
+        lines.insert(1, f"outliers rejected: {len(rows)} poses (data file rows {rows_text(rows)})")
     choice = cal.joint_error_choice_
     if choice:
         how = f"{choice['folds']}-fold cross-validation on every pose" if "folds" in choice else choice.get("reason") or "on the validation split"
@@ -137,7 +142,9 @@ def _heldout(cal, robot, meas, test, args) -> dict:
     from armcal.calibrator import Calibrator
 
     before = Calibrator(robot, method="frames", seed=args.seed).fit(meas) if args.method != "frames" else cal
-    return {"data": str(args.test), "before_method": "frames", "before": before.score(test), "after": cal.score(test)}
+    from armcal.data.modelstore import file_sha256
+
+    return {"data": str(args.test), "data_sha256": file_sha256(args.test), "before_method": "frames", "before": before.score(test), "after": cal.score(test)}
 
 
 def _calibrate_summary(cal, meas, heldout=None) -> dict:
@@ -154,7 +161,7 @@ def _calibrate_summary(cal, meas, heldout=None) -> dict:
         ],
         "held_fixed_joint_terms": None if cal.identification_ is None else sum(p.status == "fixed" and p.group == "joint" and not p.reason.startswith("not fitted") for p in cal.identification_.parameters),
         "joint_error_model": (cal.joint_error_choice_ or {}).get("chosen"),
-        "rejected_rows": cal.rejected_rows_,
+        "rejected_rows": (cal.provenance_ or {}).get("rejected_file_rows"),  # the data file's rows (from 1)
         "uncertainty": cal.uncertainty_info_,
     }
 
@@ -207,10 +214,17 @@ def _write_residuals(cal, meas, args) -> None:
     from armcal.data.tables import write_table
 
     e = cal.pose_errors(meas)
-    cols = {"row": [meas.file_row(i) for i in range(meas.n)], "position_mm": e["position_mm"]}  # the file's rows (--skip-missing leaves some out)
+    cols = {"row": [meas.file_row(i) for i in range(meas.n)], "session": meas.session, "target": meas.target}  # the file's rows (--skip-missing leaves some out)
+    for key in ("source_file", "source_row"):  # an imported campaign's tracker line
+        if meas.extra is not None and key in meas.extra.columns:
+            cols[key] = meas.extra[key].to_numpy()
+    cols["position_mm"] = e["position_mm"]
     if e["orientation_deg"] is not None:
         cols["orientation_deg"] = e["orientation_deg"]
     cols["outlier"] = e["outlier"]
+    rejected = cal.rejected_in_fit(meas)
+    if rejected is not None:  # the poses the calibration left out (calibrate and report name the same rows)
+        cols["rejected_in_fit"] = rejected
     write_table(pd.DataFrame(cols), args.residuals)
 
 

@@ -34,7 +34,7 @@ from armcal._io import atomic_dir
 from armcal.errors import ModelFileError, RobotFileError
 from armcal.model.robot import parse_robot, robot_to_toml
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "UNCERTAINTY_FILE", "write_model_dir", "read_model_dir", "read_uncertainty_arrays", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note", "rejected_rows_items"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "UNCERTAINTY_FILE", "write_model_dir", "read_model_dir", "read_uncertainty_arrays", "read_nominal_robot", "file_sha256", "robot_sha256", "data_overlap_note", "rejected_rows_items", "rejected_file_rows", "rows_text"]
 
 FORMAT = "armcal-model"
 FORMAT_VERSION = 1
@@ -84,14 +84,30 @@ def data_overlap_note(provenance: dict | None, data_sha256: str | None, n_scored
     return None
 
 
-def rejected_rows_items(meta: dict) -> list[tuple[str, str]]:
-    """(label, value) rows for a report: the calibration-data rows (1-based) rejected as outliers
-    (by the LM, or beyond 8 robust sigmas of the skeleton residual in the network stage); none
-    for a model written before armcal recorded them."""
+def rejected_file_rows(meta: dict) -> list[int] | None:
+    """The calibration data file's own rows (1-based data rows, sorted) rejected as outliers (by
+    the LM, or beyond 8 robust sigmas of the skeleton residual in the network stage), or None for
+    a model written before armcal recorded them. A model written before the file rows were
+    recorded gives its fit-data rows + 1 (the file's rows unless ``--skip-missing`` left some out)."""
+    rows = (meta.get("provenance") or {}).get("rejected_file_rows")
+    if rows is not None:
+        return [int(r) for r in rows]
     rows = meta.get("rejected_rows")
+    return None if rows is None else sorted(int(i) + 1 for i in rows)
+
+
+def rows_text(rows, limit: int = 20) -> str:
+    """``2, 3, 4, 15 …`` : the first ``limit`` rows of ``rows``."""
+    return ", ".join(str(int(r)) for r in rows[:limit]) + (" …" if len(rows) > limit else "")
+
+
+def rejected_rows_items(meta: dict) -> list[tuple[str, str]]:
+    """(label, value) rows for a report: the calibration data file's rows rejected as outliers
+    (:func:`rejected_file_rows`); none for a model written before armcal recorded them."""
+    rows = rejected_file_rows(meta)
     if rows is None:
         return []
-    return [("rejected outlier rows", f"{len(rows)}" + (f": {' '.join(str(int(i) + 1) for i in rows[:50])}{' …' if len(rows) > 50 else ''}" if rows else ""))]
+    return [("rejected outlier rows (data file rows)", f"{len(rows)}" + (f": {rows_text(rows, 50)}" if rows else ""))]
 
 
 def _major_minor(v: str) -> tuple:

@@ -443,6 +443,18 @@ def _error_rows(cal, data: Measurements, robot, ident: dict | None, tag: str) ->
     return rows, where, {"ep_b": ep_b, "ep_a": ep_a, "er_b": er_b, "er_a": er_a, "tag": tag}
 
 
+def _same_data(stored: dict, data: Measurements, data_path) -> bool:
+    """The calibration run's held-out file (``model.json`` ``heldout``) is the evaluation data:
+    the same SHA-256 where both are known, else the same file name and pose count."""
+    from armcal.experiments.certificate import data_sha256
+
+    sha = stored.get("data_sha256")
+    if sha and data_path is not None and data_sha256(data_path):
+        return sha == data_sha256(data_path)
+    n = (stored.get("after") or {}).get("n")
+    return data_path is not None and Path(str(stored.get("data", ""))).name == Path(str(data_path)).name and n == data.n
+
+
 def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: bool = False, title: str | None = None,
                  meta=None, iso9283: dict | None = None, iso9283_source: str = "", tolerance_mm: float | None = None, data_path=None, train: Measurements | None = None,
                  pdf: bool = False) -> Path:
@@ -492,6 +504,7 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
     model_robot = cal.geometric_.robot
     rows, where, errs = _error_rows(cal, data, robot, ident, tag)
     stored = mj.get("heldout") if isinstance(mj.get("heldout"), dict) else None
+    stored_table = None if stored is None or _same_data(stored, data, data_path) else stored  # one "before" figure per data set
     iso_doc = _iso(iso9283, iso9283_source, tolerance_mm)
 
     out = Path(out_dir)
@@ -511,11 +524,11 @@ def build_report(model, data: Measurements, out_dir, *, robot=None, refit_base: 
         "data_sha256": None if data_path is None else data_sha256(data_path),
         "identification": ident,
         "errors": rows,
-        "stored_heldout": None if stored is None else [dict(stored["before"], label="before: frames only"), dict(stored["after"], label=f"after: {cal.method}")],
-        "stored_heldout_data": None if stored is None else Path(str(stored.get("data", "?"))).name,
+        "stored_heldout": None if stored_table is None else [dict(stored["before"], label="before: frames only"), dict(stored["after"], label=f"after: {cal.method}")],
+        "stored_heldout_data": None if stored_table is None else Path(str(stored.get("data", "?"))).name,
         "iso9283": iso_doc,
         "verdicts": None if tolerance_mm is None else _verdicts(float(tolerance_mm), ind, rows[-1], stored, iso9283),
-        "before_note": f"Evaluation data ({ind['status']}). Before: {where} with only the base and tool frames registered on these data (a frames fit). After: the model. Position mm, orientation deg.",
+        "before_note": f"Evaluation data ({ind['status']}{'; the held-out file of the calibration run' if stored is not None and stored_table is None else ''}). Before: {where} with only the base and tool frames registered on these data (a frames fit). After: the model. Position mm, orientation deg.",
         "worst": worst_poses(data, errs["ep_a"], errs["er_a"]),
         "armcal_version": __version__,
     }
