@@ -50,7 +50,7 @@ import torch
 from armcal._threads import limit_threads
 from armcal.data.measurements import Measurements
 from armcal.data.modelstore import robot_sha256
-from armcal.errors import ArmcalError, DataError
+from armcal.errors import ArmcalError, DataError, PooledGroupsError, PoorFitError
 from armcal.fitting import (
     FitSpec,
     FittedState,
@@ -72,7 +72,7 @@ from armcal.fitting import (
     write_state,
 )
 from armcal.fitting.joint_errors import AUTO_MAX_CONDITION, AUTO_MIN_GAIN, KFOLD_FOLDS  # noqa: F401  (read here by users of these thresholds)
-from armcal.fitting.rules import KEEP_P_VALUE, MIN_VALIDATION_POSES, NETWORK_OUTLIER_SIGMA, robust_outliers  # noqa: F401
+from armcal.fitting.rules import KEEP_P_VALUE, MIN_VALIDATION_POSES, NETWORK_OUTLIER_SIGMA, pooled_groups_message, refuse_many_outliers, robust_outliers  # noqa: F401
 from armcal.fitting.spec import SETTINGS
 from armcal.fitting.stack import STACK_MIN_DOF_RATIO  # noqa: F401
 from armcal.fitting.state import ModelFit
@@ -178,15 +178,16 @@ class Calibrator:
         check_poses(spec, data)
         selector = JointErrorSelector(spec)
         uncertainty = UncertaintyFit(None, None)
+        try:
+            model = self._fit_model(spec, selector, data)
+        except (PoorFitError, PooledGroupsError) as exc:  # name the stations or mounts pooled under one label, where that is why
+            found = None if spec.options.get("accept_poor_fit") else pooled_groups_message(data, spec.robot)
+            if found is None:
+                raise
+            raise PoorFitError(found) from exc
         if spec.method == "gp":
-            model, uncertainty = fit_gp_method(spec, selector, data)
-        elif spec.method in ("hybrid", "coupled") and spec.prior == "lm" and spec.keep_better and spec.n_val < MIN_VALIDATION_POSES:
-            model = fit_without_networks(spec, selector, data)
-        elif spec.method in GEOMETRIC_METHODS:
-            skeleton = fit_skeleton(spec, selector, data)
-            model = ModelFit(skeleton, list(skeleton.identification.outliers) if skeleton.identification is not None else [])
-        else:
-            model = fit_networks(spec, selector, data)
+            model, uncertainty = model
+        refuse_many_outliers(data, spec.robot, model.rejected_rows, bool(spec.options.get("accept_poor_fit")) or spec.keeps_every_row)
         predictor = Predictor.of(spec.method, model.skeleton.geometric, num_threads=spec.num_threads, **model.parts())
         if spec.wants_stack:
             uncertainty = fit_stack(spec, selector, model, predictor, data)
@@ -196,6 +197,19 @@ class Calibrator:
         state = FittedState.assemble(robot=spec.robot, orientation=spec.orientation, model=model, uncertainty=uncertainty, train_config_=spec.train_config, provenance_=provenance, fit_seconds_=time.perf_counter() - t0)
         state.apply(self)
         return self
+
+    @staticmethod
+    def _fit_model(spec, selector, data):
+        """The model stage of :meth:`fit` for ``spec.method`` (for ``gp``: the model and its
+        uncertainty)."""
+        if spec.method == "gp":
+            return fit_gp_method(spec, selector, data)
+        if spec.method in ("hybrid", "coupled") and spec.prior == "lm" and spec.keep_better and spec.n_val < MIN_VALIDATION_POSES:
+            return fit_without_networks(spec, selector, data)
+        if spec.method in GEOMETRIC_METHODS:
+            skeleton = fit_skeleton(spec, selector, data)
+            return ModelFit(skeleton, list(skeleton.identification.outliers) if skeleton.identification is not None else [])
+        return fit_networks(spec, selector, data)
 
     # ------------------------------------------------------------------------------------------
     def _fitted(self):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["ArmcalError", "DataError", "PoorFitError", "RobotFileError", "ModelFileError"]
+__all__ = ["ArmcalError", "DataError", "PoorFitError", "PooledGroupsError", "RobotFileError", "ModelFileError"]
 
 
 class ArmcalError(ValueError):
@@ -15,6 +15,11 @@ class DataError(ArmcalError):
 
 class PoorFitError(DataError):
     """A fit that did not converge, or left residuals no robot and tracker produce: nothing is written."""
+
+
+class PooledGroupsError(DataError):
+    """Rows under one session and target label that fit the robot in stretches but not together:
+    tracker stations or probe mounts pooled without labels."""
 
 
 class RobotFileError(ArmcalError):

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MIN_VALIDATION_POSES", "KEEP_P_VALUE", "NETWORK_OUTLIER_SIGMA", "robust_outliers", "significant", "wilcoxon_greater"]
+__all__ = ["MIN_VALIDATION_POSES", "KEEP_P_VALUE", "NETWORK_OUTLIER_SIGMA", "MAX_REJECTED_SHARE", "robust_outliers", "significant", "wilcoxon_greater",
+           "pooled_groups_message", "refuse_many_outliers"]
 
 MIN_VALIDATION_POSES = 20
 """A network branch is kept on at least this many validation poses. Below ~20 pairs the
@@ -44,3 +45,56 @@ def robust_outliers(e: np.ndarray, sigma: float = NETWORK_OUTLIER_SIGMA) -> np.n
     med = np.median(e)
     mad = 1.4826 * np.median(np.abs(e - med))
     return (e - med) > sigma * mad if mad > 0 else np.zeros(len(e), dtype=bool)
+
+
+MAX_REJECTED_SHARE = 0.05
+"""A fit that rejects more than this share of its rows as outliers is refused (unless the user
+accepts a poor fit): a tracker loses a reading now and then, not one in twenty; that many bad
+rows are a station or a mount pooled under one label, or data of another arm."""
+
+
+def _runs(rows: list[int]) -> str:
+    """``8, 41–60, 120``: sorted rows as runs of consecutive rows."""
+    out, start, prev = [], None, None
+    for r in sorted(rows):
+        if start is None:
+            start = prev = r
+        elif r == prev + 1:
+            prev = r
+        else:
+            out.append(f"{start}–{prev}" if prev > start else f"{start}")
+            start = prev = r
+    if start is not None:
+        out.append(f"{start}–{prev}" if prev > start else f"{start}")
+    return ", ".join(out[:12]) + (" …" if len(out) > 12 else "")
+
+
+def pooled_groups_message(data, robot) -> str | None:
+    """The stations or mounts pooled under one label in ``data`` and the fix, or None where
+    none is found (:func:`armcal.identification.groups.find_groups`)."""
+    from armcal.identification.groups import describe_findings, find_groups
+
+    found = find_groups(data, robot)
+    if not found:
+        return None
+    kinds = {f.kind for f in found}
+    fix = " and ".join(f"{'a session column' if k == 'station' else 'a target column'} (or import with --detect-{'sessions' if k == 'station' else 'targets'})" for k in sorted(kinds, reverse=True))
+    return f"{data.source}: {describe_findings(found)}: label them with {fix}; no model kept (--accept-poor-fit keeps a model fitted as labelled)"
+
+
+def refuse_many_outliers(data, robot, rejected: list, accept_poor_fit: bool) -> None:
+    """Raise :class:`~armcal.errors.PoorFitError` where the fit rejected more than
+    :data:`MAX_REJECTED_SHARE` of ``data``'s rows, naming the stations or mounts found, else the
+    rejected rows as runs (the data file's rows); nothing where the user accepts a poor fit."""
+    from armcal.errors import PoorFitError
+
+    if accept_poor_fit or len(rejected) <= MAX_REJECTED_SHARE * data.n:
+        return
+    found = pooled_groups_message(data, robot)
+    if found is not None:
+        raise PoorFitError(found)
+    rows = [data.file_row(int(i)) for i in rejected]
+    raise PoorFitError(f"{data.source}: the fit rejects {len(rejected)} of {data.n} rows ({100 * len(rejected) / data.n:.1f} %, more than "
+                       f"{100 * MAX_REJECTED_SHARE:g} %) as outliers: rows {_runs(rows)}; a run of rows is a stretch measured apart (another "
+                       "tracker station or probe mount: label it), scattered rows bad readings or another arm's data; no model kept "
+                       "(--accept-poor-fit keeps it)")

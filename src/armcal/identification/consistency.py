@@ -39,7 +39,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from armcal.data.measurements import Measurements
-from armcal.errors import DataError
+from armcal.errors import DataError, PooledGroupsError
 from armcal.geometry.kinematics import forward_kinematics
 from armcal.geometry.rotations import so3_log
 from armcal.model.robot import Robot
@@ -385,4 +385,34 @@ def check_consistency(meas: Measurements, robot: Robot, *, n_pairs: int = N_PAIR
     verdict = _judge(meas, robot, pairs)
     if verdict.reading == (None, None, None) and verdict.as_read.ok:
         return verdict.as_read
+    blocked = _blocked(meas, robot, n_pairs, seed)
+    if blocked is not None:  # every stretch of rows fits; together they do not: labels, not a convention
+        raise PooledGroupsError(
+            f"{meas.source}: the rows do not fit robot {robot.name!r} together ({verdict.as_read.describe()}, median) but every stretch of "
+            f"{blocked[1]} consecutive rows does ({blocked[0].describe()}): they look like tracker stations or probe mounts pooled under one "
+            "session and target label, not a unit or convention mix-up; label them (session and target columns), or import with "
+            "--detect-sessions / --detect-targets")
     raise DataError(_refusal(meas, robot, verdict))
+
+
+_BLOCKS = 8  # stretches a group is cut into for the per-stretch check
+
+
+def _blocked(meas: Measurements, robot: Robot, n_pairs: int, seed: int) -> tuple[Consistency, int] | None:
+    """The figures with pairs drawn within stretches of consecutive rows of each (session,
+    target) group (and the stretch length) where those are consistent as read, else None."""
+    keys = np.array([f"{s}\x00{t}" for s, t in zip(meas.session, meas.target)], dtype=object)
+    block = np.zeros(meas.n, dtype=int)
+    length = meas.n
+    for key in dict.fromkeys(keys.tolist()):
+        rows = np.flatnonzero(keys == key)
+        size = max(2 * MIN_GROUP_POSES, math.ceil(len(rows) / _BLOCKS))
+        block[rows] = np.arange(len(rows)) // size
+        length = min(length, size)
+    stretched = Measurements(q=meas.q, position=meas.position, rotation=meas.rotation, session=[f"{k}\x00{b}" for k, b in zip(keys, block)],
+                             target=np.full(meas.n, "t", dtype=object), source=meas.source, meta=meas.meta)
+    pairs = _pairs(stretched, n_pairs, seed)
+    if not len(pairs):
+        return None
+    v = _judge(stretched, robot, pairs)
+    return (v.as_read, length) if v.reading == (None, None, None) and v.as_read.ok else None
