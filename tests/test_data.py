@@ -322,11 +322,49 @@ def test_missing_columns_named_with_layout_hint(tmp_path):
     assert "q1, q2, q3, q4, q5, q6, x, y, z" in msg and "joint_a" in msg
 
 
-@pytest.mark.parametrize("ncols", [5, 7])
-def test_wrong_joint_column_count(tmp_path, ncols):
-    cols = [f"q{i}" for i in range(1, ncols + 1)] + ["x", "y", "z"]
+@pytest.mark.parametrize("qcols", [["q1", "q2", "q4"], ["q1"], [f"q{i}" for i in range(1, 14)]])
+def test_joint_columns_with_a_gap_or_out_of_range_are_refused(tmp_path, qcols):
+    cols = qcols + ["x", "y", "z"]
     msg = _err(tmp_path, ",".join(cols) + "\n" + ",".join(["1"] * len(cols)) + "\n")
-    assert f"expected exactly six joint columns q1…q6" in msg and f"found {ncols}" in msg
+    assert "expected joint columns q1…qN (one per joint, N from 2 to 12, none left out)" in msg and f"found {len(qcols)}" in msg
+
+
+@pytest.mark.parametrize("n", [4, 5, 7])
+def test_n_joint_columns_read_and_write_back(tmp_path, n):
+    from armcal.data.tables import write_measurements
+
+    rng = np.random.default_rng(n)
+    df = pd.DataFrame(rng.uniform(-90, 90, (12, n)).round(3), columns=[f"q{i}" for i in range(1, n + 1)])
+    df[["x", "y", "z"]] = rng.uniform(-900, 900, (12, 3))
+    df.to_csv(tmp_path / "m.csv", index=False)
+    meas = read_measurements(tmp_path / "m.csv")
+    assert meas.q.shape == (12, n)
+    np.testing.assert_array_equal(meas.q, np.radians(df[[f"q{i}" for i in range(1, n + 1)]].to_numpy()))
+    write_measurements(meas, tmp_path / "back.csv")
+    np.testing.assert_array_equal(read_measurements(tmp_path / "back.csv").q, meas.q)
+
+
+def test_a_robot_with_other_joints_than_the_file_is_one_line(tmp_path):
+    from armcal.model.robot import load_robot
+
+    cols = [f"q{i}" for i in range(1, 7)] + ["x", "y", "z"]
+    (tmp_path / "m.csv").write_text(",".join(cols) + "\n" + ",".join(["1"] * 9) + "\n")
+    with pytest.raises(DataError, match=r"the file has 6 joint columns \(q1, q2, q3, q4, q5, q6\) but the robot has 7 joints"):
+        read_measurements(tmp_path / "m.csv", robot=load_robot("kuka_iiwa14_r820"))
+
+
+def test_prismatic_joint_columns_are_millimetres(tmp_path):
+    from armcal.data.tables import write_measurements
+    from armcal.model.robot import load_robot
+
+    robot = load_robot("staubli_tx2_90l_track")
+    cols = [f"q{i}" for i in range(1, 8)] + ["x", "y", "z"]
+    (tmp_path / "m.csv").write_text(",".join(cols) + "\n" + "1500.5,10,20,30,40,50,60,1,2,3\n")
+    meas = read_measurements(tmp_path / "m.csv", robot=robot)
+    assert meas.q[0, 0] == 1500.5  # mm, as written
+    np.testing.assert_array_equal(meas.q[0, 1:], np.radians([10.0, 20, 30, 40, 50, 60]))
+    write_measurements(meas, tmp_path / "back.csv", prismatic=robot.prismatic)
+    assert pd.read_csv(tmp_path / "back.csv")["q1"][0] == 1500.5 and pd.read_csv(tmp_path / "back.csv")["q2"][0] == 10.0
 
 
 @pytest.mark.parametrize(
@@ -444,7 +482,7 @@ def test_read_joint_file(tmp_path):
     np.testing.assert_allclose(q, np.radians(q_deg), atol=1e-12)
     assert list(other.columns) == ["step"]
     pd.DataFrame({"q1": [1.0]}).to_csv(tmp_path / "bad.csv", index=False)
-    with pytest.raises(DataError, match="expected exactly six joint columns q1…q6.*found 1: q1"):
+    with pytest.raises(DataError, match="expected joint columns q1…qN.*found 1: q1"):
         read_joint_file(tmp_path / "bad.csv")
     pd.DataFrame({"a1": [1.0]}).to_csv(tmp_path / "bad.csv", index=False)
     with pytest.raises(DataError, match=r"missing required column\(s\) q1, q2, q3, q4, q5, q6"):
@@ -695,7 +733,7 @@ def test_rotation_vector_layout(tmp_path):
 @pytest.mark.parametrize(
     "text, expect",
     [
-        ('[joints]\ncolumns = ["a"]\n', "expected 6 column names"),
+        ('[joints]\ncolumns = ["a"]\n', "expected 2 to 12 joint column names"),
         ('colour = "red"\n[joints]\ncolumns = ["a","b","c","d","e","f"]\n', "unknown key(s) colour"),
         ('[joints]\ncolumns = ["a","b","c","d","e","f"]\nunits = "grad"\n', "[joints] units: expected one of 'deg', 'rad'"),
         ('[joints]\ncolumns = ["a","b","c","d","e","f"]\n[orientation]\nform = "euler"\ncolumns = ["u","v","w"]\nsequence = "XYQ"\n', "scipy Euler sequence"),

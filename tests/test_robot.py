@@ -64,19 +64,21 @@ def _custom_robot() -> Robot:
 # ----------------------------------------------------------------- built-ins
 
 
-def test_every_builtin_loads_and_is_a_six_axis_arm():
+def test_every_builtin_loads_and_is_a_six_or_seven_axis_arm():
     names = builtin_robots()
-    assert {"staubli_tx2_90l", "ur5e", "ur10"} <= set(names)
+    assert {"staubli_tx2_90l", "ur5e", "ur10", "franka_panda", "kuka_iiwa14_r820", "barrett_wam", "staubli_tx2_90l_track"} <= set(names)
     for name in names:
         robot = load_robot(name)
+        n = robot.n_joints
         assert robot.name == name
-        assert robot.n_joints == 6
+        assert n in (6, 7)
         assert robot.convention in ("standard", "modified")
         dh = robot.dh_table()
-        assert dh.shape == (6, 5) and dh.dtype == torch.float64 and torch.isfinite(dh).all()
+        assert dh.shape == (n, 5) and dh.dtype == torch.float64 and torch.isfinite(dh).all()
         lim = robot.limits()
-        assert lim.shape == (6, 2) and (lim[:, 0] < lim[:, 1]).all()
-        assert torch.isfinite(robot.fk(np.zeros(6))).all()
+        assert lim.shape == (n, 2) and (lim[:, 0] < lim[:, 1]).all()
+        assert torch.isfinite(robot.fk(np.zeros(n))).all()
+        assert parse_robot(robot_to_toml(robot), name) == robot
 
 
 def test_staubli_tx2_90l_equals_table_1_exactly():
@@ -238,7 +240,11 @@ def _replace_first(text: str, old: str, new: str) -> str:
 
 BAD_FILES = {
     "invalid-toml": (lambda t: t + "\n[[joint]\n", "not valid TOML"),
-    "five-joints": (lambda t: t[: t.rindex("[[joint]]")], "expected six [[joint]] tables"),
+    "one-joint": (lambda t: t[: t.index("[[joint]]", t.index("[[joint]]") + 1)], "expected 2 to 12 [[joint]] tables (one per joint, base to flange), found 1"),
+    "thirteen-joints": (lambda t: t + 7 * t[t.index("[[joint]]"):], "expected 2 to 12 [[joint]] tables (one per joint, base to flange), found 48"),
+    "bad-type": (lambda t: _replace_first(t, "a = 0.0\n", 'a = 0.0\ntype = "linear"\n'), 'joint 1: type must be "revolute" or "prismatic", found \'linear\''),
+    "prismatic-no-stroke": (lambda t: _replace_first(t.replace("min = -170.0\n", "", 1), "a = 0.0\n", 'a = 0.0\ntype = "prismatic"\n'), "joint 1: a prismatic joint needs its stroke: min and max in mm"),
+    "home-count": (lambda t: t.replace('name = "test_arm"', 'name = "test_arm"\nhome = [0, 0, 0, 0, 0, 0, 0]'), "home must be a list of 6 joint values"),
     "missing-a": (lambda t: _replace_first(t, "a = 0.0\n", ""), "joint 1: missing 'a'"),
     "non-numeric": (lambda t: _replace_first(t, "d = 5.0", 'd = "five"'), "joint 2: 'd' must be a finite number"),
     "nan": (lambda t: _replace_first(t, "alpha = 90.0", "alpha = nan"), "'alpha' must be a finite number"),

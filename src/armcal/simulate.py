@@ -136,6 +136,7 @@ LINK_DENSITY_KG_PER_M = 30.0
 PAYLOAD_KG = 2.0
 GRAVITY_M_S2 = 9.81
 COMPLIANCE_TIP_RMS_MM = (0.0, 0.10, 0.06, 0.01, 0.01, 0.0)
+"""Tip deflection (mm RMS) of each joint's compliance on a six-axis arm; :func:`compliance_profile` for others."""
 COMPLIANCE_SCALE = (0.75, 1.25)
 COMPLIANCE_REFERENCE_N = 512
 GEAR_AMPLITUDE_DEG = (0.003, 0.01)
@@ -143,6 +144,23 @@ GEAR_HARMONICS = 2
 
 # independent random streams of one seed
 _S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE = range(1, 7)
+
+
+def compliance_profile(n: int) -> tuple[float, ...]:
+    """Tip deflection (mm RMS) of each of n joints' compliance: :data:`COMPLIANCE_TIP_RMS_MM` for
+    six joints; for another count the same shape — the first joint (about the vertical, no
+    gravity torque) and the last stiff, the next two (shoulder, elbow) 0.10 and 0.06 mm, every
+    joint between them 0.01 mm (a seven-axis arm: 0, 0.10, 0.06, 0.01, 0.01, 0.01, 0)."""
+    if n == 6:
+        return COMPLIANCE_TIP_RMS_MM
+    inner = [0.10, 0.06] + [0.01] * max(n - 4, 0)
+    return tuple([0.0] + inner[: max(n - 2, 0)] + [0.0])[:n]
+
+
+def _check_revolute(robot: Robot) -> None:
+    if robot.prismatic is not None:
+        raise ArmcalError(f"robot {robot.name}: the virtual robot does not simulate prismatic joints yet (their kinematics, robot files and data "
+                          "columns work; the simulated joint errors of a linear axis do not); simulate an arm of revolute joints")
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -185,11 +203,11 @@ class Truth:
             convention; its ``tool`` / ``base`` fields are the nominal's and are not used).
         bases: ``T_meas_base`` (4, 4) mm per session label.
         tools: ``T_flange_target`` (4, 4) mm per target label.
-        compliance: (6,) joint compliance ``c_j`` in rad / (N·mm).
-        link_masses: (7,) kg: links 1–6 (at their segment middles) and the payload at the flange.
+        compliance: (n,) joint compliance ``c_j`` in rad / (N·mm), n the robot's joints.
+        link_masses: (n + 1,) kg: links 1–n (at their segment middles) and the payload at the flange.
         gravity: (3,) gravity vector in the robot base frame, m/s².
-        gear_amplitude: (6, 2) ``A_jk`` of the gear-error harmonics k = 1, 2 (rad).
-        gear_phase: (6, 2) ``φ_jk`` (rad).
+        gear_amplitude: (n, 2) ``A_jk`` of the gear-error harmonics k = 1, 2 (rad).
+        gear_phase: (n, 2) ``φ_jk`` (rad).
         noise: the tracker noise model.
         orientation: whether the campaign measures orientation.
         nominal_robot: the nominal :class:`Robot` itself (its robot-file text in the truth file,
@@ -269,6 +287,7 @@ class Truth:
                 nominal_robot = parse_robot(d["nominal_toml"], f"{source}: nominal_toml")
             except (RobotFileError, AttributeError, TypeError) as exc:
                 raise ArmcalError(f"{source}: the nominal robot cannot be read ({exc})") from None
+        n = robot.n_joints
         noise = d["noise"]
         if not isinstance(noise, dict) or set(noise) != {"position_mm", "position_mm_per_m", "orientation_rad"}:
             raise ArmcalError(f"{source}: 'noise' must hold position_mm, position_mm_per_m and orientation_rad, found {noise!r}")
@@ -279,11 +298,11 @@ class Truth:
             robot=robot,
             bases=_frames(d["bases_mm"], "bases_mm", source),
             tools=_frames(d["tools_mm"], "tools_mm", source),
-            compliance=_array(d["compliance_rad_per_Nmm"], (6,), "compliance_rad_per_Nmm", source),
-            link_masses=_array(d["link_masses_kg"], (7,), "link_masses_kg", source),
+            compliance=_array(d["compliance_rad_per_Nmm"], (n,), "compliance_rad_per_Nmm", source),
+            link_masses=_array(d["link_masses_kg"], (n + 1,), "link_masses_kg", source),
             gravity=_array(d["gravity_m_s2"], (3,), "gravity_m_s2", source),
-            gear_amplitude=_array(d["gear_amplitude_rad"], (6, GEAR_HARMONICS), "gear_amplitude_rad", source),
-            gear_phase=_array(d["gear_phase_rad"], (6, GEAR_HARMONICS), "gear_phase_rad", source),
+            gear_amplitude=_array(d["gear_amplitude_rad"], (n, GEAR_HARMONICS), "gear_amplitude_rad", source),
+            gear_phase=_array(d["gear_phase_rad"], (n, GEAR_HARMONICS), "gear_phase_rad", source),
             noise=TrackerNoise(**{k: _number(v, f"noise.{k}", source) for k, v in noise.items()}),
             orientation=bool(d["orientation"]),
             nominal_robot=nominal_robot,
@@ -358,14 +377,14 @@ def load_truth(path) -> Truth:
 
 
 def joint_range(robot: Robot) -> np.ndarray:
-    """(6, 2) rad: the robot's joint limits ∩ ``±WORKING_RANGE_DEG``."""
+    """(n, 2) rad: the robot's joint limits ∩ ``±WORKING_RANGE_DEG``."""
     lim = robot.limits()
     w = math.radians(WORKING_RANGE_DEG)
     return np.stack([np.maximum(lim[:, 0], -w), np.minimum(lim[:, 1], w)], axis=1)
 
 
 def sample_joints(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, 6) joint angles (rad) uniform in :func:`joint_range`."""
+    """(n, n_joints) joint angles (rad) uniform in :func:`joint_range`."""
     r = joint_range(robot)
     return r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random((n, robot.n_joints))
 
@@ -424,11 +443,11 @@ def _random_tool(rng: np.random.Generator) -> np.ndarray:
 
 
 def _axes_and_points(q, dh, convention: str):
-    """Joint-axis origins ``o`` (..., 6, 3), directions ``z`` (..., 6, 3) and the skeleton points
-    (..., 7, 3) — the six axis origins and the flange — in the robot base frame (mm)."""
+    """Joint-axis origins ``o`` (..., n, 3), directions ``z`` (..., n, 3) and the skeleton points
+    (..., n + 1, 3) — the n axis origins and the flange — in the robot base frame (mm)."""
     q = torch.as_tensor(np.asarray(q, dtype=np.float64))
     dh = torch.as_tensor(np.asarray(dh, dtype=np.float64))
-    T, F = forward_kinematics(q, dh, convention, return_links=True)  # F: (..., 6, 4, 4)
+    T, F = forward_kinematics(q, dh, convention, return_links=True)  # F: (..., n, 4, 4)
     A = joint_axis_frames(F, convention)
     o = A[..., :3, 3]
     z = A[..., :3, 2]
@@ -437,7 +456,7 @@ def _axes_and_points(q, dh, convention: str):
 
 
 def link_masses(robot: Robot) -> np.ndarray:
-    """(7,) kg: ``2 kg + 30 kg/m · L_i`` per link segment, then the 2 kg payload."""
+    """(n + 1,) kg: ``2 kg + 30 kg/m · L_i`` per link segment, then the 2 kg payload."""
     _, _, pts = _axes_and_points(np.zeros(robot.n_joints), robot.dh_table(), robot.convention)
     lengths_m = np.linalg.norm(np.diff(pts, axis=0), axis=-1) / 1000.0
     return np.concatenate([LINK_MASS_KG + LINK_DENSITY_KG_PER_M * lengths_m, [PAYLOAD_KG]])
@@ -446,19 +465,19 @@ def link_masses(robot: Robot) -> np.ndarray:
 def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
     """Gravity torque on each joint (N·mm) of point masses on the links.
 
-    Mass i (i = 1..6) sits at the middle of link i's segment (from joint i's axis origin to joint
-    i+1's, the last to the flange); mass 7 (the payload) at the flange. Joint j carries the
-    masses j..7: ``τ_j = z_j · Σ_{k≥j} (p_k − o_j) × m_k g`` — the generalised force of gravity,
+    Mass i (i = 1..n) sits at the middle of link i's segment (from joint i's axis origin to joint
+    i+1's, the last to the flange); mass n + 1 (the payload) at the flange. Joint j carries the
+    masses j..n+1: ``τ_j = z_j · Σ_{k≥j} (p_k − o_j) × m_k g`` — the generalised force of gravity,
     ``−∂V/∂q_j`` with ``V = −Σ m_k g·p_k``.
 
     Args:
-        q: (..., 6) joint angles (rad).
-        dh: (6, 5) DH table (mm / rad).
+        q: (..., n) joint angles (rad).
+        dh: (n, 5) DH table (mm / rad).
         convention: ``"standard"`` or ``"modified"``.
-        masses: (7,) kg.
+        masses: (n + 1,) kg.
         gravity: (3,) m/s² in the robot base frame.
     Returns:
-        (..., 6) torques in N·mm.
+        (..., n) torques in N·mm.
     """
     o, z, pts = _axes_and_points(q, dh, convention)
     m = np.asarray(masses, dtype=np.float64)
@@ -474,7 +493,7 @@ def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
 
 
 def gear_error(q, amplitude, phase) -> np.ndarray:
-    """Low-harmonic gear error ``δq_j = Σ_k A_jk sin(k q_j + φ_jk)`` (rad) for q (..., 6) rad."""
+    """Low-harmonic gear error ``δq_j = Σ_k A_jk sin(k q_j + φ_jk)`` (rad) for q (..., n) rad."""
     q = np.asarray(q, dtype=np.float64)
     A = np.asarray(amplitude, dtype=np.float64)
     phi = np.asarray(phase, dtype=np.float64)
@@ -483,7 +502,7 @@ def gear_error(q, amplitude, phase) -> np.ndarray:
 
 
 def joint_error(truth: Truth, q) -> np.ndarray:
-    """(..., 6) rad: ``δq(q) = c ⊙ τ(q) + gear(q)`` at the commanded joints; the arm sits at q + δq."""
+    """(..., n) rad: ``δq(q) = c ⊙ τ(q) + gear(q)`` at the commanded joints; the arm sits at q + δq."""
     q = np.asarray(q, dtype=np.float64)
     dq = gear_error(q, truth.gear_amplitude, truth.gear_phase)
     if np.any(truth.compliance != 0.0):
@@ -493,7 +512,7 @@ def joint_error(truth: Truth, q) -> np.ndarray:
 
 
 def _tip_lever(q, dh, convention: str, tip_mm: float) -> np.ndarray:
-    """(..., 6) mm: how far a point ``tip_mm`` out along the flange z axis moves per radian of
+    """(..., n) mm: how far a point ``tip_mm`` out along the flange z axis moves per radian of
     each joint, ``‖z_j × (p − o_j)‖``."""
     q = torch.as_tensor(np.asarray(q, dtype=np.float64))
     tool = torch.eye(4, dtype=torch.float64)
@@ -509,7 +528,7 @@ def _choose_compliance(robot: Robot, masses, gravity, rng: np.random.Generator) 
     tau = gravity_torque(q, dh, robot.convention, masses, gravity)
     lever = _tip_lever(q, dh, robot.convention, float(np.mean(TOOL_OFFSET_MM)))
     per_joint = np.sqrt(np.mean((tau * lever) ** 2, axis=0))  # tip mm per unit c_j (rad / N·mm)
-    target = np.asarray(COMPLIANCE_TIP_RMS_MM) * rng.uniform(*COMPLIANCE_SCALE, size=len(per_joint))
+    target = np.asarray(compliance_profile(robot.n_joints)) * rng.uniform(*COMPLIANCE_SCALE, size=len(per_joint))
     ok = (per_joint > 1e-9) & (target > 0)
     return np.where(ok, target / np.where(ok, per_joint, 1.0), 0.0)
 
@@ -584,6 +603,7 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
         ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
     """
     robot = load_robot(robot)
+    _check_revolute(robot)
     if protocol not in PROTOCOLS:
         raise ArmcalError(f"unknown simulation protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
     n = _count(n, "n (the number of poses)")
@@ -616,10 +636,10 @@ def _row_labels(labels, known: dict, n: int, what: str) -> np.ndarray:
     return arr
 
 
-def _check_q(q) -> np.ndarray:
+def _check_q(q, n_joints: int) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
-    if q.ndim != 2 or q.shape[1] != 6:
-        raise DataError(f"joints: expected an (N, 6) array of joint angles in rad, found shape {q.shape}")
+    if q.ndim != 2 or q.shape[1] != n_joints:
+        raise DataError(f"joints: expected an (N, {n_joints}) array of joint angles in rad (one column per joint of the robot), found shape {q.shape}")
     if not np.all(np.isfinite(q)):
         raise DataError("joints: found non-finite joint angles; remove or fix those rows")
     return q
@@ -632,12 +652,12 @@ def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, n
 
     Args:
         truth: the virtual robot.
-        q: (N, 6) commanded joint angles (rad).
+        q: (N, n) commanded joint angles (rad).
         session, target: (N,) labels, one label for all rows, or None (the first of the truth).
     Returns:
         ``(P, R)``: (N, 3) positions (mm) and (N, 3, 3) rotations, tracker frame.
     """
-    q = _check_q(q)
+    q = _check_q(q, truth.robot.n_joints)
     n = len(q)
     sess = _row_labels(session, truth.bases, n, "session")
     tgt = _row_labels(target, truth.tools, n, "target")
@@ -651,13 +671,13 @@ def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, n
 
 
 def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bool = True) -> Measurements:
-    """What the simulated arm and tracker measure for commanded joints ``q`` (N, 6) rad.
+    """What the simulated arm and tracker measure for commanded joints ``q`` (N, n) rad.
 
     The noise is drawn from the seed's noise stream, so ``play`` with the seed, joints and labels
     of a :func:`simulate` campaign reproduces its measurements exactly. ``noise=False`` gives
     :func:`true_pose`. The returned ``q`` is the commanded q.
     """
-    q = _check_q(q)
+    q = _check_q(q, truth.robot.n_joints)
     seed = _count(seed, "seed", least=0)
     n = len(q)
     sess = _row_labels(session, truth.bases, n, "session")

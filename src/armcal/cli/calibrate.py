@@ -18,11 +18,11 @@ def cmd_calibrate(args) -> int:
 
     check_out(args, "model", args.data, args.test, args.robot, args.params)
     robot = load_robot(args.robot)
-    meas = read_data(args)
+    meas = read_data(args, robot=robot)
     check_joint_limits(meas, robot)
     test = None
     if args.test:
-        test = read_data(args, args.test)
+        test = read_data(args, args.test, robot=robot)
         check_joint_limits(test, robot)
     ident = {}
     if args.orientation_weight is not None:
@@ -163,7 +163,7 @@ def cmd_evaluate(args) -> int:
     from armcal.calibrator import load
 
     cal = load(args.model)
-    meas = read_data(args)
+    meas = read_data(args, robot=cal.geometric_.robot)
     if args.refit_base:
         cal = cal.refit_base(meas)
     rep = cal.score(meas)
@@ -220,7 +220,7 @@ def cmd_predict(args) -> int:
 
     check_out(args, "poses", args.model, args.data)
     cal = load(args.model)
-    meas = _read_joints_or_measurements(args)
+    meas = _read_joints_or_measurements(args, cal.geometric_.robot)
     P, R = cal.predict(meas.q, meas.session, meas.target)
     radii = None if args.no_r95 else _radius_columns(cal, meas)
     write_poses(args.out, P, None if cal.position_only_ else R, after=radii)
@@ -249,13 +249,13 @@ def _radius_columns(cal, meas):
     return pd.DataFrame(cols)
 
 
-def _read_joints_or_measurements(args):
-    """Prediction needs only joints: read a measurement file, or a joint file (q1…q6)."""
+def _read_joints_or_measurements(args, robot):
+    """Prediction needs only joints: read a measurement file, or a joint file (q1…qN)."""
     from armcal.data.tables import read_joint_file
     from armcal.data.measurements import Measurements
     import numpy as np
 
-    q, extra = read_joint_file(args.data, joint_units=args.joint_units, layout=args.layout)
+    q, extra = read_joint_file(args.data, joint_units=args.joint_units, layout=args.layout, robot=robot)
     session = label_column(extra, "session")
     target = label_column(extra, "target")
     return Measurements(q=q, position=np.zeros((len(q), 3)), session=session, target=target)
@@ -307,7 +307,7 @@ def register(sub) -> None:
 
     p = sub.add_parser("predict", help="predicted pose (x, y, z, qw, qx, qy, qz) for each row's joints")
     p.add_argument("model", help="model directory")
-    p.add_argument("data", help="file with q1…q6 columns")
+    p.add_argument("data", help="file with q1…qN joint columns")
     p.add_argument("--out", required=True, help="output file (.csv or .parquet)")
     p.add_argument("--no-r95", action="store_true", help="leave out each pose's 95 %% uncertainty radii (written by default when the model has them: pos_r95_mm, and rot_r95_deg for a model with orientation)")
     force_opt(p)

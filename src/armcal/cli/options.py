@@ -32,16 +32,18 @@ def check_out(args, kind: str, *inputs, path=None, option: str = "--out") -> Non
         raise OutputError(problem)
 
 
-def read_data(args, path=None):
+def read_data(args, path=None, robot=None):
+    """The measurements of ``path`` (default ``args.data``); ``robot``: the arm they were
+    measured on, where the command knows it (joint count checked, prismatic joints in mm)."""
     from armcal.data.tables import read_measurements
 
-    return read_measurements(path or args.data, joint_units=args.joint_units, layout=args.layout, missing="skip" if getattr(args, "skip_missing", False) else "error")
+    return read_measurements(path or args.data, joint_units=args.joint_units, layout=args.layout, missing="skip" if getattr(args, "skip_missing", False) else "error", robot=robot)
 
 
 def data_opts(p: argparse.ArgumentParser, *, measurements: bool = True) -> None:
     """The options of reading a data file; ``measurements``: the command reads measurements
     (``--skip-missing`` applies), not joints alone."""
-    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns (default deg)")
+    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the joint angle columns q1…qN (default deg; a prismatic joint's column is always mm)")
     p.add_argument("--layout", default=None, help="column mapping of a foreign file: a built-in layout name (e.g. ipa-series-c) or a layout TOML")
     if measurements:
         p.add_argument("--skip-missing", action="store_true", help="leave out rows with an empty joint, position or orientation cell (readings the tracker lost), with a warning naming them; default: such a cell is an error")

@@ -26,7 +26,8 @@ def cmd_robots(args) -> int:
         raise ArmcalError("--toml goes with 'armcal robots show NAME'")
     for name in builtin_robots():
         r = load_robot(name)
-        print(f"{name:<18} {r.convention:<9} parallel links: {', '.join(str(i + 1) for i in r.parallel_links()) or '-'}")
+        kinds = "".join("P" if j.prismatic else "R" for j in r.joints)
+        print(f"{name:<18} {r.convention:<9} {kinds:<8} parallel links: {', '.join(str(i + 1) for i in r.parallel_links()) or '-'}")
     return 0
 
 
@@ -51,11 +52,11 @@ def cmd_simulate(args) -> int:
             raise ArmcalError("simulate --truth needs --joints FILE (the joint commands to play)")
         check_out(args, "measurements", args.truth, args.joints)
         truth = load_truth(args.truth)
-        q, extra = read_joint_file(args.joints, joint_units=args.joint_units)
+        q, extra = read_joint_file(args.joints, joint_units=args.joint_units, robot=truth.robot)
         session = label_column(extra, "session")
         target = label_column(extra, "target")
         meas = play(truth, q, session=session, target=target, seed=args.seed, noise=not args.no_noise)
-        write_measurements(meas, args.out)
+        write_measurements(meas, args.out, prismatic=truth.robot.prismatic)
         record_output(args.out, "measurements")
         print(f"wrote {meas.n} measured poses to {args.out}")
         return 0
@@ -69,7 +70,7 @@ def cmd_simulate(args) -> int:
     check_out(args, "measurements", args.robot)
     check_out(args, "truth", args.robot, path=tp, option="truth file")
     meas, truth = simulate(load_robot(args.robot), args.protocol, args.n, seed=args.seed, n_sessions=args.sessions, n_targets=args.targets, orientation=not args.position_only)
-    write_measurements(meas, args.out)
+    write_measurements(meas, args.out, prismatic=truth.robot.prismatic)
     save_truth(truth, tp)
     record_output(args.out, "measurements")
     record_output(tp, "truth")

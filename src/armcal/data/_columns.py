@@ -19,7 +19,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from armcal.data.checks import DataWarning
-from armcal.data.layout import JOINT_COLUMNS, JOINT_UNITS, MATRIX_COLUMNS, POSITION_COLUMNS, QUAT_COLUMNS, Layout, builtin_layouts
+from armcal.data.layout import JOINT_UNITS, MATRIX_COLUMNS, MAX_JOINT_COLUMNS, POSITION_COLUMNS, QUAT_COLUMNS, Layout, builtin_layouts, joint_columns
 from armcal.errors import DataError
 from armcal.geometry.rotations import quat_to_matrix
 
@@ -133,7 +133,7 @@ def read_raw(path: Path, layout: Layout, text_cols: set[str]) -> tuple[pd.DataFr
 
 
 _SEPARATORS = (",", ";", "\t")
-_NATIVE_NAMES = JOINT_COLUMNS + POSITION_COLUMNS + QUAT_COLUMNS + MATRIX_COLUMNS + ("session", "target")
+_NATIVE_NAMES = joint_columns(MAX_JOINT_COLUMNS) + POSITION_COLUMNS + QUAT_COLUMNS + MATRIX_COLUMNS + ("session", "target")
 
 
 def _wanted(layout: Layout, text_cols: set[str]) -> list[str]:
@@ -245,21 +245,36 @@ def require_columns(df: pd.DataFrame, cols, path: Path, what: str, *, layout: La
         raise DataError(f"{path}: missing required column(s) {', '.join(missing)} ({what}); found: {_found(df)}; {hint}")
 
 
-def check_native_joints(df: pd.DataFrame, path: Path) -> None:
-    qcols = [c for c in df.columns if re.fullmatch(r"q\d+", str(c))]
+def check_native_joints(df: pd.DataFrame, path: Path) -> tuple[str, ...]:
+    """The joint columns ``q1 … qN`` of a native file (2 ≤ N ≤ 12, none missing), or the six of
+    a six-axis arm where it has none (then reported as missing, with the layout hint)."""
+    qcols = [str(c) for c in df.columns if re.fullmatch(r"q\d+", str(c))]
     if not qcols:
-        return  # reported as missing columns, with the layout hint
-    if sorted(qcols) != sorted(JOINT_COLUMNS):
+        return joint_columns(6)
+    want = joint_columns(len(qcols))
+    if sorted(qcols) != sorted(want) or not 2 <= len(qcols) <= MAX_JOINT_COLUMNS:
         raise DataError(
-            f"{path}: expected exactly six joint columns q1…q6 (armcal calibrates six-axis arms), "
+            f"{path}: expected joint columns q1…qN (one per joint, N from 2 to {MAX_JOINT_COLUMNS}, none left out), "
             f"found {len(qcols)}: {', '.join(qcols)}"
         )
+    return want
 
 
 def check_joint_units(joint_units: str) -> str:
     if joint_units not in JOINT_UNITS:
         raise DataError(f"joint_units must be 'deg' or 'rad', found {joint_units!r}")
     return joint_units
+
+
+def joints_to_file(q: np.ndarray, units: str, prismatic=None) -> np.ndarray:
+    """Joints in internal units → a file's: :func:`rad_to_degrees` for ``units == "deg"``, the
+    columns of prismatic joints (``prismatic``: None or one bool per column) kept in mm."""
+    q = np.asarray(q, dtype=np.float64)
+    out = rad_to_degrees(q) if units == "deg" else q.copy()
+    if prismatic is not None and any(prismatic) and units == "deg":
+        lin = np.asarray(prismatic, dtype=bool)
+        out[:, lin] = q[:, lin]
+    return out
 
 
 def rad_to_degrees(q: np.ndarray) -> np.ndarray:
@@ -283,10 +298,20 @@ def rad_to_degrees(q: np.ndarray) -> np.ndarray:
     return out.reshape(q.shape)
 
 
-def joints_to_rad(values: np.ndarray, units: str, path: Path, layout: Layout | None = None) -> np.ndarray:
-    """Joint values in file units → rad, warning when they do not look like ``units``; the
-    warning's advice names the ``layout``'s ``[joints] units`` where the layout declares them
-    (``--joint-units`` does not override a layout's)."""
+def joints_to_rad(values: np.ndarray, units: str, path: Path, layout: Layout | None = None, prismatic=None) -> np.ndarray:
+    """Joint values in file units → internal units, warning when they do not look like
+    ``units``; the warning's advice names the ``layout``'s ``[joints] units`` where the layout
+    declares them (``--joint-units`` does not override a layout's). ``prismatic``: None or one
+    bool per column; a prismatic joint's column is a length in **mm** in every file and is kept
+    as it is (``units`` applies to the angles)."""
+    lin = None if prismatic is None or not any(prismatic) else np.asarray(prismatic, dtype=bool)
+    if lin is not None:
+        if values.shape[1] != len(lin):
+            raise DataError(f"{path}: {values.shape[1]} joint columns, but the robot has {len(lin)} joints; give one column per joint")
+        out = values.copy()
+        if (~lin).any():
+            out[:, ~lin] = joints_to_rad(values[:, ~lin], units, path, layout)
+        return out
     n = len(values)
 
     def fix(other: str) -> str:

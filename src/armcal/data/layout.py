@@ -20,6 +20,14 @@ from armcal.errors import DataError
 __all__ = ["Layout", "NATIVE_LAYOUT", "builtin_layouts", "load_layout", "parse_layout"]
 
 JOINT_COLUMNS = tuple(f"q{i}" for i in range(1, 7))
+"""The joint columns of a six-axis arm; a native file has ``q1 … qN`` for an N-joint arm (:func:`joint_columns`)."""
+MAX_JOINT_COLUMNS = 12
+
+
+def joint_columns(n: int) -> tuple[str, ...]:
+    """The native joint columns of an n-joint arm: ``q1 … qn``."""
+    return tuple(f"q{i}" for i in range(1, n + 1))
+
 POSITION_COLUMNS = ("x", "y", "z")
 QUAT_COLUMNS = ("qw", "qx", "qy", "qz")
 MATRIX_COLUMNS = tuple(f"r{i}{j}" for i in range(1, 4) for j in range(1, 4))
@@ -36,7 +44,7 @@ class Layout:
     Attributes:
         name: for messages.
         separator, decimal: CSV field separator and decimal mark (ignored for Parquet).
-        joints: the six joint columns, base to flange.
+        joints: the joint columns, base to flange (a native file's ``q1 … qN``, found in the file).
         joint_units: ``"deg"``, ``"rad"`` or None (then the caller's ``joint_units`` applies).
         position: the three position columns x, y, z.
         position_units: ``"mm"`` or ``"m"``.
@@ -146,8 +154,11 @@ def _csv_keys(doc: dict, src: str) -> dict:
 def _joint_keys(doc: dict, src: str) -> dict:
     joints = _section(doc, "joints", src)
     if joints is None or "columns" not in joints:
-        raise DataError(f"{src}: [joints] columns is required (six joint column names, base to flange)")
-    kw = {"joints": _names(joints["columns"], 6, f"{src}: [joints] columns")}
+        raise DataError(f"{src}: [joints] columns is required (the joint column names, base to flange)")
+    names = _names(joints["columns"], None, f"{src}: [joints] columns")
+    if not 2 <= len(names) <= MAX_JOINT_COLUMNS:
+        raise DataError(f"{src}: [joints] columns: expected 2 to {MAX_JOINT_COLUMNS} joint column names (one per joint, base to flange), found {len(names)}")
+    kw = {"joints": names}
     if "units" in joints:
         kw["joint_units"] = _choice(joints["units"], JOINT_UNITS, f"{src}: [joints] units")
     return kw

@@ -1,7 +1,8 @@
 """Measurement, joint and pose tables: reading into internal units, and writing.
 
 The native armcal format (see ``docs/data-format.md``) is a table with one pose a row:
-``q1 … q6`` joint angles (degrees unless ``joint_units="rad"``), ``x, y, z`` in **mm**, an
+``q1 … qN`` joint values (one per joint: angles in degrees unless ``joint_units="rad"``, a
+prismatic joint's length in **mm**), ``x, y, z`` in **mm**, an
 optional orientation as a quaternion ``qw, qx, qy, qz`` (**w first**) or a row-major rotation
 matrix ``r11 … r33``, and optional ``session`` / ``target`` columns. Other layouts are read
 through a *layout* TOML (:mod:`armcal.data.layout`) that maps their columns, units and
@@ -26,7 +27,9 @@ import torch
 from armcal._io import atomic_path
 from armcal.data import _columns as col
 from armcal.data.checks import DataWarning
-from armcal.data.layout import JOINT_COLUMNS, POSITION_COLUMNS, QUAT_COLUMNS, Layout, load_layout
+from dataclasses import replace
+
+from armcal.data.layout import POSITION_COLUMNS, QUAT_COLUMNS, Layout, joint_columns, load_layout
 from armcal.data.measurements import Measurements
 from armcal.errors import DataError
 from armcal.geometry.rotations import matrix_to_quat
@@ -45,16 +48,30 @@ __all__ = [
 
 def _open_table(path: Path, joint_units: str, layout) -> tuple[Layout, str, pd.DataFrame, str]:
     """The layout, the joint units in force, the raw table and its decimal mark; a native file
-    must have exactly the six joint columns q1…q6 (when it has any)."""
+    has the joint columns q1…qN (when it has any), which become the layout's joints."""
     lay = load_layout(layout)
     units = col.check_joint_units(joint_units) if lay.joint_units is None else lay.joint_units
     df, decimal = col.read_raw(path, lay, lay.columns_read_as_text())
     if lay.native:
-        col.check_native_joints(df, path)
+        lay = replace(lay, joints=col.check_native_joints(df, path))
     return lay, units, df, decimal
 
 
-def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None, missing: str = "error") -> Measurements:
+def _check_count(lay: Layout, path: Path, n_joints: int | None) -> None:
+    """One line where the file's joint columns do not match the robot's joints."""
+    if n_joints is not None and len(lay.joints) != n_joints:
+        raise DataError(f"{path}: the file has {len(lay.joints)} joint columns ({', '.join(lay.joints)}) but the robot has {n_joints} joints; "
+                        "give one joint column per joint (q1…qN), or pass the robot the file was measured on")
+
+
+def _joint_kinds(robot) -> tuple[int | None, tuple | None]:
+    """``(joint count, prismatic flags)`` of a robot (anything with ``n_joints`` and ``prismatic``), or (None, None)."""
+    if robot is None:
+        return None, None
+    return robot.n_joints, robot.prismatic
+
+
+def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None, missing: str = "error", robot=None) -> Measurements:
     """Read a measurement campaign (CSV or Parquet) into internal units.
 
     Args:
@@ -67,6 +84,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
             raises, naming it; ``"skip"``: rows with such a cell (a reading the tracker lost) are
             left out, with a warning that names them. Messages keep counting the file's rows, and
             ``meta["file_rows"]`` holds the 1-based file row of each pose kept.
+        robot: the :class:`~armcal.model.robot.Robot` the file was measured on, or None: its
+            joint count is checked against the file's joint columns, and its prismatic joints'
+            columns are read as mm (without it every joint column is an angle).
     Returns:
         :class:`Measurements` with q in rad, position in mm, rotation (N, 3, 3) or None.
     Raises:
@@ -77,8 +97,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     """
     path = Path(path)
     lay, units, df, decimal = _open_table(path, joint_units, layout)
+    n_joints, prismatic = _joint_kinds(robot)
     if lay.native:
-        col.require_columns(df, JOINT_COLUMNS + POSITION_COLUMNS, path, "joints q1…q6 and position x, y, z in mm")
+        col.require_columns(df, lay.joints + POSITION_COLUMNS, path, "joints q1…qN and position x, y, z in mm")
         form, ocols = col.native_orientation(df, path)
         session, target = col.native_label_columns(df)
     else:
@@ -95,8 +116,9 @@ def read_measurements(path: str | Path, *, joint_units: str = "deg", layout: str
     if form != "none" and col.all_empty(df, ocols):  # the columns are there, but nothing was measured in them
         warnings.warn(DataWarning(f"{path}: the orientation columns ({', '.join(ocols)}) are empty in every row; read as position-only measurements"), stacklevel=2)
         form = "none"
+    _check_count(lay, path, n_joints)
     df, kept = _skip_missing(df, list(lay.joints) + list(lay.position) + list(ocols), path, missing)
-    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal, skippable=True), units, path, lay)
+    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal, skippable=True), units, path, lay, prismatic)
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal, skippable=True), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal, skippable=True)
     meta = {"file_rows": kept} if kept is not None else {}
@@ -135,16 +157,21 @@ def _skip_missing(df: pd.DataFrame, cols: list[str], path: Path, missing: str) -
     return kept, kept.index.to_numpy() + 1
 
 
-def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None) -> tuple[np.ndarray, pd.DataFrame]:
-    """Read a joint-space program: the joint columns (``q1…q6`` natively) are required.
+def read_joint_file(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None, robot=None) -> tuple[np.ndarray, pd.DataFrame]:
+    """Read a joint-space program: the joint columns (``q1…qN`` natively) are required.
+
+    ``robot``: as for :func:`read_measurements` (joint count checked, prismatic columns in mm).
 
     Returns:
-        ``(q, other)``: (N, 6) float64 joint angles in **rad** and a DataFrame of the other columns.
+        ``(q, other)``: (N, n) float64 joints in internal units (rad; mm for a prismatic joint)
+        and a DataFrame of the other columns.
     """
     path = Path(path)
     lay, units, df, decimal = _open_table(path, joint_units, layout)
-    col.require_columns(df, lay.joints, path, "joint angles" + (" q1…q6" if lay.native else f" of layout {lay.name}"), layout=lay)
-    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay)
+    col.require_columns(df, lay.joints, path, "joint angles" + (" q1…qN" if lay.native else f" of layout {lay.name}"), layout=lay)
+    n_joints, prismatic = _joint_kinds(robot)
+    _check_count(lay, path, n_joints)
+    q = col.joints_to_rad(col.numeric_columns(df, lay.joints, path, decimal), units, path, lay, prismatic)
     return q, col.extra_columns(df, lay.joints)
 
 
@@ -202,18 +229,19 @@ def _join(front: pd.DataFrame | None, cols: dict, back: pd.DataFrame | None) -> 
     return pd.concat(parts, axis=1)
 
 
-def write_measurements(meas: Measurements, path: str | Path, joint_units: str = "deg") -> None:
+def write_measurements(meas: Measurements, path: str | Path, joint_units: str = "deg", prismatic=None) -> None:
     """Write a campaign in the native format (CSV or Parquet by extension), atomically.
 
-    Columns: ``q1…q6`` (``joint_units``, degrees by default), ``x, y, z`` (mm), ``qw, qx, qy,
+    Columns: ``q1…qN`` (``joint_units``, degrees by default; the columns of the joints that
+    ``prismatic`` (None or one bool per joint) marks in mm), ``x, y, z`` (mm), ``qw, qx, qy,
     qz`` (w first, ``w ≥ 0``) when the campaign has orientation, ``session``, ``target``, then
     the extra columns. Reading the file back with the same ``joint_units`` gives the same
     joints (degrees written as the shortest decimal that reads back to the same radians, where
     one does: a value read from a file is written as it was) and the same poses to 1e-9.
     """
     units = col.check_joint_units(joint_units)
-    q = col.rad_to_degrees(meas.q) if units == "deg" else np.asarray(meas.q, dtype=np.float64)
-    cols = {c: q[:, i] for i, c in enumerate(JOINT_COLUMNS)}
+    q = col.joints_to_file(meas.q, units, prismatic)
+    cols = {c: q[:, i] for i, c in enumerate(joint_columns(q.shape[1]))}
     cols.update(_pose_columns(meas.position, meas.rotation))
     cols["session"] = np.asarray(meas.session, dtype=object)
     cols["target"] = np.asarray(meas.target, dtype=object)

@@ -19,7 +19,7 @@ import numpy as np
 import pandas as pd
 
 from armcal.data import _columns as col
-from armcal.data.layout import JOINT_COLUMNS, POSITION_COLUMNS, Layout, load_layout
+from armcal.data.layout import POSITION_COLUMNS, Layout, load_layout
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET, label_array
 
 __all__ = ["Targets", "read_target_file"]
@@ -97,8 +97,8 @@ def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str 
         col.require_columns(df, POSITION_COLUMNS, path, "target position x, y, z in mm")
         form, ocols = col.native_orientation(df, path)
         session, target = col.native_label_columns(df)
-        col.check_native_joints(df, path)
-        jcols = list(JOINT_COLUMNS) if any(re.fullmatch(r"q\d+", str(c)) for c in df.columns) else []
+        native_joints = col.check_native_joints(df, path)
+        jcols = list(native_joints) if any(re.fullmatch(r"q\d+", str(c)) for c in df.columns) else []
     else:
         form, ocols = lay.orientation, lay.orientation_columns
         session, target = lay.session, lay.target

@@ -82,8 +82,8 @@ def pose_residual(P_des: torch.Tensor, R_des: torch.Tensor | None, T: torch.Tens
     return e_p, rotation_error(R_des, T[..., :3, :3])
 
 
-def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) -> torch.Tensor:
-    """Geometric Jacobian of a revolute DH chain at the point ``p``, in the base frame.
+def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str, prismatic=None) -> torch.Tensor:
+    """Geometric Jacobian of a DH chain at the point ``p``, in the base frame.
 
     Args:
         links: (N, n, 4, 4) cumulative link frames ``T_base_i`` (i = 1…n), as returned by
@@ -91,17 +91,22 @@ def geometric_jacobian(links: torch.Tensor, p: torch.Tensor, convention: str) ->
         p: (N, 3) the point whose velocity the rows 0–2 give (mm), e.g. the target origin.
         convention: ``"standard"`` (joint i turns about z of frame i−1) or ``"modified"``
             (about z of frame i); see :func:`armcal.geometry.kinematics.joint_axis_frames`.
+        prismatic: None (every joint revolute) or n bools.
     Returns:
-        (N, 6, n): rows ``[v (mm/rad); ω (rad/rad)]``, ``v_i = z_i × (p − o_i)``, ``ω_i = z_i``.
+        (N, 6, n): rows ``[v (mm/rad); ω (rad/rad)]``, ``v_i = z_i × (p − o_i)``, ``ω_i = z_i``;
+        a prismatic joint's column ``[z_i (mm/mm); 0]``.
     """
     frames = joint_axis_frames(links, convention)
     z = frames[..., :3, 2]  # (N, n, 3)
     o = frames[..., :3, 3]
     v = torch.linalg.cross(z, p[:, None, :] - o, dim=-1)
+    if prismatic is not None and any(prismatic):
+        lin = torch.as_tensor([bool(f) for f in prismatic], device=z.device)[:, None]
+        v, z = torch.where(lin, z, v), torch.where(lin, torch.zeros_like(z), z)
     return torch.cat([v, z], dim=-1).transpose(-1, -2)
 
 
-def skeleton_jacobian(q: torch.Tensor, dh: torch.Tensor, convention: str, tool: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def skeleton_jacobian(q: torch.Tensor, dh: torch.Tensor, convention: str, tool: torch.Tensor | None = None, prismatic=None) -> tuple[torch.Tensor, torch.Tensor]:
     """Pose and geometric Jacobian of a DH chain with a tool.
 
     Args:
@@ -109,14 +114,15 @@ def skeleton_jacobian(q: torch.Tensor, dh: torch.Tensor, convention: str, tool: 
         dh: (n, 5) kinematic table (mm / rad), columns a, alpha, d, theta, beta.
         convention: ``"standard"`` or ``"modified"``.
         tool: (N, 4, 4) or (4, 4) ``T_flange_target`` (mm), or None.
+        prismatic: None (every joint revolute) or n bools (q_i in mm where True).
     Returns:
         ``(T (N, 4, 4) T_base_target, J (N, 6, n))`` — see :func:`geometric_jacobian`.
     """
-    T, links = forward_kinematics(q, dh, convention, tool=tool, return_links=True)
-    return T, geometric_jacobian(links, T[:, :3, 3], convention)
+    T, links = forward_kinematics(q, dh, convention, tool=tool, return_links=True, prismatic=prismatic)
+    return T, geometric_jacobian(links, T[:, :3, 3], convention, prismatic)
 
 
-def skeleton_jacobian_numpy(q, dh, convention: str, tool=None) -> tuple[np.ndarray, np.ndarray]:
+def skeleton_jacobian_numpy(q, dh, convention: str, tool=None, prismatic=None) -> tuple[np.ndarray, np.ndarray]:
     """NumPy float64 twin of :func:`skeleton_jacobian` for a few rows, where torch's per-operation
     overhead is most of the cost (:func:`~armcal.geometry.kinematics.forward_kinematics_numpy`);
     agrees with it to float rounding.
@@ -127,11 +133,11 @@ def skeleton_jacobian_numpy(q, dh, convention: str, tool=None) -> tuple[np.ndarr
     Returns:
         ``(T (N, 4, 4) T_base_target, J (N, 6, n))`` as NumPy arrays.
     """
-    T, links = forward_kinematics_numpy(q, dh, convention, tool=tool, return_links=True)
-    return T, jacobian_from_links_numpy(links, T[..., :3, 3], convention)
+    T, links = forward_kinematics_numpy(q, dh, convention, tool=tool, return_links=True, prismatic=prismatic)
+    return T, jacobian_from_links_numpy(links, T[..., :3, 3], convention, prismatic)
 
 
-def jacobian_from_links_numpy(links: np.ndarray, p: np.ndarray, convention: str) -> np.ndarray:
+def jacobian_from_links_numpy(links: np.ndarray, p: np.ndarray, convention: str, prismatic=None) -> np.ndarray:
     """NumPy twin of :func:`geometric_jacobian`: (..., 6, n) ``[z_i × (p − o_i); z_i]`` from the
     (..., n, 4, 4) cumulative link frames (mm) of
     :func:`~armcal.geometry.kinematics.forward_kinematics_numpy` at the point ``p`` (..., 3) mm,
@@ -152,6 +158,10 @@ def jacobian_from_links_numpy(links: np.ndarray, p: np.ndarray, convention: str)
     J[..., 1, :] = zt[..., 2, :] * rt[..., 0, :] - zt[..., 0, :] * rt[..., 2, :]
     J[..., 2, :] = zt[..., 0, :] * rt[..., 1, :] - zt[..., 1, :] * rt[..., 0, :]
     J[..., 3:, :] = zt
+    if prismatic is not None and any(prismatic):  # a sliding joint moves every point along its axis and turns nothing
+        lin = np.asarray([bool(f) for f in prismatic])
+        J[..., :3, lin] = zt[..., lin]
+        J[..., 3:, lin] = 0.0
     return J
 
 

@@ -3,7 +3,11 @@
 A kinematic table is a ``(n_joints, 5)`` tensor whose columns are :data:`DH_COLUMNS`:
 ``a`` (mm), ``alpha`` (rad), ``d`` (mm), ``theta`` (rad, joint zero offset) and ``beta``
 (rad, Hayati's rotation about y for nearly parallel consecutive axes; 0 for plain DH).
-The joint variable enters as ``θ_i = q_i + theta_i``.
+The joint variable of a revolute joint enters as ``θ_i = q_i + theta_i`` (q_i in rad); that of a
+prismatic joint as ``d_i = q_i + d`` (q_i in **mm**), its ``θ_i = theta_i`` fixed. Which joints
+are prismatic is the ``prismatic`` argument: a sequence of n bools, or None when every joint is
+revolute — None runs the all-revolute arithmetic (the same floating-point operations as before
+prismatic joints existed), so six-axis results do not move by a bit.
 
 Conventions (distinct names, never mixed):
 
@@ -121,16 +125,18 @@ def forward_kinematics(
     base: torch.Tensor | None = None,
     tool: torch.Tensor | None = None,
     return_links: bool = False,
+    prismatic=None,
 ):
-    """Pose of the tool (or flange) for joint angles ``q``, batched and differentiable.
+    """Pose of the tool (or flange) for joint values ``q``, batched and differentiable.
 
     Args:
-        q: (..., n) joint angles in **rad**.
+        q: (..., n) joint values: **rad** for a revolute joint, **mm** for a prismatic one.
         dh: (n, 5) kinematic table, columns :data:`DH_COLUMNS` (mm / rad).
         convention: ``"standard"`` or ``"modified"``.
         base: optional (..., 4, 4) ``T_meas_base`` (mm); identity when None.
         tool: optional (..., 4, 4) ``T_flange_target`` (mm); identity when None.
         return_links: also return the (..., n, 4, 4) cumulative link frames (base frame).
+        prismatic: None (every joint revolute) or n bools, True where joint i is prismatic.
     Returns:
         (..., 4, 4) ``T_meas_target`` in mm (and the link frames if asked for).
     """
@@ -140,7 +146,7 @@ def forward_kinematics(
         raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {dh.shape[0]} joints")
     dtype = torch.promote_types(q.dtype, dh.dtype)
     q, dh = q.to(dtype), dh.to(dtype)
-    frames = chain_frames(q, dh, link_constants(dh, convention), convention)
+    frames = chain_frames(q, dh, link_constants(dh, convention), convention, _linear_mask(prismatic, dh.shape[0]))
     T = frames[-1]
     if tool is not None:
         T = T @ tool.to(T.dtype)
@@ -168,14 +174,29 @@ def link_constants(dh: torch.Tensor, convention: str) -> torch.Tensor:
     return dh_transform(zero, zero, dh[:, 0], dh[:, 1], dh[:, 4], "modified")
 
 
-def chain_frames(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convention: str) -> list[torch.Tensor]:
-    """The cumulative link frames ``T_base_i`` (i = 1…n), each (..., 4, 4) mm, for joints q (..., n) rad.
+def _linear_mask(prismatic, n: int) -> list[bool] | None:
+    """``prismatic`` as a list of n bools, or None where no joint is prismatic."""
+    if prismatic is None:
+        return None
+    flags = [bool(v) for v in (prismatic.tolist() if isinstance(prismatic, (torch.Tensor, np.ndarray)) else prismatic)]
+    if len(flags) != n:
+        raise ValueError(f"prismatic: expected one flag per joint ({n}), found {len(flags)}")
+    return flags if any(flags) else None
+
+
+def chain_frames(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convention: str, prismatic: list[bool] | None = None) -> list[torch.Tensor]:
+    """The cumulative link frames ``T_base_i`` (i = 1…n), each (..., 4, 4) mm, for joints q (..., n)
+    (rad; mm for a prismatic joint).
 
     The chain behind :func:`forward_kinematics`, written for TorchScript (scripted modules call it
     as it is). ``dh`` (n, 5) and ``links`` (n, 4, 4) = :func:`link_constants` ``(dh, convention)``
     must share q's dtype. The q-dependent part of a link only mixes two columns, so the chain costs
-    one 4×4 product per joint.
+    one 4×4 product per joint. ``prismatic``: None (all revolute: this arithmetic, unchanged) or n
+    bools; a prismatic joint's fixed ``θ_i`` turns the same two columns, and its ``q_i`` slides
+    along the z axis the link's ``d`` lies on (standard: before ``C_i``; modified: added to ``d``).
     """
+    if prismatic is not None:
+        return _chain_frames_mixed(q, dh, links, convention, prismatic)
     theta = q + dh[:, 3]
     c, s = torch.cos(theta), torch.sin(theta)
     T = torch.eye(4, dtype=q.dtype, device=q.device).expand(list(q.shape[:-1]) + [4, 4])
@@ -189,6 +210,29 @@ def chain_frames(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convent
             A = T @ links[i]
             a0, a1, a2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
             T = torch.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, dh[i, 2] * a2 + A[..., :, 3]], dim=-1)
+        frames.append(T)
+    return frames
+
+
+def _chain_frames_mixed(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convention: str, prismatic: list[bool]) -> list[torch.Tensor]:
+    """:func:`chain_frames` of a chain with prismatic joints (``prismatic``: n bools)."""
+    T = torch.eye(4, dtype=q.dtype, device=q.device).expand(list(q.shape[:-1]) + [4, 4])
+    frames: list[torch.Tensor] = []
+    for i in range(dh.shape[0]):
+        if prismatic[i]:
+            theta = dh[i, 3].expand(q.shape[:-1])
+            slide = q[..., i].unsqueeze(-1)
+        else:
+            theta = q[..., i] + dh[i, 3]
+            slide = torch.zeros_like(q[..., i]).unsqueeze(-1)
+        ci, si = torch.cos(theta).unsqueeze(-1), torch.sin(theta).unsqueeze(-1)
+        if convention == "standard":  # Rz(θ)·Tz(q)·C_i: Tz(q) moves the origin along z, which Rz keeps
+            c0, c1 = T[..., :, 0], T[..., :, 1]
+            T = torch.stack([ci * c0 + si * c1, ci * c1 - si * c0, T[..., :, 2], T[..., :, 3] + slide * T[..., :, 2]], dim=-1) @ links[i]
+        else:
+            A = T @ links[i]
+            a0, a1, a2 = A[..., :, 0], A[..., :, 1], A[..., :, 2]
+            T = torch.stack([ci * a0 + si * a1, ci * a1 - si * a0, a2, (dh[i, 2] + slide) * a2 + A[..., :, 3]], dim=-1)
         frames.append(T)
     return frames
 
@@ -245,7 +289,29 @@ def _link_parts_numpy(dh, convention: str) -> tuple[np.ndarray, np.ndarray, np.n
     return parts
 
 
-def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, return_links: bool = False):
+def _mixed_links_numpy(q: np.ndarray, dh, convention: str, prismatic: list[bool]) -> np.ndarray:
+    """(N, n, 4, 4) the links of a chain with prismatic joints at joints q (N, n) (rad / mm)."""
+    table = np.asarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
+    links = link_constants(torch.as_tensor(table), convention).numpy()
+    n = len(table)
+    L = np.empty(q.shape[:1] + (n, 4, 4))
+    for i in range(n):
+        theta = np.full(len(q), table[i, 3]) if prismatic[i] else q[:, i] + table[i, 3]
+        slide = q[:, i] if prismatic[i] else np.zeros(len(q))
+        c, s = np.cos(theta), np.sin(theta)
+        Rz = np.zeros((len(q), 4, 4))
+        Rz[:, 0, 0], Rz[:, 0, 1], Rz[:, 1, 0], Rz[:, 1, 1] = c, -s, s, c
+        Rz[:, 2, 2] = Rz[:, 3, 3] = 1.0
+        if convention == "standard":
+            Rz[:, 2, 3] = slide
+            L[:, i] = Rz @ links[i]
+        else:
+            Rz[:, 2, 3] = table[i, 2] + slide
+            L[:, i] = links[i] @ Rz
+    return L
+
+
+def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, return_links: bool = False, prismatic=None):
     """NumPy float64 twin of :func:`forward_kinematics` (no base, no autograd) for a few poses,
     where torch's per-operation overhead is most of the cost: all links in three broadcast
     operations, then one 4×4 product per joint. Agrees with it to float rounding (~1e-13 mm).
@@ -256,6 +322,7 @@ def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, ret
         convention: ``"standard"`` or ``"modified"``.
         tool: optional (..., 4, 4) or (4, 4) ``T_flange_target`` (mm).
         return_links: also return the (..., n, 4, 4) cumulative link frames ``T_base_i``.
+        prismatic: None (every joint revolute) or n bools (q_i in mm where True).
     Returns:
         (..., 4, 4) ``T_base_target`` in mm (and the link frames if asked for), NumPy arrays.
     """
@@ -266,8 +333,12 @@ def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, ret
     if q.shape[-1] != n:
         raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {n} joints")
     lead = q.shape[:-1]
-    theta = q.reshape(-1, n) + theta0
-    L = np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + D  # (N, n, 4, 4)
+    mask = _linear_mask(prismatic, n)
+    if mask is None:
+        theta = q.reshape(-1, n) + theta0
+        L = np.cos(theta)[..., None, None] * A + np.sin(theta)[..., None, None] * B + D  # (N, n, 4, 4)
+    else:
+        L = _mixed_links_numpy(q.reshape(-1, n), dh, convention, mask)
     if return_links:
         frames = np.empty_like(L)
         frames[:, 0] = L[:, 0]
@@ -286,12 +357,14 @@ def forward_kinematics_numpy(q, dh, convention: str = "standard", tool=None, ret
     return T
 
 
-def frame_vectors_numpy(q, dh, convention: str, k: int, u) -> np.ndarray:
+def frame_vectors_numpy(q, dh, convention: str, k: int, u, prismatic=None) -> np.ndarray:
     """``T_base_k(q) · u``: homogeneous vectors ``u`` (m, 4) given in DH frame ``k`` (1…n), in the
     base frame (mm), for joints q (..., n) rad — e.g. ``u = (0, 0, 0, 1)`` the frame's origin,
     ``(1, 0, 0, 0)`` its x axis. NumPy float64, any batch size: the chain runs right to left as
     matrix–vector products, each link ``cos θ·A + sin θ·B + D`` applied as three (N·m, 4)×(4, 4)
     products, a fraction of the work of the full frames of :func:`forward_kinematics`.
+
+    ``prismatic``: None (every joint revolute) or n bools (q_i in mm where True).
 
     Returns:
         (..., m, 4) the vectors in the base frame.
@@ -304,6 +377,9 @@ def frame_vectors_numpy(q, dh, convention: str, k: int, u) -> np.ndarray:
     if q.shape[-1] != n or not 1 <= k <= n:
         raise ValueError(f"joint vector has {q.shape[-1]} values but the robot has {n} joints (frame {k} asked for)")
     lead = q.shape[:-1]
+    if _linear_mask(prismatic, n) is not None:
+        _, frames = forward_kinematics_numpy(q, dh, convention, return_links=True, prismatic=prismatic)
+        return np.einsum("...ij,mj->...mi", frames[..., k - 1, :, :], u)
     m = len(u)
     theta = np.repeat(q.reshape(-1, n)[:, :k] + theta0[:k], m, axis=0)  # (N·m, k)
     c, s = np.cos(theta), np.sin(theta)
@@ -329,12 +405,13 @@ def axis_translation(axis: int, dist: float) -> np.ndarray:
     return T
 
 
-def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None) -> np.ndarray:
+def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None, prismatic=None) -> np.ndarray:
     """Reference twin of :func:`forward_kinematics`: one pose at a time, elementary matrices, numpy.
 
     Args:
-        q: (N, n) or (n,) joint angles (rad).
+        q: (N, n) or (n,) joint values (rad; mm for a prismatic joint).
         dh: (n, 5) table as in :data:`DH_COLUMNS`.
+        prismatic: None or n bools: joint i slides d (``d + q_i``) instead of turning θ.
     Returns:
         (N, 4, 4) or (4, 4) poses (mm).
     """
@@ -346,7 +423,9 @@ def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None)
     out = []
     for row in qs:
         T = np.eye(4) if base is None else np.asarray(base, dtype=np.float64).copy()
-        for qi, (a, alpha, d, theta, beta) in zip(row, dh):
+        for i, (qi, (a, alpha, d, theta, beta)) in enumerate(zip(row, dh)):
+            if prismatic is not None and prismatic[i]:
+                qi, d = 0.0, d + qi
             if convention == "standard":
                 L = axis_rotation(2, qi + theta) @ axis_translation(2, d) @ axis_translation(0, a) @ axis_rotation(0, alpha) @ axis_rotation(1, beta)
             else:

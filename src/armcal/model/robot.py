@@ -12,10 +12,19 @@ A robot file is TOML with lengths in **mm** and angles in **degrees**::
     min = -360.0
     max = 360.0
     # beta = 0.0                   # optional Hayati rotation about y
+    # type = "prismatic"           # optional (default "revolute"): a linear joint, see below
     [tool]                         # optional nominal flange → target
     xyz = [0.0, 0.0, 109.0]
     rpy = [0.0, 0.0, 0.0]          # fixed-axis roll, pitch, yaw (deg)
     [base]                         # optional nominal measurement frame → robot base
+
+A file holds one ``[[joint]]`` table per joint, base to flange: any number from
+:data:`MIN_JOINTS` to :data:`MAX_JOINTS` (six for the usual industrial arm, seven for a Panda,
+an iiwa, or an arm on a linear track). A joint is revolute unless it says
+``type = "prismatic"``: then its joint variable is a length in **mm** added to ``d``
+(``d_i = q_i + d``, so ``d`` is the joint's zero offset and ``theta`` a fixed angle), and its
+``min`` / ``max`` are in **mm** too; a revolute joint's variable and limits are angles
+(deg in files, rad inside). Either DH convention takes both kinds.
 
 :class:`Robot` converts to the internal units (mm, rad) on request: :meth:`Robot.dh_table`.
 """
@@ -38,12 +47,19 @@ from armcal.geometry.rotations import matrix_to_rpy, pose_from_xyz_rpy
 
 __all__ = ["Joint", "Frame", "Robot", "load_robot", "builtin_robots", "robot_to_toml", "save_robot"]
 
-_JOINT_KEYS = {"a", "alpha", "d", "theta", "beta", "min", "max"}
+_JOINT_KEYS = {"a", "alpha", "d", "theta", "beta", "min", "max", "type"}
+JOINT_TYPES = ("revolute", "prismatic")
+MIN_JOINTS = 2
+MAX_JOINTS = 12
+"""How many ``[[joint]]`` tables a robot file may hold (a chain of 2 to 12 joints)."""
 
 
 @dataclass(frozen=True)
 class Joint:
-    """One DH row in file units: lengths mm, angles and limits in degrees."""
+    """One DH row in file units: lengths mm, angles deg; limits deg (revolute) or mm (prismatic).
+
+    ``type`` is ``"revolute"`` (the joint variable turns ``theta``) or ``"prismatic"`` (the
+    joint variable, in mm, slides ``d``)."""
 
     a: float
     alpha: float
@@ -52,6 +68,11 @@ class Joint:
     beta: float = 0.0
     min: float = -360.0
     max: float = 360.0
+    type: str = "revolute"
+
+    @property
+    def prismatic(self) -> bool:
+        return self.type == "prismatic"
 
 
 @dataclass(frozen=True)
@@ -91,6 +112,17 @@ class Robot:
     def n_joints(self) -> int:
         return len(self.joints)
 
+    @property
+    def prismatic(self) -> tuple[bool, ...] | None:
+        """Per joint, whether it is prismatic; None when every joint is revolute (the form the
+        kinematics take: None keeps the all-revolute arithmetic as it always was)."""
+        flags = tuple(j.prismatic for j in self.joints)
+        return flags if any(flags) else None
+
+    def joint_unit(self, i: int) -> str:
+        """The internal unit of joint ``i`` (0-based): ``"rad"`` or ``"mm"``."""
+        return "mm" if self.joints[i].prismatic else "rad"
+
     def dh_table(self, dtype=torch.float64) -> torch.Tensor:
         """(n, 5) kinematic table in internal units, columns :data:`DH_COLUMNS` (mm / rad)."""
         rows = [[j.a, math.radians(j.alpha), j.d, math.radians(j.theta), math.radians(j.beta)] for j in self.joints]
@@ -106,12 +138,15 @@ class Robot:
         return replace(self, joints=joints)
 
     def limits(self) -> np.ndarray:
-        """(n, 2) joint limits in **rad**."""
-        return np.radians([[j.min, j.max] for j in self.joints])
+        """(n, 2) joint limits in internal units: **rad** (revolute), **mm** (prismatic)."""
+        return np.array([[j.min, j.max] if j.prismatic else np.radians([j.min, j.max]) for j in self.joints], dtype=np.float64)
 
     def home_joints(self) -> np.ndarray:
-        """(n,) home pose in **rad** (zeros where the file gives none)."""
-        return np.radians(self.home) if self.home is not None else np.zeros(self.n_joints)
+        """(n,) home pose in internal units, rad (revolute) or mm (prismatic); zeros where the
+        file gives none."""
+        if self.home is None:
+            return np.zeros(self.n_joints)
+        return np.array([h if j.prismatic else math.radians(h) for h, j in zip(self.home, self.joints)], dtype=np.float64)
 
     def tool_matrix(self) -> np.ndarray:
         return self.tool.matrix()
@@ -120,7 +155,7 @@ class Robot:
         return self.base.matrix()
 
     def fk(self, q, base=True, tool=True) -> torch.Tensor:
-        """Nominal ``T_meas_target`` (mm) for joint angles ``q`` (..., n) in **rad**."""
+        """Nominal ``T_meas_target`` (mm) for joints ``q`` (..., n): rad (revolute), mm (prismatic)."""
         q = torch.as_tensor(np.asarray(q, dtype=np.float64)) if not isinstance(q, torch.Tensor) else q
         return forward_kinematics(
             q,
@@ -128,6 +163,7 @@ class Robot:
             self.convention,
             base=torch.as_tensor(self.base_matrix()) if base else None,
             tool=torch.as_tensor(self.tool_matrix()) if tool else None,
+            prismatic=self.prismatic,
         )
 
     def parallel_links(self, tol_deg: float = 5.0) -> list[int]:
@@ -176,9 +212,9 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
     if convention not in CONVENTIONS:
         raise RobotFileError(f"{source}: convention must be one of {', '.join(CONVENTIONS)}, found {convention!r}")
     rows = doc.get("joint")
-    if not isinstance(rows, list) or len(rows) != 6:
+    if not isinstance(rows, list) or not MIN_JOINTS <= len(rows) <= MAX_JOINTS:
         n = len(rows) if isinstance(rows, list) else 0
-        raise RobotFileError(f"{source}: expected six [[joint]] tables (base to flange), found {n}")
+        raise RobotFileError(f"{source}: expected {MIN_JOINTS} to {MAX_JOINTS} [[joint]] tables (one per joint, base to flange), found {n}")
     joints = []
     for i, row in enumerate(rows, start=1):
         if not isinstance(row, dict):
@@ -189,14 +225,21 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         for key in ("a", "alpha", "d"):
             if key not in row:
                 raise RobotFileError(f"{source}: joint {i}: missing '{key}' (a and d in mm, alpha in deg)")
+        kind = row.get("type", "revolute")
+        if kind not in JOINT_TYPES:
+            raise RobotFileError(f"{source}: joint {i}: type must be \"revolute\" or \"prismatic\", found {kind!r}")
         vals = {}
         for key, v in row.items():
+            if key == "type":
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise RobotFileError(f"{source}: joint {i}: '{key}' must be a finite number, found {v!r}")
             vals[key] = float(v)
-        j = Joint(**vals)
+        if kind == "prismatic" and ("min" not in vals or "max" not in vals):
+            raise RobotFileError(f"{source}: joint {i}: a prismatic joint needs its stroke: min and max in mm (its joint variable slides d)")
+        j = Joint(**vals, type=kind)
         if j.min >= j.max:
-            raise RobotFileError(f"{source}: joint {i}: min ({j.min}) must be below max ({j.max}) (degrees)")
+            raise RobotFileError(f"{source}: joint {i}: min ({j.min}) must be below max ({j.max}) ({'mm' if j.prismatic else 'degrees'})")
         joints.append(j)
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
@@ -210,10 +253,13 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         if configuration not in FAMILIES:
             raise RobotFileError(f"{source}: configuration {configuration!r} is not a family armcal knows ({', '.join(FAMILIES)}); "
                                  "leave the key out for another arm (no named configurations: the solution nearest home)")
+    if configuration is not None and (len(joints) != 6 or any(j.prismatic for j in joints)):
+        raise RobotFileError(f"{source}: configuration {configuration!r} names the configurations of a six-axis revolute arm, but this robot has "
+                             f"{len(joints)} joints{' (one prismatic)' if any(j.prismatic for j in joints) else ''}; leave the key out")
     home = doc.get("home")
     if home is not None:
-        if not isinstance(home, list) or len(home) != 6 or not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in home):
-            raise RobotFileError(f"{source}: home must be a list of six joint angles in deg, found {home!r}")
+        if not isinstance(home, list) or len(home) != len(joints) or not all(not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v) for v in home):
+            raise RobotFileError(f"{source}: home must be a list of {len(joints)} joint values (one per [[joint]]; deg, mm for a prismatic joint), found {home!r}")
         home = tuple(float(v) for v in home)
     return Robot(
         name=name,
@@ -262,7 +308,8 @@ def robot_to_toml(robot: Robot, header: str | None = None) -> str:
     if robot.home is not None:
         lines.append("home = [" + ", ".join(_fmt(v) for v in robot.home) + "]")
     for j in robot.joints:
-        lines += ["", "[[joint]]", f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
+        lines += ["", "[[joint]]"] + (['type = "prismatic"'] if j.prismatic else [])
+        lines += [f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
         if j.beta != 0.0:
             lines.append(f"beta = {_fmt(j.beta)}")
         lines += [f"min = {_fmt(j.min)}", f"max = {_fmt(j.max)}"]
@@ -279,10 +326,12 @@ def save_robot(robot: Robot, path: str | Path, header: str | None = None) -> Non
 
 def robot_table(robot: Robot) -> str:
     """Human-readable DH table (mm / deg) for ``armcal robots show``."""
-    out = [f"{robot.name}  ({robot.convention} DH; lengths mm, angles deg)"]
+    linear = robot.prismatic is not None
+    out = [f"{robot.name}  ({robot.convention} DH; lengths mm, angles deg" + ("; P: prismatic joint, limits mm" if linear else "") + ")"]
     out.append(f"{'joint':>5} {'a':>11} {'alpha':>10} {'d':>11} {'theta':>10} {'beta':>9} {'min':>8} {'max':>8}")
     for i, j in enumerate(robot.joints, start=1):
-        out.append(f"{i:>5} {j.a:>11.4f} {j.alpha:>10.4f} {j.d:>11.4f} {j.theta:>10.4f} {j.beta:>9.4f} {j.min:>8.1f} {j.max:>8.1f}")
+        tag = f"{i}{'P' if j.prismatic else ''}" if linear else str(i)
+        out.append(f"{tag:>5} {j.a:>11.4f} {j.alpha:>10.4f} {j.d:>11.4f} {j.theta:>10.4f} {j.beta:>9.4f} {j.min:>8.1f} {j.max:>8.1f}")
     for key in ("tool", "base"):
         fr = getattr(robot, key)
         out.append(f"{key:>5}: xyz = [{', '.join(f'{v:.4f}' for v in fr.xyz)}] mm, rpy = [{', '.join(f'{v:.4f}' for v in fr.rpy)}] deg")
