@@ -185,7 +185,8 @@ def to_urdf(
         velocity, effort: the ``<limit>`` attributes URDF requires (rad/s, N·m); armcal knows
             no dynamics, so they are placeholders to be replaced by the datasheet's values.
     Returns:
-        The URDF document (str). Joint limits are the robot's, in rad.
+        The URDF document (str). Joint limits are the robot's, in rad (m for a prismatic joint,
+        whose ``joint_i`` is ``type="prismatic"``, its value armcal's q in m).
     """
     geo = _geometric(model)
     robot = geo.robot
@@ -212,13 +213,15 @@ def to_urdf(
     parent = base_link
     for i, O in enumerate(origins):
         child = f"link_{i + 1}"
+        linear = robot.joints[i].prismatic  # slides along the same z the DH d lies on: the same origin, a translation instead of a turn
+        lo, hi = (lim[i] / 1000.0) if linear else lim[i]  # URDF: m for a prismatic joint, rad for a revolute one
         lines += [
-            f'  <joint name="joint_{i + 1}" type="revolute">',
+            f'  <joint name="joint_{i + 1}" type="{"prismatic" if linear else "revolute"}">',
             f'    <parent link="{parent}"/>',
             f'    <child link="{child}"/>',
             f"    {_origin(O)}",
             '    <axis xyz="0 0 1"/>',
-            f'    <limit lower="{_num(lim[i, 0])}" upper="{_num(lim[i, 1])}" effort="{_num(effort)}" velocity="{_num(velocity)}"/>',
+            f'    <limit lower="{_num(lo)}" upper="{_num(hi)}" effort="{_num(effort)}" velocity="{_num(velocity)}"/>',
             "  </joint>",
         ]
         parent = child

@@ -157,12 +157,6 @@ def compliance_profile(n: int) -> tuple[float, ...]:
     return tuple([0.0] + inner[: max(n - 2, 0)] + [0.0])[:n]
 
 
-def _check_revolute(robot: Robot) -> None:
-    if robot.prismatic is not None:
-        raise ArmcalError(f"robot {robot.name}: the virtual robot does not simulate prismatic joints yet (their kinematics, robot files and data "
-                          "columns work; the simulated joint errors of a linear axis do not); simulate an arm of revolute joints")
-
-
 def _rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), stream])
 
@@ -603,7 +597,7 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
         ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
     """
     robot = load_robot(robot)
-    _check_revolute(robot)
+    robot.require_revolute("the virtual robot (armcal simulate)")
     if protocol not in PROTOCOLS:
         raise ArmcalError(f"unknown simulation protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
     n = _count(n, "n (the number of poses)")

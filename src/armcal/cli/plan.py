@@ -67,7 +67,7 @@ def cmd_plan(args) -> int:
     import numpy as np
     import pandas as pd
 
-    from armcal.data.layout import JOINT_COLUMNS
+    from armcal.data.layout import joint_columns
     from armcal.data.tables import read_joint_file, write_table
     from armcal.identification.design import plan_poses
     from armcal.model.robot import load_robot
@@ -78,11 +78,11 @@ def cmd_plan(args) -> int:
         raise ArmcalError("--add K and --existing FILE go together: the poses already measured and how many to add")
     check_out(args, "joints", args.robot, *(p for p in (args.candidates, args.existing) if p))
     robot = load_robot(args.robot)
-    candidates = None if args.candidates is None else read_joint_file(args.candidates, joint_units=args.joint_units)[0]
-    existing = None if args.existing is None else read_joint_file(args.existing, joint_units=args.joint_units)[0]
+    candidates = None if args.candidates is None else read_joint_file(args.candidates, joint_units=args.joint_units, robot=robot)[0]
+    existing = None if args.existing is None else read_joint_file(args.existing, joint_units=args.joint_units, robot=robot)[0]
     plan = plan_poses(robot, args.n if args.add is None else args.add, _settings(args), candidates=candidates, existing=existing)
     q = np.degrees(plan.q) if args.joint_units == "deg" else plan.q
-    write_table(pd.DataFrame({c: q[:, i] for i, c in enumerate(JOINT_COLUMNS)}), args.out)
+    write_table(pd.DataFrame({c: q[:, i] for i, c in enumerate(joint_columns(robot.n_joints))}), args.out)
     record_output(args.out, "joints")
     mode = ("position only" if args.position_only else "full pose") + f", joint errors {plan.joint_errors}"
     if args.json:
@@ -95,7 +95,7 @@ def cmd_plan(args) -> int:
         print(json.dumps(doc))
     else:
         print(_table(plan, robot.name, mode))
-        print(f"wrote {len(plan.q)} joint configurations (q1…q6 {args.joint_units}) to {args.out}")
+        print(f"wrote {len(plan.q)} joint configurations (q1…q{robot.n_joints} {args.joint_units}) to {args.out}")
     return 0
 
 
@@ -123,8 +123,8 @@ def register(sub) -> None:
     p.add_argument("--pool", type=positive_int, default=3000, help="random candidates to choose from (default 3000)")
     p.add_argument("--passes", type=int, default=10, help="most exchange passes (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seeds the candidate pool and the random comparison set")
-    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of q1…q6 in the files read and written (default deg)")
+    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the joint angles q1…qN in the files read and written (default deg)")
     p.add_argument("--json", action="store_true", help="print the result as a JSON object")
-    p.add_argument("--out", required=True, help="joint file to write (q1…q6; .csv or .parquet)")
+    p.add_argument("--out", required=True, help="joint file to write (q1…qN; .csv or .parquet)")
     force_opt(p)
     p.set_defaults(func=cmd_plan)

@@ -126,7 +126,7 @@ def _compensate(cal, P_des, R_des, q_start, labels: tuple, s: CompensationSettin
         return run(request, q0, t0)
 
 
-def _target_arrays(targets) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+def _target_arrays(targets, n_joints: int = 6) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     """Positions (N, 3) mm, rotations (N, 3, 3) or None and start joints (N, 6) rad or None of
     :class:`armcal.data.Targets`, checked."""
     P = np.asarray(targets.position, dtype=np.float64)
@@ -137,8 +137,8 @@ def _target_arrays(targets) -> tuple[np.ndarray, np.ndarray | None, np.ndarray |
     if R is not None and R.shape != (n, 3, 3):
         raise DataError(f"targets: expected ({n}, 3, 3) rotations, found shape {R.shape}")
     q = None if targets.q is None else np.asarray(targets.q, dtype=np.float64)
-    if q is not None and q.shape != (n, 6):
-        raise DataError(f"targets: expected ({n}, 6) start joints in rad, found shape {q.shape}")
+    if q is not None and q.shape != (n, n_joints):
+        raise DataError(f"targets: expected ({n}, {n_joints}) start joints (one column per joint of the robot; rad, mm for a prismatic joint), found shape {q.shape}")
     return P, R, q
 
 
@@ -233,7 +233,7 @@ def compensate_poses(cal, targets, *, session=None, frame="tracker", work_object
     t0 = time.perf_counter()
     s = resolve_settings(settings, options)
     cal = _calibrator(cal)
-    P, R, q = _target_arrays(targets)
+    P, R, q = _target_arrays(targets, cal.geometric_.robot.n_joints)
     n = len(P)
     geo = cal.geometric_
     if R is not None and getattr(cal, "orientation_", True) is False:

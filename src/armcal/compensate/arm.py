@@ -42,9 +42,14 @@ def configuration_sign(q, dh, convention: str) -> np.ndarray:
 
     The determinant does not depend on the tool point, and it changes sign exactly where the arm
     passes a shoulder, elbow or wrist singularity: two joint vectors with different signs are on
-    different configuration branches.
+    different configuration branches. A chain of other than six joints has no such branches (a
+    seven-axis arm moves between them through its null space): there the sign is that of
+    ``det(J·Jᵀ)`` — +1, or 0 where the Jacobian loses rank — so no rule sees a branch change.
     """
-    return np.sign(np.linalg.det(skeleton_jacobian_array(np.asarray(q, dtype=np.float64), dh, convention)))
+    J = skeleton_jacobian_array(np.asarray(q, dtype=np.float64), dh, convention)
+    if J.shape[-1] != 6:
+        return np.sign(np.linalg.det(J @ np.swapaxes(J, -1, -2)))
+    return np.sign(np.linalg.det(J))
 
 
 def skeleton_jacobian_array(q: np.ndarray, dh, convention: str, tool=None) -> np.ndarray:

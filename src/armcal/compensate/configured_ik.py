@@ -167,7 +167,8 @@ class ConfiguredIK:
         """
         robot, family, orientation, s = self.robot, self.family, self.orientation, self.settings
         n = len(T_des)
-        home = np.broadcast_to(np.asarray(home, dtype=np.float64), (n, 6))
+        nj = robot.n_joints
+        home = np.broadcast_to(np.asarray(home, dtype=np.float64), (n, nj))
         if family is None:  # no named flags: the nearest in-limit solution of the plain geometric IK
             requested = np.zeros((n, 3), dtype=np.int8)
         Tn = np.asarray(T_des, dtype=np.float64).copy()
@@ -176,20 +177,20 @@ class ConfiguredIK:
         T_flange = Tn @ np.linalg.inv(tools)
         if not orientation:
             T_flange[:, :3, 3] = Tn[:, :3, 3]
-        jobs = Jobs.of(requested, family)
+        jobs = Jobs.of(requested, family, nj)
         T_t, tool_t = Tn[jobs.rows], tools[jobs.rows]
         arm = analytic_arm(robot) if orientation and family is not None else None
         todo = np.flatnonzero(~jobs.done(family)) if arm is None else self._analytic_jobs(arm, T_flange, T_t, tool_t, jobs, home)
         S = self._numerical_jobs(T_flange, T_t, tool_t, jobs, todo, home) if todo.size and (search or arm is None) else 0
         if not orientation:
             self._clamped_jobs(T_t, tool_t, jobs, home)
-        q = np.full((n, 6), np.nan)
+        q = np.full((n, nj), np.nan)
         got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
         got = got[first_of_groups(jobs.rows[got], norm(jobs.found[got] - home[jobs.rows[got]]))]
         q[jobs.rows[got]] = jobs.found[got]  # each row's solution nearest to home
         status = np.full(n, Status.OK.value, dtype=object)
         text = np.full(n, "", dtype=object)
-        near = np.full((n, 6), np.nan)
+        near = np.full((n, nj), np.nan)
         for i in np.flatnonzero(~np.isfinite(q[:, 0])):
             mine = jobs.rows == i
             j = np.flatnonzero(mine)[np.argmin(jobs.near_mm[mine])]
@@ -224,7 +225,7 @@ class ConfiguredIK:
         else:
             table = seed_table(robot, family, orientation, s.seed)
             feat = pose_features(T_flange, orientation, table.length)
-            starts = np.zeros((len(rows), n_seeds, 6))
+            starts = np.zeros((len(rows), n_seeds, robot.n_joints))
             for c in np.unique(configs, axis=0):
                 sel = np.flatnonzero(np.all(configs == c, axis=1))
                 pool, tree = table.pool(c)

@@ -33,7 +33,7 @@ class Jobs:
     _codes: tuple | None = field(default=None, repr=False)  # (codes, sort order, sorted codes) of the jobs, for _job_of
 
     @classmethod
-    def of(cls, requested: np.ndarray, family: str | None) -> "Jobs":
+    def of(cls, requested: np.ndarray, family: str | None, n_joints: int = 6) -> "Jobs":
         """Every (row, full configuration) job of the requested flags (N, 3) (0 = free); without
         named flags (``family`` None) one job per row, of configuration ``(0, 0, 0)``."""
         req = np.asarray(requested, dtype=np.int8).reshape(-1, 3)
@@ -47,7 +47,7 @@ class Jobs:
             rows, k = np.nonzero(fits)  # row by row, each row's in the order of full_configurations
             rows, configs = rows.astype(np.int64), ALL_CONFIGURATIONS[k]
         j = len(rows)
-        return cls(rows, configs, np.full((j, 6), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool), np.full((j, 6), np.nan), np.full(j, np.inf), np.full((j, 6), np.nan))
+        return cls(rows, configs, np.full((j, n_joints), np.nan), np.zeros(j, dtype=bool), np.full(j, np.inf), np.zeros(j, dtype=bool), np.full((j, n_joints), np.nan), np.full(j, np.inf), np.full((j, n_joints), np.nan))
 
     def done(self, family) -> np.ndarray:
         """(J,) jobs that need no more starts: solved, or (with named flags) known to lie outside the limits."""

@@ -26,14 +26,15 @@ def home_joints(cal, home) -> np.ndarray:
     robot's, else zeros."""
     if home is not None:
         h = np.asarray(home, dtype=np.float64)
-        if h.shape != (6,) or not np.all(np.isfinite(h)):
-            raise DataError(f"home: expected six finite joint angles in rad, found {h.tolist() if h.size <= 12 else h.shape}")
+        nj = cal.geometric_.robot.n_joints
+        if h.shape != (nj,) or not np.all(np.isfinite(h)):
+            raise DataError(f"home: expected {nj} finite joint values (one per joint; rad, mm for a prismatic joint), found {h.tolist() if h.size <= 12 else h.shape}")
         return h
     if cal.geometric_.robot.home is not None:
         return cal.geometric_.robot.home_joints()
     with contextlib.suppress(ArmcalError):
         return cal.nominal_robot().home_joints()
-    return np.zeros(6)
+    return np.zeros(cal.geometric_.robot.n_joints)
 
 
 def desired_poses(P_des: np.ndarray, R_des: np.ndarray | None) -> np.ndarray:
@@ -91,7 +92,7 @@ class Request:
         family = configuration_family(robot)
         n = len(P_des)
         tools = geo.tool_matrices_numpy(tgt, n)
-        q_start = np.full((n, 6), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
+        q_start = np.full((n, robot.n_joints), np.nan) if q_start is None else np.array(q_start, dtype=np.float64)
         given = np.isfinite(q_start).all(axis=1)
         req = np.zeros((n, 3), dtype=np.int8) if requested is None else np.array(requested, dtype=np.int8)
         if family is not None and given.any():

@@ -15,7 +15,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from armcal.data.measurements import Measurements, split_rows
-from armcal.errors import ArmcalError
+from armcal.errors import ArmcalError, DataError
 from armcal.identification.identify import IdentificationOptions
 from armcal.learning.training import TrainConfig, resolve_config
 from armcal.methods import METHODS, NETWORK_METHODS, PRIORS
@@ -47,6 +47,17 @@ def check_settings(method: str, prior: str, val_fraction) -> None:
         raise ArmcalError(f"unknown prior {prior!r}: expected one of {', '.join(PRIORS)}")
     if not (0.0 < float(val_fraction) < 0.5):
         raise ArmcalError(f"val_fraction must be in (0, 0.5), found {val_fraction}")
+
+
+def check_joints(data: Measurements, robot) -> None:
+    """One line where the data's joints do not fit the robot: another joint count, or a
+    prismatic joint (its kinematics and files work; the calibration's joint-error models,
+    simulation and compensation of a linear axis do not yet)."""
+    q = np.asarray(data.q)
+    if q.ndim != 2 or q.shape[1] != robot.n_joints:
+        raise DataError(f"the data have {q.shape[-1] if q.ndim else 0} joint columns but robot {robot.name} has {robot.n_joints} joints; "
+                        "calibrate with the robot the data were measured on (one column q1…qN per joint)")
+    robot.require_revolute("calibration")
 
 
 @dataclass(frozen=True, eq=False)
@@ -91,6 +102,7 @@ class FitSpec:
         ArmcalError for a setting out of range."""
         check_settings(method, prior, val_fraction)
         loaded = load_robot(robot)
+        check_joints(data, loaded)
         opts, joint_errors = identification_options(identification)
         config = None
         if method in NETWORK_METHODS:

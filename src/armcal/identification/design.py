@@ -533,6 +533,7 @@ def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None
         ArmcalError / DataError: too few candidates pass the constraints, or ``n`` (with the
             existing poses) is fewer than the parameters need (:func:`check_enough_poses`).
     """
+    robot.require_revolute("armcal plan")
     s = settings if isinstance(settings, PlanSettings) else PlanSettings.from_dict(settings)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ArmcalError(f"the number of new poses must be a positive integer, found {n!r}")

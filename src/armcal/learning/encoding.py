@@ -8,7 +8,13 @@ For joint angles ``q = [θ1, …, θn]`` (rad) the encoding is
   (``2n(2n+1)/2`` values), and
 * ``q_enc = [q_sc, q_comb]`` (eq. 11).
 
-For a six-axis arm that is 12 + 78 = 90 features.
+For a six-axis arm that is 12 + 78 = 90 features; seven revolute joints give 14 + 105 = 119.
+
+A prismatic joint (its variable a length in **mm**) enters ``q_sc`` as one value at its place in
+the joint order, instead of its sine and cosine: its value scaled over the stroke,
+``u = (q − c) / h`` with ``c`` the middle of the stroke and ``h`` half its length (so ``u`` runs
+from −1 to 1 over the stroke, the range of a sine; :func:`stroke_scaling` makes ``(c, h)`` from
+a robot's limits). Six revolute joints and one prismatic give 13 + 91 = 104 features.
 """
 
 from __future__ import annotations
@@ -18,13 +24,28 @@ import torch
 
 from armcal.errors import DataError
 
-__all__ = ["encoded_size", "encode_joints", "encode_joints_naive"]
+__all__ = ["encoded_size", "encode_joints", "encode_joints_naive", "stroke_scaling"]
 
 
-def encoded_size(n_joints: int = 6) -> int:
-    """Number of features :func:`encode_joints` makes from ``n_joints`` angles (6 → 90)."""
-    m = 2 * n_joints
+def encoded_size(n_joints: int = 6, n_prismatic: int = 0) -> int:
+    """Number of features :func:`encode_joints` makes from ``n_joints`` joints of which
+    ``n_prismatic`` are prismatic (6 → 90, 7 → 119, 7 with one prismatic → 104)."""
+    m = 2 * n_joints - n_prismatic
     return m + m * (m + 1) // 2
+
+
+def stroke_scaling(limits, prismatic) -> torch.Tensor | None:
+    """(n, 2) float64 ``(c, h)`` per joint — the middle and half the length of a prismatic
+    joint's stroke (mm), NaN for a revolute joint — from the (n, 2) joint limits (rad / mm) and
+    the n prismatic flags; None when ``prismatic`` is None (every joint revolute)."""
+    if prismatic is None or not any(prismatic):
+        return None
+    lim = np.asarray(limits, dtype=np.float64)
+    out = np.full((len(lim), 2), np.nan)
+    for i, lin in enumerate(prismatic):
+        if lin:
+            out[i] = (0.5 * (lim[i, 0] + lim[i, 1]), 0.5 * (lim[i, 1] - lim[i, 0]))
+    return torch.as_tensor(out)
 
 
 def _as_joint_tensor(q) -> torch.Tensor:
@@ -37,27 +58,48 @@ def _as_joint_tensor(q) -> torch.Tensor:
     return q
 
 
-def encode_joints(q) -> torch.Tensor:
+def encode_joints(q, stroke: torch.Tensor | None = None) -> torch.Tensor:
     """Encode joint angles into sin/cos features and their pairwise products (eq. 10–11).
 
     Args:
-        q: (..., n) joint angles in **rad** (tensor or array; n = 6 for the paper's arms).
+        q: (..., n) joint values: **rad**, or **mm** for a prismatic joint (tensor or array;
+            n = 6 for the paper's arms).
+        stroke: None (every joint revolute) or the (n, 2) ``(c, h)`` of :func:`stroke_scaling`
+            (mm; NaN rows for revolute joints).
     Returns:
-        (..., 2n + 2n(2n+1)/2) features — (..., 90) for six joints — in the dtype and on the
-        device of ``q`` (float64 for non-float input). Compiles with ``torch.jit.script``.
+        (..., m + m(m+1)/2) features with m = 2n − (prismatic joints) — (..., 90) for six
+        revolute joints — in the dtype and on the device of ``q`` (float64 for non-float
+        input). Compiles with ``torch.jit.script``.
     """
     if not torch.jit.is_scripting():  # scripted callers (the exported model) pass a float tensor
         q = _as_joint_tensor(q)
-    sc = torch.stack([torch.sin(q), torch.cos(q)], dim=-1).flatten(-2)  # (..., 2n) = s1, c1, s2, c2, ...
+    if stroke is not None:
+        sc = _mixed_features(q, stroke.to(q.dtype))
+    else:
+        sc = torch.stack([torch.sin(q), torch.cos(q)], dim=-1).flatten(-2)  # (..., 2n) = s1, c1, s2, c2, ...
     ij = torch.triu_indices(sc.shape[-1], sc.shape[-1], device=sc.device)
     return torch.cat([sc, sc.index_select(-1, ij[0]) * sc.index_select(-1, ij[1])], dim=-1)
 
 
-def encode_joints_naive(q) -> np.ndarray:
+def _mixed_features(q: torch.Tensor, stroke: torch.Tensor) -> torch.Tensor:
+    """(..., m) ``q_sc`` of a chain with prismatic joints: sin, cos of each revolute joint, the
+    scaled value of each prismatic one, in joint order."""
+    cols: list[torch.Tensor] = []
+    for i in range(q.shape[-1]):
+        if bool(torch.isnan(stroke[i, 1])):
+            cols.append(torch.sin(q[..., i]))
+            cols.append(torch.cos(q[..., i]))
+        else:
+            cols.append((q[..., i] - stroke[i, 0]) / stroke[i, 1])
+    return torch.stack(cols, dim=-1)
+
+
+def encode_joints_naive(q, stroke=None) -> np.ndarray:
     """Reference twin of :func:`encode_joints`: one pose at a time, explicit loops, numpy float64.
 
     Args:
-        q: (N, n) or (n,) joint angles in rad.
+        q: (N, n) or (n,) joint values in rad (mm for a prismatic joint).
+        stroke: None or the (n, 2) ``(c, h)`` of :func:`stroke_scaling`.
     Returns:
         (N, F) or (F,) features.
     """
@@ -66,7 +108,10 @@ def encode_joints_naive(q) -> np.ndarray:
     rows = []
     for angles in (q[None] if single else q):
         sc = []
-        for theta in angles:
+        for i, theta in enumerate(angles):
+            if stroke is not None and not np.isnan(float(stroke[i][1])):
+                sc.append((theta - float(stroke[i][0])) / float(stroke[i][1]))
+                continue
             sc.append(np.sin(theta))
             sc.append(np.cos(theta))
         comb = []

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from armcal.errors import RobotFileError
+from armcal.errors import ArmcalError, RobotFileError
 from armcal.geometry.kinematics import CONVENTIONS, forward_kinematics
 from armcal.geometry.rotations import matrix_to_rpy, pose_from_xyz_rpy
 
@@ -118,6 +118,15 @@ class Robot:
         kinematics take: None keeps the all-revolute arithmetic as it always was)."""
         flags = tuple(j.prismatic for j in self.joints)
         return flags if any(flags) else None
+
+    def require_revolute(self, what: str) -> None:
+        """Raise one line where ``what`` (e.g. "armcal plan") does not take this robot's prismatic
+        joint yet: robot files, kinematics, Jacobians, the joint encoding and data files take a
+        prismatic joint; simulation, identification, planning and compensation of one do not."""
+        if self.prismatic is not None:
+            k = ", ".join(str(i + 1) for i, f in enumerate(self.prismatic) if f)
+            raise ArmcalError(f"robot {self.name}: {what} does not take a prismatic joint yet (joint {k}); its robot file, kinematics "
+                              "and data columns (mm) work, but not the joint errors of a linear axis; use an arm of revolute joints")
 
     def joint_unit(self, i: int) -> str:
         """The internal unit of joint ``i`` (0-based): ``"rad"`` or ``"mm"``."""
