@@ -134,7 +134,7 @@ def worst_poses(data: Measurements, position_errors, orientation_errors=None, k:
     for i in order:
         out.append(
             {
-                "row": int(i) + 1,
+                "row": data.file_row(int(i)),  # the data file's own row
                 "session": str(data.session[i]),
                 "target": str(data.target[i]),
                 "position_mm": float(ep[i]),

@@ -196,7 +196,7 @@ class IdentificationResult:
             f"(rank {self.rank} of {self.n_candidates} candidates, condition number {self.condition_number:.3g})",
         ]
         if self.outliers:
-            lines.append(f"outliers rejected: {len(self.outliers)} poses (rows {', '.join(str(i + 1) for i in self.outliers[:20])}{' …' if len(self.outliers) > 20 else ''})")
+            lines.append(f"outliers rejected: {len(self.outliers)} poses (rows {', '.join(str(i + 1) for i in self.outliers[:20])}{' …' if len(self.outliers) > 20 else ''} of the identified data, from 1)")
         fixed = [p for p in self.parameters if p.status == "fixed" and p.reason and not p.reason.startswith("not fitted")]
         if self.method in ("frames", "base"):
             lines.append("kinematics held at the robot file's values" + (" (and the tools)" if self.method == "base" else ""))
