@@ -50,6 +50,7 @@ import torch
 from armcal._threads import limit_threads
 from armcal.data.measurements import Measurements
 from armcal.data.modelstore import robot_sha256
+from armcal.data.uncertainty import point_sigma_mm, uncertainty_column, without_uncertainty
 from armcal.errors import ArmcalError, DataError
 from armcal.fitting import (
     FitSpec,
@@ -118,6 +119,11 @@ class Calibrator:
             also the model's uncertainty. ``armcal calibrate`` asks for it (and ``--preset
             paper`` does not); in the library it is off by default, like ``uncertainty``, so that
             a plain fit is the paper's method.
+        point_uncertainty: where the data carry a per-point uncertainty (``u95_mm`` or
+            ``sigma_mm``, :mod:`armcal.data.uncertainty`), weight the identification by it and
+            give it to the residual GPs as per-point noise (True, the default); False ignores it
+            (``armcal calibrate --ignore-uncertainty``). ``provenance_["point_uncertainty"]``
+            records which, for data that carry it; data without it fit exactly as before.
 
     Fitted attributes (:class:`~armcal.fitting.state.FittedState` lists them; the same after
     :func:`load` unless said): ``geometric_`` (the skeleton), ``identification_`` (the
@@ -136,7 +142,8 @@ class Calibrator:
     there is none).
     """
 
-    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1, uncertainty=False, gp=None, residual_gp=False):
+    def __init__(self, robot, *, method="hybrid", prior="lm", preset=None, params=None, identification=None, val_fraction=0.15, seed=0, keep_better=True, progress=None, num_threads=1, uncertainty=False, gp=None, residual_gp=False, point_uncertainty=True):
+        self.point_uncertainty = point_uncertainty
         self.uncertainty = uncertainty
         self.residual_gp = residual_gp
         self.gp = gp
@@ -172,9 +179,12 @@ class Calibrator:
         (:class:`FittedState`), set on the calibrator at the end.
         """
         t0 = time.perf_counter()
+        data, used = self._point_uncertainty(data)
         spec = FitSpec.build(data, **{name: getattr(self, name) for name in SETTINGS})
         sha = robot_sha256(self.robot)
         provenance = make_provenance(data, spec.robot, {"robot_sha256": sha} | (source or {}) if sha else source)
+        if used is not None:
+            provenance["point_uncertainty"] = used
         check_poses(spec, data)
         selector = JointErrorSelector(spec)
         uncertainty = UncertaintyFit(None, None)
@@ -195,6 +205,18 @@ class Calibrator:
         state = FittedState.assemble(robot=spec.robot, orientation=spec.orientation, model=model, uncertainty=uncertainty, train_config_=spec.train_config, provenance_=provenance, fit_seconds_=time.perf_counter() - t0)
         state.apply(self)
         return self
+
+    def _point_uncertainty(self, data: Measurements) -> tuple[Measurements, dict | None]:
+        """The data the fit sees (without their per-point uncertainty when it is ignored) and the
+        record of it for ``provenance_`` (None for data that carry none)."""
+        if not isinstance(self.point_uncertainty, bool):
+            raise ArmcalError(f"point_uncertainty must be true or false, found {self.point_uncertainty!r}")
+        sigma = point_sigma_mm(data)
+        if sigma is None:
+            return data, None
+        record = {"column": uncertainty_column(data), "used": self.point_uncertainty,
+                  "sigma_mm": {"min": float(sigma.min()), "median": float(np.median(sigma)), "max": float(sigma.max())}}
+        return (data if self.point_uncertainty else without_uncertainty(data)), record
 
     # ------------------------------------------------------------------------------------------
     def _fitted(self):
@@ -371,6 +393,7 @@ class Calibrator:
         """A copy whose base frames are registered on ``data`` (a new tracker placement)."""
         self._fitted()
         new = copy.copy(self)
+        data = self._point_uncertainty(data)[0]
         res = identify(data, self.geometric_, "base", identification_options(self.identification)[0])
         new.geometric_ = self.geometric_.copy()
         new.geometric_.bases = res.model.bases

@@ -53,7 +53,11 @@ session, one target, orientation included. The user splits the rows 6:1:1 themse
 * Tracker noise (the datasheet's MPE read as 2σ): per coordinate Gaussian with
   ``σ = (15 µm + 6 µm/m · ‖P_meas‖) / 2``, ``‖P_meas‖`` the distance from the tracker (the origin
   of the measurement frame); orientation ``R_meas = Exp(ω) · R_true`` with ``ω`` Gaussian,
-  σ = 0.005° per axis (the 0.01° class read as 2σ).
+  σ = 0.005° per axis (the 0.01° class read as 2σ). ``noise_spread = K`` (default 1) multiplies
+  each point's position σ by ``K^u``, ``u ~ U(0, 1)`` per point (its own stream): points that the
+  tracker measured up to K times worse (a probe tilted far off its axis, a long line of sight
+  through moving air). ``u95 = True`` writes each point's ``u95_mm = 2.7955 σ``
+  (:mod:`armcal.data.uncertainty`), the σ its noise was drawn with.
 
 Measured sizes (1500 poses each, seeds 0–3, position RMSE; frames and DH fitted by a plain
 ``scipy.optimize.least_squares`` on positions and orientations, not armcal's identification):
@@ -90,6 +94,7 @@ from armcal._io import atomic_path
 from armcal.errors import ArmcalError, DataError, RobotFileError
 from armcal.geometry.kinematics import forward_kinematics, joint_axis_frames
 from armcal.data.measurements import DEFAULT_SESSION, DEFAULT_TARGET, Measurements
+from armcal.data.uncertainty import U95_COLUMN, U95_PER_SIGMA
 from armcal.geometry.metrics import error_report
 from armcal.model.robot import Robot, load_robot, parse_robot, robot_to_toml
 from armcal.geometry.rotations import make_pose, quat_to_matrix, rpy_to_matrix, so3_exp
@@ -142,7 +147,7 @@ GEAR_AMPLITUDE_DEG = (0.003, 0.01)
 GEAR_HARMONICS = 2
 
 # independent random streams of one seed
-_S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE = range(1, 7)
+_S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE, _S_SPREAD = range(1, 8)
 
 
 def _rng(seed: int, stream: int) -> np.random.Generator:
@@ -567,7 +572,8 @@ def _count(v, name: str, least: int = 1) -> int:
     return int(v)
 
 
-def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1, n_targets: int = 1, orientation: bool = True) -> tuple[Measurements, Truth]:
+def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1, n_targets: int = 1, orientation: bool = True,
+             noise_spread: float = 1.0, u95: bool = False) -> tuple[Measurements, Truth]:
     """A simulated measurement campaign of ``n`` poses and the truth behind it.
 
     Args:
@@ -580,6 +586,7 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
         n_targets: measured targets (realistic only); row i measures target ``i mod n_targets``,
             labelled ``"t1"``, ``"t2"``… (``"default"`` when there is one).
         orientation: measure orientation too (else ``rotation`` is None).
+        noise_spread, u95: per-point noise that varies, and its ``u95_mm`` column (:func:`play`).
     Returns:
         ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
     """
@@ -596,7 +603,7 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
     q = sample_joints(robot, n, _rng(seed, _S_JOINTS))
     sessions = np.array(truth.sessions, dtype=object)[np.repeat(np.arange(n_sessions), [len(b) for b in np.array_split(np.arange(n), n_sessions)])]
     targets = np.array(truth.targets, dtype=object)[np.arange(n) % n_targets]
-    meas = play(truth, q, session=sessions, target=targets, seed=seed, noise=True)
+    meas = play(truth, q, session=sessions, target=targets, seed=seed, noise=True, noise_spread=noise_spread, u95=u95)
     return meas, truth
 
 
@@ -650,12 +657,26 @@ def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, n
     return T[:, :3, 3].copy(), T[:, :3, :3].copy()
 
 
-def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bool = True) -> Measurements:
+def point_sigma(truth: Truth, P_true, seed: int = 0, noise_spread: float = 1.0) -> np.ndarray:
+    """(N,) per-coordinate position σ (mm) of the tracker's reading of each true position
+    ``P_true`` (N, 3) mm (tracker frame): the truth's distance law, times ``noise_spread^u``,
+    ``u ~ U(0, 1)`` per point from the seed's own stream (1: the distance law alone)."""
+    if isinstance(noise_spread, bool) or not isinstance(noise_spread, (int, float)) or not math.isfinite(noise_spread) or noise_spread < 1.0:
+        raise ArmcalError(f"noise_spread must be a number >= 1 (the ratio of the worst to the best point's noise), found {noise_spread!r}")
+    sigma = truth.noise.position_sigma(np.linalg.norm(P_true, axis=-1))
+    if noise_spread != 1.0:
+        sigma = sigma * float(noise_spread) ** _rng(seed, _S_SPREAD).uniform(size=len(sigma))
+    return sigma
+
+
+def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bool = True, noise_spread: float = 1.0, u95: bool = False) -> Measurements:
     """What the simulated arm and tracker measure for commanded joints ``q`` (N, 6) rad.
 
     The noise is drawn from the seed's noise stream, so ``play`` with the seed, joints and labels
     of a :func:`simulate` campaign reproduces its measurements exactly. ``noise=False`` gives
-    :func:`true_pose`. The returned ``q`` is the commanded q.
+    :func:`true_pose`. The returned ``q`` is the commanded q. ``noise_spread``: each point's σ
+    varies by up to this factor (:func:`point_sigma`); ``u95``: the measurements carry each
+    point's ``u95_mm`` (the σ its noise is drawn with × 2.7955) in ``extra``.
     """
     q = _check_q(q)
     seed = _count(seed, "seed", least=0)
@@ -663,11 +684,16 @@ def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bo
     sess = _row_labels(session, truth.bases, n, "session")
     tgt = _row_labels(target, truth.tools, n, "target")
     P, R = true_pose(truth, q, sess, tgt)
+    sigma = point_sigma(truth, P, seed, noise_spread)
+    extra = None
+    if u95:
+        import pandas as pd
+
+        extra = pd.DataFrame({U95_COLUMN: U95_PER_SIGMA * sigma})
     if noise:
         rng = _rng(seed, _S_NOISE)
         e_p = rng.standard_normal((n, 3))
         e_r = rng.standard_normal((n, 3))
-        sigma = truth.noise.position_sigma(np.linalg.norm(P, axis=-1))
         P = P + sigma[:, None] * e_p
         if truth.noise.orientation_rad > 0:
             R = so3_exp(torch.as_tensor(truth.noise.orientation_rad * e_r)).numpy() @ R
@@ -677,6 +703,7 @@ def play(truth: Truth, q, *, session=None, target=None, seed: int = 0, noise: bo
         rotation=R if truth.orientation else None,
         session=sess,
         target=tgt,
+        extra=extra,
         source=f"armcal.simulate {truth.protocol} {truth.nominal} seed={truth.seed}",
         meta={"simulated": truth.protocol, "robot": truth.nominal, "seed": int(truth.seed), "noise_seed": int(seed), "noise": bool(noise)},
     )

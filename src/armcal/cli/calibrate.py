@@ -34,7 +34,8 @@ def cmd_calibrate(args) -> int:
     if args.accept_poor_fit:
         ident["accept_poor_fit"] = True
     progress = progress_callback(args)
-    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress, uncertainty=not args.no_uncertainty, residual_gp=_residual_gp(args))
+    cal = Calibrator(robot, method=args.method, prior=args.prior, preset=args.preset, params=load_params(args.params), identification=ident or None, seed=args.seed, progress=progress, uncertainty=not args.no_uncertainty, residual_gp=_residual_gp(args),
+                     point_uncertainty=not args.ignore_uncertainty)
     cal.fit(meas, source=_source(args))
     heldout = None if test is None else _heldout(cal, robot, meas, test, args)
     cal.save(args.out, heldout=heldout)
@@ -57,6 +58,11 @@ def cmd_calibrate(args) -> int:
         print(fmt_report(heldout["before"], "held-out before (frames only)"))
         print(fmt_report(heldout["after"], f"held-out after ({args.method})"))
     print(_uncertainty_text(cal))
+    pu = (cal.provenance_ or {}).get("point_uncertainty")
+    if pu:
+        s = pu["sigma_mm"]
+        print(f"per-point uncertainty ({pu['column']}: σ {s['min']:.4g}–{s['max']:.4g} mm, median {s['median']:.4g}): "
+              + ("weights the identification and is the GPs' noise shape" if pu["used"] else "ignored (--ignore-uncertainty)"))
     print(f"{args.method} calibration of {meas.n} poses in {cal.fit_seconds_:.2f} s; model written to {args.out}")
     return 0
 
@@ -136,7 +142,7 @@ def _heldout(cal, robot, meas, test, args) -> dict:
     ``--method frames`` gives)."""
     from armcal.calibrator import Calibrator
 
-    before = Calibrator(robot, method="frames", seed=args.seed).fit(meas) if args.method != "frames" else cal
+    before = Calibrator(robot, method="frames", seed=args.seed, point_uncertainty=not args.ignore_uncertainty).fit(meas) if args.method != "frames" else cal
     return {"data": str(args.test), "before_method": "frames", "before": before.score(test), "after": cal.score(test)}
 
 
@@ -290,6 +296,7 @@ def register(sub) -> None:
     p.add_argument("--progress", action="store_true", help="show progress bars even when stderr is not a terminal")
     p.add_argument("--no-residual-gp", action="store_true", help="leave out the residual GP stack (the default on top of hybrid: networks + GP and skeleton + GP, weighted on the validation split); --preset paper leaves it out too")
     p.add_argument("--no-uncertainty", action="store_true", help="fit no uncertainty model (no 95 %% radii in predict, evaluate, compensate; a faster fit)")
+    p.add_argument("--ignore-uncertainty", action="store_true", help="ignore the data's per-point uncertainty column (u95_mm or sigma_mm): an unweighted identification and one GP noise level; recorded in the model")
     p.add_argument("--test", metavar="FILE", help="held-out measurement file (e.g. from armcal split): scored before (frames only) and after calibration, stored in the model")
     p.add_argument("--out", required=True, help="model directory to write")
     force_opt(p)

@@ -4,7 +4,7 @@ only; the library is imported inside the commands)."""
 from __future__ import annotations
 
 from armcal._io import record_output
-from armcal.cli.options import check_out, force_opt, label_column
+from armcal.cli.options import check_out, force_opt, label_column, positive_float
 from armcal.errors import ArmcalError
 
 __all__ = ["register"]
@@ -54,7 +54,7 @@ def cmd_simulate(args) -> int:
         q, extra = read_joint_file(args.joints, joint_units=args.joint_units)
         session = label_column(extra, "session")
         target = label_column(extra, "target")
-        meas = play(truth, q, session=session, target=target, seed=args.seed, noise=not args.no_noise)
+        meas = play(truth, q, session=session, target=target, seed=args.seed, noise=not args.no_noise, noise_spread=args.noise_spread, u95=args.u95)
         write_measurements(meas, args.out)
         record_output(args.out, "measurements")
         print(f"wrote {meas.n} measured poses to {args.out}")
@@ -68,7 +68,8 @@ def cmd_simulate(args) -> int:
     tp = truth_path_for(args.out)
     check_out(args, "measurements", args.robot)
     check_out(args, "truth", args.robot, path=tp, option="truth file")
-    meas, truth = simulate(load_robot(args.robot), args.protocol, args.n, seed=args.seed, n_sessions=args.sessions, n_targets=args.targets, orientation=not args.position_only)
+    meas, truth = simulate(load_robot(args.robot), args.protocol, args.n, seed=args.seed, n_sessions=args.sessions, n_targets=args.targets, orientation=not args.position_only,
+                           noise_spread=args.noise_spread, u95=args.u95)
     write_measurements(meas, args.out)
     save_truth(truth, tp)
     record_output(args.out, "measurements")
@@ -96,6 +97,8 @@ def register(sub) -> None:
     p.add_argument("--joints", help="joint commands to play (q1…q6, see --joint-units)")
     p.add_argument("--no-noise", action="store_true", help="with --truth: noise-free measurements")
     p.add_argument("--joint-units", choices=("deg", "rad"), default="deg")
+    p.add_argument("--noise-spread", type=positive_float, default=1.0, metavar="K", help="each point's tracker noise σ times K^u, u ~ U(0, 1) per point (default 1: the distance law alone)")
+    p.add_argument("--u95", action="store_true", help="write each point's u95_mm (95 %% expanded uncertainty, 2.7955 σ of the noise it was drawn with)")
     p.add_argument("--model", help="with --protocol iso9283: a calibration of the arm; adds compensated commands")
     p.add_argument("--cycles", type=int, default=30, help="with --protocol iso9283: cycles of P1-P5")
     p.add_argument("--out", required=True, help="measurement file to write (.csv or .parquet)")

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from armcal.data.measurements import Measurements
+from armcal.data.uncertainty import point_sigma_mm
 from armcal.fitting.forward import Predictor
 from armcal.fitting.joint_errors import JointErrorSelector
 from armcal.fitting.rules import robust_outliers
@@ -38,7 +39,8 @@ def fit_gp_method(spec: FitSpec, selector: JointErrorSelector, data: Measurement
         keep[list(skeleton.identification.outliers)] = False
     rejected = [int(i) for i in np.flatnonzero(~keep)]
     kept = {"position": "gp", "orientation": "gp" if data.has_orientation else None}
-    gp = new_gp(spec, GP_METHOD).fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
+    sigma = point_sigma_mm(data)
+    gp = new_gp(spec, GP_METHOD).fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep], point_sigma_mm=None if sigma is None else sigma[keep])
     info = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
     info |= outside_entry(predictor, data.q, data.subset(keep), spec.orientation)
     return ModelFit(skeleton, rejected, kept, gp=gp), UncertaintyFit(gp, info)

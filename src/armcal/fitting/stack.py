@@ -15,6 +15,7 @@ import numpy as np
 
 from armcal._threads import limit_threads
 from armcal.data.measurements import Measurements
+from armcal.data.uncertainty import point_sigma_mm
 from armcal.fitting.forward import Predictor
 from armcal.fitting.joint_errors import JointErrorSelector
 from armcal.fitting.spec import FitSpec
@@ -60,7 +61,7 @@ def fit_stack(spec: FitSpec, selector: JointErrorSelector, model: ModelFit, pred
     skel_honest = None if networks else skeleton_folds(spec, selector, model, part)
     with limit_threads(spec.num_threads, blas=True):
         folds = None if skel_honest is None else (skel_honest["fold"], skel_honest["dP"], skel_honest["dpsi"])
-        stack = ResidualStack(seed=spec.seed, gp=spec.gp).fit(part.q, res, skel, honest, skeleton_folds=folds)
+        stack = ResidualStack(seed=spec.seed, gp=spec.gp).fit(part.q, res, skel, honest, skeleton_folds=folds, point_sigma_mm=point_sigma_mm(part))
     where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
     info = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": stack.n_scale_, "weight": stack.weight_, "applied": stack.applied_, "mean_applied": any(stack.applied_.values())}
     info |= outside_entry(predictor, data.q, part, spec.orientation)

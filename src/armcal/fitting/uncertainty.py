@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from armcal.data.measurements import Measurements
+from armcal.data.uncertainty import point_sigma_mm
 from armcal.errors import ArmcalError
 from armcal.fitting.forward import Predictor
 from armcal.fitting.spec import FitSpec
@@ -105,6 +106,6 @@ def fit_uncertainty(spec: FitSpec, model: ModelFit, predictor: Predictor, data: 
     part = data.subset(rows)
     P, R = predictor.pose(part.q, part.target)
     dP, dpsi = predictor.base_residuals(part, P, R)
-    gp = new_gp(spec, UNCERTAINTY_GP).fit(part.q, dP, dpsi if spec.orientation else None)
+    gp = new_gp(spec, UNCERTAINTY_GP).fit(part.q, dP, dpsi if spec.orientation else None, point_sigma_mm=point_sigma_mm(part))
     info = {"model": "residual_gp", "fitted_on": where, "n_poses": int(len(rows)), "mean_applied": False} | outside_entry(predictor, data.q, part, spec.orientation)
     return UncertaintyFit(gp, info)

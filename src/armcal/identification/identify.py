@@ -514,6 +514,9 @@ def _report(fit: _Fit, *, nominal_dh: np.ndarray, seconds: float, J: np.ndarray 
         r = problem.residual(problem.zero()).numpy()
     rank, cond, stds = _statistics(J, fit.free, r)
     e = r.reshape(-1, 6 if problem.with_orientation else 3)
+    if problem.weights is not None:  # the RMS in mm of the rows as measured, not as weighted
+        e = e.copy()
+        e[:, :3] /= problem.weights[problem.mask].numpy()[:, None]
     rms_r = None
     if problem.with_orientation:
         rms_r = float(np.degrees(np.sqrt((e[:, 3:] ** 2).sum(-1).mean()) / math.sqrt(problem.omega)))

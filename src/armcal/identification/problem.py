@@ -33,6 +33,7 @@ import numpy as np
 import torch
 
 from armcal.data.measurements import Measurements
+from armcal.data.uncertainty import point_sigma_mm, relative_weights
 from armcal.geometry.kinematics import DH_COLUMNS, dh_transform, forward_kinematics, joint_axis_frames
 from armcal.geometry.rotations import make_pose, rotation_error, skew, so3_exp
 from armcal.model.geometric import GeometricModel
@@ -191,11 +192,17 @@ class Problem:
     """Residuals and Jacobian of one campaign around a current model state.
 
     ``mask`` selects the rows in use (outliers are masked out); ``omega`` is the orientation
-    weight ω (mm²/rad²), None for a position-only fit.
+    weight ω (mm²/rad²), None for a position-only fit. Where the campaign carries a per-point
+    uncertainty (:mod:`armcal.data.uncertainty`), each row's position residual is multiplied by
+    its weight ``w_i = σ_ref / σ_i`` (mean square 1): weighted least squares, the rows a tracker
+    measured worse counting less; the orientation rows keep ``√ω`` alone. ``weights`` is None
+    otherwise, and nothing changes.
     """
 
     def __init__(self, meas: Measurements, model: GeometricModel, params: list[Param], omega: float | None):
         self.q = torch.as_tensor(meas.q)
+        sigma = point_sigma_mm(meas)
+        self.weights = None if sigma is None else torch.as_tensor(relative_weights(sigma))
         self.P = torch.as_tensor(meas.position)
         self.R = None if meas.rotation is None else torch.as_tensor(meas.rotation)
         self.params = params
@@ -273,6 +280,8 @@ class Problem:
         """Stacked ``[δp (mm), √ω·δψ (rad)]`` per pose at increment ``delta`` (differentiable)."""
         Tp = self.predict(delta)
         dp = self.P[self.mask] - Tp[:, :3, 3]
+        if self.weights is not None:
+            dp = dp * self.weights[self.mask, None]
         if not self.with_orientation:
             return dp.reshape(-1)
         dpsi = rotation_error(self.R[self.mask], Tp[:, :3, :3])
@@ -309,6 +318,9 @@ class Problem:
                 dP[:, j], dW[:, j] = _MOTIONS[par.group](self, ch, par)
             r_p = self.P[self.mask] - ch.p
             Jp = -dP
+            if self.weights is not None:
+                w = self.weights[self.mask]
+                r_p, Jp = r_p * w[:, None], Jp * w[:, None, None]
             if not self.with_orientation:
                 return r_p.reshape(-1), Jp.permute(0, 2, 1).reshape(-1, P)
             phi = rotation_error(self.R[self.mask], ch.target[:, :3, :3])

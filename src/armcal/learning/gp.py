@@ -27,6 +27,16 @@ folds' errors fall inside with 90 % confidence (:func:`tolerance_quantile`): hyp
 computed exactly from the full inverse kernel matrix (the held-out fold's predictive mean and
 covariance given the rest are ``y_I − C⁻¹ [K⁻¹y]_I`` and ``C⁻¹``, ``C = [K⁻¹]_II``; tested
 against refitting).
+
+**Per-point noise.** Where the data carry a per-point uncertainty (:mod:`armcal.data.uncertainty`),
+the position part's noise is heteroscedastic: ``σ² · ρ_i`` on the diagonal, ``ρ_i = σ_i² /
+mean(σ²)`` the row's relative noise variance (mean 1 over the rows the GP is fitted on) and σ²
+the fitted level. The tracker's figures give the *shape* and the likelihood the level: a
+vendor's U95 is often a conservative bound, and the residuals hold more than tracker noise (the
+skeleton's misfit, the arm's repeatability), which a fixed σ_i² added to the kernel would
+ignore. A new pose's predictive variance takes the mean noise σ² (its own ρ is not known). The
+noise shape needs the analytic likelihood (:func:`shared_nll`, shared kernels; a GPyTorch-solver
+fit with it runs there). The orientation part keeps one σ².
 """
 
 from __future__ import annotations
@@ -258,7 +268,7 @@ def scaled_kernel_numpy(a: np.ndarray, bT: np.ndarray, bb: np.ndarray, kernel: s
     return (1.0 + r + r * r / 3.0) * np.exp(-r)
 
 
-def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52") -> tuple[float, np.ndarray]:
+def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52", noise_scale: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
     """Negative log marginal likelihood per target value, and its gradient, of p outputs that share
     one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them).
 
@@ -268,7 +278,8 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     ``Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)²`` is reduced to two matrix products. Tested against GPyTorch's
     ``ExactMarginalLogLikelihood`` and autograd: the same value and gradient, at a fraction of
     the cost (one factorisation instead of p, no autograd graph). A failed factorisation
-    returns +inf.
+    returns +inf. ``noise_scale`` (N,): the rows' relative noise variances ρ (the noise is
+    ``σ²·ρ_i``; None: σ² on every row).
     """
     F = X.shape[1]
     N, p = Yn.shape
@@ -285,7 +296,10 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
         Kf = (1.0 + r + r * r / 3.0) * e
         dKf = (5.0 / 3.0) * (1.0 + r) * e  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
     K = sf2 * Kf
-    K.diagonal().add_(sn2 + JITTER)
+    if noise_scale is None:
+        K.diagonal().add_(sn2 + JITTER)
+    else:
+        K.diagonal().add_(sn2 * noise_scale + JITTER)
     L, info = torch.linalg.cholesky_ex(K)
     if int(info) != 0:
         return math.inf, np.zeros_like(theta)
@@ -297,22 +311,23 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     rows = G.sum(1)
     grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
     grad[F] = 0.5 * float((W * (sf2 * Kf)).sum())
-    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum())
+    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum() if noise_scale is None else (torch.diagonal(W) * noise_scale).sum())
     return value / (N * p), grad / (N * p)
 
 
-def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None) -> np.ndarray:
+def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, noise_scale=None) -> np.ndarray:
     """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
     (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
     ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside), or at
-    ``theta0`` where given."""
+    ``theta0`` where given; ``noise_scale``: the rows' relative noise variances (:func:`shared_nll`)."""
     from scipy.optimize import minimize
 
     Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
     F = Xt.shape[1]
     bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
     theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)] if theta0 is None else np.asarray(theta0, dtype=np.float64)
-    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
+    rho = None if noise_scale is None else torch.as_tensor(np.asarray(noise_scale, dtype=np.float64))
+    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel, rho), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
 
@@ -324,11 +339,13 @@ class _OutputGP:
 
     Targets ``Y`` (N, p) are in their own units; output j's kernel works on
     ``(Y_j − y_mean_j) / y_std_j`` with hyper-parameters ``log_ls[j]`` (F,), ``log_sf2[j]``,
-    ``log_sn2[j]`` (standardised units).
+    ``log_sn2[j]`` (standardised units); ``noise_scale`` (N,) the rows' relative noise variances
+    ρ (noise ``σ_j²·ρ_i``), or None (``σ_j²`` on every row).
     """
 
-    def __init__(self, X, Y, log_ls, log_sf2, log_sn2, kernel: str = "rbf"):
+    def __init__(self, X, Y, log_ls, log_sf2, log_sn2, kernel: str = "rbf", noise_scale=None):
         self.kernel = kernel
+        self.noise_scale = None if noise_scale is None else np.asarray(noise_scale, dtype=np.float64)
         self.X = np.asarray(X, dtype=np.float64)
         self.Y = np.asarray(Y, dtype=np.float64)
         p = self.Y.shape[1]
@@ -347,6 +364,8 @@ class _OutputGP:
     def _gram(self, j: int) -> torch.Tensor:
         X = self._t(self.X)
         K = _kernel(X, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel)
+        if self.noise_scale is not None:
+            return K + torch.diag(math.exp(self.log_sn2[j]) * self._t(self.noise_scale) + JITTER)
         return K + (math.exp(self.log_sn2[j]) + JITTER) * torch.eye(len(X), dtype=torch.float64)
 
     def _build(self):
@@ -450,17 +469,20 @@ class _OutputGP:
                 var[idx.numpy(), j] = torch.diagonal(Ci).numpy()
         return mean * self.y_std + self.y_mean, var * self.y_std**2
 
-    def refit(self, X, Y) -> "_OutputGP":
+    def refit(self, X, Y, noise_scale=None) -> "_OutputGP":
         """The same hyper-parameters conditioned on other data (the target scaling re-estimated)."""
-        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2, self.kernel)
+        return _OutputGP(X, Y, self.log_ls, self.log_sf2, self.log_sn2, self.kernel, noise_scale)
 
     def to_state(self) -> tuple[dict, dict]:
         meta = {"log_length_scales": self.log_ls.tolist(), "log_signal_var": self.log_sf2.tolist(), "log_noise_var": self.log_sn2.tolist(), "kernel": self.kernel}
-        return meta, {"X": self.X, "Y": self.Y}
+        arrays = {"X": self.X, "Y": self.Y}
+        if self.noise_scale is not None:
+            arrays["noise_scale"] = self.noise_scale
+        return meta, arrays
 
     @classmethod
     def from_state(cls, meta: dict, arrays: dict) -> "_OutputGP":
-        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"], meta.get("kernel", "rbf"))
+        return cls(arrays["X"], arrays["Y"], meta["log_length_scales"], meta["log_signal_var"], meta["log_noise_var"], meta.get("kernel", "rbf"), arrays.get("noise_scale"))
 
 
 # ------------------------------------------------------------------------------------------------
@@ -554,6 +576,12 @@ def fit_hyperparameters(X, Yn, *, shared: bool = False, max_iter: int = MAX_ITER
 
 
 # ------------------------------------------------------------------------------------------------
+def _noise_shape(sigma: np.ndarray) -> np.ndarray:
+    """(N,) relative noise variances ``σ_i² / mean(σ²)`` (mean 1) of per-row σ (N,)."""
+    v = np.asarray(sigma, dtype=np.float64) ** 2
+    return v / v.mean()
+
+
 class ResidualGP:
     """GP residual model of a skeleton in the robot base frame, scikit-learn style.
 
@@ -605,13 +633,15 @@ class ResidualGP:
         self.seed = seed
         self.num_threads = num_threads
 
-    def fit(self, q, dP_mm, dpsi_rad=None, *, scale_rows=None) -> "ResidualGP":
+    def fit(self, q, dP_mm, dpsi_rad=None, *, scale_rows=None, point_sigma_mm=None) -> "ResidualGP":
         """Fit to joint angles q (N, 6) rad, position residuals dP_mm (N, 3) mm and, optionally,
         orientation residuals dpsi_rad (N, 3) rad (rotation vectors, ``R_meas = Exp(dpsi)·R_t``).
 
         ``scale_rows``: the rows whose K-fold errors calibrate the 95 % radius (default all): the
         rows whose residuals are honest, when the others come from a model fitted on them. The
-        K-fold predictions of every row stay in ``cv_`` (``{part: (mean, var)}``, target units)."""
+        K-fold predictions of every row stay in ``cv_`` (``{part: (mean, var)}``, target units).
+        ``point_sigma_mm`` (N,): each row's per-axis measurement σ (mm), the shape of the position
+        part's noise (see the module docstring); None: one noise level for every row."""
         import time
 
         if self.features not in FEATURES:
@@ -633,13 +663,18 @@ class ResidualGP:
             raise ArmcalError(f"refine_iter must be a whole number >= 0, found {self.refine_iter!r}")
         if self.refine_iter and self.solver != "analytic":
             raise ArmcalError("refine_iter refines the analytic solver's hyper-parameters: use solver='analytic' or refine_iter=0")
+        sigma = None if point_sigma_mm is None else np.asarray(point_sigma_mm, dtype=np.float64)
+        if sigma is not None and (sigma.shape != (len(np.asarray(q)),) or not np.all(np.isfinite(sigma) & (sigma > 0))):
+            raise DataError(f"point_sigma_mm: expected one positive σ (mm) per pose ({len(np.asarray(q))}), found shape {sigma.shape}")
+        if sigma is not None and self.kernels != "shared":
+            raise ArmcalError("per-point noise (point_sigma_mm) needs shared kernels: use kernels='shared'")
         t0 = time.perf_counter()
         with limit_threads(self.num_threads, blas=True):
-            self._fit(q, dP_mm, dpsi_rad)
+            self._fit(q, dP_mm, dpsi_rad, sigma)
         self.fit_seconds_ = time.perf_counter() - t0
         return self
 
-    def _fit(self, q, dP, dpsi) -> None:
+    def _fit(self, q, dP, dpsi, sigma=None) -> None:
         X = joint_features(q, self.features)
         parts = {"position": dP, "orientation": dpsi}
         for name, Y in parts.items():
@@ -657,40 +692,43 @@ class ResidualGP:
         self.n_hyper_ = len(sub)
         std = Y[sub].std(axis=0)
         Yn = (Y[sub] - Y[sub].mean(axis=0)) / np.where(std > 0, std, 1.0)
-        self.position_ = self._best_part(X, Y[:, :3], X[sub], Yn[:, :3])
+        rho, rho_h = (None, None) if sigma is None else (_noise_shape(sigma), _noise_shape(sigma[sub]))
+        self.position_ = self._best_part(X, Y[:, :3], X[sub], Yn[:, :3], rho, rho_h)
         self.orientation_ = None if dpsi is None else self._best_part(X, Y[:, 3:], X[sub], Yn[:, 3:])
         self.cv_ = {}
         self.r95_scale_ = {name: self._cv_scale(name, part) for name, part in self._parts() if part is not None}
 
-    def _hyperparameters(self, Xh, Yn, start: float):
-        """``(log ℓ (3, F), log s² (3,), log σ² (3,))`` of one part from one start."""
-        if self.solver == "analytic":
-            th = fit_shared(Xh, Yn, kernel=self.kernel, start=start, max_iter=int(self.max_iter))
+    def _hyperparameters(self, Xh, Yn, start: float, rho_h=None):
+        """``(log ℓ (3, F), log s² (3,), log σ² (3,))`` of one part from one start (``rho_h``: the
+        rows' relative noise variances, which only the analytic likelihood takes)."""
+        if self.solver == "analytic" or rho_h is not None:
+            th = fit_shared(Xh, Yn, kernel=self.kernel, start=start, max_iter=int(self.max_iter), noise_scale=rho_h)
             F = Xh.shape[1]
             return np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1])
         return fit_hyperparameters(Xh, Yn, shared=self.kernels == "shared", max_iter=int(self.max_iter), kernel=self.kernel, start=start)
 
-    def _best_part(self, X, Y, Xh, Yn) -> "_OutputGP":
+    def _best_part(self, X, Y, Xh, Yn, rho=None, rho_h=None) -> "_OutputGP":
         """The posterior on all poses of the start (:attr:`starts`) whose hyper-parameters give
-        the best marginal likelihood on the poses they were fitted on (Xh, Yn; standardised)."""
+        the best marginal likelihood on the poses they were fitted on (Xh, Yn; standardised);
+        ``rho`` / ``rho_h``: the relative noise variances of X's / Xh's rows, or None."""
         refine = bool(self.refine_iter) and len(Xh) < len(X)
         if refine:  # every pose's likelihood chooses among the subset's modes, then refines the best
             std = Y.std(axis=0)
             Xt, Ya = torch.as_tensor(X), torch.as_tensor((Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
         best, hyper = None, None
         for start in self.starts:
-            h = self._hyperparameters(Xh, Yn, start)
+            h = self._hyperparameters(Xh, Yn, start, rho_h)
             if refine:
-                nll = shared_nll(np.r_[h[0][0], h[1][0], h[2][0]], Xt, Ya, self.kernel)[0]
+                nll = shared_nll(np.r_[h[0][0], h[1][0], h[2][0]], Xt, Ya, self.kernel, None if rho is None else torch.as_tensor(rho))[0]
             else:
-                nll = _OutputGP(Xh, Yn, *h, self.kernel).nll_ if len(self.starts) > 1 else 0.0
+                nll = _OutputGP(Xh, Yn, *h, self.kernel, rho_h).nll_ if len(self.starts) > 1 else 0.0
             if best is None or nll < best:
                 best, hyper = nll, h
         if refine:
-            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]])
+            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], noise_scale=rho)
             F = X.shape[1]
             hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
-        return _OutputGP(X, Y, *hyper, self.kernel)
+        return _OutputGP(X, Y, *hyper, self.kernel, rho)
 
     def _parts(self):
         return (("position", self.position_), ("orientation", self.orientation_))
@@ -719,7 +757,8 @@ class ResidualGP:
             i, o = folds != f, folds == f
             Y = part.Y[i]
             std = Y.std(axis=0)
-            fit = self._best_part(part.X[i], Y, part.X[i], (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
+            rho = None if part.noise_scale is None else _noise_shape(np.sqrt(part.noise_scale[i]))
+            fit = self._best_part(part.X[i], Y, part.X[i], (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0), rho, rho)
             mean[o], var[o] = fit.predict(part.X[o])
         return mean, var
 

@@ -87,7 +87,7 @@ class ResidualStack:
     def _member(self) -> ResidualGP:
         return ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp))
 
-    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_folds=None) -> "ResidualStack":
+    def fit(self, q, model_res, skeleton_res, honest_rows=None, *, skeleton_folds=None, point_sigma_mm=None) -> "ResidualStack":
         """Fit on joint angles q (N, 6) rad.
 
         Args:
@@ -105,11 +105,14 @@ class ResidualStack:
                 residuals of the other rows, predicting fold k's rows (:meth:`_chain_cv`).
                 Default None: the skeleton's own residuals are the reference (fair where it has
                 few parameters for its poses).
+            point_sigma_mm: (N,) each row's measurement σ (mm): the members' position noise
+                shape (:class:`ResidualGP`), or None.
         """
         q = np.asarray(q, dtype=np.float64)
         if int((STACK_GP | self.gp).get("cv_folds", 5)) < 2:
             raise ArmcalError("the residual stack weighs and calibrates its members on K-fold predictions: cv_folds must be at least 2")
-        self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None)
+        self._sigma = None if point_sigma_mm is None else np.asarray(point_sigma_mm, dtype=np.float64)
+        self.skeleton_gp_ = self._member().fit(q, *skeleton_res, scale_rows=honest_rows if model_res is not None else None, point_sigma_mm=self._sigma)
         self.model_gp_ = None
         self.orientation_ = skeleton_res[1] is not None
         if model_res is None:
@@ -119,7 +122,7 @@ class ResidualStack:
         if honest_rows is None or len(honest_rows) == 0:
             raise ArmcalError("a residual stack with networks needs honest (validation) rows to weigh its members")
         rows = np.asarray(honest_rows, dtype=int)
-        self.model_gp_ = self._member().fit(q, *model_res, scale_rows=rows)
+        self.model_gp_ = self._member().fit(q, *model_res, scale_rows=rows, point_sigma_mm=self._sigma)
         self.weight_ = {}
         for part, Ya, Yb in zip(self._parts(), model_res, skeleton_res):
             ea = (Ya - self.model_gp_.cv_[part][0])[rows]
@@ -145,7 +148,7 @@ class ResidualStack:
         for f in np.unique(fold):
             i, o = fold != f, fold == f
             gp = ResidualGP(**(STACK_GP | {"seed": self.seed, "coverage": self.coverage} | self.gp | {"cv_folds": 0}))
-            gp.fit(q[i], np.asarray(dP)[f][i], None if dpsi is None or not self.orientation_ else np.asarray(dpsi)[f][i])
+            gp.fit(q[i], np.asarray(dP)[f][i], None if dpsi is None or not self.orientation_ else np.asarray(dpsi)[f][i], point_sigma_mm=None if self._sigma is None else self._sigma[i])
             for part, m in zip(self._parts(), gp.predict(q[o])):
                 chain[part][o] = m
         return tuple(honest), chain
