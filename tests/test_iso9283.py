@@ -231,12 +231,11 @@ def test_cube_test_compensated_through_the_cli(virtual_arm, tmp_path, capsys):
 
 def test_cube_test_of_an_arm_from_a_robot_file(tmp_path, capsys):
     """A virtual arm built from a robot file (not a built-in robot) plays the cube test: its truth
-    file keeps the nominal robot, and where the default cube does not fit the arm (this arm's tall
-    shoulder makes its reach bound loose) the first cube that fits, largest edge first, is used."""
+    file keeps the nominal robot, whose own kinematics choose the cube; a given cube out of reach
+    is refused with its reason."""
     from helpers import KR6_LIKE_TOML
 
-    from armcal.compensate import nominal_ik, reach_bound
-    from armcal.iso9283 import CUBE_CENTRE_OF_REACH, CUBE_EDGE_OF_REACH
+    from armcal.errors import ArmcalError
     from armcal.simulate import load_truth
 
     path = tmp_path / "kr6_like.toml"
@@ -246,26 +245,11 @@ def test_cube_test_of_an_arm_from_a_robot_file(tmp_path, capsys):
     assert rc == 0
     truth = load_truth(tmp_path / "m.truth.json")
     assert truth.nominal_robot == arm
-    reach = float(reach_bound(arm.dh_table()))
-    _, P = cube_poses([CUBE_CENTRE_OF_REACH * reach, 0.0, 400.0], CUBE_EDGE_OF_REACH * reach)
-    T = np.tile(np.eye(4), (5, 1, 1))
-    T[:, :3, :3], T[:, :3, 3] = np.diag([1.0, -1.0, -1.0]) @ truth.tools["default"][:3, :3], P
-    assert not nominal_ik(arm, T, tool=truth.tools["default"], seed=0).ok.all()  # the default cube is out of this arm's reach
     out = tmp_path / "iso.csv"
     capsys.readouterr()
     assert main(["simulate", "--protocol", "iso9283", "--truth", str(tmp_path / "m.truth.json"), "--cycles", "3", "--out", str(out)]) == 0
     df = pd.read_csv(out)
-    P1 = df.loc[df["pose"] == "P1", ["x_cmd", "y_cmd", "z_cmd"]].to_numpy()[0]
-    P3 = df.loc[df["pose"] == "P3", ["x_cmd", "y_cmd", "z_cmd"]].to_numpy()[0]
-    edge = (P3[2] - P1[2]) / (0.5 * (1.0 - 2.0 * 0.1))
-    assert 0.12 * reach - 1e-6 <= edge <= CUBE_EDGE_OF_REACH * reach + 1e-6
-    assert edge < CUBE_EDGE_OF_REACH * reach - 1e-6 or abs(P1[0] - CUBE_CENTRE_OF_REACH * reach) > 1.0  # not the default cube
-    assert P1[2] == pytest.approx(400.0)  # at the shoulder's height
     rep = iso9283_report(df, truth_frames(truth))["nominal"]
     assert set(rep) == {"P1", "P2", "P3", "P4", "P5"} and all(0.01 < r.AP_P < 5.0 for r in rep.values())
-    from armcal.errors import ArmcalError
-
-    with pytest.raises(ArmcalError, match=r"no cube fits the arm \(edges 3000–3000 mm, centres 417–751 mm in front of the base"):  # a given edge, tried at every default centre
-        cube_test(truth, cycles=2, edge_mm=3000.0)
-    with pytest.raises(ArmcalError, match="reaches no joints within the limits for .*choose a smaller cube"):  # both given: that cube's own reason
+    with pytest.raises(ArmcalError, match="is not reached in one configuration.*choose a smaller cube"):
         cube_test(truth, cycles=2, edge_mm=3000.0, centre_mm=[600.0, 0.0, 400.0])
