@@ -17,6 +17,7 @@ from armcal.simulate import play, sample_joints, simulate
 METHODS = {
     "lm-all": dict(method="lm", identification={"joint_errors": "all"}),  # a skeleton that reaches the noise floor
     "lm": dict(method="lm"),
+    "gp": dict(method="gp", identification={"joint_errors": "all"}),  # the GP's noise shape on top of that skeleton
     "default": dict(method="hybrid", residual_gp=True, uncertainty=True),  # armcal calibrate's default
 }
 
