@@ -191,4 +191,21 @@ def test_ods_joint_log(tmp_path):
 
     q, _, _ = _poses(5, seed=5)
     pd.DataFrame(q, columns=[f"A{i}" for i in range(1, 7)]).to_excel(tmp_path / "log.ods", index=False, engine="odf")
-    np.testing.assert_allclose(np.degrees(read_joint_log(tmp_path / "log.ods", "deg")), q, atol=1e-12)
+    got, program = read_joint_log(tmp_path / "log.ods", "deg")
+    np.testing.assert_allclose(np.degrees(got), q, atol=1e-12)
+    assert program.empty
+
+
+def test_a_programs_pose_and_cycle_columns_travel_with_the_rows(tmp_path):
+    """A joint log written from `armcal iso9283 program` keeps command, pose and cycle, so the
+    measured file pairs with its program row by row."""
+    q, P, R = _poses(10, seed=6)
+    log = pd.DataFrame(q, columns=[f"q{i}" for i in range(1, 7)])
+    log.insert(0, "cycle", np.repeat([1, 2], 5))
+    log.insert(0, "pose", np.tile([1, 2, 3, 4, 5], 2))
+    log.insert(0, "command", "nominal")
+    log.to_csv(tmp_path / "log.csv", index=False)
+    write_leica(tmp_path / "Leica.csv", P, R)
+    meas = import_campaign(write_manifest(tmp_path, [{"joints": "log.csv", "measurements": "Leica.csv"}]))
+    assert meas.extra["pose"].tolist() == [1, 2, 3, 4, 5] * 2 and meas.extra["cycle"].tolist() == [1] * 5 + [2] * 5
+    assert set(meas.extra["command"]) == {"nominal"}

@@ -16,7 +16,8 @@ Rows pair by order. A joint log's columns are found by name where the manifest d
 them: ``q1…``, ``j1…``, ``joint_1…`` / ``joint1…``, ``A1…`` (KUKA), ``axis_1…``, each with an
 optional unit suffix (``J1 [deg]``), or UR's ``actual_q_0…`` (RTDE, 0-based). The result is a
 :class:`Measurements` in internal units whose ``extra`` holds the columns worth keeping —
-``time`` (ISO 8601), ``u95_mm``, the layout's ``keep`` columns (``temperature_c``…), and
+``time`` (ISO 8601), ``u95_mm``, the layout's ``keep`` columns (``temperature_c``…), a
+program's ``command`` / ``pose`` / ``cycle`` where the joint log has them, and
 ``source_file`` / ``source_row``: the tracker export (as the manifest names it) and its 1-based
 data row, so every row of the campaign leads back to the line it was measured on.
 """
@@ -198,9 +199,15 @@ def _decimal_of(df: pd.DataFrame, cols) -> str:
     return "," if cells.apply(lambda s: s.str.contains(",", regex=False)).to_numpy().any() else "."
 
 
-def read_joint_log(path: Path, joint_units: str, joint_columns=None, *, name: str | None = None) -> np.ndarray:
+PROGRAM_COLUMNS = ("command", "pose", "cycle")
+"""Columns of a joint log that armcal's own programs write (``armcal iso9283 program``), kept
+in the campaign so that the measured result pairs with its program row by row."""
+
+
+def read_joint_log(path: Path, joint_units: str, joint_columns=None, *, name: str | None = None) -> tuple[np.ndarray, pd.DataFrame]:
     """(N, n) joint values in **rad** from a robot's joint log (CSV, .xlsx or .ods; its first row
-    the header), the columns ``joint_columns`` or those found by name."""
+    the header), the columns ``joint_columns`` or those found by name; and its
+    :data:`PROGRAM_COLUMNS` (an empty frame where it has none)."""
     name = name or str(path)
     df, _ = col.read_raw(path, Layout(native=True, encoding="latin-1"), set())
     cols = tuple(joint_columns) if joint_columns else find_joint_columns([str(c) for c in df.columns])
@@ -209,7 +216,12 @@ def read_joint_log(path: Path, joint_units: str, joint_columns=None, *, name: st
                         "name them with joint_columns = [...] in the manifest")
     col.require_columns(df, cols, path, "the joint log's joint columns")
     q = col.numeric_columns(df, cols, path, _decimal_of(df, cols))
-    return col.joints_to_rad(q, joint_units, path)
+    kept = df[[c for c in PROGRAM_COLUMNS if c in df.columns and c not in cols]].reset_index(drop=True)
+    for c in kept.columns:  # a spreadsheet's 1.0 is the pose or cycle 1; names (P1) stay text
+        num = pd.to_numeric(kept[c], errors="coerce")
+        if num.notna().all() and np.all(num == np.round(num)):
+            kept[c] = num.astype(np.int64)
+    return col.joints_to_rad(q, joint_units, path), kept
 
 
 # --------------------------------------------------------------------------- tracker exports
@@ -250,12 +262,12 @@ def read_tracker_export(path: Path, layout: Layout) -> TrackerRows:
 
 
 def _read_part(part: Part, manifest: Manifest) -> Measurements:
-    q = read_joint_log(part.joints, manifest.joint_units, part.joint_columns, name=part.name_joints)
+    q, program = read_joint_log(part.joints, manifest.joint_units, part.joint_columns, name=part.name_joints)
     pts = read_tracker_export(part.measurements, manifest.layout)
     if len(q) != len(pts.position):
         raise DataError(f"{manifest.source}: {part.name_joints} has {len(q)} joint rows but {part.name_measurements} has {len(pts.position)} measured points; "
                         "rows pair by order, so the two files need one row per pose each (remove the extra rows, or split the part)")
-    extra = pts.kept.copy()
+    extra = pd.concat([program, pts.kept], axis=1)
     extra["source_file"] = part.name_measurements
     extra["source_row"] = pts.rows
     return Measurements(q=q, position=pts.position, rotation=pts.rotation, session=np.full(len(q), part.session, dtype=object),
