@@ -14,6 +14,10 @@ Conventions (distinct names, never mixed):
 * ``"standard"``: ``T_i = Rz(θ_i)·Tz(d_i)·Tx(a_i)·Rx(α_i)·Ry(β_i)``
 * ``"modified"`` (Craig): ``T_i = Rx(α_i)·Tx(a_i)·Ry(β_i)·Rz(θ_i)·Tz(d_i)``
 
+A third convention, ``"urdf"``, takes the table of :mod:`armcal.geometry.urdf_kinematics`
+(joint origins xyz / rpy, offsets and axes, ``(n, 13)``): every function here that takes a
+convention takes it too (not :func:`dh_transform`, which is one DH link).
+
 The full chain measured by a tracker is
 ``T_meas_target = T_meas_base · T_base_flange(q) · T_flange_target``.
 """
@@ -23,9 +27,13 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from armcal.geometry.urdf_kinematics import origin_matrices, urdf_axis_frames, urdf_chain_frames, urdf_forward_kinematics_naive, urdf_link_parts, urdf_links_numpy
+
 __all__ = [
     "DH_COLUMNS",
     "CONVENTIONS",
+    "KINEMATIC_CONVENTIONS",
+    "joint_offsets",
     "dh_transform",
     "forward_kinematics",
     "forward_kinematics_naive",
@@ -39,11 +47,19 @@ __all__ = [
 
 DH_COLUMNS = ("a", "alpha", "d", "theta", "beta")
 CONVENTIONS = ("standard", "modified")
+URDF = "urdf"
+KINEMATIC_CONVENTIONS = CONVENTIONS + (URDF,)  # the DH conventions and the URDF parameterisation
 
 
 def _check_convention(convention: str) -> None:
-    if convention not in CONVENTIONS:
-        raise ValueError(f"unknown DH convention {convention!r}: expected one of {', '.join(CONVENTIONS)}")
+    if convention not in KINEMATIC_CONVENTIONS:
+        raise ValueError(f"unknown kinematic convention {convention!r}: expected one of {', '.join(KINEMATIC_CONVENTIONS)}")
+
+
+def joint_offsets(dh: torch.Tensor, convention: str) -> torch.Tensor:
+    """(n,) each joint's zero offset (``θ_i = q_i + offset``): DH ``theta`` (column 3), or the URDF
+    table's ``offset`` (column 6)."""
+    return dh[:, 6] if convention == URDF else dh[:, 3]
 
 
 def _ry(beta: torch.Tensor) -> torch.Tensor:
@@ -72,7 +88,8 @@ def dh_transform(theta, d, a, alpha, beta=None, convention: str = "standard") ->
     Returns:
         (..., 4, 4) transform from link frame i-1 to link frame i.
     """
-    _check_convention(convention)
+    if convention not in CONVENTIONS:
+        raise ValueError(f"unknown DH convention {convention!r}: expected one of {', '.join(CONVENTIONS)}")
     theta, d, a, alpha = torch.broadcast_tensors(*(torch.as_tensor(x, dtype=torch.float64) if not isinstance(x, torch.Tensor) else x for x in (theta, d, a, alpha)))
     ct, st = torch.cos(theta), torch.sin(theta)
     ca, sa = torch.cos(alpha), torch.sin(alpha)
@@ -164,10 +181,13 @@ def link_constants(dh: torch.Tensor, convention: str) -> torch.Tensor:
     """(n, 4, 4) the part of each DH link that does not depend on q (lengths mm, angles rad).
 
     Standard: link i is ``Rz(θ_i)·C_i`` with ``C_i = Tz(d)·Tx(a)·Rx(α)·Ry(β)``; modified:
-    ``C_i·Rz(θ_i)·Tz(d_i)`` with ``C_i = Rx(α)·Tx(a)·Ry(β)``. :func:`chain_frames` takes them, so
-    a module that runs the chain many times computes them once.
+    ``C_i·Rz(θ_i)·Tz(d_i)`` with ``C_i = Rx(α)·Tx(a)·Ry(β)``; URDF: ``C_i·M_i(θ_i)`` with ``C_i``
+    the joint origin. :func:`chain_frames` takes them, so a module that runs the chain many times
+    computes them once.
     """
     _check_convention(convention)
+    if convention == URDF:
+        return origin_matrices(dh)
     zero = torch.zeros_like(dh[:, 0])
     if convention == "standard":
         return dh_transform(zero, dh[:, 2], dh[:, 0], dh[:, 1], dh[:, 4], "standard")
@@ -195,6 +215,8 @@ def chain_frames(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, convent
     bools; a prismatic joint's fixed ``θ_i`` turns the same two columns, and its ``q_i`` slides
     along the z axis the link's ``d`` lies on (standard: before ``C_i``; modified: added to ``d``).
     """
+    if convention == "urdf":
+        return urdf_chain_frames(q, dh, links, prismatic)
     if prismatic is not None:
         return _chain_frames_mixed(q, dh, links, convention, prismatic)
     theta = q + dh[:, 3]
@@ -237,7 +259,7 @@ def _chain_frames_mixed(q: torch.Tensor, dh: torch.Tensor, links: torch.Tensor, 
     return frames
 
 
-def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
+def joint_axis_frames(links: torch.Tensor, convention: str, dh: torch.Tensor | None = None) -> torch.Tensor:
     """The frames about whose z axis each joint turns, from the cumulative link frames.
 
     Standard DH: joint i turns about z of frame i−1 (the base frame for joint 1); modified DH
@@ -246,12 +268,18 @@ def joint_axis_frames(links: torch.Tensor, convention: str) -> torch.Tensor:
     Args:
         links: (..., n, 4, 4) cumulative link frames ``T_base_i`` (i = 1…n), as returned by
             :func:`forward_kinematics` with ``return_links=True`` (mm).
-        convention: ``"standard"`` or ``"modified"``.
+        convention: ``"standard"``, ``"modified"`` or ``"urdf"``.
+        dh: the (n, 13) URDF table (its axes and points), needed for ``"urdf"`` only: joint i
+            turns about its own axis in its child frame i.
     Returns:
         (..., n, 4, 4): column 2 of the rotation is joint i's axis, column 3 a point on it (mm).
     """
     if not torch.jit.is_scripting():
         _check_convention(convention)
+    if convention == "urdf":
+        if dh is None:
+            raise ValueError("joint_axis_frames of a URDF chain needs its table (dh)")
+        return urdf_axis_frames(links, dh)
     if convention == "modified":
         return links
     eye = torch.eye(4, dtype=links.dtype, device=links.device).expand(list(links.shape[:-3]) + [1, 4, 4])
@@ -271,6 +299,12 @@ def _link_parts_numpy(dh, convention: str) -> tuple[np.ndarray, np.ndarray, np.n
     table = np.ascontiguousarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
     key = (table.tobytes(), table.shape, convention)
     parts = _PARTS.get(key)
+    if parts is None and convention == URDF:
+        t = torch.as_tensor(table)
+        parts = urdf_link_parts(t, origin_matrices(t)).numpy()
+        if len(_PARTS) >= _PARTS_MAX:
+            _PARTS.pop(next(iter(_PARTS)))
+        _PARTS[key] = parts = (table[:, 6].copy(), parts, np.ascontiguousarray(np.swapaxes(parts, -1, -2)))
     if parts is None:
         links = link_constants(torch.as_tensor(table), convention).numpy()
         n = len(table)
@@ -292,6 +326,8 @@ def _link_parts_numpy(dh, convention: str) -> tuple[np.ndarray, np.ndarray, np.n
 def _mixed_links_numpy(q: np.ndarray, dh, convention: str, prismatic: list[bool]) -> np.ndarray:
     """(N, n, 4, 4) the links of a chain with prismatic joints at joints q (N, n) (rad / mm)."""
     table = np.asarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
+    if convention == URDF:
+        return urdf_links_numpy(q, table, prismatic)
     links = link_constants(torch.as_tensor(table), convention).numpy()
     n = len(table)
     L = np.empty(q.shape[:1] + (n, 4, 4))
@@ -416,6 +452,10 @@ def forward_kinematics_naive(q, dh, convention="standard", base=None, tool=None,
         (N, 4, 4) or (4, 4) poses (mm).
     """
     _check_convention(convention)
+    if convention == URDF:
+        T = urdf_forward_kinematics_naive(q, dh, prismatic)
+        T = T if base is None else np.asarray(base, dtype=np.float64) @ T
+        return T if tool is None else T @ np.asarray(tool, dtype=np.float64)
     q = np.asarray(q, dtype=np.float64)
     dh = np.asarray(dh, dtype=np.float64)
     single = q.ndim == 1
