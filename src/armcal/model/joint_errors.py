@@ -26,6 +26,7 @@ from torch import nn
 
 from armcal.errors import ArmcalError
 from armcal.geometry.kinematics import chain_frames, forward_kinematics_numpy, joint_axis_frames, link_constants
+from armcal.geometry.urdf_kinematics import urdf_axis_frames
 
 __all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "joint_error_features", "joint_error_delta", "joint_error_delta_numpy"]
 
@@ -172,7 +173,7 @@ def joint_error_features(
         frames = torch.cat([eye, links], dim=1)  # frame 0 (base) .. frame n (flange)
         tip = frames[:, n, :3, 3] + tool_lever_mm * frames[:, n, :3, 2]
         points = torch.cat([frames[:, :, :3, 3], tip.unsqueeze(1)], dim=1)  # (N, n + 2, 3): origins 0…n, the tool lever point
-        axes = joint_axis_frames(links, convention)  # (N, n, 4, 4): z = joint axis, origin on it
+        axes = joint_axis_frames(links, convention, reference_dh)  # (N, n, 4, 4): z = joint axis, origin on it
         jj: list[int] = []
         pp: list[int] = []
         for j in range(n):  # joint j with every point downstream of it, in feature order
@@ -235,7 +236,10 @@ def joint_error_delta_numpy(q: np.ndarray, reference_dh: np.ndarray, convention:
         points[:, 0] = 0.0
         points[:, 1 : n + 1] = links[:, :, :3, 3]
         points[:, n + 1] = links[:, -1, :3, 3] + TOOL_LEVER_MM * links[:, -1, :3, 2]
-        if convention == "modified":  # joint i turns about z of frame i
+        if convention == "urdf":  # joint i turns about its own axis in frame i
+            A = urdf_axis_frames(torch.from_numpy(links), torch.as_tensor(reference_dh)).numpy()
+            axis, origin = A[:, :, :3, 2], A[:, :, :3, 3]
+        elif convention == "modified":  # joint i turns about z of frame i
             axis, origin = links[:, :, :3, 2], links[:, :, :3, 3]
         else:  # about z of frame i − 1, the base frame for joint 1
             axis, origin = np.empty((len(q), n, 3)), np.empty((len(q), n, 3))

@@ -18,6 +18,12 @@ A robot file is TOML with lengths in **mm** and angles in **degrees**::
     rpy = [0.0, 0.0, 0.0]          # fixed-axis roll, pitch, yaw (deg)
     [base]                         # optional nominal measurement frame → robot base
 
+A robot read from a URDF (``load_robot("arm.urdf")``, :mod:`armcal.model.urdf`) has
+``convention = "urdf"``: its ``[[joint]]`` tables hold each joint's origin (``xyz`` mm, ``rpy``
+deg), ``axis``, ``offset`` and the URDF's names, and the file keeps ``base_link``, ``tip_link``
+and the URDF text (``urdf_source``) it came from, so a model directory's robot.toml round-trips
+and the calibrated URDF can be written back.
+
 A file holds one ``[[joint]]`` table per joint, base to flange: any number from
 :data:`MIN_JOINTS` to :data:`MAX_JOINTS` (six for the usual industrial arm, seven for a Panda,
 an iiwa, or an arm on a linear track). A joint is revolute unless it says
@@ -44,6 +50,7 @@ import torch
 from armcal.errors import ArmcalError, RobotFileError
 from armcal.geometry.kinematics import CONVENTIONS, forward_kinematics
 from armcal.geometry.rotations import matrix_to_rpy, pose_from_xyz_rpy
+from armcal.model.urdf import OriginJoint, UrdfSource, origin_joint_rows, origin_joints_from_rows, read_urdf_chain, source_lines, urdf_table, with_urdf_table
 
 __all__ = ["Joint", "Frame", "Robot", "load_robot", "builtin_robots", "robot_to_toml", "save_robot"]
 
@@ -98,15 +105,20 @@ class Frame:
 
 @dataclass(frozen=True)
 class Robot:
-    """A serial arm: DH table (file units), convention, nominal tool and base frames."""
+    """A serial arm: DH table (file units), convention, nominal tool and base frames.
+
+    ``convention = "urdf"``: ``joints`` are :class:`~armcal.model.urdf.OriginJoint` (origins and
+    axes) and ``urdf`` says where they came from; :meth:`dh_table` is then the (n, 13) table of
+    :mod:`armcal.geometry.urdf_kinematics`."""
 
     name: str
-    joints: tuple[Joint, ...]
+    joints: tuple[Joint | OriginJoint, ...]
     convention: str = "standard"
     tool: Frame = field(default_factory=Frame)
     base: Frame = field(default_factory=Frame)
     configuration: str | None = None  # configuration-flag family (armcal.model.configuration): "staubli", "ur"
     home: tuple[float, ...] | None = None  # home pose (deg); None: zeros
+    urdf: UrdfSource | None = None  # convention "urdf": the chain's end links and the URDF text
 
     @property
     def n_joints(self) -> int:
@@ -133,12 +145,17 @@ class Robot:
         return "mm" if self.joints[i].prismatic else "rad"
 
     def dh_table(self, dtype=torch.float64) -> torch.Tensor:
-        """(n, 5) kinematic table in internal units, columns :data:`DH_COLUMNS` (mm / rad)."""
+        """(n, 5) kinematic table in internal units, columns :data:`DH_COLUMNS` (mm / rad); for
+        ``convention = "urdf"`` the (n, 13) table of :data:`~armcal.geometry.urdf_kinematics.URDF_COLUMNS`."""
+        if self.convention == "urdf":
+            return urdf_table(self.joints, dtype)
         rows = [[j.a, math.radians(j.alpha), j.d, math.radians(j.theta), math.radians(j.beta)] for j in self.joints]
         return torch.tensor(rows, dtype=dtype)
 
     def with_dh_table(self, dh) -> "Robot":
         """Copy with the kinematic table replaced by ``dh`` (n, 5) in internal units (mm / rad)."""
+        if self.convention == "urdf":
+            return replace(self, joints=with_urdf_table(self.joints, dh))
         dh = np.asarray(dh.detach().cpu().numpy() if isinstance(dh, torch.Tensor) else dh, dtype=np.float64)
         joints = tuple(
             replace(j, a=float(r[0]), alpha=math.degrees(r[1]), d=float(r[2]), theta=math.degrees(r[3]), beta=math.degrees(r[4]))
@@ -179,6 +196,8 @@ class Robot:
         """Indices i (0-based) of links whose twist α is within ``tol_deg`` of 0° or 180°:
         the axes they join are (nearly) parallel and plain DH is ill-conditioned there."""
         out = []
+        if self.convention == "urdf":  # each origin's six parameters: no Hayati beta to add
+            return out
         for i, j in enumerate(self.joints[:-1]):
             r = abs(((j.alpha + 90.0) % 180.0) - 90.0)
             if r < tol_deg:
@@ -214,16 +233,20 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise RobotFileError(f"{source}: not valid TOML ({exc})") from None
-    unknown = set(doc) - {"name", "convention", "configuration", "home", "joint", "tool", "base"}
-    if unknown:
-        raise RobotFileError(f"{source}: unknown key(s) {', '.join(sorted(unknown))}; expected name, convention, configuration, home, [[joint]], [tool], [base]")
     convention = doc.get("convention", "standard")
-    if convention not in CONVENTIONS:
-        raise RobotFileError(f"{source}: convention must be one of {', '.join(CONVENTIONS)}, found {convention!r}")
+    extra = _URDF_KEYS if convention == "urdf" else set()
+    unknown = set(doc) - {"name", "convention", "configuration", "home", "joint", "tool", "base"} - extra
+    if unknown:
+        raise RobotFileError(f"{source}: unknown key(s) {', '.join(sorted(unknown))}; expected name, convention, configuration, home, [[joint]], [tool], [base]"
+                             + (", base_link, tip_link, urdf_source" if extra else ""))
+    if convention not in CONVENTIONS + ("urdf",):
+        raise RobotFileError(f"{source}: convention must be one of {', '.join(CONVENTIONS)} or urdf, found {convention!r}")
     rows = doc.get("joint")
     if not isinstance(rows, list) or not MIN_JOINTS <= len(rows) <= MAX_JOINTS:
         n = len(rows) if isinstance(rows, list) else 0
         raise RobotFileError(f"{source}: expected {MIN_JOINTS} to {MAX_JOINTS} [[joint]] tables (one per joint, base to flange), found {n}")
+    if convention == "urdf":
+        return _finish(doc, origin_joints_from_rows(rows, source), source, _urdf_source(doc, source))
     joints = []
     for i, row in enumerate(rows, start=1):
         if not isinstance(row, dict):
@@ -250,6 +273,28 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         if j.min >= j.max:
             raise RobotFileError(f"{source}: joint {i}: min ({j.min}) must be below max ({j.max}) ({'mm' if j.prismatic else 'degrees'})")
         joints.append(j)
+    return _finish(doc, tuple(joints), source)
+
+
+_URDF_KEYS = {"base_link", "tip_link", "urdf_source"}
+
+
+def _urdf_source(doc: dict, source: str) -> UrdfSource:
+    names = []
+    for key in ("base_link", "tip_link"):
+        v = doc.get(key)
+        if not isinstance(v, str) or not v:
+            raise RobotFileError(f"{source}: a convention = \"urdf\" robot file needs {key} (the URDF link name), found {v!r}")
+        names.append(v)
+    text = doc.get("urdf_source")
+    if text is not None and not isinstance(text, str):
+        raise RobotFileError(f"{source}: urdf_source must be the URDF text (a string), found {type(text).__name__}")
+    return UrdfSource(*names, text)
+
+
+def _finish(doc: dict, joints: tuple, source: str, urdf: UrdfSource | None = None) -> Robot:
+    """The robot of a parsed file: its joints, then the keys every convention shares."""
+    convention = doc.get("convention", "standard")
     name = doc.get("name", Path(source).stem)
     if not isinstance(name, str) or not name:
         raise RobotFileError(f"{source}: name must be a non-empty string")
@@ -278,14 +323,21 @@ def parse_robot(text: str, source: str = "<robot>") -> Robot:
         base=_frame_from(doc.get("base"), f"{source}: [base]"),
         configuration=configuration,
         home=home,
+        urdf=urdf,
     )
 
 
-def load_robot(spec: str | Path | Robot) -> Robot:
-    """A robot from a built-in name, a robot file, or a model directory (its ``robot.toml``)."""
+def load_robot(spec: str | Path | Robot, base_link: str | None = None, tip_link: str | None = None) -> Robot:
+    """A robot from a built-in name, a robot file, a URDF (``.urdf``: the chain from ``base_link``
+    to ``tip_link``, see :mod:`armcal.model.urdf`), or a model directory (its ``robot.toml``)."""
     if isinstance(spec, Robot):
         return spec
     s = str(spec)
+    if s.lower().endswith(".urdf"):
+        chain = read_urdf_chain(s, base_link, tip_link)
+        return Robot(name=chain.name, joints=chain.joints, convention="urdf", urdf=chain.source)
+    if base_link is not None or tip_link is not None:
+        raise RobotFileError(f"--base-link and --tip-link pick the chain of a URDF (.urdf), but the robot is {s!r}")
     if s in builtin_robots():
         text = resources.files("armcal.model").joinpath("robots", f"{s}.toml").read_text()
         return parse_robot(text, s)
@@ -316,7 +368,10 @@ def robot_to_toml(robot: Robot, header: str | None = None) -> str:
         lines.append(f"configuration = {json.dumps(robot.configuration)}")
     if robot.home is not None:
         lines.append("home = [" + ", ".join(_fmt(v) for v in robot.home) + "]")
-    for j in robot.joints:
+    if robot.convention == "urdf":
+        lines += source_lines(robot.urdf) if robot.urdf is not None else []
+        lines += origin_joint_rows(robot.joints, _fmt)
+    for j in robot.joints if robot.convention != "urdf" else ():
         lines += ["", "[[joint]]"] + (['type = "prismatic"'] if j.prismatic else [])
         lines += [f"a = {_fmt(j.a)}", f"alpha = {_fmt(j.alpha)}", f"d = {_fmt(j.d)}", f"theta = {_fmt(j.theta)}"]
         if j.beta != 0.0:
@@ -335,6 +390,8 @@ def save_robot(robot: Robot, path: str | Path, header: str | None = None) -> Non
 
 def robot_table(robot: Robot) -> str:
     """Human-readable DH table (mm / deg) for ``armcal robots show``."""
+    if robot.convention == "urdf":
+        return _origin_table(robot)
     linear = robot.prismatic is not None
     out = [f"{robot.name}  ({robot.convention} DH; lengths mm, angles deg" + ("; P: prismatic joint, limits mm" if linear else "") + ")"]
     out.append(f"{'joint':>5} {'a':>11} {'alpha':>10} {'d':>11} {'theta':>10} {'beta':>9} {'min':>8} {'max':>8}")
@@ -346,3 +403,18 @@ def robot_table(robot: Robot) -> str:
         out.append(f"{key:>5}: xyz = [{', '.join(f'{v:.4f}' for v in fr.xyz)}] mm, rpy = [{', '.join(f'{v:.4f}' for v in fr.rpy)}] deg")
     return "\n".join(out)
 
+
+
+def _origin_table(robot: Robot) -> str:
+    """:func:`robot_table` of a URDF chain: each joint's origin, axis and offset."""
+    src = robot.urdf
+    out = [f"{robot.name}  (URDF joint origins{f' {src.base_link} → {src.tip_link}' if src else ''}; xyz mm, rpy deg, offset deg (mm: prismatic))"]
+    out.append(f"{'joint':<22} {'x':>9} {'y':>9} {'z':>9} {'roll':>8} {'pitch':>8} {'yaw':>8}  {'axis':<18} {'offset':>7} {'min':>8} {'max':>8}")
+    for j in robot.joints:
+        axis = "[" + ", ".join(f"{v:.3g}" for v in j.axis) + "]"
+        out.append(f"{j.name[:22]:<22} {j.xyz[0]:>9.3f} {j.xyz[1]:>9.3f} {j.xyz[2]:>9.3f} {j.rpy[0]:>8.3f} {j.rpy[1]:>8.3f} {j.rpy[2]:>8.3f}  {axis:<18} "
+                   f"{j.offset:>7.3f} {j.min:>8.1f} {j.max:>8.1f}")
+    for key in ("tool", "base"):
+        fr = getattr(robot, key)
+        out.append(f"{key:>5}: xyz = [{', '.join(f'{v:.4f}' for v in fr.xyz)}] mm, rpy = [{', '.join(f'{v:.4f}' for v in fr.rpy)}] deg")
+    return "\n".join(out)
