@@ -22,6 +22,13 @@ Parameters (all increments about the current state, so the state is the zero vec
       ``beta`` (rad, rotation about y);
     * optionally the coefficients of a :class:`~armcal.model.joint_errors.JointErrorModel`
       (rad, or rad/m for gravity features).
+
+A robot in the URDF parameterisation (``convention = "urdf"``) has, per joint, its origin's
+``x, y, z`` (mm, along the parent link's axes), ``roll, pitch, yaw`` (rad, the fixed-axis angles
+of ``Rz(yaw)·Ry(pitch)·Rx(roll)``) and its ``offset`` (rad, about the joint axis) in place of the
+DH rows (:data:`~armcal.geometry.urdf_kinematics.URDF_COLUMNS` 0–6): seven candidates a joint,
+which the identifiability rule reduces (an origin's turn about its own joint axis is the offset,
+a shift along it the next origin's).
 """
 
 from __future__ import annotations
@@ -33,8 +40,9 @@ import numpy as np
 import torch
 
 from armcal.data.measurements import Measurements
-from armcal.geometry.kinematics import DH_COLUMNS, dh_transform, forward_kinematics, joint_axis_frames
+from armcal.geometry.kinematics import DH_COLUMNS, dh_transform, forward_kinematics, joint_axis_frames, link_constants
 from armcal.geometry.rotations import make_pose, rotation_error, skew, so3_exp
+from armcal.geometry.urdf_kinematics import URDF_COLUMNS, URDF_PARAMETERS
 from armcal.model.geometric import GeometricModel
 from armcal.model.joint_errors import JointErrorModel
 from armcal.model.robot import Robot
@@ -42,6 +50,7 @@ from armcal.model.robot import Robot
 __all__ = ["Param", "Problem", "layout"]
 
 _KIN_UNITS = ("mm", "deg", "mm", "deg", "deg")  # reported units of DH_COLUMNS (a, alpha, d, theta, beta)
+_URDF_UNITS = ("mm", "mm", "mm", "deg", "deg", "deg", "deg")  # reported units of URDF_COLUMNS 0..6 (x, y, z, roll, pitch, yaw, offset)
 _FRAME_NAMES = ("tx", "ty", "tz", "rx", "ry", "rz")
 _FRAME_UNITS = ("mm", "mm", "mm", "deg", "deg", "deg")
 
@@ -71,7 +80,10 @@ def layout(robot: Robot, sessions, targets, parallel: set[int], joints: JointErr
     for t in targets:
         for k in range(6):
             params.append(Param(f"tool[{t}].{_FRAME_NAMES[k]}", "tool", t, k, _FRAME_UNITS[k]))
-    for i in range(robot.n_joints):
+    for i in range(robot.n_joints if robot.convention == "urdf" else 0):
+        for c in (URDF_PARAMETERS - 1, *range(URDF_PARAMETERS - 1)):  # the joint's zero offset first (the encoder's), then its origin
+            params.append(Param(f"{URDF_COLUMNS[c]}{i + 1}", "kinematics", i, c, _URDF_UNITS[c]))
+    for i in range(robot.n_joints if robot.convention != "urdf" else 0):
         for c, name in enumerate(DH_COLUMNS):
             if name == "beta" and i not in parallel:
                 continue
@@ -96,7 +108,8 @@ class _Chain:
     flange: torch.Tensor  # (n, 4, 4) T_meas_flange
     target: torch.Tensor  # (n, 4, 4) T_meas_target
     axes: torch.Tensor  # (n, J, 4, 4) joint axis frames: z is joint i's axis, the origin a point on it
-    x_segments: torch.Tensor  # (n, J, 4, 4) where link i's constant part Tx(a)·Rx(α)·Ry(β) begins
+    x_segments: torch.Tensor  # (n, J, 4, 4) where link i's constant part Tx(a)·Rx(α)·Ry(β) begins; URDF: the parent link frames
+    origins: torch.Tensor | None = None  # URDF: (n, J, 4, 4) each joint's origin frame (parent · O_i), before its motion
 
     @property
     def p(self) -> torch.Tensor:
@@ -159,6 +172,27 @@ def _dh_motion(prob: "Problem", ch: _Chain, par: Param):
     a, alpha = prob.dh0[i, 0], prob.dh0[i, 1]  # beta: about y after Rx(α), a along x
     y = S[:, :3, 1] * torch.cos(alpha) + S[:, :3, 2] * torch.sin(alpha)
     return _about(y, S[:, :3, 3] + a * S[:, :3, 0], ch.p)
+
+
+def _origin_motion(prob: "Problem", ch: _Chain, par: Param):
+    """URDF origin parameter ``URDF_COLUMNS[col]`` of joint ``key``: ``x, y, z`` along the parent
+    link's axes; ``yaw`` about the parent's z, ``pitch`` about the y axis after the yaw, ``roll``
+    about the x axis after both (``R = Rz(yaw)·Ry(pitch)·Rx(roll)``), each through the origin's
+    point; ``offset`` about the joint axis."""
+    i, c = par.key, par.col
+    parent, O = ch.x_segments[:, i], ch.origins[:, i]
+    if c < 3:
+        return _along(parent[:, :3, c])
+    if c == 6:
+        A = ch.axes[:, i]
+        return _about(A[:, :3, 2], A[:, :3, 3], ch.p)
+    o = O[:, :3, 3]
+    if c == 5:
+        return _about(parent[:, :3, 2], o, ch.p)
+    if c == 3:
+        return _about(O[:, :3, 0], o, ch.p)
+    yaw = prob.dh0[i, 5]
+    return _about(parent[:, :3, 1] * torch.cos(yaw) - parent[:, :3, 0] * torch.sin(yaw), o, ch.p)
 
 
 def _joint_error_motion(prob: "Problem", ch: _Chain, par: Param):
@@ -293,6 +327,10 @@ class Problem:
         F = B @ Tbf
         eye = torch.eye(4, dtype=links.dtype).expand(len(q), 1, 4, 4)
         prev = B[:, None] @ torch.cat([eye, links[:, :-1]], dim=1)  # link frames i−1
+        if convention == "urdf":
+            axes = B[:, None] @ joint_axis_frames(links, convention, self.dh0)
+            origins = prev @ link_constants(self.dh0, convention)
+            return _Chain(s=s, t=t, base=B, flange=F, target=F @ Tl, axes=axes, x_segments=prev, origins=origins)
         axes = B[:, None] @ joint_axis_frames(links, convention)
         x_segments = _x_segment_frames(prev, axes, q + self.dh0[:, 3], self.dh0[:, 2], convention)
         return _Chain(s=s, t=t, base=B, flange=F, target=F @ Tl, axes=axes, x_segments=x_segments)
@@ -306,7 +344,8 @@ class Problem:
             dP = torch.zeros(n, P, 3, dtype=torch.float64)
             dW = torch.zeros(n, P, 3, dtype=torch.float64)
             for j, par in enumerate(self.params):
-                dP[:, j], dW[:, j] = _MOTIONS[par.group](self, ch, par)
+                motion = _origin_motion if par.group == "kinematics" and ch.origins is not None else _MOTIONS[par.group]
+                dP[:, j], dW[:, j] = motion(self, ch, par)
             r_p = self.P[self.mask] - ch.p
             Jp = -dP
             if not self.with_orientation:

@@ -32,7 +32,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from armcal.geometry.kinematics import chain_frames, link_constants
+from armcal.geometry.kinematics import chain_frames, joint_offsets, link_constants
+from armcal.geometry.urdf_kinematics import urdf_link_parts
 from armcal.geometry.rotations import make_pose, so3_exp, so3_log
 from armcal.learning.networks import ResidualNetworks
 
@@ -103,6 +104,8 @@ def link_parts(dh: torch.Tensor, links: torch.Tensor, convention: str) -> torch.
     ``Rz(θ)·Tz(d)``) of each DH link split into its cos, sin and constant parts and multiplied
     into the constant part ``C_i`` = :func:`~armcal.geometry.kinematics.link_constants` once
     (exact: those parts hold only 0, ±1 and d). :func:`chain_end` takes them."""
+    if convention == "urdf":  # the origin times its axis' own cos / sin / constant parts
+        return urdf_link_parts(dh, links)
     n = links.shape[0]
     cos_part = torch.zeros(n, 4, 4, dtype=links.dtype)
     sin_part, const = torch.zeros_like(cos_part), torch.zeros_like(cos_part)
@@ -223,7 +226,7 @@ class HybridForward(nn.Module):
         self.convention = robot.convention if robot is not None else "standard"
         self.register_buffer("dh", dh)
         self.register_buffer("links", link_constants(dh, self.convention))
-        self.register_buffer("theta0", dh[:, 3].clone(), persistent=False)
+        self.register_buffer("theta0", joint_offsets(dh, self.convention).clone(), persistent=False)
         self.register_buffer("link_parts", link_parts(dh, self.links, self.convention), persistent=False)
         self.joint_errors = joints.module() if joints is not None and robot is not None else None
         self.networks = networks
