@@ -193,6 +193,8 @@ def to_urdf(
     _, tool = _pick(geo.tools, target, "target")
     with_world = world or session is not None
     base = _pick(geo.bases, session, "session")[1] if with_world else None
+    if robot.convention == "urdf":
+        return _urdf_of_origins(geo, base, world_link)
     origins, flange = urdf_joint_origins(robot.dh_table(), robot.convention)
     lim = robot.limits()
     rname = _xml_name(name or robot.name)
@@ -229,6 +231,28 @@ def to_urdf(
         lines += [f'  <joint name="{a}-{b}" type="fixed">', f'    <parent link="{a}"/>', f'    <child link="{b}"/>', f"    {_origin(T)}", "  </joint>"]
     lines.append("</robot>")
     return "\n".join(lines) + "\n"
+
+
+def _urdf_of_origins(geo, base, world_link: str) -> str:
+    """:func:`to_urdf` of a robot in the URDF parameterisation: the URDF it was read from with the
+    calibrated joint origins (:func:`armcal.model.urdf.calibrated_urdf`: the same links, joints,
+    meshes and limits; the joint offsets folded into the origins), plus ``world_link`` above the
+    base link when ``base`` (a session's ``T_meas_base``, mm) is given. The measured target is not
+    added: the tip link is the URDF's own."""
+    from armcal.model.urdf import calibrated_urdf, minimal_urdf
+
+    robot = geo.robot
+    notes = f"armcal: calibrated joint origins of {robot.name} ({robot.urdf.base_link} -> {robot.urdf.tip_link}), lengths m, angles rad; geometry only: the residual networks are not in this file"
+    if getattr(geo, "joints", None) is not None:
+        notes += ", nor the identified joint-error model (gear harmonics / compliance), which moves the arm to q + dq(q)"
+    text = calibrated_urdf(robot.joints, robot.urdf, notes) if robot.urdf.text is not None else minimal_urdf(robot.name, robot.joints, robot.urdf, notes)
+    if base is None:
+        return text
+    close = text.rstrip().rfind("</robot>")
+    base_link = robot.urdf.base_link
+    world = [f'  <link name="{world_link}"/>', f'  <joint name="{world_link}-{base_link}" type="fixed">', f'    <parent link="{world_link}"/>',
+             f'    <child link="{base_link}"/>', f"    {_origin(base)}", "  </joint>"]
+    return text[:close] + "\n".join(world) + "\n</robot>\n"
 
 
 def write_urdf(model, path, target=None, **kwargs) -> Path:
@@ -339,6 +363,8 @@ def to_ur_kinematics(cal, heldout: dict | None = None) -> str:
     if not _is_ur(cal):
         raise ArmcalError(f"the ur-kinematics format is for Universal Robots arms; this model's robot {geo.robot.name!r} is not one (use --format urdf or dh-table)")
     robot = geo.robot
+    if robot.convention == "urdf":
+        raise ArmcalError(f"the ur-kinematics format factors a DH table; this model of {robot.name!r} is in the URDF parameterisation: use --format urdf (the calibrated URDF, the same names)")
     origins, rest = ur_joint_origins(robot.dh_table(), robot.convention)
     rows = []
     for name, O in zip(UR_JOINTS, origins):
@@ -376,6 +402,8 @@ def dh_table_rows(cal) -> list[dict]:
     std`` (mm or deg; std from the identification's parameter table, empty where the parameter
     was held fixed or has no statistics). Nominal is :meth:`Calibrator.nominal_robot`'s table."""
     robot = cal.geometric_.robot
+    if robot.convention == "urdf":
+        raise ArmcalError(f"the dh-table format lists DH parameters; this model of {robot.name!r} is in the URDF parameterisation: use --format urdf or toml")
     ident = robot.dh_table().numpy()
     try:
         nominal = cal.nominal_robot().dh_table().numpy()

@@ -597,6 +597,7 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
         ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
     """
     robot = load_robot(robot)
+    robot.require_dh("the virtual robot (armcal simulate)")
     robot.require_revolute("the virtual robot (armcal simulate)")
     if protocol not in PROTOCOLS:
         raise ArmcalError(f"unknown simulation protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")

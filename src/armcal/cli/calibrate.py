@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 from armcal._io import record_output
-from armcal.cli.options import check_out, data_opts, fmt_report, force_opt, label_column, load_params, positive_float, progress_callback, read_data
+from armcal.cli.options import check_out, data_opts, urdf_opts, fmt_report, force_opt, label_column, load_params, positive_float, progress_callback, read_data
 
 __all__ = ["register"]
 
@@ -17,7 +17,7 @@ def cmd_calibrate(args) -> int:
     from armcal.model.robot import load_robot
 
     check_out(args, "model", args.data, args.test, args.robot, args.params)
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     meas = read_data(args, robot=robot)
     check_joint_limits(meas, robot)
     test = None
@@ -280,7 +280,8 @@ def register(sub) -> None:
 
     p = sub.add_parser("calibrate", help="identify a model from measurements and write MODEL_DIR")
     p.add_argument("data", help="measurement file (.csv or .parquet)")
-    p.add_argument("--robot", required=True, help="nominal robot: built-in name, robot file or model directory")
+    p.add_argument("--robot", required=True, help="nominal robot: built-in name, robot file, URDF (.urdf) or model directory")
+    urdf_opts(p)
     p.add_argument("--method", choices=METHODS, default="hybrid")
     p.add_argument("--prior", choices=PRIORS, default="lm", help="skeleton of the network methods (default: the LM-identified model)")
     p.add_argument("--preset", choices=("default", "paper"), default=None, help="training preset (paper = Table 7)")

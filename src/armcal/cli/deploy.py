@@ -44,6 +44,7 @@ def cmd_compensate(args) -> int:
 
     check_out(args, "compensation", args.model, args.targets, args.robot)
     cal = load(args.model)
+    cal.geometric_.robot.require_dh("armcal compensate")
     if args.joints:
         from armcal.data.tables import read_joint_file
 

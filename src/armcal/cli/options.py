@@ -10,7 +10,7 @@ from pathlib import Path
 
 from armcal.errors import ArmcalError
 
-__all__ = ["label_column", "read_data", "data_opts", "force_opt", "check_out", "OutputError", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int", "positive_float"]
+__all__ = ["label_column", "read_data", "data_opts", "force_opt", "check_out", "OutputError", "progress_callback", "show_progress", "fmt_report", "load_params", "positive_int", "positive_float", "urdf_opts"]
 
 
 def force_opt(p: argparse.ArgumentParser) -> None:
@@ -123,3 +123,9 @@ def label_column(extra, column: str):
     if extra is None or column not in extra:
         return None
     return extra[column].astype(str).to_numpy()
+
+
+def urdf_opts(p) -> None:
+    """``--base-link`` / ``--tip-link``: the chain of a URDF ``--robot`` with more than one."""
+    p.add_argument("--base-link", default=None, help="with a URDF --robot: the link the chain starts from (default the URDF's root link)")
+    p.add_argument("--tip-link", default=None, help="with a URDF --robot: the link the chain ends at, its flange (needed where the URDF is a tree of several tips)")

@@ -8,7 +8,7 @@ import json
 import math
 
 from armcal._io import record_output
-from armcal.cli.options import check_out, force_opt, positive_int
+from armcal.cli.options import check_out, force_opt, positive_int, urdf_opts
 from armcal.errors import ArmcalError
 
 __all__ = ["register"]
@@ -77,7 +77,7 @@ def cmd_plan(args) -> int:
     if (args.add is None) != (args.existing is None):
         raise ArmcalError("--add K and --existing FILE go together: the poses already measured and how many to add")
     check_out(args, "joints", args.robot, *(p for p in (args.candidates, args.existing) if p))
-    robot = load_robot(args.robot)
+    robot = load_robot(args.robot, args.base_link, args.tip_link)
     candidates = None if args.candidates is None else read_joint_file(args.candidates, joint_units=args.joint_units, robot=robot)[0]
     existing = None if args.existing is None else read_joint_file(args.existing, joint_units=args.joint_units, robot=robot)[0]
     plan = plan_poses(robot, args.n if args.add is None else args.add, _settings(args), candidates=candidates, existing=existing)
@@ -102,6 +102,7 @@ def cmd_plan(args) -> int:
 def register(sub) -> None:
     p = sub.add_parser("plan", help="choose the joint configurations to measure (I- or D-optimal design for the identification)")
     p.add_argument("--robot", required=True, help="nominal robot: built-in name, robot file or model directory (its base and tool frames)")
+    urdf_opts(p)
     p.add_argument("--n", type=positive_int, help="number of poses of a new campaign")
     p.add_argument("--add", type=positive_int, help="with --existing: number of poses to add to a measured campaign")
     p.add_argument("--existing", help="joint or measurement file of the poses already measured (fixed in the design)")

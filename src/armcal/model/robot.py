@@ -140,6 +140,13 @@ class Robot:
             raise ArmcalError(f"robot {self.name}: {what} does not take a prismatic joint yet (joint {k}); its robot file, kinematics "
                               "and data columns (mm) work, but not the joint errors of a linear axis; use an arm of revolute joints")
 
+    def require_dh(self, what: str) -> None:
+        """Raise one line where ``what`` takes a DH table only and this robot is in the URDF
+        parameterisation (calibrate, evaluate, predict, report and export take both)."""
+        if self.convention == "urdf":
+            raise ArmcalError(f"robot {self.name}: {what} takes a DH robot, not one read from a URDF yet; calibrate, evaluate, predict and export take "
+                              "the URDF (for a simulation, simulate the matching built-in or DH robot file and calibrate its data with the URDF)")
+
     def joint_unit(self, i: int) -> str:
         """The internal unit of joint ``i`` (0-based): ``"rad"`` or ``"mm"``."""
         return "mm" if self.joints[i].prismatic else "rad"

@@ -34,7 +34,7 @@ from armcal.geometry.rotations import matrix_to_rpy, rpy_to_matrix
 from armcal.geometry.urdf_kinematics import URDF_COLUMNS, fold_tail
 
 __all__ = ["OriginJoint", "UrdfChain", "UrdfSource", "read_urdf_chain", "urdf_table", "with_urdf_table", "origin_joints_from_rows",
-           "origin_joint_rows", "calibrated_urdf", "URDF_EXTRA"]
+           "origin_joint_rows", "calibrated_urdf", "minimal_urdf", "URDF_EXTRA"]
 
 URDF_EXTRA = "reading a URDF needs the yourdfpy package: pip install 'armcal[urdf]'"
 _ROW_KEYS = {"name", "parent", "child", "xyz", "rpy", "axis", "point", "offset", "min", "max", "type"}
@@ -398,5 +398,40 @@ def calibrated_urdf(joints, source: UrdfSource, note: str) -> str:
         rpy = matrix_to_rpy(torch.as_tensor(T[:3, :3])).numpy()
         o.set("xyz", " ".join(_num(v / 1000.0) for v in T[:3, 3]))
         o.set("rpy", " ".join(_num(v) for v in rpy))
-    root.insert(0, ET.Comment(f" {note} "))
+    comment = ET.Comment(f" {note} ")
+    comment.tail = "\n  "
+    root.insert(0, comment)
     return '<?xml version="1.0"?>\n' + ET.tostring(root, encoding="unicode") + "\n"
+
+
+def _origin_xml(T: np.ndarray) -> str:
+    rpy = matrix_to_rpy(torch.as_tensor(T[:3, :3])).numpy()
+    return f'<origin xyz="{" ".join(_num(v / 1000.0) for v in T[:3, 3])}" rpy="{" ".join(_num(v) for v in rpy)}"/>'
+
+
+def minimal_urdf(name: str, joints, source: UrdfSource, note: str) -> str:
+    """A URDF of the chain alone (a robot file without its URDF text): the joints with their
+    names, links and calibrated origins (offsets folded in), and a fixed joint to the tip link
+    where the last joint's axis does not pass through the tip frame's origin."""
+    lines = ['<?xml version="1.0"?>', f"<!-- {note} -->", f'<robot name="{name}">', f'  <link name="{source.base_link}"/>']
+    for j in joints:
+        lines.append(f'  <link name="{j.child}"/>')
+    last = joints[-1]
+    tip_apart = source.tip_link != last.child
+    if tip_apart:
+        lines.append(f'  <link name="{source.tip_link}"/>')
+    for j in joints:
+        axis = np.array(j.axis)
+        T = _origin_of(j)
+        T[:3, 3] += T[:3, :3] @ np.array(j.point)  # the axis through the child frame's origin
+        T = T @ _axis_motion(axis, j.offset if j.prismatic else math.radians(j.offset), j.prismatic)
+        lo, hi = (j.min / 1000.0, j.max / 1000.0) if j.prismatic else (math.radians(j.min), math.radians(j.max))
+        lines += [f'  <joint name="{j.name}" type="{j.type}">', f'    <parent link="{j.parent}"/>', f'    <child link="{j.child}"/>', f"    {_origin_xml(T)}",
+                  f'    <axis xyz="{" ".join(_num(v) for v in axis)}"/>', f'    <limit lower="{_num(lo)}" upper="{_num(hi)}" effort="0" velocity="{_num(math.pi)}"/>', "  </joint>"]
+    if tip_apart:
+        F = np.eye(4)
+        F[:3, 3] = -np.array(last.point)
+        lines += [f'  <joint name="{last.child}-{source.tip_link}" type="fixed">', f'    <parent link="{last.child}"/>', f'    <child link="{source.tip_link}"/>',
+                  f"    {_origin_xml(F)}", "  </joint>"]
+    lines.append("</robot>")
+    return "\n".join(lines) + "\n"
