@@ -143,7 +143,10 @@ def test_calibrated_urdf_keeps_names_and_origins(ur5e, perturbed, tmp_path):
     saved, fitted = back.geometric_.robot, cal.geometric_.robot
     assert (saved.joints, saved.urdf) == (fitted.joints, fitted.urdf)  # robot.toml round-trips, the URDF text with it
     assert parse_robot(robot_to_toml(ur5e)) == ur5e
-    files = export_model(back, tmp_path / "out", ("urdf", "toml"))
+    files = export_model(back, tmp_path / "out", ("urdf", "toml", "torchscript"))
+    q = np.random.default_rng(9).uniform(-math.pi, math.pi, (4, 6))
+    T = torch.jit.load(str(files["torchscript"]))(torch.as_tensor(q)).numpy()
+    assert np.abs(T[:, :3, 3] - back.predict_base(q)[0]).max() < 1e-9  # the scripted URDF chain is the model's
     u = yourdfpy.URDF.load(str(files["urdf"]), build_scene_graph=True, load_meshes=False)
     assert sorted(u.link_map) == sorted(LINK_NAMES)
     assert sorted(u.joint_map) == sorted(JOINT_NAMES + ["base_link-base_link_inertia", "base_link-base_fixed_joint", "wrist_3-flange", "flange-tool0"])
