@@ -16,6 +16,7 @@ from armcal.model.robot import load_robot, parse_robot, robot_to_toml
 from ur5e_urdf import JOINT_NAMES, LINK_NAMES, ur5e_urdf
 
 yourdfpy = pytest.importorskip("yourdfpy")
+pytestmark = pytest.mark.filterwarnings("ignore:`torch.jit.load` is deprecated:DeprecationWarning")
 
 RZ_PI = np.diag([-1.0, -1.0, 1.0, 1.0])  # T_base_link_base: ur_description's base_link is the DH base turned by π about z
 
