@@ -162,7 +162,7 @@ def test_revolute_arms_take_the_same_arithmetic_with_an_all_false_mask():
 
 
 def test_encoding_sizes_and_the_loop_twin_of_the_prismatic_feature():
-    assert (encoded_size(6), encoded_size(7), encoded_size(7, 1)) == (90, 119, 104)
+    assert (encoded_size(6), encoded_size(7)) == (90, 119)
     iiwa = load_robot("kuka_iiwa14_r820")
     q7 = np.random.default_rng(2).uniform(-2, 2, (4, 7))
     assert encode_joints(q7).shape == (4, 119)
@@ -172,9 +172,11 @@ def test_encoding_sizes_and_the_loop_twin_of_the_prismatic_feature():
     q = q7.copy()
     q[:, 0] = [0.0, 500.0, 1000.0, 2000.0]
     f = encode_joints(q, stroke)
-    assert f.shape == (4, 104)
+    assert f.shape == (4, 119)
     np.testing.assert_allclose(f.numpy(), encode_joints_naive(q, stroke), atol=1e-15)
-    assert f[:, 0].tolist() == [-1.0, -0.5, 0.0, 1.0]  # the stroke mapped onto [−1, 1], centred on its middle
+    # the stroke mapped onto the half turn −90° … 90°, centred on its middle: sin φ = −1, −√½, 0, 1
+    np.testing.assert_allclose(f[:, 0].numpy(), [-1.0, -np.sqrt(0.5), 0.0, 1.0], atol=1e-15)
+    np.testing.assert_allclose(f[:, 1].numpy(), [0.0, np.sqrt(0.5), 1.0, 0.0], atol=1e-15)
     scripted = torch.jit.script(encode_joints)
     assert torch.equal(scripted(torch.as_tensor(q), stroke), f)
 
@@ -229,10 +231,6 @@ def test_a_six_joint_file_given_to_a_seven_joint_robot_is_one_line(iiwa_run, cap
     assert len(err) == 1 and "has 6 joint columns" in err[0] and "the robot has 7 joints" in err[0]
 
 
-def test_what_does_not_take_a_prismatic_joint_yet_says_so():
-    with pytest.raises(ArmcalError, match=r"the virtual robot \(armcal simulate\) does not take a prismatic joint yet \(joint 1\)"):
-        from armcal.simulate import simulate
-
-        simulate("staubli_tx2_90l_track", "realistic", 10)
+def test_a_configuration_family_is_refused_on_an_arm_with_a_prismatic_joint():
     with pytest.raises(RobotFileError, match="configuration 'staubli' names the configurations of a six-axis revolute arm"):
         parse_robot(robot_to_toml(load_robot("staubli_tx2_90l_track")).replace('convention = "standard"', 'convention = "standard"\nconfiguration = "staubli"'))

@@ -79,6 +79,7 @@ from armcal.fitting.state import ModelFit
 from armcal.fitting.uncertainty import UNCERTAINTY_GP, UNCERTAINTY_MAX_POSES, UNCERTAINTY_MIN_POSES, outside_radii  # noqa: F401
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
 from armcal.identification.identify import identify
+from armcal.learning.encoding import learning_joints
 from armcal.learning.forward import JointRegion  # noqa: F401  (tests and users import it from here)
 from armcal.methods import GEOMETRIC_METHODS, METHODS, PRIORS
 from armcal.model.robot import Robot, load_robot
@@ -349,10 +350,11 @@ class Calibrator:
         q = self._joints(q)
         if len(q) == 0:
             return {"pos_r95_mm": np.zeros(0), "rot_r95_deg": None if not (self.orientation_ and orientation) else np.zeros(0)}
+        ql = learning_joints(self.geometric_.robot, q)  # the learners' joints (a prismatic joint as its stroke angle)
         with limit_threads(self.num_threads):
-            r_pos, r_rot = self.uncertainty_.radius95(q, orientation=orientation)
+            r_pos, r_rot = self.uncertainty_.radius95(ql, orientation=orientation)
             if self.method != "gp" and getattr(self, "stack_", None) is None:  # the GP's mean is the model's remaining bias, not applied: the radius must hold it too
-                dP, dpsi = self.uncertainty_.predict(q)
+                dP, dpsi = self.uncertainty_.predict(ql)
                 r_pos = r_pos + np.linalg.norm(dP, axis=-1)
                 r_rot = None if r_rot is None or dpsi is None else r_rot + np.degrees(np.linalg.norm(dpsi, axis=-1))
         r_pos, r_rot = outside_radii(self.uncertainty_info_, self._predictor(), q, target, (np.asarray(r_pos, dtype=np.float64), None if r_rot is None else np.asarray(r_rot, dtype=np.float64)))

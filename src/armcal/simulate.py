@@ -19,7 +19,8 @@ the commanded joints ``q``. The campaign's ``q`` is always the *commanded* q.
 
 Joints are drawn uniformly in the robot's limits intersected with the working range
 ``[-180°, 180°]`` per joint (:data:`WORKING_RANGE_DEG`): the kinematics and every error model
-below are 2π-periodic in each joint, so wider ranges only repeat the same poses.
+below are 2π-periodic in each joint, so wider ranges only repeat the same poses. A prismatic
+joint (q in mm) is drawn over its whole stroke.
 
 Protocols
 ---------
@@ -50,6 +51,25 @@ session, one target, orientation included. The user splits the rows 6:1:1 themse
   staubli_tx2_90l, ur10, ur5e; 1000 poses each).
 * Gear errors: ``δq_j = Σ_{k=1,2} A_jk · sin(k · q_j + φ_jk)``, ``A_jk`` ~ U(0.003°, 0.01°),
   ``φ_jk`` ~ U(0, 2π).
+* A prismatic joint (a linear track; :class:`LinearAxisErrors`) has no gear harmonics and no
+  compliance (gravity is a constant force across a horizontal track). Instead, with the stroke
+  position ``u = (q − c) / h`` (−1 … 1 over the stroke) and the modes ``m_k(u) = sin(k·π·(u + 1)/2)``,
+  k = 1, 2 (zero at both ends of the stroke: straightness is read against the line through its
+  ends, the angles against their mean, the rest is the geometry):
+
+  - scale: ``δq = s · q``, ``s`` = ±U(50, 100) ppm — a rack or scale of steel (11.5 ppm/K) a few
+    kelvin off its reference temperature, plus its cumulative pitch error;
+  - straightness: the carriage moves off the axis by ``Σ_k S_jk · m_k(u)`` along two directions
+    square to it (x, y of the joint-axis frame), ``S_j1`` = ±U(10, 30) µm, ``S_j2`` = ±U(3, 10) µm
+    — an installed 2 m rail;
+  - pitch, yaw, roll: the carriage turns by ``Σ_k A_jk · m_k(u)`` about the x, y and z (the
+    axis) of the joint-axis frame, through the carriage's point on the axis, ``A_j1`` =
+    ±U(2, 5)″, ``A_j2`` = ±U(0.5, 2)″ — the angular errors of a rolling guide.
+
+  The arm downstream of the carriage moves with it: ``T_base_flange ← E(q) · T_base_flange``.
+  A DH model with a prismatic joint, its ``scale`` / ``bow`` terms
+  (:mod:`armcal.model.joint_errors`) and residual networks on the stroke position can represent
+  every one of them.
 * Tracker noise (the datasheet's MPE read as 2σ): per coordinate Gaussian with
   ``σ = (15 µm + 6 µm/m · ‖P_meas‖) / 2``, ``‖P_meas‖`` the distance from the tracker (the origin
   of the measurement frame); orientation ``R_meas = Exp(ω) · R_true`` with ``ω`` Gaussian,
@@ -110,6 +130,8 @@ __all__ = [
     "gear_error",
     "link_masses",
     "joint_error",
+    "LinearAxisErrors",
+    "linear_axis_motion",
     "save_truth",
     "load_truth",
     "truth_path_for",
@@ -141,9 +163,12 @@ COMPLIANCE_SCALE = (0.75, 1.25)
 COMPLIANCE_REFERENCE_N = 512
 GEAR_AMPLITUDE_DEG = (0.003, 0.01)
 GEAR_HARMONICS = 2
+LINEAR_SCALE_PPM = (50.0, 100.0)  # ± a steel rack a few K off its reference temperature, plus its cumulative pitch error
+LINEAR_STRAIGHTNESS_MM = ((0.010, 0.030), (0.003, 0.010))  # modes k = 1, 2: an installed 2 m rail
+LINEAR_ANGLE_ARCSEC = ((2.0, 5.0), (0.5, 2.0))  # modes k = 1, 2: pitch, yaw, roll of a rolling guide
 
 # independent random streams of one seed
-_S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE = range(1, 7)
+_S_GEOMETRY, _S_NONGEOMETRIC, _S_BASES, _S_TOOLS, _S_JOINTS, _S_NOISE, _S_LINEAR = range(1, 8)  # _S_LINEAR: drawn only for prismatic joints
 
 
 def compliance_profile(n: int) -> tuple[float, ...]:
@@ -157,8 +182,95 @@ def compliance_profile(n: int) -> tuple[float, ...]:
     return tuple([0.0] + inner[: max(n - 2, 0)] + [0.0])[:n]
 
 
+def _compliance_targets(robot: Robot) -> np.ndarray:
+    """(n,) the tip deflection (mm RMS) each joint's compliance is set to: :func:`compliance_profile`
+    of the joint count; with prismatic joints, that of the revolute joints on them in order, and
+    none on a prismatic joint (an arm on a track keeps a six-axis arm's profile)."""
+    if robot.prismatic is None:
+        return np.asarray(compliance_profile(robot.n_joints))
+    lin = np.asarray(robot.prismatic)
+    out = np.zeros(robot.n_joints)
+    out[~lin] = compliance_profile(int((~lin).sum()))
+    return out
+
+
 def _rng(seed: int, stream: int) -> np.random.Generator:
     return np.random.default_rng([int(seed), stream])
+
+
+@dataclass(frozen=True)
+class LinearAxisErrors:
+    """The errors of one prismatic joint of the virtual robot (module docstring, realistic protocol).
+
+    Attributes:
+        joint: the joint (0-based).
+        stroke: ``(c, h)`` the middle and half length of its stroke (mm).
+        scale: ``s`` of ``δq = s · q`` (mm/mm).
+        straightness_mm: (2, 2) ``S[direction, mode]``: off the axis along x, y of the joint-axis frame (mm).
+        angle_rad: (3, 2) ``A[axis, mode]``: pitch, yaw, roll about x, y, z of the joint-axis frame (rad).
+    """
+
+    joint: int
+    stroke: tuple[float, float]
+    scale: float
+    straightness_mm: np.ndarray
+    angle_rad: np.ndarray
+
+    def modes(self, q) -> np.ndarray:
+        """(..., 2) ``m_k(u) = sin(k·π·(u + 1)/2)`` at the joint's values q (...,) mm."""
+        u = (np.asarray(q, dtype=np.float64) - self.stroke[0]) / self.stroke[1]
+        return np.sin(np.multiply.outer(u + 1.0, np.arange(1, 3)) * (math.pi / 2.0))
+
+    def to_dict(self) -> dict:
+        return {"joint": int(self.joint), "stroke_mm": [float(v) for v in self.stroke], "scale": float(self.scale),
+                "straightness_mm": np.asarray(self.straightness_mm).tolist(), "angle_rad": np.asarray(self.angle_rad).tolist()}
+
+    @classmethod
+    def from_dict(cls, d, source: str, n: int) -> "LinearAxisErrors":
+        if not isinstance(d, dict) or set(d) != {"joint", "stroke_mm", "scale", "straightness_mm", "angle_rad"}:
+            raise ArmcalError(f"{source}: each 'linear_axes' entry must hold joint, stroke_mm, scale, straightness_mm and angle_rad, found {str(d)[:60]}")
+        j = d["joint"]
+        if isinstance(j, bool) or not isinstance(j, int) or not 0 <= j < n:
+            raise ArmcalError(f"{source}: linear_axes joint must be a joint index 0…{n - 1}, found {j!r}")
+        stroke = _array(d["stroke_mm"], (2,), "linear_axes.stroke_mm", source)
+        return cls(j, (float(stroke[0]), float(stroke[1])), _number(d["scale"], "linear_axes.scale", source),
+                   _array(d["straightness_mm"], (2, 2), "linear_axes.straightness_mm", source), _array(d["angle_rad"], (3, 2), "linear_axes.angle_rad", source))
+
+
+def _linear_axis_errors(robot: Robot, rng: np.random.Generator) -> tuple[LinearAxisErrors, ...]:
+    """The errors of each prismatic joint of ``robot`` (none for an all-revolute arm)."""
+    out = []
+    lim = robot.limits()
+    for j in [i for i, f in enumerate(robot.prismatic or ()) if f]:
+        sign = lambda shape: rng.choice([-1.0, 1.0], size=shape)  # noqa: E731
+        scale = float(sign(()) * rng.uniform(*LINEAR_SCALE_PPM) * 1e-6)
+        S = np.stack([rng.uniform(*LINEAR_STRAIGHTNESS_MM[k], size=2) for k in range(2)], axis=1) * sign((2, 2))
+        A = np.stack([rng.uniform(*LINEAR_ANGLE_ARCSEC[k], size=3) for k in range(2)], axis=1) * sign((3, 2)) * (math.pi / (180.0 * 3600.0))
+        out.append(LinearAxisErrors(j, (float(lim[j].mean()), float(0.5 * (lim[j, 1] - lim[j, 0]))), scale, S, A))
+    return tuple(out)
+
+
+def linear_axis_motion(truth: "Truth", q, links: np.ndarray) -> np.ndarray:
+    """(N, 4, 4) the rigid motion ``E(q)`` (base frame, mm) that the straightness and angular
+    errors of the truth's linear axes give the arm downstream of them, from the true chain's
+    cumulative link frames ``links`` (N, n, 4, 4) at the joints where the arm sits (q (N, n)):
+    a turn through the carriage's point on the axis, then the offset square to the axis."""
+    q = np.asarray(q, dtype=np.float64)
+    E = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+    axes = joint_axis_frames(torch.as_tensor(links), truth.robot.convention).numpy()
+    dh = truth.robot.dh_table().numpy()
+    for ax in sorted(truth.linear_axes, key=lambda a: -a.joint):  # the joint nearest the flange first: E = E_1 · E_2 · …
+        A = axes[:, ax.joint]
+        m = ax.modes(q[:, ax.joint])  # (N, 2)
+        c = A[:, :3, 3] + ((dh[ax.joint, 2] + q[:, ax.joint])[:, None] * A[:, :3, 2] if truth.robot.convention == "standard" else 0.0)
+        w = np.einsum("nia,ak,nk->ni", A[:, :3, :3], ax.angle_rad, m)  # rotation vector, base frame
+        off = np.einsum("nia,ak,nk->ni", A[:, :3, :2], ax.straightness_mm, m)
+        R = so3_exp(torch.as_tensor(w)).numpy()
+        Ej = np.broadcast_to(np.eye(4), (len(q), 4, 4)).copy()
+        Ej[:, :3, :3] = R
+        Ej[:, :3, 3] = c - np.einsum("nij,nj->ni", R, c) + off
+        E = Ej @ E
+    return E
 
 
 @dataclass(frozen=True)
@@ -204,6 +316,8 @@ class Truth:
         gear_phase: (n, 2) ``φ_jk`` (rad).
         noise: the tracker noise model.
         orientation: whether the campaign measures orientation.
+        linear_axes: the errors of each prismatic joint (:class:`LinearAxisErrors`; realistic
+            protocol), empty for an arm of revolute joints.
         nominal_robot: the nominal :class:`Robot` itself (its robot-file text in the truth file,
             ``nominal_toml``), so that a robot from a robot file, not only a built-in one, is
             known to what plays the truth later (the ISO 9283 cube test commands its nominal
@@ -224,6 +338,7 @@ class Truth:
     noise: TrackerNoise = field(default_factory=TrackerNoise)
     orientation: bool = True
     nominal_robot: Robot | None = None
+    linear_axes: tuple = ()
 
     @property
     def sessions(self) -> list[str]:
@@ -256,6 +371,7 @@ class Truth:
             },
             "orientation": bool(self.orientation),
             **({} if self.nominal_robot is None else {"nominal_toml": robot_to_toml(self.nominal_robot)}),
+            **({"linear_axes": [a.to_dict() for a in self.linear_axes]} if self.linear_axes else {}),
         }
 
     @classmethod
@@ -300,7 +416,17 @@ class Truth:
             noise=TrackerNoise(**{k: _number(v, f"noise.{k}", source) for k, v in noise.items()}),
             orientation=bool(d["orientation"]),
             nominal_robot=nominal_robot,
+            linear_axes=_linear_axes(d.get("linear_axes", []), source, robot),
         )
+
+
+def _linear_axes(v, source: str, robot: Robot) -> tuple:
+    if not isinstance(v, list):
+        raise ArmcalError(f"{source}: 'linear_axes' must be a list of the prismatic joints' errors, found {str(v)[:60]}")
+    axes = tuple(LinearAxisErrors.from_dict(d, source, robot.n_joints) for d in v)
+    if any(not robot.joints[a.joint].prismatic for a in axes):
+        raise ArmcalError(f"{source}: 'linear_axes' names a joint that is not prismatic in the true robot")
+    return axes
 
 
 _TRUTH_KEYS = (
@@ -371,14 +497,18 @@ def load_truth(path) -> Truth:
 
 
 def joint_range(robot: Robot) -> np.ndarray:
-    """(n, 2) rad: the robot's joint limits ∩ ``±WORKING_RANGE_DEG``."""
+    """(n, 2) rad: the robot's joint limits ∩ ``±WORKING_RANGE_DEG``; a prismatic joint's whole stroke (mm)."""
     lim = robot.limits()
     w = math.radians(WORKING_RANGE_DEG)
-    return np.stack([np.maximum(lim[:, 0], -w), np.minimum(lim[:, 1], w)], axis=1)
+    out = np.stack([np.maximum(lim[:, 0], -w), np.minimum(lim[:, 1], w)], axis=1)
+    if robot.prismatic is not None:
+        lin = np.asarray(robot.prismatic)
+        out[lin] = lim[lin]
+    return out
 
 
 def sample_joints(robot: Robot, n: int, rng: np.random.Generator) -> np.ndarray:
-    """(n, n_joints) joint angles (rad) uniform in :func:`joint_range`."""
+    """(n, n_joints) joint values (rad; mm for a prismatic joint) uniform in :func:`joint_range`."""
     r = joint_range(robot)
     return r[:, 0] + (r[:, 1] - r[:, 0]) * rng.random((n, robot.n_joints))
 
@@ -436,12 +566,12 @@ def _random_tool(rng: np.random.Generator) -> np.ndarray:
 # --- non-geometric errors --------------------------------------------------------------------
 
 
-def _axes_and_points(q, dh, convention: str):
+def _axes_and_points(q, dh, convention: str, prismatic=None):
     """Joint-axis origins ``o`` (..., n, 3), directions ``z`` (..., n, 3) and the skeleton points
     (..., n + 1, 3) — the n axis origins and the flange — in the robot base frame (mm)."""
     q = torch.as_tensor(np.asarray(q, dtype=np.float64))
     dh = torch.as_tensor(np.asarray(dh, dtype=np.float64))
-    T, F = forward_kinematics(q, dh, convention, return_links=True)  # F: (..., n, 4, 4)
+    T, F = forward_kinematics(q, dh, convention, return_links=True, prismatic=prismatic)  # F: (..., n, 4, 4)
     A = joint_axis_frames(F, convention)
     o = A[..., :3, 3]
     z = A[..., :3, 2]
@@ -451,12 +581,12 @@ def _axes_and_points(q, dh, convention: str):
 
 def link_masses(robot: Robot) -> np.ndarray:
     """(n + 1,) kg: ``2 kg + 30 kg/m · L_i`` per link segment, then the 2 kg payload."""
-    _, _, pts = _axes_and_points(np.zeros(robot.n_joints), robot.dh_table(), robot.convention)
+    _, _, pts = _axes_and_points(np.zeros(robot.n_joints), robot.dh_table(), robot.convention, robot.prismatic)
     lengths_m = np.linalg.norm(np.diff(pts, axis=0), axis=-1) / 1000.0
     return np.concatenate([LINK_MASS_KG + LINK_DENSITY_KG_PER_M * lengths_m, [PAYLOAD_KG]])
 
 
-def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
+def gravity_torque(q, dh, convention: str, masses, gravity, prismatic=None) -> np.ndarray:
     """Gravity torque on each joint (N·mm) of point masses on the links.
 
     Mass i (i = 1..n) sits at the middle of link i's segment (from joint i's axis origin to joint
@@ -470,10 +600,12 @@ def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
         convention: ``"standard"`` or ``"modified"``.
         masses: (n + 1,) kg.
         gravity: (3,) m/s² in the robot base frame.
+        prismatic: None (every joint revolute) or n bools; a prismatic joint (q in mm) carries
+            the force ``z_j · Σ_{k≥j} m_k g`` (N) instead of a torque.
     Returns:
-        (..., n) torques in N·mm.
+        (..., n) torques in N·mm (N on a prismatic joint).
     """
-    o, z, pts = _axes_and_points(q, dh, convention)
+    o, z, pts = _axes_and_points(q, dh, convention, prismatic)
     m = np.asarray(masses, dtype=np.float64)
     p = np.concatenate([0.5 * (pts[..., :-1, :] + pts[..., 1:, :]), pts[..., -1:, :]], axis=-2)  # (..., 7, 3)
     f = m[:, None] * np.asarray(gravity, dtype=np.float64)  # (7, 3) N
@@ -481,7 +613,7 @@ def gravity_torque(q, dh, convention: str, masses, gravity) -> np.ndarray:
     tau = np.empty(o.shape[:-1])
     for j in range(n):
         r = p[..., j:, :] - o[..., j : j + 1, :]
-        moment = np.cross(r, f[j:]).sum(axis=-2)
+        moment = np.cross(r, f[j:]).sum(axis=-2) if prismatic is None or not prismatic[j] else np.broadcast_to(f[j:].sum(axis=0), r.shape[:-2] + (3,))
         tau[..., j] = (moment * z[..., j, :]).sum(-1)
     return tau
 
@@ -496,33 +628,39 @@ def gear_error(q, amplitude, phase) -> np.ndarray:
 
 
 def joint_error(truth: Truth, q) -> np.ndarray:
-    """(..., n) rad: ``δq(q) = c ⊙ τ(q) + gear(q)`` at the commanded joints; the arm sits at q + δq."""
+    """(..., n) rad: ``δq(q) = c ⊙ τ(q) + gear(q)`` at the commanded joints; the arm sits at q + δq.
+    A prismatic joint's (mm): its scale error ``s · q`` (:class:`LinearAxisErrors`)."""
     q = np.asarray(q, dtype=np.float64)
     dq = gear_error(q, truth.gear_amplitude, truth.gear_phase)
     if np.any(truth.compliance != 0.0):
-        tau = gravity_torque(q, truth.robot.dh_table(), truth.robot.convention, truth.link_masses, truth.gravity)
+        tau = gravity_torque(q, truth.robot.dh_table(), truth.robot.convention, truth.link_masses, truth.gravity, truth.robot.prismatic)
         dq = dq + truth.compliance * tau
+    for ax in truth.linear_axes:
+        dq[..., ax.joint] += ax.scale * q[..., ax.joint]
     return dq
 
 
-def _tip_lever(q, dh, convention: str, tip_mm: float) -> np.ndarray:
+def _tip_lever(q, dh, convention: str, tip_mm: float, prismatic=None) -> np.ndarray:
     """(..., n) mm: how far a point ``tip_mm`` out along the flange z axis moves per radian of
-    each joint, ``‖z_j × (p − o_j)‖``."""
+    each joint, ``‖z_j × (p − o_j)‖`` (per mm of a prismatic joint: 1)."""
     q = torch.as_tensor(np.asarray(q, dtype=np.float64))
     tool = torch.eye(4, dtype=torch.float64)
     tool[2, 3] = tip_mm
-    tip = forward_kinematics(q, torch.as_tensor(np.asarray(dh, dtype=np.float64)), convention, tool=tool)[..., :3, 3].numpy()
-    o, z, _ = _axes_and_points(q, dh, convention)
-    return np.linalg.norm(np.cross(z, tip[..., None, :] - o), axis=-1)
+    tip = forward_kinematics(q, torch.as_tensor(np.asarray(dh, dtype=np.float64)), convention, tool=tool, prismatic=prismatic)[..., :3, 3].numpy()
+    o, z, _ = _axes_and_points(q, dh, convention, prismatic)
+    lever = np.linalg.norm(np.cross(z, tip[..., None, :] - o), axis=-1)
+    if prismatic is not None:
+        lever[..., np.asarray(prismatic)] = 1.0
+    return lever
 
 
 def _choose_compliance(robot: Robot, masses, gravity, rng: np.random.Generator) -> np.ndarray:
     q = sample_joints(robot, COMPLIANCE_REFERENCE_N, rng)
     dh = robot.dh_table()
-    tau = gravity_torque(q, dh, robot.convention, masses, gravity)
-    lever = _tip_lever(q, dh, robot.convention, float(np.mean(TOOL_OFFSET_MM)))
+    tau = gravity_torque(q, dh, robot.convention, masses, gravity, robot.prismatic)
+    lever = _tip_lever(q, dh, robot.convention, float(np.mean(TOOL_OFFSET_MM)), robot.prismatic)
     per_joint = np.sqrt(np.mean((tau * lever) ** 2, axis=0))  # tip mm per unit c_j (rad / N·mm)
-    target = np.asarray(compliance_profile(robot.n_joints)) * rng.uniform(*COMPLIANCE_SCALE, size=len(per_joint))
+    target = _compliance_targets(robot) * rng.uniform(*COMPLIANCE_SCALE, size=len(per_joint))
     ok = (per_joint > 1e-9) & (target > 0)
     return np.where(ok, target / np.where(ok, per_joint, 1.0), 0.0)
 
@@ -554,6 +692,10 @@ def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targe
     lo, hi = np.radians(GEAR_AMPLITUDE_DEG)
     amp = rng.uniform(lo, hi, size=(robot.n_joints, GEAR_HARMONICS))
     phase = rng.uniform(0.0, 2.0 * math.pi, size=(robot.n_joints, GEAR_HARMONICS))
+    linear = ()
+    if robot.prismatic is not None:  # a linear axis has no gear turn: its own errors instead
+        amp[np.asarray(robot.prismatic)] = 0.0
+        linear = _linear_axis_errors(robot, _rng(seed, _S_LINEAR))
     rb, rt = _rng(seed, _S_BASES), _rng(seed, _S_TOOLS)
     return Truth(
         protocol="realistic",
@@ -570,6 +712,7 @@ def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targe
         noise=TrackerNoise.laser_tracker(),
         orientation=orientation,
         nominal_robot=robot,
+        linear_axes=linear,
     )
 
 
@@ -597,7 +740,6 @@ def simulate(robot, protocol: str, n: int, seed: int = 0, *, n_sessions: int = 1
         ``(measurements, truth)``; ``measurements.q`` holds the commanded joints (rad).
     """
     robot = load_robot(robot)
-    robot.require_revolute("the virtual robot (armcal simulate)")
     if protocol not in PROTOCOLS:
         raise ArmcalError(f"unknown simulation protocol {protocol!r}: expected one of {', '.join(PROTOCOLS)}")
     n = _count(n, "n (the number of poses)")
@@ -646,7 +788,7 @@ def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, n
 
     Args:
         truth: the virtual robot.
-        q: (N, n) commanded joint angles (rad).
+        q: (N, n) commanded joint values (rad; mm for a prismatic joint).
         session, target: (N,) labels, one label for all rows, or None (the first of the truth).
     Returns:
         ``(P, R)``: (N, 3) positions (mm) and (N, 3, 3) rotations, tracker frame.
@@ -658,8 +800,13 @@ def true_pose(truth: Truth, q, session=None, target=None) -> tuple[np.ndarray, n
     base = np.stack([truth.bases[s] for s in truth.sessions])[[truth.sessions.index(s) for s in sess]]
     tool = np.stack([truth.tools[t] for t in truth.targets])[[truth.targets.index(t) for t in tgt]]
     q_real = q + joint_error(truth, q)
+    if truth.linear_axes:  # the carriage's straightness and angular errors move the arm on it
+        F, links = forward_kinematics(torch.as_tensor(q_real), truth.robot.dh_table(), truth.robot.convention, return_links=True, prismatic=truth.robot.prismatic)
+        T = base @ linear_axis_motion(truth, q_real, links.numpy()) @ F.numpy() @ tool
+        return T[:, :3, 3].copy(), T[:, :3, :3].copy()
     T = forward_kinematics(
-        torch.as_tensor(q_real), truth.robot.dh_table(), truth.robot.convention, base=torch.as_tensor(base), tool=torch.as_tensor(tool)
+        torch.as_tensor(q_real), truth.robot.dh_table(), truth.robot.convention, base=torch.as_tensor(base), tool=torch.as_tensor(tool),
+        prismatic=truth.robot.prismatic,
     ).numpy()
     return T[:, :3, 3].copy(), T[:, :3, :3].copy()
 

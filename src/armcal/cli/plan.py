@@ -82,6 +82,9 @@ def cmd_plan(args) -> int:
     existing = None if args.existing is None else read_joint_file(args.existing, joint_units=args.joint_units, robot=robot)[0]
     plan = plan_poses(robot, args.n if args.add is None else args.add, _settings(args), candidates=candidates, existing=existing)
     q = np.degrees(plan.q) if args.joint_units == "deg" else plan.q
+    if robot.prismatic is not None and args.joint_units == "deg":  # a prismatic joint's column stays in mm
+        lin = np.asarray(robot.prismatic)
+        q[:, lin] = plan.q[:, lin]
     write_table(pd.DataFrame({c: q[:, i] for i, c in enumerate(joint_columns(robot.n_joints))}), args.out)
     record_output(args.out, "joints")
     mode = ("position only" if args.position_only else "full pose") + f", joint errors {plan.joint_errors}"
@@ -119,7 +122,7 @@ def register(sub) -> None:
     p.add_argument("--max-distance", type=float, help="with --tracker: the target at most this far from the tracker (mm)")
     p.add_argument("--facing-deg", type=float, help="with --tracker: the tool z axis within this angle of the direction to the tracker (deg)")
     p.add_argument("--box", type=_numbers(6, "xmin,xmax,ymin,ymax,zmin,zmax in mm"), help="the target stays inside this box of the base frame, xmin,xmax,ymin,ymax,zmin,zmax mm")
-    p.add_argument("--margin-deg", type=float, default=5.0, help="stay this far inside every joint limit (deg, default 5)")
+    p.add_argument("--margin-deg", type=float, default=5.0, help="stay this far inside every joint limit (deg, default 5; the same number in mm on a prismatic joint)")
     p.add_argument("--pool", type=positive_int, default=3000, help="random candidates to choose from (default 3000)")
     p.add_argument("--passes", type=int, default=10, help="most exchange passes (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seeds the candidate pool and the random comparison set")

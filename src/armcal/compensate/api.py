@@ -259,7 +259,7 @@ def intended_poses(cal, q_program, *, nominal_robot=None, target=None) -> np.nda
         raise DataError(f"joint program: expected an (N, {nominal.n_joints}) array of joint angles in rad, found shape {q.shape}")
     tgt = cal.geometric_.resolve_targets(_row_labels(target, next(iter(cal.geometric_.tools)), len(q), "target"), len(q))
     tools = cal.geometric_.tool_matrices(tgt, len(q))
-    return forward_kinematics(torch.as_tensor(q), nominal.dh_table(), nominal.convention, tool=tools).numpy()
+    return forward_kinematics(torch.as_tensor(q), nominal.dh_table(), nominal.convention, tool=tools, prismatic=nominal.prismatic).numpy()
 
 
 def compensate_program(cal, q_program, *, nominal_robot=None, target=None, session=None, configuration=None, settings=None, **options) -> CompensationResult:

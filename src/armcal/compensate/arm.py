@@ -37,7 +37,7 @@ def reach_bound(dh, tool=None) -> float | np.ndarray:
     return arm + norm(t)
 
 
-def configuration_sign(q, dh, convention: str) -> np.ndarray:
+def configuration_sign(q, dh, convention: str, prismatic=None) -> np.ndarray:
     """(N,) sign (+1 / −1, 0 at a singularity) of ``det J`` of the chain's 6×6 geometric Jacobian.
 
     The determinant does not depend on the tool point, and it changes sign exactly where the arm
@@ -46,27 +46,28 @@ def configuration_sign(q, dh, convention: str) -> np.ndarray:
     seven-axis arm moves between them through its null space): there the sign is that of
     ``det(J·Jᵀ)`` — +1, or 0 where the Jacobian loses rank — so no rule sees a branch change.
     """
-    J = skeleton_jacobian_array(np.asarray(q, dtype=np.float64), dh, convention)
+    J = skeleton_jacobian_array(np.asarray(q, dtype=np.float64), dh, convention, prismatic=prismatic)
     if J.shape[-1] != 6:
         return np.sign(np.linalg.det(J @ np.swapaxes(J, -1, -2)))
     return np.sign(np.linalg.det(J))
 
 
-def skeleton_jacobian_array(q: np.ndarray, dh, convention: str, tool=None) -> np.ndarray:
+def skeleton_jacobian_array(q: np.ndarray, dh, convention: str, tool=None, prismatic=None) -> np.ndarray:
     """(N, 6, n) :func:`~armcal.geometry.ik.skeleton_jacobian` as an array: the NumPy twin for up
-    to FEW_ROWS rows (torch's per-operation overhead), torch's batched pass for more."""
+    to FEW_ROWS rows (torch's per-operation overhead), torch's batched pass for more.
+    ``prismatic``: None (every joint revolute) or n bools (q in mm there)."""
     if len(q) <= FEW_ROWS:
-        return skeleton_jacobian_numpy(q, dh, convention, tool)[1]
+        return skeleton_jacobian_numpy(q, dh, convention, tool, prismatic=prismatic)[1]
     dh = torch.as_tensor(dh) if not isinstance(dh, torch.Tensor) else dh
-    return skeleton_jacobian(torch.as_tensor(q), dh, convention, None if tool is None else torch.as_tensor(tool))[1].numpy()
+    return skeleton_jacobian(torch.as_tensor(q), dh, convention, None if tool is None else torch.as_tensor(tool), prismatic=prismatic)[1].numpy()
 
 
-def near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> np.ndarray:
+def near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3, prismatic=None) -> np.ndarray:
     """(N,) the 6×6 Jacobian (orientation rows × 1000 mm/rad) has σ_min / σ_max below ``ratio``."""
     ok = np.isfinite(q).all(axis=1)
     out = np.zeros(len(q), dtype=bool)
     if ok.any():
-        J = skeleton_jacobian_array(q[ok], dh, convention)
+        J = skeleton_jacobian_array(q[ok], dh, convention, prismatic=prismatic)
         J[:, 3:] *= 1000.0
         s = np.linalg.svd(J, compute_uv=False)
         out[ok] = s[:, -1] < ratio * s[:, 0]
@@ -85,7 +86,10 @@ def robot_tables(robot) -> tuple:
         lim = robot.limits()
         lim.flags.writeable = False
         dh = robot.dh_table()
-        hit = _TABLES[id(robot)] = (robot, dh, lim, reach_bound(dh))
+        reach = reach_bound(dh)
+        if robot.prismatic is not None:  # a slide reaches as far as its stroke's farther end
+            reach += float(np.abs(lim[np.asarray(robot.prismatic)]).max(axis=1).sum())
+        hit = _TABLES[id(robot)] = (robot, dh, lim, reach)
     return hit
 
 
@@ -106,9 +110,15 @@ def norm(x: np.ndarray) -> np.ndarray:
     return np.sqrt(np.add.reduce(x * x, axis=-1))
 
 
-def wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndarray:
+def wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray, prismatic=None) -> np.ndarray:
     """Move each joint by multiples of 2π (−2…2 turns) into its limits where possible, nearest to
-    ``ref`` (the fewest turns first on a tie); a joint with no turn inside its limits stays."""
+    ``ref`` (the fewest turns first on a tie); a joint with no turn inside its limits stays, and
+    so does a prismatic one (``prismatic``: None or n bools)."""
+    if prismatic is not None:
+        lin = np.asarray(prismatic, dtype=bool)
+        out = wrap_into_limits(q, lim, np.where(lin, q, ref))
+        out[..., lin] = np.asarray(q)[..., lin]
+        return out
     d = q - ref
     if ((q >= lim[:, 0] - LIMIT_TOL) & (q <= lim[:, 1] + LIMIT_TOL) & (d < math.pi) & (d > -math.pi)).all():
         return q + TURNS[2]  # the common case: every joint inside and within half a turn of ref, which every other turn is farther from
@@ -119,10 +129,15 @@ def wrap_into_limits(q: np.ndarray, lim: np.ndarray, ref: np.ndarray) -> np.ndar
     return np.where(inside.any(axis=-1), q + TURNS[k], q)  # q + TURNS[k] is cand's entry k, bit for bit
 
 
-def limit_text(q: np.ndarray, lim: np.ndarray) -> str:
-    """Which joints of ``q`` (n,) rad lie outside the limits ``lim`` (n, 2) rad, as text in deg."""
+def limit_text(q: np.ndarray, lim: np.ndarray, prismatic=None) -> str:
+    """Which joints of ``q`` (n,) rad lie outside the limits ``lim`` (n, 2) rad, as text in deg
+    (mm for a prismatic joint, ``prismatic`` None or n bools)."""
     parts = []
     for k in range(len(q)):
+        if prismatic is not None and prismatic[k]:
+            if not lim[k, 0] - LIMIT_TOL <= q[k] <= lim[k, 1] + LIMIT_TOL:
+                parts.append(f"joint {k + 1} at {q[k]:.2f} mm {'<' if q[k] < lim[k, 0] else '>'} {lim[k, 0 if q[k] < lim[k, 0] else 1]:.2f} mm")
+            continue
         d = math.degrees(q[k])
         if q[k] < lim[k, 0] - LIMIT_TOL:
             parts.append(f"joint {k + 1} at {d:.2f} deg < {math.degrees(lim[k, 0]):.2f} deg")

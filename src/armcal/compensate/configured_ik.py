@@ -45,7 +45,7 @@ class SeedTable:
         self._tree = cKDTree
         self.q = random_joints(robot, _CONFIG_TABLE, seed)
         self.flags = configuration_flags(self.q, robot, family) if family is not None else np.zeros((len(self.q), 3), dtype=np.int8)  # no named flags: one pool
-        F = forward_kinematics(torch.as_tensor(self.q), robot.dh_table(), robot.convention).numpy()
+        F = forward_kinematics(torch.as_tensor(self.q), robot.dh_table(), robot.convention, prismatic=robot.prismatic).numpy()
         self.length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
         self.features = pose_features(F, orientation, self.length)
         self._pools: dict = {}
@@ -218,7 +218,7 @@ class ConfiguredIK:
         position-only rows the home pose first (the position solve then moves the arm least from it)."""
         robot, family, orientation, s = self.robot, self.family, self.orientation, self.settings
         n_seeds = int(s.ik_seeds) if is_count(s.ik_seeds) else None
-        home_w = wrap_into_limits(home[rows], joint_limits(robot), home[rows])
+        home_w = wrap_into_limits(home[rows], joint_limits(robot), home[rows], robot.prismatic)
         if n_seeds is None:  # the given (S, 6) seeds for every job
             given = np.asarray(s.ik_seeds, dtype=np.float64)
             starts = np.broadcast_to(given[None], (len(rows), *given.shape)).copy()

@@ -62,7 +62,7 @@ class Jobs:
         lim = joint_limits(robot)
         jf = jobs[a.rows]
         ref = home[self.rows[jf]]
-        qk = wrap_into_limits(a.q, lim, ref)
+        qk = wrap_into_limits(a.q, lim, ref, robot.prismatic)
         inside = ((qk >= lim[:, 0] - LIMIT_TOL) & (qk <= lim[:, 1] + LIMIT_TOL)).all(axis=1)
         np.minimum.at(self.closest, jf, a.position_mm)
         self._keep_near(jf, qk, inside, a.position_mm, a.converged)

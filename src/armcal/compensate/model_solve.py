@@ -51,7 +51,7 @@ def model_functions(cal, labels: np.ndarray, tools_np: np.ndarray, jacobian: str
 
     def skeleton(q, idx):
         qe = geo.effective_q_numpy(q) if len(q) <= FEW_ROWS else geo.effective_q(torch.from_numpy(q)).detach().numpy()
-        return skeleton_jacobian_array(qe, dh, conv, tools_np[idx])
+        return skeleton_jacobian_array(qe, dh, conv, tools_np[idx], prismatic=geo.robot.prismatic)
 
     def model(q, idx):  # central differences of predict_base: one call for all 2n steps
         lab = labels[idx]

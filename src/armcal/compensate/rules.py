@@ -47,6 +47,9 @@ def refusal_rules(request: Request, q_start: np.ndarray, sol: Solved, r: np.ndar
     dh, conv, lim = dh_table(robot), robot.convention, joint_limits(robot)
     q, e_mm, e_deg, conv_r = sol.q[r], sol.e_mm[r], sol.e_deg[r], sol.converged[r]
     moved = np.degrees(np.abs(np.remainder(q - q_start[r] + math.pi, 2 * math.pi) - math.pi))  # turns of 2π are no move
+    lin = np.zeros(q.shape[1], dtype=bool) if robot.prismatic is None else np.asarray(robot.prismatic)
+    if lin.any():  # a slide's move in mm, held to the same number
+        moved[:, lin] = np.abs(q - q_start[r])[:, lin]
     signs, landed = signs_and_flags(np.concatenate([q_start[r], q]), robot, dh, conv, family)  # start and solution in one pass
     flipped = signs[: r.size] != signs[r.size :]
     if approach is not None:
@@ -56,7 +59,7 @@ def refusal_rules(request: Request, q_start: np.ndarray, sol: Solved, r: np.ndar
     far_off = (e_mm > s.unreachable_mm) | (e_deg0 > s.unreachable_deg)
     singular = np.zeros(r.size, dtype=bool)
     if (~conv_r).any():
-        singular[~conv_r] = near_singular(q[~conv_r], dh, conv)
+        singular[~conv_r] = near_singular(q[~conv_r], dh, conv, prismatic=robot.prismatic)
     close = (e_mm <= 10 * s.tol_mm) & (e_deg0 <= 10 * s.tol_deg)
     singular &= ~close  # within 10× the tolerance a stall is numerical, not geometric
     jitter = np.full((r.size, 2), np.nan)
@@ -91,7 +94,8 @@ def refusal_rules(request: Request, q_start: np.ndarray, sol: Solved, r: np.ndar
 
     def joint_moved(j):
         jj = int(np.argmax(moved[j]))
-        return f"joint {jj + 1} moved {moved[j, jj]:.1f} deg from its start (more than {s.max_joint_change_deg:g} deg)"
+        unit = "mm" if lin[jj] else "deg"
+        return f"joint {jj + 1} moved {moved[j, jj]:.1f} {unit} from its start (more than {s.max_joint_change_deg:g} {unit})"
 
     return [
         Rule(Status.UNREACHABLE, ~conv_r & (far_off | singular), stalled),
@@ -99,7 +103,7 @@ def refusal_rules(request: Request, q_start: np.ndarray, sol: Solved, r: np.ndar
         Rule(Status.BRANCH_CHANGE, moved.max(axis=1) > s.max_joint_change_deg, joint_moved),
         Rule(Status.BRANCH_CHANGE, flipped, lambda j: "the arm configuration flips between start and solution (det J changes sign: a shoulder, elbow or wrist singularity lies between them)"),
         Rule(Status.CONFIGURATION_CHANGE, other, config_changed),
-        Rule(Status.JOINT_LIMITS, outside, lambda j: limit_text(q[j], lim)),
+        Rule(Status.JOINT_LIMITS, outside, lambda j: limit_text(q[j], lim, robot.prismatic)),
         *uncertain_rule(cal, q, tgt[r], s),
     ]
 
@@ -109,7 +113,7 @@ def signs_and_flags(qq: np.ndarray, robot, dh, conv: str, family) -> tuple[np.nd
     None): for a few finite rows from one pass of link frames (the Jacobian's and the flags'),
     else the sign alone (the flags then come from :func:`configuration_flags`)."""
     if len(qq) > FEW_ROWS or family is None or not np.isfinite(qq).all():
-        return configuration_sign(qq, dh, conv), None
+        return configuration_sign(qq, dh, conv, robot.prismatic), None
     T, frames = forward_kinematics_numpy(qq, dh, conv, return_links=True)
     signs = np.sign(np.linalg.det(jacobian_from_links_numpy(frames, T[:, :3, 3], conv)))
     return signs, flags_from_frames(qq, frames[:, 4, :3, 3], frames[:, 0, :3, 0], family)

@@ -54,6 +54,9 @@ def random_joints(robot, n: int, seed: int) -> np.ndarray:
     lim = joint_limits(robot)
     lo = np.maximum(lim[:, 0], -math.pi)
     hi = np.minimum(lim[:, 1], math.pi)
+    if robot.prismatic is not None:  # a slide over its whole stroke (mm)
+        lin = np.asarray(robot.prismatic)
+        lo, hi = np.where(lin, lim[:, 0], lo), np.where(lin, lim[:, 1], hi)
     rng = np.random.default_rng([int(seed), 7])
     return lo + (hi - lo) * rng.random((int(n), robot.n_joints))
 
@@ -75,7 +78,7 @@ def _nearest_seeds(robot, T_flange: np.ndarray, k: int, *, orientation: bool, ta
     from scipy.spatial import cKDTree
 
     q_tab = random_joints(robot, table_size, seed)
-    F = forward_kinematics(torch.as_tensor(q_tab), robot.dh_table(), robot.convention).numpy()
+    F = forward_kinematics(torch.as_tensor(q_tab), robot.dh_table(), robot.convention, prismatic=robot.prismatic).numpy()
     length = max(float(reach_bound(robot.dh_table())) / 3.0, 1.0)
     tree = cKDTree(pose_features(F, orientation, length))
     k = min(int(k), table_size)
@@ -148,6 +151,7 @@ def solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, ma
     ``frozen`` (pairs, n) bool holds those joints of a pair where they start (their Jacobian
     columns zeroed: the damped step is the minimum-norm one of the other joints)."""
     dh, conv, lim = dh_table(robot), robot.convention, joint_limits(robot)
+    lin = robot.prismatic  # None: every joint revolute
     links = link_constants(dh, conv) if len(rows_f) > FEW_ROWS else None  # the q-independent part of each link, once per solve
     tool_all = tool_t.numpy() if isinstance(tool_t, torch.Tensor) else np.asarray(tool_t, dtype=np.float64)  # (rows, 4, 4), a tensor or an array
     tools_np, T_np = tool_all[rows_f], np.asarray(T_des)[rows_f]
@@ -157,19 +161,19 @@ def solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, ma
 
     def forward(q, i):  # forward_kinematics with a tool, the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
-            T, frames = forward_kinematics_numpy(q, dh, conv, tools_np[i], return_links=True)
+            T, frames = forward_kinematics_numpy(q, dh, conv, tools_np[i], return_links=True, prismatic=lin)
             last.update(q=q.copy(), i=i.copy(), T=T, frames=frames)
             return T
-        return chain_frames(torch.from_numpy(q), dh, links, conv)[-1] @ torch.from_numpy(tools_np[i])
+        return chain_frames(torch.from_numpy(q), dh, links, conv, None if lin is None else list(lin))[-1] @ torch.from_numpy(tools_np[i])
 
     def jacobian(q, i):  # skeleton_jacobian with the link constants kept; NumPy for a few rows
         if len(i) <= FEW_ROWS:
             if last and same_array(last["i"], i) and same_array(last["q"], q):  # the pose just evaluated: one chain fewer
-                return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv)
-            return skeleton_jacobian_numpy(q, dh, conv, tools_np[i])[1]
-        frames = chain_frames(torch.from_numpy(q), dh, links, conv)
+                return jacobian_from_links_numpy(last["frames"], last["T"][:, :3, 3], conv, lin)
+            return skeleton_jacobian_numpy(q, dh, conv, tools_np[i], prismatic=lin)[1]
+        frames = chain_frames(torch.from_numpy(q), dh, links, conv, None if lin is None else list(lin))
         T = frames[-1] @ torch.from_numpy(tools_np[i])
-        return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv)
+        return geometric_jacobian(torch.stack(frames, dim=-3), T[:, :3, 3], conv, lin)
 
     if frozen is not None:
         free = ~np.asarray(frozen, dtype=bool)
@@ -193,7 +197,7 @@ def solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, ma
         max_step=0.5,
     )
     q_sol = sol.q
-    qk = wrap_into_limits(q_sol, lim, start)
+    qk = wrap_into_limits(q_sol, lim, start, lin)
     inside = ((qk >= lim[:, 0] - LIMIT_TOL) & (qk <= lim[:, 1] + LIMIT_TOL)).all(axis=1)
     pk = norm(sol.e_p)
     rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(norm(sol.e_r))

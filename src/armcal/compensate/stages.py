@@ -83,7 +83,7 @@ def first_solve(request: Request, progress: Progress, rows: np.ndarray) -> None:
     progress.solved = sol = solve_rows(request, progress.q_start, rows, request.settings)
     if not rows.size:
         return
-    sol.q[rows] = wrap_into_limits(sol.q[rows], joint_limits(request.robot), progress.q_start[rows])  # a turn of 2π is the same joint position
+    sol.q[rows] = wrap_into_limits(sol.q[rows], joint_limits(request.robot), progress.q_start[rows], request.robot.prismatic)  # a turn of 2π is the same joint position
     apply_rules(refusal_rules(request, progress.q_start, sol, rows, request.settings, progress.approach()), rows, progress.verdicts)
 
 
@@ -111,7 +111,7 @@ def retry_from_ik(request: Request, progress: Progress, rows: np.ndarray) -> Non
     near_start[r[approach]] = True
     s2 = replace(request.settings, jacobian="model")
     sol2 = solve_rows(request, start2, r, s2)
-    sol2.q[r] = wrap_into_limits(sol2.q[r], joint_limits(request.robot), start2[r])
+    sol2.q[r] = wrap_into_limits(sol2.q[r], joint_limits(request.robot), start2[r], request.robot.prismatic)
     v2 = Verdicts(len(q_start))
     judge = np.where(given[:, None], q_start, start2)  # moves and flips counted from the given start joints where there are some
     apply_rules(refusal_rules(request, judge, sol2, r, s2, near_start & ~given), r, v2)
@@ -153,7 +153,7 @@ def retry_other_configurations(request: Request, progress: Progress, rows: np.nd
     sub = request.subset(src, requested=configs)  # one row per candidate, its configuration requested
     m = np.arange(len(src))
     sol2 = solve_rows(sub, start, m, request.settings)
-    sol2.q = wrap_into_limits(sol2.q, joint_limits(request.robot), start)
+    sol2.q = wrap_into_limits(sol2.q, joint_limits(request.robot), start, request.robot.prismatic)
     v2 = Verdicts(len(src))
     apply_rules(refusal_rules(sub, start, sol2, m, request.settings, approach), m, v2)
     ok = np.flatnonzero(v2.status == Status.OK.value)
@@ -186,14 +186,14 @@ def continue_solves(request: Request, progress: Progress, rows: np.ndarray) -> N
     if not r.size:
         return
     robot = request.robot
-    r = r[near_singular(sol.q[r], dh_table(robot), robot.convention)]  # elsewhere the iterations the settings give are the budget
+    r = r[near_singular(sol.q[r], dh_table(robot), robot.convention, prismatic=robot.prismatic)]  # elsewhere the iterations the settings give are the budget
     if not r.size:
         return
     start2 = q_start.copy()
     start2[r] = sol.q[r]
     s2 = replace(s, jacobian="model", max_iterations=_CONTINUE_FACTOR * int(s.max_iterations))
     sol2 = solve_rows(request, start2, r, s2)
-    sol2.q[r] = wrap_into_limits(sol2.q[r], joint_limits(robot), q_start[r])
+    sol2.q[r] = wrap_into_limits(sol2.q[r], joint_limits(robot), q_start[r], robot.prismatic)
     sol2.iterations[r] += sol.iterations[r]
     v2 = Verdicts(len(q_start))
     apply_rules(refusal_rules(request, q_start, sol2, r, s2, progress.approach()), r, v2)

@@ -19,6 +19,7 @@ from armcal._threads import limit_threads
 from armcal.data.measurements import Measurements
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
+from armcal.learning.encoding import stroke_scaling
 from armcal.learning.forward import FEW_POSES, HybridForward
 from armcal.learning.gp import ResidualGP
 from armcal.learning.stack import ResidualStack
@@ -56,7 +57,7 @@ class GPForward(torch.nn.Module):
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P, R = self.skeleton.skeleton_pose(q, tool)
-        dP, dpsi = self.gp.predict_torch(q)
+        dP, dpsi = self.gp.predict_torch(self.skeleton.learning_q(q))
         P = P + dP.to(P.dtype)
         if dpsi is not None:
             R = so3_exp(dpsi.to(R.dtype)) @ R
@@ -94,7 +95,7 @@ class StackForward(torch.nn.Module):
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P_t, R_t = self.hybrid.skeleton_pose(q, tool)
         T_n = self.hybrid(q, tool, None)
-        P, R = self.means(q, P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
+        P, R = self.means(self.hybrid.learning_q(q), P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
         T = make_pose(R, P)
         if base is None:
             return T
@@ -105,7 +106,8 @@ def build_forward(method: str, geometric: GeometricModel, *, networks=None, kept
     """The forward module of a fitted state: :class:`HybridForward` (no skeleton for ``dnn``),
     wrapped in :class:`GPForward` for the ``gp`` method or :class:`StackForward` with a stack."""
     skeleton = method != "dnn"
-    module = HybridForward(geometric.robot if skeleton else None, geometric.joints, networks, kept, region)
+    stroke = None if skeleton else stroke_scaling(geometric.robot.limits(), geometric.robot.prismatic)  # dnn: no skeleton, the learners' angles still
+    module = HybridForward(geometric.robot if skeleton else None, geometric.joints, networks, kept, region, stroke)
     if method == "gp":
         module = GPForward(module, gp)
     elif stack is not None:

@@ -17,6 +17,7 @@ from armcal.fitting.skeleton import fit_skeleton
 from armcal.fitting.spec import FitSpec
 from armcal.fitting.state import ModelFit, UncertaintyFit
 from armcal.fitting.uncertainty import new_gp, outside_entry
+from armcal.learning.encoding import learning_joints
 from armcal.learning.gp import GP_METHOD
 
 __all__ = ["fit_gp_method"]
@@ -38,7 +39,7 @@ def fit_gp_method(spec: FitSpec, selector: JointErrorSelector, data: Measurement
         keep[list(skeleton.identification.outliers)] = False
     rejected = [int(i) for i in np.flatnonzero(~keep)]
     kept = {"position": "gp", "orientation": "gp" if data.has_orientation else None}
-    gp = new_gp(spec, GP_METHOD).fit(data.q[keep], dP[keep], None if dpsi is None else dpsi[keep])
+    gp = new_gp(spec, GP_METHOD).fit(learning_joints(skeleton.geometric.robot, data.q)[keep], dP[keep], None if dpsi is None else dpsi[keep])
     info = {"model": "residual_gp", "fitted_on": "the gp method's own GP (its training poses, K-fold calibrated)", "n_poses": int(keep.sum()), "mean_applied": True}
     info |= outside_entry(predictor, data.q, data.subset(keep), spec.orientation)
     return ModelFit(skeleton, rejected, kept, gp=gp), UncertaintyFit(gp, info)

@@ -26,6 +26,7 @@ from armcal.fitting.skeleton import Skeleton, fit_skeleton, refit_on_every_pose
 from armcal.fitting.spec import FitSpec
 from armcal.fitting.state import ModelFit
 from armcal.geometry.metrics import error_report, orientation_errors, position_errors
+from armcal.learning.encoding import learning_joints
 from armcal.learning.forward import JointRegion
 from armcal.learning.training import ResidualSet, train_residual_networks
 
@@ -93,7 +94,7 @@ def fit_networks(spec: FitSpec, selector: JointErrorSelector, data: Measurements
     for part in (train, val):
         P, R = geo.to_base(part.position, part.rotation, part.session) if spec.method != "dnn" else (part.position, part.rotation)
         Pt, Rt = skeleton_base(geo, spec.method, part.q, part.target)
-        sets.append(ResidualSet(part.q, Pt, Rt if part.has_orientation else None, P, R))
+        sets.append(ResidualSet(learning_joints(geo.robot, part.q), Pt, Rt if part.has_orientation else None, P, R))  # the learners' joints (stroke angles)
     lm_out = set(ident.outliers) if ident is not None else set()
     if spec.keeps_every_row:  # the user keeps every row: so do the networks
         keep_a, keep_v = np.ones(train.n, dtype=bool), np.ones(val.n, dtype=bool)
@@ -107,7 +108,7 @@ def fit_networks(spec: FitSpec, selector: JointErrorSelector, data: Measurements
     kept = {"position": "network", "orientation": "network" if data.has_orientation else None}
     region = JointRegion.of(tr.q) if spec.method != "dnn" else None
     predictor = Predictor.of(spec.method, geo, networks=networks, kept=kept, region=region, num_threads=spec.num_threads)
-    Ph, Rh = predictor.pose(va.q, val.target[keep_v] if val.target is not None else None)
+    Ph, Rh = predictor.pose(val.q[keep_v], val.target[keep_v] if val.target is not None else None)
     validation = {"n": len(va.q), "skeleton": error_report(va.P_meas, va.R_meas, va.P_skel, va.R_skel)}
     validation["networks"] = error_report(va.P_meas, va.R_meas, Ph, Rh if va.R_meas is not None else None)
     validation["tests"] = tests = branch_tests(va, Ph, Rh)

@@ -50,14 +50,11 @@ def check_settings(method: str, prior: str, val_fraction) -> None:
 
 
 def check_joints(data: Measurements, robot) -> None:
-    """One line where the data's joints do not fit the robot: another joint count, or a
-    prismatic joint (its kinematics and files work; the calibration's joint-error models,
-    simulation and compensation of a linear axis do not yet)."""
+    """One line where the data's joints do not fit the robot: another joint count."""
     q = np.asarray(data.q)
     if q.ndim != 2 or q.shape[1] != robot.n_joints:
         raise DataError(f"the data have {q.shape[-1] if q.ndim else 0} joint columns but robot {robot.name} has {robot.n_joints} joints; "
                         "calibrate with the robot the data were measured on (one column q1…qN per joint)")
-    robot.require_revolute("calibration")
 
 
 @dataclass(frozen=True, eq=False)

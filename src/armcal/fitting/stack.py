@@ -20,6 +20,7 @@ from armcal.fitting.joint_errors import JointErrorSelector
 from armcal.fitting.spec import FitSpec
 from armcal.fitting.state import ModelFit, UncertaintyFit
 from armcal.fitting.uncertainty import UNCERTAINTY_MIN_POSES, inlier_rows, outside_entry
+from armcal.learning.encoding import learning_joints
 from armcal.learning.stack import ResidualStack
 
 __all__ = ["STACK_MIN_DOF_RATIO", "fit_stack", "skeleton_folds"]
@@ -60,7 +61,7 @@ def fit_stack(spec: FitSpec, selector: JointErrorSelector, model: ModelFit, pred
     skel_honest = None if networks else skeleton_folds(spec, selector, model, part)
     with limit_threads(spec.num_threads, blas=True):
         folds = None if skel_honest is None else (skel_honest["fold"], skel_honest["dP"], skel_honest["dpsi"])
-        stack = ResidualStack(seed=spec.seed, gp=spec.gp).fit(part.q, res, skel, honest, skeleton_folds=folds)
+        stack = ResidualStack(seed=spec.seed, gp=spec.gp).fit(learning_joints(predictor.geometric.robot, part.q), res, skel, honest, skeleton_folds=folds)
     where = "validation split (not trained on by the networks), K-fold" if networks else "every pose, K-fold"
     info = {"model": "residual_stack", "fitted_on": where, "n_poses": int(len(rows)), "n_scale": stack.n_scale_, "weight": stack.weight_, "applied": stack.applied_, "mean_applied": any(stack.applied_.values())}
     info |= outside_entry(predictor, data.q, part, spec.orientation)

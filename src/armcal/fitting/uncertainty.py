@@ -21,6 +21,7 @@ from armcal.fitting.forward import Predictor
 from armcal.fitting.spec import FitSpec
 from armcal.fitting.state import ModelFit, UncertaintyFit
 from armcal.geometry.metrics import orientation_errors
+from armcal.learning.encoding import learning_joints
 from armcal.learning.forward import JointRegion
 from armcal.learning.gp import ResidualGP
 
@@ -61,7 +62,7 @@ def outside_entry(predictor: Predictor, q_seen: np.ndarray, part: Measurements, 
     Pt, Rt = predictor.skeleton_base(part.q, part.target)
     dP, dpsi = predictor.base_residuals(part, Pt, Rt)
     rot = None if dpsi is None or not orientation else float(np.degrees(np.quantile(np.linalg.norm(dpsi, axis=-1), 0.95)))
-    return {"region": JointRegion.of(q_seen).to_dict(), "outside_pos_mm": float(np.quantile(np.linalg.norm(dP, axis=-1), 0.95)), "outside_rot_deg": rot}
+    return {"region": JointRegion.of(learning_joints(predictor.geometric.robot, q_seen)).to_dict(), "outside_pos_mm": float(np.quantile(np.linalg.norm(dP, axis=-1), 0.95)), "outside_rot_deg": rot}
 
 
 def outside_radii(info: dict | None, predictor: Predictor, q: np.ndarray, target, radii: tuple[np.ndarray, np.ndarray | None]) -> tuple[np.ndarray, np.ndarray | None]:
@@ -74,7 +75,7 @@ def outside_radii(info: dict | None, predictor: Predictor, q: np.ndarray, target
     info = info or {}
     if not info.get("region"):
         return r_pos, r_rot
-    w = JointRegion.from_dict(info["region"]).weight(torch.as_tensor(q)).numpy()
+    w = JointRegion.from_dict(info["region"]).weight(torch.as_tensor(learning_joints(predictor.geometric.robot, q))).numpy()
     out = np.flatnonzero(w < 1.0)
     if not out.size:
         return r_pos, r_rot
@@ -105,6 +106,6 @@ def fit_uncertainty(spec: FitSpec, model: ModelFit, predictor: Predictor, data: 
     part = data.subset(rows)
     P, R = predictor.pose(part.q, part.target)
     dP, dpsi = predictor.base_residuals(part, P, R)
-    gp = new_gp(spec, UNCERTAINTY_GP).fit(part.q, dP, dpsi if spec.orientation else None)
+    gp = new_gp(spec, UNCERTAINTY_GP).fit(learning_joints(predictor.geometric.robot, part.q), dP, dpsi if spec.orientation else None)
     info = {"model": "residual_gp", "fitted_on": where, "n_poses": int(len(rows)), "mean_applied": False} | outside_entry(predictor, data.q, part, spec.orientation)
     return UncertaintyFit(gp, info)

@@ -137,7 +137,7 @@ def _pairs(meas: Measurements, n_pairs: int, seed: int) -> _Pairs:
 
 def _flange(robot: Robot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Nominal flange rotations (n, 3, 3) and positions (n, 3) in mm, base frame."""
-    F = forward_kinematics(torch.as_tensor(q, dtype=torch.float64), robot.dh_table(), robot.convention).numpy()
+    F = forward_kinematics(torch.as_tensor(q, dtype=torch.float64), robot.dh_table(), robot.convention, prismatic=robot.prismatic).numpy()
     return F[:, :3, :3], F[:, :3, 3]
 
 

@@ -99,7 +99,8 @@ class PlanSettings:
             enough to identify them, else none. On the virtual TX2-90L the default method on 25
             I-optimal poses gives 0.0371 mm planned for ``all`` and 0.0408 mm for none (5 arms;
             25 random: 0.0450).
-        margin_deg: random candidates stay this far inside every joint limit (deg).
+        margin_deg: random candidates stay this far inside every joint limit (deg; the same
+            number in mm on a prismatic joint: 5 mm clear of a track's end stops).
         pool: number of random candidates (when no candidate configurations are given).
         seed: seeds the pool and the random comparison set.
         max_passes: most exchange passes.
@@ -182,14 +183,24 @@ def _tool_matrix(robot: Robot, settings: PlanSettings) -> np.ndarray:
     return T
 
 
-def candidate_pool(robot: Robot, settings: PlanSettings, rng: np.random.Generator) -> np.ndarray:
-    """(pool, n_joints) joint vectors (rad) uniform inside the limits less ``margin_deg``."""
-    lim = robot.limits()
+def _margins(robot: Robot, settings: PlanSettings) -> np.ndarray | float:
+    """The margin inside each joint limit in internal units: ``margin_deg`` in rad, in mm on a
+    prismatic joint (one float where every joint is revolute, as it always was)."""
     m = math.radians(settings.margin_deg)
+    if robot.prismatic is None:
+        return m
+    return np.where(robot.prismatic, float(settings.margin_deg), m)
+
+
+def candidate_pool(robot: Robot, settings: PlanSettings, rng: np.random.Generator) -> np.ndarray:
+    """(pool, n_joints) joint vectors (rad; mm for a prismatic joint) uniform inside the limits less the margin."""
+    lim = robot.limits()
+    m = _margins(robot, settings)
     lo, hi = lim[:, 0] + m, lim[:, 1] - m
     if np.any(lo >= hi):
         j = int(np.flatnonzero(lo >= hi)[0])
-        raise ArmcalError(f"joint {j + 1} has a range of {math.degrees(lim[j, 1] - lim[j, 0]):g} deg, no room for a margin of {settings.margin_deg:g} deg on both sides")
+        unit, rng_j = ("mm", lim[j, 1] - lim[j, 0]) if robot.joints[j].prismatic else ("deg", math.degrees(lim[j, 1] - lim[j, 0]))
+        raise ArmcalError(f"joint {j + 1} has a range of {rng_j:g} {unit}, no room for a margin of {settings.margin_deg:g} {unit} on both sides")
     return lo + (hi - lo) * rng.random((settings.pool, robot.n_joints))
 
 
@@ -198,9 +209,9 @@ def admissible(robot: Robot, q: np.ndarray, settings: PlanSettings) -> np.ndarra
     (nominal robot, base frame) satisfies the box, tracker-distance and facing rules."""
     q = np.asarray(q, dtype=np.float64)
     lim = robot.limits()
-    m = math.radians(settings.margin_deg)
+    m = _margins(robot, settings)
     ok = np.all((q >= lim[:, 0] + m - 1e-12) & (q <= lim[:, 1] - m + 1e-12), axis=1)
-    T = forward_kinematics(torch.as_tensor(q), robot.dh_table(), robot.convention, tool=torch.as_tensor(_tool_matrix(robot, settings))).numpy()
+    T = forward_kinematics(torch.as_tensor(q), robot.dh_table(), robot.convention, tool=torch.as_tensor(_tool_matrix(robot, settings)), prismatic=robot.prismatic).numpy()
     p, z = T[:, :3, 3], T[:, :3, 2]
     if settings.box_mm is not None:
         b = np.asarray(settings.box_mm).reshape(3, 2)
@@ -533,7 +544,6 @@ def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None
         ArmcalError / DataError: too few candidates pass the constraints, or ``n`` (with the
             existing poses) is fewer than the parameters need (:func:`check_enough_poses`).
     """
-    robot.require_revolute("armcal plan")
     s = settings if isinstance(settings, PlanSettings) else PlanSettings.from_dict(settings)
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
         raise ArmcalError(f"the number of new poses must be a positive integer, found {n!r}")

@@ -21,7 +21,14 @@ Parameters (all increments about the current state, so the state is the zero vec
     * per joint ``a, alpha, d, theta`` and, on links joining (nearly) parallel axes, Hayati's
       ``beta`` (rad, rotation about y);
     * optionally the coefficients of a :class:`~armcal.model.joint_errors.JointErrorModel`
-      (rad, or rad/m for gravity features).
+      (rad, or rad/m for gravity features; mm for the stroke terms of a prismatic joint).
+
+A prismatic joint's variable slides ``d`` (mm), so its ``d`` is a pure offset of the joint
+variable and its ``theta`` a fixed turn: both move the chain along / about that joint's axis, as
+the same columns of a revolute joint do, and the identifiability rule below (in
+:mod:`.identify`) holds whichever of them the frames already explain (a first, prismatic joint's
+``d`` and ``theta`` and its ``a``: the base frame's translation and turn). Its joint-error terms
+slide along its axis instead of turning about it.
 """
 
 from __future__ import annotations
@@ -78,7 +85,9 @@ def layout(robot: Robot, sessions, targets, parallel: set[int], joints: JointErr
             params.append(Param(f"{name}{i + 1}", "kinematics", i, c, _KIN_UNITS[c]))
     if joints is not None:
         for k, name in enumerate(joints.feature_names()):
-            params.append(Param(f"δ{name}", "joint", k, int(joints.joint_index[k]), "rad/m" if "gravity" in name else "rad"))
+            j = int(joints.joint_index[k])
+            unit = "mm" if robot.joints[j].prismatic else "rad/m" if "gravity" in name else "rad"  # a linear axis' δq is a length
+            params.append(Param(f"δ{name}", "joint", k, j, unit))
     return params
 
 
@@ -162,10 +171,12 @@ def _dh_motion(prob: "Problem", ch: _Chain, par: Param):
 
 
 def _joint_error_motion(prob: "Problem", ch: _Chain, par: Param):
-    """Joint-error coefficient ``key``: its feature times a turn of joint ``col`` about its axis."""
+    """Joint-error coefficient ``key``: its feature times a turn of joint ``col`` about its axis
+    (a slide along it, for a prismatic joint)."""
     A = ch.axes[:, par.col]
     phi = prob.Phi[prob.mask, par.key][:, None]
-    dp, dw = _about(A[:, :3, 2], A[:, :3, 3], ch.p)
+    linear = prob.prismatic is not None and prob.prismatic[par.col]
+    dp, dw = _along(A[:, :3, 2]) if linear else _about(A[:, :3, 2], A[:, :3, 3], ch.p)
     return dp * phi, dw * phi
 
 
@@ -206,6 +217,7 @@ class Problem:
         self.t_idx = torch.as_tensor(np.array([self.targets.index(t) for t in model.resolve_targets(meas.target, meas.n)], dtype=np.int64))
         self.mask = torch.ones(meas.n, dtype=torch.bool)
         self.joint_params = [j for j, p in enumerate(params) if p.group == "joint"]
+        self.prismatic = model.robot.prismatic  # None: every joint revolute (the arithmetic as it always was)
         if model.joints is not None:
             self.Phi = model.joints.features(self.q)
             self.jidx = torch.as_tensor(model.joints.joint_index)
@@ -267,7 +279,7 @@ class Problem:
         dh, B, T, w = self._split(delta)
         idx = self.mask if rows is None else rows
         s, t = self.s_idx[idx], self.t_idx[idx]
-        return B[s] @ forward_kinematics(self._q_eff(w, idx), dh, self.model.robot.convention, tool=T[t])
+        return B[s] @ forward_kinematics(self._q_eff(w, idx), dh, self.model.robot.convention, tool=T[t], prismatic=self.prismatic)
 
     def residual(self, delta: torch.Tensor) -> torch.Tensor:
         """Stacked ``[δp (mm), √ω·δψ (rad)]`` per pose at increment ``delta`` (differentiable)."""
@@ -289,12 +301,18 @@ class Problem:
         q = self._q_eff(self.w0, idx)
         B, Tl = self.B0[s], self.T0[t]
         convention = self.model.robot.convention
-        Tbf, links = forward_kinematics(q, self.dh0, convention, return_links=True)
+        Tbf, links = forward_kinematics(q, self.dh0, convention, return_links=True, prismatic=self.prismatic)
         F = B @ Tbf
         eye = torch.eye(4, dtype=links.dtype).expand(len(q), 1, 4, 4)
         prev = B[:, None] @ torch.cat([eye, links[:, :-1]], dim=1)  # link frames i−1
         axes = B[:, None] @ joint_axis_frames(links, convention)
-        x_segments = _x_segment_frames(prev, axes, q + self.dh0[:, 3], self.dh0[:, 2], convention)
+        if self.prismatic is None:
+            theta, d = q + self.dh0[:, 3], self.dh0[:, 2]
+        else:  # a prismatic joint's variable slides d; its theta is fixed
+            lin = torch.as_tensor(self.prismatic)
+            theta = torch.where(lin, self.dh0[:, 3], q + self.dh0[:, 3])
+            d = torch.where(lin, q + self.dh0[:, 2], self.dh0[:, 2])
+        x_segments = _x_segment_frames(prev, axes, theta, d, convention)
         return _Chain(s=s, t=t, base=B, flange=F, target=F @ Tl, axes=axes, x_segments=x_segments)
 
     def jacobian(self) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,7 +20,7 @@ def initial_frames(model: GeometricModel, meas: Measurements, iterations: int = 
     """
     m = model.copy()
     q = torch.as_tensor(meas.q)
-    F = forward_kinematics(q, m.robot.dh_table(), m.robot.convention).numpy()  # T_base_flange
+    F = forward_kinematics(q, m.robot.dh_table(), m.robot.convention, prismatic=m.robot.prismatic).numpy()  # T_base_flange
     sessions = m.resolve_sessions(meas.session, meas.n)
     targets = m.resolve_targets(meas.target, meas.n)
     for _ in range(iterations):

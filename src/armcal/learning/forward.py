@@ -34,6 +34,7 @@ from torch import nn
 
 from armcal.geometry.kinematics import chain_frames, link_constants
 from armcal.geometry.rotations import make_pose, so3_exp, so3_log
+from armcal.learning.encoding import stroke_angles, stroke_scaling
 from armcal.learning.networks import ResidualNetworks
 
 __all__ = ["FADE_DEG", "JointRegion", "fade_weight", "link_parts", "chain_end", "HybridForward"]
@@ -208,15 +209,24 @@ class HybridForward(nn.Module):
         networks: the :class:`ResidualNetworks`, or None (skeleton only). Held, not copied.
         kept: which branches are used, ``{"position": "network" | …, "orientation": …}``.
         region: the trained :class:`JointRegion` (corrections fade outside it), or None.
+        stroke: the (n, 2) :func:`~armcal.learning.encoding.stroke_scaling` of a chain with
+            prismatic joints (None: the robot's; no skeleton, every joint revolute). The
+            networks and the region read such a joint as its stroke angle
+            (:func:`~armcal.learning.encoding.stroke_angles`, :meth:`learning_q`).
 
-    ``forward`` takes q (N, n) float64 rad, ``tool`` (N, 4, 4) or (4, 4) ``T_flange_target`` and
+    ``forward`` takes q (N, n) float64 rad (mm for a prismatic joint), ``tool`` (N, 4, 4) or (4, 4) ``T_flange_target`` and
     optionally ``base`` (N, 4, 4) or (4, 4) ``T_meas_base`` (mm); returns (N, 4, 4) float64.
     """
 
     __jit_ignored_attributes__ = ["_numpy_pass"]  # forward_numpy's arrays (a plain Python object), built on first use
 
-    def __init__(self, robot, joints=None, networks: ResidualNetworks | None = None, kept: dict | None = None, region: JointRegion | None = None):
+    def __init__(self, robot, joints=None, networks: ResidualNetworks | None = None, kept: dict | None = None, region: JointRegion | None = None, stroke=None):
         super().__init__()
+        if stroke is None and robot is not None:
+            stroke = stroke_scaling(robot.limits(), robot.prismatic)
+        self.linear = stroke is not None  # prismatic joints: the skeleton's chain and the learners' angles take them
+        self.prismatic = [bool(v) for v in (~torch.isnan(torch.as_tensor(stroke)[:, 1])).tolist()] if stroke is not None else [False]
+        self.register_buffer("stroke", torch.as_tensor(stroke, dtype=torch.float64) if stroke is not None else torch.zeros(1, 2, dtype=torch.float64), persistent=False)
         kept = kept or {}
         self.skeleton = robot is not None
         dh = robot.dh_table().to(torch.float64) if robot is not None else torch.zeros(0, 5, dtype=torch.float64)
@@ -269,7 +279,7 @@ class HybridForward(nn.Module):
         ``with_skeleton``: ``(P_t, R_t, P, R)``, the skeleton's pose first (no ``base``: the
         residual stack's few-pose pass combines the two)."""
         nets = self.networks
-        if not self.skeleton or (nets is not None and nets.training):
+        if not self.skeleton or (nets is not None and nets.training) or self.linear:  # prismatic joints: the torch pass
             return None
         fast = self.__dict__.get("_numpy_pass")
         if fast is None:
@@ -309,6 +319,9 @@ class HybridForward(nn.Module):
             return torch.zeros(n, 3, dtype=q.dtype, device=q.device), torch.eye(3, dtype=q.dtype, device=q.device).expand(n, 3, 3)
         joints = self.joint_errors
         qe = joints(q) if joints is not None else q
+        if self.linear:
+            T = chain_frames(qe, self.dh, self.links, self.convention, self.prismatic)[-1] @ tool
+            return T[:, :3, 3], T[:, :3, :3]
         if q.shape[0] <= self.few_poses:  # per-op overhead dominates: a third of the operations
             T = chain_end(qe, self.theta0, self.link_parts) @ tool
         else:  # memory traffic dominates: one (N·4, 4)×(4, 4) product per joint, twice as fast
@@ -325,12 +338,18 @@ class HybridForward(nn.Module):
             return None
         return _fade_of(excess, self.fade_rad)
 
+    def learning_q(self, q: torch.Tensor) -> torch.Tensor:
+        """The joints the networks, the region and the residual stack read: q itself, or with
+        each prismatic joint as its stroke angle (rad)."""
+        return stroke_angles(q, self.stroke) if self.linear else q
+
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P, R = self.skeleton_pose(q, tool)
         nets = self.networks
         if nets is not None and (self.use_position or self.use_orientation):
-            x = nets.standardise(q).to(self.net_dtype)
-            w = self.fade(q)
+            ql = self.learning_q(q)
+            x = nets.standardise(ql).to(self.net_dtype)
+            w = self.fade(ql)
             if self.use_position:
                 dP = nets.position_from_features(x)
                 P = P + (dP if w is None else dP * w[:, None])

@@ -55,12 +55,15 @@ FAMILIES: dict[str, tuple[tuple[str, str], ...]] = {
 
 def configuration_family(robot) -> str | None:
     """The configuration family of a :class:`~armcal.model.robot.Robot`: its ``configuration``
-    key, else ``"staubli"`` / ``"ur"`` from a name starting so, else None (no named flags)."""
+    key, else ``"staubli"`` / ``"ur"`` from a name starting so (a six-axis revolute arm only: a
+    TX2-90L on a track is no six-axis Stäubli), else None (no named flags)."""
     fam = getattr(robot, "configuration", None)
     if fam is not None:
         if fam not in FAMILIES:
             raise ArmcalError(f"robot {robot.name!r}: unknown configuration family {fam!r}; expected one of {', '.join(FAMILIES)}")
         return fam
+    if getattr(robot, "n_joints", 6) != 6 or getattr(robot, "prismatic", None) is not None:
+        return None
     name = str(robot.name).lower()
     if name.startswith("staubli"):
         return "staubli"

@@ -104,10 +104,10 @@ class GeometricModel:
         return self._stack(self.tools, self.resolve_targets(target, n))
 
     def base_target(self, q, target=None) -> torch.Tensor:
-        """(N, 4, 4) ``T_base_target`` (mm) for joints q (N, 6) rad, float64."""
+        """(N, 4, 4) ``T_base_target`` (mm) for joints q (N, n) rad (mm for a prismatic joint), float64."""
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         tools = self.tool_matrices(target, len(q))
-        return forward_kinematics(self.effective_q(q), self.robot.dh_table(), self.robot.convention, tool=tools)
+        return forward_kinematics(self.effective_q(q), self.robot.dh_table(), self.robot.convention, tool=tools, prismatic=self.robot.prismatic)
 
     def base_matrices(self, session, n: int) -> torch.Tensor:
         """(N, 4, 4) ``T_meas_base`` of each row, a new tensor."""

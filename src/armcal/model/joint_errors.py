@@ -9,8 +9,17 @@ A real arm sits at ``q + δq(q)`` rather than at the commanded ``q``. armcal mod
   along the flange axis, for the tool's lever): feature ``(z_j × (p_k − o_j)) · ĝ`` in metres, with
   ``z_j, o_j`` the axis of joint j and ``ĝ`` gravity along −z of the robot base.
 
+A **prismatic** joint (a linear axis, its variable in mm) has no gear turn: its terms are the
+errors of its scale along the stroke, Legendre polynomials of the stroke position
+``u = (q − c) / h`` (``c`` the middle of the stroke, ``h`` half its length, so ``u`` runs from
+−1 to 1): ``q_j.scale`` = ``u`` (a scale error: 100 ppm on a 2 m track is 0.1 mm at its ends)
+and ``q_j.bow`` = ``(3u² − 1) / 2`` (a scale that changes along the stroke), coefficients in
+mm; the constant is the joint's ``d`` offset. Gravity along a linear axis is a constant force (a
+constant offset, in ``d``), so it has no gravity terms; the revolute joints' gravity levers are
+taken with the prismatic joint where it is.
+
 So ``δq_j = Σ_m w_m · φ_m(q)``, linear in the coefficients ``w`` (rad, and rad per metre of lever
-arm for the gravity terms), which the LM identifies beside the DH parameters. The features are
+arm for the gravity terms; mm on a prismatic joint), which the LM identifies beside the DH parameters. The features are
 evaluated with a fixed reference kinematic table (the nominal one) at the commanded joints, so
 they are differentiable in ``q`` and independent of the parameters being identified.
 """
@@ -19,6 +28,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import List, Optional
 
 import numpy as np
 import torch
@@ -27,10 +37,12 @@ from torch import nn
 from armcal.errors import ArmcalError
 from armcal.geometry.kinematics import chain_frames, forward_kinematics_numpy, joint_axis_frames, link_constants
 
-__all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "joint_error_features", "joint_error_delta", "joint_error_delta_numpy"]
+__all__ = ["JointErrorModel", "JointErrorTerms", "JOINT_ERROR_KINDS", "LINEAR_TERMS", "joint_error_features", "mixed_joint_error_features", "joint_error_delta", "joint_error_delta_numpy"]
 
 JOINT_ERROR_KINDS = ("none", "harmonics", "gravity", "all")
 HARMONICS = (1, 2)
+LINEAR_TERMS = ("scale", "bow")
+"""The terms of a prismatic joint: Legendre polynomials 1 and 2 of its stroke position (module docstring)."""
 TOOL_LEVER_MM = 100.0
 
 
@@ -44,6 +56,9 @@ class JointErrorModel:
         convention: its DH convention.
         coefficients: (K,) coefficients of :meth:`feature_names`, rad (harmonics) or rad/m (gravity).
         gravity: unit gravity direction in the robot base frame.
+        prismatic: None (every joint revolute) or n bools, True for a prismatic joint (q in mm).
+        stroke: (n, 2) ``(c, h)`` (mm) of each prismatic joint's stroke (NaN on a revolute one,
+            :func:`~armcal.learning.encoding.stroke_scaling`'s form); None without prismatic joints.
     """
 
     kinds: tuple
@@ -51,6 +66,8 @@ class JointErrorModel:
     convention: str = "standard"
     coefficients: np.ndarray | None = None
     gravity: tuple = (0.0, 0.0, -1.0)
+    prismatic: tuple | None = None
+    stroke: np.ndarray | None = None
     _names: list = field(default_factory=list, repr=False)
     _joint: list = field(default_factory=list, repr=False)
 
@@ -61,14 +78,27 @@ class JointErrorModel:
         self.kinds = tuple(k for k in ("harmonics", "gravity") if k in self.kinds)
         self.reference_dh = np.asarray(self.reference_dh, dtype=np.float64)
         n = self.reference_dh.shape[0]
+        if self.prismatic is not None and not any(self.prismatic):
+            self.prismatic = None
+        if self.prismatic is not None:
+            self.prismatic = tuple(bool(f) for f in self.prismatic)
+            stroke = None if self.stroke is None else np.asarray(self.stroke, dtype=np.float64)
+            if len(self.prismatic) != n or stroke is None or stroke.shape != (n, 2) or not all(np.isfinite(stroke[i]).all() and stroke[i, 1] > 0 for i in range(n) if self.prismatic[i]):
+                raise ArmcalError(f"joint-error model: expected {n} prismatic flags and an ({n}, 2) stroke (middle, half length > 0 mm) for each prismatic joint")
+            self.stroke = stroke
+        else:
+            self.stroke = None
+        linear = self.prismatic or (False,) * n
         names, joint = [], []
         if "harmonics" in self.kinds:
             for j in range(n):
-                for k in HARMONICS:
-                    names += [f"q{j + 1}.sin{k}", f"q{j + 1}.cos{k}"]
-                    joint += [j, j]
+                terms = LINEAR_TERMS if linear[j] else [f"{s}{k}" for k in HARMONICS for s in ("sin", "cos")]
+                names += [f"q{j + 1}.{t}" for t in terms]
+                joint += [j] * len(terms)
         if "gravity" in self.kinds:
             for j in range(n):
+                if linear[j]:  # a constant force along a linear axis: an offset, in its d
+                    continue
                 for p in range(j + 1, n + 2):
                     names.append(f"q{j + 1}.gravity@{'tool' if p == n + 1 else f'frame{p}'}")
                     joint.append(j)
@@ -87,7 +117,11 @@ class JointErrorModel:
         if kind == "none":
             return None
         kinds = ("harmonics", "gravity") if kind == "all" else (kind,)
-        return cls(kinds, robot.dh_table().numpy(), robot.convention)
+        if robot.prismatic is None:
+            return cls(kinds, robot.dh_table().numpy(), robot.convention)
+        lim = robot.limits()
+        stroke = np.where(np.asarray(robot.prismatic)[:, None], np.stack([lim.mean(axis=1), 0.5 * (lim[:, 1] - lim[:, 0])], axis=1), np.nan)
+        return cls(kinds, robot.dh_table().numpy(), robot.convention, prismatic=robot.prismatic, stroke=stroke)
 
     def feature_names(self) -> list[str]:
         return list(self._names)
@@ -102,6 +136,9 @@ class JointErrorModel:
         q = q if isinstance(q, torch.Tensor) else torch.as_tensor(np.asarray(q, dtype=np.float64))
         dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
         g = torch.as_tensor(self.gravity, dtype=q.dtype)
+        if self.prismatic is not None:
+            return mixed_joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, "harmonics" in self.kinds, "gravity" in self.kinds,
+                                              g, list(HARMONICS), TOOL_LEVER_MM, list(self.prismatic), torch.as_tensor(self.stroke, dtype=q.dtype))
         return joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, harmonics="harmonics" in self.kinds, gravity="gravity" in self.kinds,
                                     gravity_dir=g, orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM)
 
@@ -114,6 +151,8 @@ class JointErrorModel:
     def delta_q_numpy(self, q: np.ndarray) -> np.ndarray:
         """:meth:`delta_q` in NumPy float64 for a few rows (:func:`joint_error_delta_numpy`):
         (N, n) δq (rad) at commanded joints q (N, n) rad."""
+        if self.prismatic is not None:  # the torch features (a linear axis: no NumPy twin)
+            return self.delta_q(torch.as_tensor(np.asarray(q, dtype=np.float64))).numpy()
         return joint_error_delta_numpy(np.asarray(q, dtype=np.float64), self.reference_dh, self.convention, "harmonics" in self.kinds,
                                        "gravity" in self.kinds, np.asarray(self.gravity, dtype=np.float64), self.coefficients, self.joint_index)
 
@@ -122,7 +161,7 @@ class JointErrorModel:
         return JointErrorTerms(self)
 
     def to_dict(self) -> dict:
-        return {
+        d = {
             "kinds": list(self.kinds),
             "reference_dh": self.reference_dh.tolist(),
             "convention": self.convention,
@@ -130,10 +169,16 @@ class JointErrorModel:
             "features": self.feature_names(),
             "coefficients": self.coefficients.tolist(),
         }
+        if self.prismatic is not None:  # only where there is a linear axis: six-axis files as they were
+            d["prismatic"] = list(self.prismatic)
+            d["stroke_mm"] = [[None if np.isnan(v) else float(v) for v in row] for row in self.stroke]
+        return d
 
     @classmethod
     def from_dict(cls, d: dict) -> "JointErrorModel":
-        m = cls(tuple(d["kinds"]), np.asarray(d["reference_dh"]), d.get("convention", "standard"), np.asarray(d["coefficients"]), tuple(d.get("gravity", (0.0, 0.0, -1.0))))
+        stroke = None if d.get("stroke_mm") is None else np.array([[np.nan if v is None else v for v in row] for row in d["stroke_mm"]], dtype=np.float64)
+        m = cls(tuple(d["kinds"]), np.asarray(d["reference_dh"]), d.get("convention", "standard"), np.asarray(d["coefficients"]), tuple(d.get("gravity", (0.0, 0.0, -1.0))),
+                prismatic=None if d.get("prismatic") is None else tuple(d["prismatic"]), stroke=stroke)
         if d.get("features") and list(d["features"]) != m.feature_names():
             raise ValueError("joint-error feature names do not match this armcal's")
         return m
@@ -153,6 +198,7 @@ def joint_error_features(
 ) -> torch.Tensor:
     """(N, K) joint-error features at commanded joints q (N, n) rad, in the order of
     :meth:`JointErrorModel.feature_names`; differentiable in q and compiled as is by TorchScript.
+    Every joint revolute: a chain with a prismatic joint takes :func:`mixed_joint_error_features`.
 
     Args:
         reference_dh: (n, 5) table the gravity levers are evaluated with (q's dtype), and
@@ -192,6 +238,43 @@ def joint_error_features(
         # a point on the joint's own axis has no lever: exact zero, not rounding noise
         blocks.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
     return torch.cat(blocks, dim=-1)
+
+
+def mixed_joint_error_features(q: torch.Tensor, reference_dh: torch.Tensor, reference_links: torch.Tensor, convention: str, harmonics: bool, gravity: bool,
+                                gravity_dir: torch.Tensor, orders: List[int], tool_lever_mm: float, prismatic: List[bool], stroke: torch.Tensor) -> torch.Tensor:
+    """:func:`joint_error_features` of a chain with prismatic joints (``prismatic``: n bools;
+    ``stroke``: (n, 2) middle and half length of each prismatic joint's stroke, mm; q in mm there),
+    in the order of :meth:`JointErrorModel.feature_names`: a revolute joint's harmonics
+    and gravity levers as there (the levers from the chain with the linear axes where they are), a
+    prismatic joint's ``scale`` and ``bow`` terms of its stroke position, no gravity terms."""
+    n = reference_dh.shape[0]
+    cols: List[torch.Tensor] = []
+    if harmonics:
+        for j in range(n):
+            if prismatic[j]:
+                u = (q[:, j] - stroke[j, 0]) / stroke[j, 1]
+                cols.append(u)
+                cols.append(1.5 * u * u - 0.5)
+            else:
+                for k in orders:
+                    cols.append(torch.sin(k * q[:, j]))
+                    cols.append(torch.cos(k * q[:, j]))
+    if gravity:
+        links = torch.stack(chain_frames(q, reference_dh, reference_links, convention, prismatic), dim=1)  # (N, n, 4, 4)
+        tip = links[:, n - 1, :3, 3] + tool_lever_mm * links[:, n - 1, :3, 2]
+        points = torch.cat([links[:, :, :3, 3], tip.unsqueeze(1)], dim=1)  # (N, n + 1, 3): origins 1…n, the tool lever point
+        axes = joint_axis_frames(links, convention)
+        for j in range(n):
+            if prismatic[j]:
+                continue
+            c = torch.linalg.cross(gravity_dir.expand_as(axes[:, j, :3, 2]), axes[:, j, :3, 2])  # ĝ × z_j
+            oc = (axes[:, j, :3, 3] * c).sum(-1)
+            for p in range(j + 1, n + 2):
+                tau = ((points[:, p - 1] * c).sum(-1) - oc) * 1e-3  # (z_j × (p − o_j)) · ĝ, metres
+                cols.append(torch.where(tau.abs() < 1e-12, torch.zeros_like(tau), tau))
+    if len(cols) == 0:
+        return torch.zeros(q.shape[0], 0, dtype=q.dtype, device=q.device)
+    return torch.stack(cols, dim=-1)
 
 
 def joint_error_delta(q: torch.Tensor, features: torch.Tensor, coefficients: torch.Tensor, joint_index: torch.Tensor) -> torch.Tensor:
@@ -264,6 +347,10 @@ class JointErrorTerms(nn.Module):
         self.register_buffer("gravity_dir", torch.as_tensor(model.gravity, dtype=torch.float64))
         self.register_buffer("coefficients", torch.as_tensor(model.coefficients, dtype=torch.float64))
         self.register_buffer("joint_index", torch.as_tensor(model.joint_index))
+        stroke = model.stroke if model.stroke is not None else np.zeros((dh.shape[0], 2))
+        self.register_buffer("stroke", torch.as_tensor(stroke, dtype=torch.float64), persistent=False)
+        self.linear = model.prismatic is not None
+        self.prismatic = list(model.prismatic) if model.prismatic is not None else [False] * int(dh.shape[0])
         self.convention = model.convention
         self.harmonics = "harmonics" in model.kinds
         self.gravity = "gravity" in model.kinds
@@ -274,10 +361,17 @@ class JointErrorTerms(nn.Module):
     def forward_numpy(self, q: np.ndarray) -> np.ndarray:
         """:meth:`forward` in NumPy float64 for a few rows (:func:`joint_error_delta_numpy`; the
         buffers read as views, so in-place updates are seen): ``q + δq(q)`` (N, n) rad."""
+        if self.linear:  # a linear axis: the torch pass
+            with torch.no_grad():
+                return self.forward(torch.as_tensor(q)).numpy()
         return q + joint_error_delta_numpy(q, self.reference_dh.numpy(), self.convention, self.harmonics, self.gravity,
                                            self.gravity_dir.numpy(), self.coefficients.numpy(), self.joint_index.numpy())
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
+        if self.linear:
+            phi = mixed_joint_error_features(q, self.reference_dh, self.reference_links, self.convention, self.harmonics, self.gravity,
+                                             self.gravity_dir, self.orders, self.tool_lever_mm, self.prismatic, self.stroke)
+            return q + joint_error_delta(q, phi, self.coefficients, self.joint_index)
         phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, harmonics=self.harmonics, gravity=self.gravity,
                                    gravity_dir=self.gravity_dir, orders=self.orders, tool_lever_mm=self.tool_lever_mm)
         return q + joint_error_delta(q, phi, self.coefficients, self.joint_index)
