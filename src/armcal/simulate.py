@@ -42,7 +42,8 @@ session, one target, orientation included. The user splits the rows 6:1:1 themse
 * Joint compliance: point masses ``2 kg + 30 kg/m · L_i`` at the middle of each link segment
   (the segment joining the points of consecutive joint axes that the DH frames define, the
   last one ending at the flange) plus a 2 kg payload at the flange; gravity 9.81 m/s² along
-  −z of the robot base; the gravity torque ``τ_j`` (N·mm) on each joint from those masses; the
+  −z of the robot base (on an arm with a prismatic joint, −z of its robot file's ``[base]``
+  target frame, :func:`gravity_direction`); the gravity torque ``τ_j`` (N·mm) on each joint from those masses; the
   deflection ``δq_j = c_j · τ_j``. ``c_j`` (rad / N·mm) is chosen from a reference set of 512
   configurations so that the RMS displacement of a probe tip 125 mm out along the flange z
   axis due to joint j alone is ``[0, 0.10, 0.06, 0.01, 0.01, 0] mm × U(0.75, 1.25)``
@@ -130,6 +131,7 @@ __all__ = [
     "gear_error",
     "link_masses",
     "joint_error",
+    "gravity_direction",
     "LinearAxisErrors",
     "linear_axis_motion",
     "save_truth",
@@ -180,6 +182,15 @@ def compliance_profile(n: int) -> tuple[float, ...]:
         return COMPLIANCE_TIP_RMS_MM
     inner = [0.10, 0.06] + [0.01] * max(n - 4, 0)
     return tuple([0.0] + inner[: max(n - 2, 0)] + [0.0])[:n]
+
+
+def gravity_direction(robot: Robot) -> np.ndarray:
+    """(3,) unit gravity in the robot base frame: −z of the base frame, or, for an arm with a
+    prismatic joint whose robot file gives a ``[base]``, −z of the frame that ``[base]`` maps into
+    (the cell's up: a track's DH frame 0 lies along the track, its z horizontal)."""
+    if robot.prismatic is None or robot.base.is_identity():
+        return np.array([0.0, 0.0, -1.0])
+    return robot.base_matrix()[:3, :3].T @ np.array([0.0, 0.0, -1.0])
 
 
 def _compliance_targets(robot: Robot) -> np.ndarray:
@@ -686,7 +697,7 @@ def _make_truth(robot: Robot, protocol: str, seed: int, n_sessions: int, n_targe
         )
     true_robot = _realistic_robot(robot, _rng(seed, _S_GEOMETRY))
     rng = _rng(seed, _S_NONGEOMETRIC)
-    gravity = np.array([0.0, 0.0, -GRAVITY_M_S2])
+    gravity = GRAVITY_M_S2 * gravity_direction(robot)
     masses = link_masses(true_robot)
     compliance = _choose_compliance(true_robot, masses, gravity, rng)
     lo, hi = np.radians(GEAR_AMPLITUDE_DEG)

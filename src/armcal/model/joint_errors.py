@@ -7,7 +7,8 @@ A real arm sits at ``q + δq(q)`` rather than at the commanded ``q``. armcal mod
   of any mass distribution along the arm is linear in where the masses sit, so it is spanned by
   unit point masses at the link-frame origins downstream of the joint (and one point 100 mm out
   along the flange axis, for the tool's lever): feature ``(z_j × (p_k − o_j)) · ĝ`` in metres, with
-  ``z_j, o_j`` the axis of joint j and ``ĝ`` gravity along −z of the robot base.
+  ``z_j, o_j`` the axis of joint j and ``ĝ`` gravity along −z of the robot base (an arm with a
+  prismatic joint: −z of the frame its robot file's ``[base]`` maps into, the cell's up).
 
 A **prismatic** joint (a linear axis, its variable in mm) has no gear turn: its terms are the
 errors of its scale along the stroke, Legendre polynomials of the stroke position
@@ -121,7 +122,10 @@ class JointErrorModel:
             return cls(kinds, robot.dh_table().numpy(), robot.convention)
         lim = robot.limits()
         stroke = np.where(np.asarray(robot.prismatic)[:, None], np.stack([lim.mean(axis=1), 0.5 * (lim[:, 1] - lim[:, 0])], axis=1), np.nan)
-        return cls(kinds, robot.dh_table().numpy(), robot.convention, prismatic=robot.prismatic, stroke=stroke)
+        down = (0.0, 0.0, -1.0)  # an arm on a track: −z of the frame its robot file's [base] maps into (the cell's up)
+        if not robot.base.is_identity():
+            down = tuple(float(v) for v in robot.base_matrix()[:3, :3].T @ np.array([0.0, 0.0, -1.0]))
+        return cls(kinds, robot.dh_table().numpy(), robot.convention, gravity=down, prismatic=robot.prismatic, stroke=stroke)
 
     def feature_names(self) -> list[str]:
         return list(self._names)
