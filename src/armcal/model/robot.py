@@ -132,13 +132,11 @@ class Robot:
         return flags if any(flags) else None
 
     def require_revolute(self, what: str) -> None:
-        """Raise one line where ``what`` (e.g. "armcal plan") does not take this robot's prismatic
-        joint yet: robot files, kinematics, Jacobians, the joint encoding and data files take a
-        prismatic joint; simulation, identification, planning and compensation of one do not."""
+        """Raise one line where ``what`` does not take this robot's prismatic joint (the URDF
+        parameterisation's identification; every DH path takes one)."""
         if self.prismatic is not None:
             k = ", ".join(str(i + 1) for i, f in enumerate(self.prismatic) if f)
-            raise ArmcalError(f"robot {self.name}: {what} does not take a prismatic joint yet (joint {k}); its robot file, kinematics "
-                              "and data columns (mm) work, but not the joint errors of a linear axis; use an arm of revolute joints")
+            raise ArmcalError(f"robot {self.name}: {what} does not take a prismatic joint yet (joint {k})")
 
     def require_dh(self, what: str) -> None:
         """Raise one line where ``what`` takes a DH table only and this robot is in the URDF
