@@ -96,6 +96,12 @@ def _result(request: Request, progress: Progress, far: np.ndarray, t0: float) ->
     if family is not None and shown.any():
         config[shown] = configuration_names(sol.flags(np.flatnonzero(shown), request.robot, family), family)
     ok = verdicts.status == Status.OK.value
+    info = {"jacobian": s.jacobian, "rows_with_model_jacobian": int(np.count_nonzero(sol.exact)), "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
+            "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family, "rows_beyond_reach": int(np.count_nonzero(far))}
+    if request.posture is not None:  # an arm with joints to spare: which posture its solutions keep (six-axis info stays as it was)
+        info["posture"] = request.rule
+    if request.held is not None:
+        info["held_joints"] = [int(k) + 1 for k in np.flatnonzero(request.held)]
     return CompensationResult(
         q=sol.q,
         q_start=progress.q_start,
@@ -111,18 +117,18 @@ def _result(request: Request, progress: Progress, far: np.ndarray, t0: float) ->
         orientation_source=source,
         pos_r95_mm=pos_r95(request.cal, sol.q, request.target, ok) if s.uncertainty else None,
         seconds=time.perf_counter() - t0,
-        info={"jacobian": s.jacobian, "rows_with_model_jacobian": int(np.count_nonzero(sol.exact)), "tol_mm": s.tol_mm, "tol_deg": s.tol_deg,
-              "max_joint_change_deg": s.max_joint_change_deg, "configuration_family": family, "rows_beyond_reach": int(np.count_nonzero(far))},
+        info=info,
     )
 
 
-def _compensate(cal, P_des, R_des, q_start, labels: tuple, s: CompensationSettings, t0: float, *, requested=None, home=None) -> CompensationResult:
+def _compensate(cal, P_des, R_des, q_start, labels: tuple, s: CompensationSettings, t0: float, *, requested=None, home=None,
+                start_name: str = "the start joints") -> CompensationResult:
     """:func:`run` on desired poses in the base frame (P_des (N, 3) mm, R_des (N, 3, 3) or None),
     start joints (N, 6) rad or None, ``labels`` ``(session, target)``, on _THREADS torch threads
     (the calibrator's own calls too: :meth:`Calibrator.inference`) and, for more than FEW_ROWS
     targets, as many BLAS threads (below that, setting the limit costs more than it saves)."""
     with limit_threads(_THREADS, blas=len(P_des) > FEW_ROWS), cal.inference(_THREADS):
-        request, q0 = Request.of(cal, P_des, R_des, q_start, labels, s, requested=requested, home=home)
+        request, q0 = Request.of(cal, P_des, R_des, q_start, labels, s, requested=requested, home=home, start_name=start_name)
         return run(request, q0, t0)
 
 
@@ -296,4 +302,4 @@ def compensate_program(cal, q_program, *, nominal_robot=None, target=None, sessi
     tgt = geo.resolve_targets(_row_labels(target, next(iter(geo.tools)), n, "target"), n)
     sess = geo.resolve_sessions(_row_labels(session, next(iter(geo.bases)), n, "session"), n)
     requested = _requested_flags(configuration, configuration_family(geo.robot), n)
-    return _compensate(cal, T[:, :3, 3].copy(), T[:, :3, :3].copy(), q, (sess, tgt), s, t0, requested=requested)
+    return _compensate(cal, T[:, :3, 3].copy(), T[:, :3, :3].copy(), q, (sess, tgt), s, t0, requested=requested, start_name="the program's joints")

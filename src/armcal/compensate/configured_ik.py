@@ -12,6 +12,7 @@ Units: mm, rad.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,8 +20,9 @@ import torch
 
 from armcal.compensate.arm import LIMIT_TOL, dh_table, joint_limits, norm, reach_bound, wrap_into_limits
 from armcal.compensate.jobs import Jobs, first_of_groups
+from armcal.compensate.posture import held_jacobian, joint_scale, nearest_solutions
 from armcal.compensate.settings import CompensationSettings, Status, is_count
-from armcal.compensate.skeleton_ik import IKAttempts, pose_features, random_joints, solve_ik_pairs
+from armcal.compensate.skeleton_ik import IKAttempts, pose_features, random_joints, skeleton_callbacks, solve_ik_pairs
 from armcal.geometry.analytic_ik import N_SOLUTIONS, AnalyticArm, analytic_ik, fit_structure
 from armcal.geometry.kinematics import forward_kinematics
 from armcal.model.configuration import configuration_flags
@@ -31,6 +33,7 @@ _BATCH_SEEDS_CONFIGURED = 4096  # the same for the configured IK: its numerical 
 _IK_START_TOL_MM, _IK_START_TOL_DEG = 1e-3, 1e-3  # the geometric IK only starts the model's solve: 1 µm is plenty, and near a singularity its 100 steps may not reach 1e-6
 _CONFIG_TABLE = 16384  # random joints of the configured IK's seed table: ~2,000 of each of the 8 configurations
 _CLAMP_ROUNDS = 3  # clamp, re-solve: a free joint the re-solve pushes past its own limit is clamped in the next round
+_POSTURE_ROUNDS = 100  # posture rounds of the skeleton's solution toward home (a seed's solution may lie a radian or more along the manifold from it)
 
 
 class SeedTable:
@@ -141,18 +144,27 @@ class ConfiguredIK:
     (:meth:`_numerical_jobs`); position-only rows whose solutions all lie outside the limits are
     clamped into them and solved again (:meth:`_clamped_jobs`).
 
+    An arm with joints to spare for the task (``posture``) searches from home first, as
+    position-only rows do, and its solution then moves along its self-motion manifold to the one
+    nearest to home (:meth:`_nearest_to_home`). Held joints stay at home's value in every seed
+    and every solve (no closed form for them).
+
     Args:
         robot: the model's skeleton; family: its configuration family (None: any solution).
         orientation: whether the orientation of the poses counts.
         settings: the compensation's settings (``ik_seeds``, ``seed``, ``orientation_weight``,
             ``unreachable_mm``).
+        held: (n,) bool, the joints held at home's value (None: none).
+        posture: the arm has joints to spare: the solution nearest to home on its manifold.
     """
 
-    def __init__(self, robot, family, orientation: bool, settings: CompensationSettings):
+    def __init__(self, robot, family, orientation: bool, settings: CompensationSettings, *, held=None, posture: bool = False):
         self.robot = robot
         self.family = family
         self.orientation = bool(orientation)
         self.settings = settings
+        self.held = held
+        self.posture = bool(posture)
 
     def solve(self, T_des, tools, requested, home, *, search: bool = True) -> IKStarts:
         """Joints of the skeleton for each desired pose in the requested configuration, nearest
@@ -179,7 +191,7 @@ class ConfiguredIK:
             T_flange[:, :3, 3] = Tn[:, :3, 3]
         jobs = Jobs.of(requested, family, nj)
         T_t, tool_t = Tn[jobs.rows], tools[jobs.rows]
-        arm = analytic_arm(robot) if orientation and family is not None else None
+        arm = analytic_arm(robot) if orientation and family is not None and self.held is None else None
         todo = np.flatnonzero(~jobs.done(family)) if arm is None else self._analytic_jobs(arm, T_flange, T_t, tool_t, jobs, home)
         S = self._numerical_jobs(T_flange, T_t, tool_t, jobs, todo, home) if todo.size and (search or arm is None) else 0
         if not orientation:
@@ -188,6 +200,9 @@ class ConfiguredIK:
         got = np.flatnonzero(np.isfinite(jobs.found[:, 0]))
         got = got[first_of_groups(jobs.rows[got], norm(jobs.found[got] - home[jobs.rows[got]]))]
         q[jobs.rows[got]] = jobs.found[got]  # each row's solution nearest to home
+        if self.posture and got.size:
+            fin = np.flatnonzero(np.isfinite(q[:, 0]))
+            q[fin] = self._nearest_to_home(Tn[fin], tools[fin], q[fin], home[fin])
         status = np.full(n, Status.OK.value, dtype=object)
         text = np.full(n, "", dtype=object)
         near = np.full((n, nj), np.nan)
@@ -209,8 +224,23 @@ class ConfiguredIK:
     # ------------------------------------------------------------------------------------------
     def _ik_pairs(self, T_t, tool_t, starts, jf, kf, orientation: bool) -> IKAttempts:
         """:func:`~armcal.compensate.skeleton_ik.solve_ik_pairs` at the tolerances of a start of the model's solve."""
+        frozen = None if self.held is None else np.broadcast_to(self.held, (len(jf), self.held.size))
         return solve_ik_pairs(self.robot, T_t, tool_t, starts, jf, kf, orientation=orientation, max_iterations=100,
-                              tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG, orientation_weight=float(self.settings.orientation_weight))
+                              tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG, orientation_weight=float(self.settings.orientation_weight), frozen=frozen)
+
+    def _nearest_to_home(self, T, tools, q, home) -> np.ndarray:
+        """(rows, n) the skeleton's solutions ``q`` moved along their self-motion manifolds to the
+        ones nearest to ``home`` (rows, n) inside the limits (:func:`~armcal.compensate.posture.nearest_solutions`,
+        at the tolerances of a start of the model's solve); held joints stay."""
+        forward, jacobian = skeleton_callbacks(self.robot, tools)
+        free = None
+        if self.held is not None:
+            free = np.broadcast_to(~self.held, q.shape)
+            jacobian = held_jacobian(jacobian, free)
+        near = nearest_solutions(forward, jacobian, q, home, T[:, :3, 3], T[:, :3, :3] if self.orientation else None,
+                                 weight=float(self.settings.orientation_weight), tol_mm=_IK_START_TOL_MM, tol_rad=math.radians(_IK_START_TOL_DEG),
+                                 free=free, limits=joint_limits(self.robot), scale=joint_scale(self.robot), max_rounds=_POSTURE_ROUNDS)
+        return near.q
 
     def _job_seeds(self, T_flange, rows, configs, home) -> np.ndarray:
         """(J, S, 6) the seeds of the jobs ``(rows, configs)``: the ``ik_seeds`` table poses nearest
@@ -233,8 +263,10 @@ class ConfiguredIK:
                 _, idx = tree.query(feat[rows[sel]], k=k)
                 idx = np.asarray(idx).reshape(sel.size, k)
                 starts[sel] = table.q[pool[idx[:, np.arange(n_seeds) % k]]]
-        if not orientation:
+        if not orientation or self.posture:
             starts = np.concatenate([home_w[:, None, :], starts], axis=1)
+        if self.held is not None:  # held joints start, and stay, at home's value
+            starts[:, :, self.held] = home_w[:, None, self.held]
         return starts
 
     def _analytic_jobs(self, arm: AnalyticArm, T_flange, T_t, tool_t, jobs: Jobs, home: np.ndarray) -> np.ndarray:
@@ -332,5 +364,5 @@ class ConfiguredIK:
             jobs.over[todo] = np.nan
             a = solve_ik_pairs(robot, T_t[todo], tool_t[todo], start[:, None, :], np.arange(todo.size), np.zeros(todo.size, dtype=np.int64),
                                 orientation=False, max_iterations=100, tol_mm=_IK_START_TOL_MM, tol_deg=_IK_START_TOL_DEG,
-                                orientation_weight=float(self.settings.orientation_weight), frozen=start != over)
+                                orientation_weight=float(self.settings.orientation_weight), frozen=start != over if self.held is None else (start != over) | self.held)
             jobs.take(a, todo, robot, family, home)

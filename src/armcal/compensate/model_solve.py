@@ -14,6 +14,13 @@ of about thirteen; ``"auto"`` (default) uses the skeleton Jacobian and switches 
 model's (kept while its steps succeed, recomputed after a failed one) as soon as a step fails or
 leaves more than 70 % of its error while that error is still above ten times the tolerance. The
 solution is the root of the *full* model's residual whichever Jacobian is used.
+
+Held joints (``hold_joints``) have their Jacobian columns zeroed, so they never move. An arm with
+joints to spare (``request.posture``) then moves each solution that meets its pose along its
+self-motion manifold to the one nearest to the row's posture reference
+(:func:`armcal.compensate.posture.nearest_solutions`, on the model's own forward pass and the
+primary Jacobian: the skeleton's for ``"auto"``, whose null space is the model's to ~1e-3), so the
+solve does not drift along the null space from where the start put it.
 """
 
 from __future__ import annotations
@@ -24,7 +31,8 @@ import numpy as np
 import torch
 
 from armcal.calibrator import NoUncertaintyError
-from armcal.compensate.arm import dh_table, norm, skeleton_jacobian_array
+from armcal.compensate.arm import dh_table, joint_limits, norm, skeleton_jacobian_array
+from armcal.compensate.posture import held_jacobian, joint_scale, nearest_solutions
 from armcal.compensate.request import Request, Solved
 from armcal.compensate.settings import CompensationSettings
 from armcal.geometry.ik import central_difference_jacobian, model_jacobian, solve_poses
@@ -74,11 +82,21 @@ def solve_rows(request: Request, starts: np.ndarray, rows_all: np.ndarray, s: Co
     for c0 in range(0, rows_all.size, chunk):
         rows = rows_all[c0 : c0 + chunk]
         forward, primary, fallback = model_functions(cal, tgt[rows], tools[rows], s.jacobian)
+        free = None
+        if request.held is not None:
+            free = np.broadcast_to(~request.held, (rows.size, request.held.size))
+            primary, fallback = held_jacobian(primary, free), held_jacobian(fallback, free)
+        R_rows = None if R_des is None else R_des[rows]
         sol = solve_poses(
-            forward, primary, fallback, starts[rows], P_des[rows], None if R_des is None else R_des[rows],
+            forward, primary, fallback, starts[rows], P_des[rows], R_rows,
             weight=float(s.orientation_weight), tol_mm=float(s.tol_mm), tol_rad=math.radians(s.tol_deg),
             max_iterations=int(s.max_iterations), max_step=0.2,
         )
+        if request.posture is not None:
+            near = nearest_solutions(forward, primary, sol.q, request.posture[rows], P_des[rows], R_rows, weight=float(s.orientation_weight),
+                                     tol_mm=float(s.tol_mm), tol_rad=math.radians(s.tol_deg), free=free,
+                                     limits=joint_limits(request.robot), scale=joint_scale(request.robot))
+            sol.q, sol.e_p, sol.e_r = near.q, near.e_p, near.e_r
         out.q[rows] = sol.q
         out.e_mm[rows] = norm(sol.e_p)
         if sol.e_r is not None:

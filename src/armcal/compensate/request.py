@@ -14,11 +14,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from armcal.compensate.configured_ik import ConfiguredIK
+from armcal.compensate.posture import is_redundant
 from armcal.compensate.settings import CompensationSettings, Status
 from armcal.errors import ArmcalError, DataError
 from armcal.model.configuration import configuration_family, configuration_flags
 
-__all__ = ["Request", "Progress", "Verdicts", "Solved", "Withheld", "home_joints", "desired_poses"]
+__all__ = ["Request", "Progress", "Verdicts", "Solved", "Withheld", "home_joints", "home_source", "held_mask", "posture_rule", "desired_poses"]
 
 
 def home_joints(cal, home) -> np.ndarray:
@@ -35,6 +36,41 @@ def home_joints(cal, home) -> np.ndarray:
     with contextlib.suppress(ArmcalError):
         return cal.nominal_robot().home_joints()
     return np.zeros(cal.geometric_.robot.n_joints)
+
+
+def home_source(cal, home) -> str:
+    """Where :func:`home_joints` takes the home pose from, in words."""
+    if home is not None:
+        return "the home given (home=, --home)"
+    if cal.geometric_.robot.home is not None:
+        return "the robot file's home"
+    with contextlib.suppress(ArmcalError):
+        if cal.nominal_robot().home is not None:
+            return "the nominal robot's home"
+    return "zeros (the robot file names no home)"
+
+
+def held_mask(robot, hold_joints: tuple) -> np.ndarray | None:
+    """(n,) bool, the joints ``hold_joints`` (1-based numbers) of ``robot``; None where none are held."""
+    if not hold_joints:
+        return None
+    n = robot.n_joints
+    bad = [k for k in hold_joints if k > n]
+    if bad:
+        raise DataError(f"hold_joints: joint {bad[0]} is not a joint of {robot.name} (it has {n} joints, numbered 1 to {n}); pass --hold-joint K with K from 1 to {n}")
+    mask = np.zeros(n, dtype=bool)
+    mask[np.asarray(hold_joints, dtype=np.int64) - 1] = True
+    return mask
+
+
+def posture_rule(given: np.ndarray, start_name: str, home_text: str) -> str:
+    """The posture rule of a redundant arm's rows, in words: nearest to the start joints where
+    rows have them, else to home."""
+    if given.all():
+        return f"nearest to {start_name}"
+    if not given.any():
+        return f"nearest to home ({home_text})"
+    return f"nearest to {start_name} where given, else to home ({home_text})"
 
 
 def desired_poses(P_des: np.ndarray, R_des: np.ndarray | None) -> np.ndarray:
@@ -63,6 +99,11 @@ class Request:
         given: (N,) rows with start joints (given or from the program).
         home: (6,) joints (rad) the IK solution is chosen nearest to.
         settings: the solver settings; ik: the skeleton's configured IK for these settings.
+        posture: (N, n) for an arm with joints to spare for the task
+            (:func:`~armcal.compensate.posture.is_redundant`), the posture each row's solution is
+            chosen nearest to: its start joints where given, else home; None otherwise.
+        held: (n,) bool, the joints kept where the start (or home) puts them; None: none.
+        rule: the posture rule in words ("" without one).
     """
 
     cal: object
@@ -79,13 +120,18 @@ class Request:
     home: np.ndarray
     settings: CompensationSettings
     ik: ConfiguredIK
+    posture: np.ndarray | None = None
+    held: np.ndarray | None = None
+    rule: str = ""
 
     @classmethod
-    def of(cls, cal, P_des, R_des, q_start, labels: tuple, settings: CompensationSettings, *, requested=None, home=None) -> tuple["Request", np.ndarray]:
+    def of(cls, cal, P_des, R_des, q_start, labels: tuple, settings: CompensationSettings, *, requested=None, home=None,
+           start_name: str = "the start joints") -> tuple["Request", np.ndarray]:
         """The request of desired poses in the base frame (P_des (N, 3) mm, R_des (N, 3, 3) or
         None) with start joints (N, 6) rad or None (NaN rows: none), ``labels`` ``(session,
         target)`` (N,) each and requested flags (N, 3) (0 = free); returns it and the (N, 6)
-        start joints (NaN where there are none)."""
+        start joints (NaN where there are none). ``start_name`` names the start joints in the
+        posture rule (e.g. "the program's joints")."""
         sess, tgt = labels
         geo = cal.geometric_
         robot = geo.robot
@@ -98,8 +144,15 @@ class Request:
         if family is not None and given.any():
             start_flags = configuration_flags(q_start[given], robot, family)
             req[given] = np.where(req[given] == 0, start_flags, req[given])
+        held = held_mask(robot, settings.hold_joints)
+        n_held = 0 if held is None else int(held.sum())
+        redundant = is_redundant(robot.n_joints, n_held, R_des is not None)
+        h = home_joints(cal, home)
+        posture = np.where(given[:, None], q_start, h) if redundant else None
+        rule = posture_rule(given, start_name, home_source(cal, home)) if redundant else ""
+        ik = ConfiguredIK(robot, family, R_des is not None, settings, held=held, posture=redundant)
         request = cls(cal, robot, family, P_des, R_des, desired_poses(P_des, R_des), tools, tgt, sess, req, given,
-                      home_joints(cal, home), settings, ConfiguredIK(robot, family, R_des is not None, settings))
+                      h, settings, ik, posture, held, rule)
         return request, q_start
 
     @property
@@ -117,7 +170,7 @@ class Request:
         pick = lambda a: None if a is None else a[rows]  # noqa: E731
         return replace(self, P_des=self.P_des[rows], R_des=pick(self.R_des), T_des=self.T_des[rows], tools=self.tools[rows],
                        target=self.target[rows], session=self.session[rows], given=self.given[rows],
-                       requested=self.requested[rows] if requested is None else requested)
+                       requested=self.requested[rows] if requested is None else requested, posture=pick(self.posture))
 
 
 class Verdicts:

@@ -67,6 +67,9 @@ class CompensationSettings:
             (default True, where the model has an uncertainty model); False leaves the column
             out: a real-time caller saves the GP's variance, O(n²) in its n training poses per
             target (docs/performance-notes.md).
+        hold_joints: joints (1-based numbers, as ``--hold-joint``) kept where the start joints put
+            them (home's value for rows without start joints), bit for bit: a linear track or any
+            other redundant axis the cell does not want moved. Default none.
     """
 
     max_iterations: int = 20  # the model's own Jacobian meets the tolerances in ≤ 4 steps, the skeleton's gains ~3 digits a step
@@ -82,8 +85,13 @@ class CompensationSettings:
     seed: int = 0
     max_r95_mm: float | None = None
     uncertainty: bool = True
+    hold_joints: tuple = ()
 
     def __post_init__(self):
+        held = self.hold_joints
+        if isinstance(held, (str, bool)) or not isinstance(held, (tuple, list)) or not all(is_count(k) and k >= 1 for k in held) or len(set(held)) != len(held):
+            raise ArmcalError(f"hold_joints: expected distinct joint numbers from 1 (e.g. (7,) or [1]), found {held!r}")
+        object.__setattr__(self, "hold_joints", tuple(sorted(int(k) for k in held)))
         if not isinstance(self.uncertainty, bool):
             raise ArmcalError(f"uncertainty: expected true or false, found {self.uncertainty!r}")
         if self.max_r95_mm is not None and not self.uncertainty:
@@ -134,6 +142,7 @@ class CompensationSettings:
     def to_dict(self) -> dict:
         """JSON-safe dict; ``CompensationSettings.from_dict(s.to_dict()) == s``."""
         d = asdict(self)
+        d["hold_joints"] = list(self.hold_joints)
         if isinstance(self.ik_seeds, tuple):
             d["ik_seeds"] = [list(row) for row in self.ik_seeds]
         return d

@@ -18,7 +18,7 @@ from armcal.errors import ArmcalError, DataError
 from armcal.geometry.ik import geometric_jacobian, jacobian_from_links_numpy, skeleton_jacobian_numpy, solve_poses
 from armcal.geometry.kinematics import FEW_ROWS, chain_frames, forward_kinematics, forward_kinematics_numpy, link_constants
 
-__all__ = ["IKResult", "nominal_ik", "IKAttempts", "solve_ik_pairs", "random_joints", "pose_features"]
+__all__ = ["IKResult", "nominal_ik", "IKAttempts", "solve_ik_pairs", "skeleton_callbacks", "random_joints", "pose_features"]
 
 _BATCH_SEEDS = 1024  # rows × starts below which the remaining IK starts run as one batch
 
@@ -199,6 +199,21 @@ def solve_ik_pairs(robot, T_des, tool_t, starts, rows_f, k_f, *, orientation, ma
     rk = np.full(len(rows_f), np.nan) if sol.e_r is None else np.degrees(norm(sol.e_r))
     at_q = bool(last) and len(last["i"]) == len(rows_f) and same_array(last["q"], q_sol)  # the last pass was every pair, at its solution
     return IKAttempts(rows_f, k_f, qk, sol.converged, inside, pk, rk, last["frames"] if at_q else None)
+
+
+def skeleton_callbacks(robot, tools: np.ndarray):
+    """``(forward, jacobian)`` of the DH chain of ``robot`` with the tools (rows, 4, 4) mm, in the
+    callback form of :func:`~armcal.geometry.ik.solve_poses` (NumPy, float64)."""
+    dh, conv = dh_table(robot).numpy(), robot.convention
+    tools = np.asarray(tools, dtype=np.float64)
+
+    def forward(q, i):
+        return forward_kinematics_numpy(q, dh, conv, tools[i])
+
+    def jacobian(q, i):
+        return skeleton_jacobian_numpy(q, dh, conv, tools[i])[1]
+
+    return forward, jacobian
 
 
 @dataclass
