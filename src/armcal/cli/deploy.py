@@ -5,11 +5,12 @@ and :mod:`armcal.export` (parsing only; heavy imports happen inside the commands
 
     armcal compensate MODEL_DIR TARGETS --out FILE [--joints] [--joint-units deg|rad] [--session S]
                       [--frame base|tracker|work] [--work-object x,y,z,rx,ry,rz|FILE.toml]
-                      [--configuration FLAGS] [--home q1,…,q6] [--layout L] [--max-r95-mm X]
+                      [--configuration FLAGS] [--home q1,…,qN] [--hold-joint K ...] [--layout L] [--max-r95-mm X]
     armcal export MODEL_DIR --out DIR [--format urdf|toml|torchscript|ur-kinematics|dh-table|all]
 
-``compensate`` prints one summary line (met / refused by reason / worst residual); its exit status
-is 0 whether or not rows were refused (the ``status`` column says which), 2 for bad input.
+``compensate`` prints one summary line (met / refused by reason / worst residual), and for an arm
+with joints to spare a second one naming the posture its solutions keep; its exit status is 0
+whether or not rows were refused (the ``status`` column says which), 2 for bad input.
 """
 
 from __future__ import annotations
@@ -21,21 +22,28 @@ from armcal.errors import ArmcalError
 __all__ = ["register", "cmd_compensate", "cmd_export"]
 
 
-def _home_rad(text):
-    """``--home q1,…,q6`` (deg) as rad, or None."""
+def _home_rad(text, robot=None):
+    """``--home q1,…,qN`` (deg; mm for a prismatic joint) in internal units (rad, mm), or None."""
     if text is None:
         return None
     import math
 
     from armcal.errors import DataError
 
+    n = 6 if robot is None else robot.n_joints
     try:
-        vals = [math.radians(float(v)) for v in text.split(",")]
+        vals = [float(v) for v in text.split(",")]
     except ValueError:
         vals = []
-    if len(vals) != 6:
-        raise DataError(f"--home: expected six joint angles q1,…,q6 in deg, found {text!r}")
-    return vals
+    if len(vals) != n:
+        raise DataError(f"--home: expected {n} joint values q1,…,q{n} (deg; mm for a prismatic joint), found {text!r}")
+    kinds = [False] * n if robot is None else [j.prismatic for j in robot.joints]
+    return [v if p else math.radians(v) for v, p in zip(vals, kinds)]
+
+
+def _joints_text(numbers) -> str:
+    """``"joint 7"`` / ``"joints 1, 7"``."""
+    return f"joint{'s' if len(numbers) > 1 else ''} {', '.join(map(str, numbers))}"
 
 
 def cmd_compensate(args) -> int:
@@ -50,7 +58,8 @@ def cmd_compensate(args) -> int:
         q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout)
         target = args.target if args.target is not None else label_column(extra, "target")
         session = args.session if args.session is not None else label_column(extra, "session")
-        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95)
+        res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm,
+                                 uncertainty=not args.no_r95, hold_joints=tuple(args.hold_joint))
         extra = extra.drop(columns=[c for c in ("session", "target") if c in extra.columns])
     else:
         from armcal.data.targets import read_target_file
@@ -60,8 +69,8 @@ def cmd_compensate(args) -> int:
             from dataclasses import replace
 
             targets = replace(targets, target=[args.target] * len(targets))
-        res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object,
-                               configuration=args.configuration, home=_home_rad(args.home), max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95)
+        res = compensate_poses(cal, targets, session=args.session, frame=args.frame, work_object=args.work_object, configuration=args.configuration,
+                               home=_home_rad(args.home, cal.geometric_.robot), max_r95_mm=args.max_r95_mm, uncertainty=not args.no_r95, hold_joints=tuple(args.hold_joint))
         extra = targets.extra
         n = len(res.status)
         if n and res.info.get("rows_beyond_reach") == n:  # a frame mix-up, not a program: write nothing
@@ -70,6 +79,12 @@ def cmd_compensate(args) -> int:
     write_compensation(res, args.out, extra=extra)
     record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
+    if "posture" in res.info:
+        held = res.info.get("held_joints")
+        print(f"posture: {res.info['posture']} (the robot has joints to spare for the targets)" + (f"; {_joints_text(held)} held" if held else ""))
+    elif res.info.get("held_joints"):
+        held = res.info["held_joints"]
+        print(f"{_joints_text(held)} held where the start joints (or home) put {'them' if len(held) > 1 else 'it'}")
     if res.pos_r95_mm is None and not args.no_r95:
         print("note: this model has no uncertainty model (written before armcal stored one, or calibrated with --no-uncertainty): no pos_r95_mm column")
     return 0
@@ -108,7 +123,9 @@ def register(sub) -> None:
     p.add_argument("--frame", choices=("base", "tracker", "work"), default="base", help="frame of the target poses: the robot base frame (default, as in a robot program), the tracker frame of the calibration data, or a work object (--work-object)")
     p.add_argument("--work-object", default=None, help="with --frame work: the work object's pose in the base frame, x,y,z,rx,ry,rz (mm, deg; fixed-axis rpy) or a TOML file with xyz and rpy")
     p.add_argument("--configuration", default=None, help="arm configuration to keep, e.g. righty,epositive,wpositive (Staubli) or shoulder_left,elbow_up,wrist_down (UR); a subset leaves flags free (default: the file's configuration column, else the start joints', else the solution nearest --home)")
-    p.add_argument("--home", default=None, help="q1,…,q6 (deg): without start joints the solution nearest to this pose is taken (default the robot file's home)")
+    p.add_argument("--home", default=None, help="q1,…,qN (deg; mm for a prismatic joint): without start joints the solution nearest to this pose is taken (default the robot file's home)")
+    p.add_argument("--hold-joint", type=int, action="append", default=[], metavar="K",
+                   help="keep joint K (1-based; repeatable) where the start joints, the program or --home put it, e.g. a linear track (--hold-joint 1) or a seven-axis arm's redundant axis")
     p.add_argument("--layout", default=None, help="column layout of TARGETS (a built-in layout or a layout TOML, as for measurements; default the native format)")
     p.add_argument("--joints", action="store_true", help="TARGETS is a joint-space program for the nominal controller: compensate it")
     p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="unit of the q1…q6 columns read (default deg); the output is in deg")

@@ -181,7 +181,7 @@ def nearest_solutions(forward, jacobian, q, q_ref, P_des, R_des, *, weight: floa
         active, qa, fa, user, J, z, big = active[go], qa[go], fa[go], user[go], J[go], z[go], big[go]
         if not active.size:
             break
-        q_t = qa + z * np.minimum(1.0, reach[active] / big)[:, None]
+        q_t = qa + z * np.minimum(1.0, reach[active] / np.maximum(big, 1e-300))[:, None]
         f_t = fa.copy()
         if limits is not None:  # a joint the step pushes past its limit stops at it, held for the restoration
             lo, hi = limits[:, 0], limits[:, 1]
