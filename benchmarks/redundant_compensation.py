@@ -118,6 +118,7 @@ def main(argv=None) -> int:
     ap.add_argument("--targets", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="keep the files here (default a temporary directory)")
+    ap.add_argument("--reuse", action="store_true", help="with --out: keep the campaign and model already there (to run another release on the same model)")
     ap.add_argument("--variants", default="start,free,hold7", help="which compensations to run (comma-separated; a release before --hold-joint: start,free)")
     a = ap.parse_args(argv)
     import warnings
@@ -133,8 +134,9 @@ def main(argv=None) -> int:
         work.mkdir(parents=True, exist_ok=True)
         out: dict = {"robot": a.robot, "n": a.n, "targets": a.targets, "seed": a.seed}
         t0 = time.perf_counter()
-        _cli("simulate", "--robot", a.robot, "--protocol", "realistic", "--n", a.n, "--seed", a.seed, "--out", work / "c.csv", "--force")
-        _cli("calibrate", work / "c.csv", "--robot", a.robot, "--out", work / "m", "--force")
+        if not (a.reuse and (work / "m" / "model.json").exists()):
+            _cli("simulate", "--robot", a.robot, "--protocol", "realistic", "--n", a.n, "--seed", a.seed, "--out", work / "c.csv", "--force")
+            _cli("calibrate", work / "c.csv", "--robot", a.robot, "--out", work / "m", "--force")
         out["calibrate_s"] = time.perf_counter() - t0
         truth_file = work / "c.truth.json"
         truth = load_truth(truth_file)

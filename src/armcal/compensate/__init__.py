@@ -28,6 +28,11 @@ really is for joints q. Compensation inverts it: for each desired pose it finds 
   nearest one, the others are tried; a solve that stalls next to a singularity goes on from
   where it stopped, for ten times the iterations, before it is refused (docs/configurations.md).
 
+An arm with joints to spare for the task (seven for a pose, four or more for a position; six-axis
+arms keep their path) takes the solution nearest to its start joints, else to home, inside the
+limits (:mod:`~armcal.compensate.posture`; ``info["posture"]`` names the rule); ``hold_joints``
+keeps named joints where the start put them.
+
 Solver settings are a :class:`CompensationSettings`; the solver itself — damped least squares /
 Levenberg–Marquardt on ``e = [P* − P(q) (mm); w · Log(R*·R(q)ᵀ) (rad)]`` (``w`` =
 ``orientation_weight`` mm/rad), batched, per-row adaptive damping — is
@@ -42,6 +47,7 @@ The package, one module a job (docs/architecture.md lists the stages in order):
 * :mod:`~armcal.compensate.skeleton_ik` — numerical IK of a DH model (:func:`nominal_ik`);
 * :mod:`~armcal.compensate.jobs`, :mod:`~armcal.compensate.configured_ik` — the skeleton's IK
   in a requested configuration, nearest to home (closed form, seed table, clamped re-solve);
+* :mod:`~armcal.compensate.posture` — the posture of arms with joints to spare, held joints;
 * :mod:`~armcal.compensate.request` — the frozen request of a call and its mutable progress;
 * :mod:`~armcal.compensate.model_solve` — the calibrated model's own solve;
 * :mod:`~armcal.compensate.rules` — the refusal rules;

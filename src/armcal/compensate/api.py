@@ -226,12 +226,14 @@ def compensate_poses(cal, targets, *, session=None, frame="tracker", work_object
             ``targets.configuration``); see :mod:`armcal.model.configuration`. Rows with start
             joints and none requested keep the start's. A solution in another configuration is
             refused (``configuration_change``).
-        home: (6,) joints (rad) the IK solution is chosen nearest to; default the robot file's
-            ``home`` (zeros without one).
+        home: (n,) joints (rad) the IK solution is chosen nearest to; default the robot file's
+            ``home`` (zeros without one). An arm with joints to spare takes the solution nearest
+            to the start joints, else to home (``info["posture"]`` says which).
         settings: a :class:`CompensationSettings` (or a dict of them); default the defaults.
         **options: single settings by name (``max_iterations=``, ``tol_mm=``, ``tol_deg=``,
             ``max_joint_change_deg=``, ``jacobian=``, ``orientation_weight=``, ``chunk_size=``,
-            ``unreachable_mm=``, ``unreachable_deg=``, ``ik_seeds=``, ``seed=``), overriding
+            ``unreachable_mm=``, ``unreachable_deg=``, ``ik_seeds=``, ``seed=``,
+            ``hold_joints=``), overriding
             ``settings``; see :class:`CompensationSettings`. Unknown names raise ArmcalError.
     Returns:
         :class:`CompensationResult`.
