@@ -61,13 +61,17 @@ def skeleton_jacobian_array(q: np.ndarray, dh, convention: str, tool=None) -> np
     return skeleton_jacobian(torch.as_tensor(q), dh, convention, None if tool is None else torch.as_tensor(tool))[1].numpy()
 
 
-def near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3) -> np.ndarray:
-    """(N,) the 6×6 Jacobian (orientation rows × 1000 mm/rad) has σ_min / σ_max below ``ratio``."""
+def near_singular(q: np.ndarray, dh, convention: str, ratio: float = 2e-3, held: np.ndarray | None = None) -> np.ndarray:
+    """(N,) the 6×6 Jacobian (orientation rows × 1000 mm/rad) has σ_min / σ_max below ``ratio``;
+    with ``held`` (n,) bool, the Jacobian of the other joints (the held joints' columns zeroed:
+    a seven-axis arm holding one joint is singular where its other six are)."""
     ok = np.isfinite(q).all(axis=1)
     out = np.zeros(len(q), dtype=bool)
     if ok.any():
         J = skeleton_jacobian_array(q[ok], dh, convention)
         J[:, 3:] *= 1000.0
+        if held is not None:
+            J[:, :, held] = 0.0
         s = np.linalg.svd(J, compute_uv=False)
         out[ok] = s[:, -1] < ratio * s[:, 0]
     return out

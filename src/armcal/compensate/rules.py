@@ -56,7 +56,7 @@ def refusal_rules(request: Request, q_start: np.ndarray, sol: Solved, r: np.ndar
     far_off = (e_mm > s.unreachable_mm) | (e_deg0 > s.unreachable_deg)
     singular = np.zeros(r.size, dtype=bool)
     if (~conv_r).any():
-        singular[~conv_r] = near_singular(q[~conv_r], dh, conv)
+        singular[~conv_r] = near_singular(q[~conv_r], dh, conv, held=request.held)
     close = (e_mm <= 10 * s.tol_mm) & (e_deg0 <= 10 * s.tol_deg)
     singular &= ~close  # within 10× the tolerance a stall is numerical, not geometric
     jitter = np.full((r.size, 2), np.nan)

@@ -186,7 +186,7 @@ def continue_solves(request: Request, progress: Progress, rows: np.ndarray) -> N
     if not r.size:
         return
     robot = request.robot
-    r = r[near_singular(sol.q[r], dh_table(robot), robot.convention)]  # elsewhere the iterations the settings give are the budget
+    r = r[near_singular(sol.q[r], dh_table(robot), robot.convention, held=request.held)]  # elsewhere the iterations the settings give are the budget
     if not r.size:
         return
     start2 = q_start.copy()
