@@ -177,7 +177,11 @@ def test_cli_calibrate_evaluate_compensate_on_the_track(track_run, capsys, tmp_p
     out = pd.read_csv(tmp_path / "comp.csv")
     prog = pd.read_csv(program)
     assert (out["status"] == "ok").all() and out["solver_residual_mm"].max() < 0.01
-    assert np.abs(out["q1"] - prog["q1"]).max() < 1.0  # the slide stays where the program put it, in mm, moved by a correction
+    # seven joints for a pose: the solution nearest the program (a metre of slide weighs as a radian) moves the slide by a correction of mm
+    assert np.abs(out["q1"] - prog["q1"]).max() < 5.0
+    assert main(["compensate", str(tmp_path / "m"), str(program), "--joints", "--hold-joint", "1", "--out", str(tmp_path / "held.csv")]) == 0
+    held = pd.read_csv(tmp_path / "held.csv")
+    assert (held["status"] == "ok").all() and np.abs(held["q1"] - prog["q1"]).max() < 1e-9  # --hold-joint 1 keeps the slide where the program put it
     assert main(["export", str(tmp_path / "m"), "--out", str(tmp_path / "x"), "--format", "urdf"]) == 0
     assert (tmp_path / "x" / "robot.urdf").read_text().count('type="prismatic"') == 1
 

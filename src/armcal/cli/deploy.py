@@ -56,7 +56,7 @@ def cmd_compensate(args) -> int:
     if args.joints:
         from armcal.data.tables import read_joint_file
 
-        q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout)
+        q, extra = read_joint_file(args.targets, joint_units=args.joint_units, layout=args.layout, robot=cal.geometric_.robot)  # a prismatic joint in mm
         target = args.target if args.target is not None else label_column(extra, "target")
         session = args.session if args.session is not None else label_column(extra, "session")
         res = compensate_program(cal, q, nominal_robot=args.robot, target=target, session=session, configuration=args.configuration, max_r95_mm=args.max_r95_mm,
@@ -65,7 +65,7 @@ def cmd_compensate(args) -> int:
     else:
         from armcal.data.targets import read_target_file
 
-        targets = read_target_file(args.targets, joint_units=args.joint_units, layout=args.layout)
+        targets = read_target_file(args.targets, joint_units=args.joint_units, layout=args.layout, robot=cal.geometric_.robot)
         if args.target is not None:
             from dataclasses import replace
 
@@ -77,7 +77,7 @@ def cmd_compensate(args) -> int:
         if n and res.info.get("rows_beyond_reach") == n:  # a frame mix-up, not a program: write nothing
             hint = "are they in the tracker frame of the calibration data? pass --frame tracker" if args.frame == "base" else f"check the targets' frame (--frame {args.frame})"
             raise ArmcalError(f"{args.targets}: every target lies beyond the arm's reach from its base ({res.reason[0]}); {hint}")
-    write_compensation(res, args.out, extra=extra)
+    write_compensation(res, args.out, extra=extra, prismatic=cal.geometric_.robot.prismatic)
     record_output(args.out, "compensation")
     print(f"{res.summary_line()}; wrote {args.out}")
     if "posture" in res.info:

@@ -99,7 +99,7 @@ class CompensationResult:
         worst = f"{s['worst_mm']:.3g} mm" + ("" if math.isnan(s["worst_deg"]) else f", {s['worst_deg']:.3g} deg")
         return f"compensated {s['ok']} of {s['n']} targets; refused: {refused}; worst residual {worst if s['ok'] else '-'}; {s['seconds']:.3f} s"
 
-    def to_frame(self, extra: pd.DataFrame | None = None) -> pd.DataFrame:
+    def to_frame(self, extra: pd.DataFrame | None = None, prismatic=None) -> pd.DataFrame:
         """The result as a table, the layout of :func:`write_compensation`.
 
         Columns: the ``extra`` columns first (e.g. the input's ids; those named like a result
@@ -110,6 +110,8 @@ class CompensationResult:
         ``configuration``, ``orientation_source``, ``session`` and ``target``.
         """
         q = np.degrees(self.q)
+        if prismatic is not None:  # a prismatic joint is written in mm, as it is read
+            q = np.where(np.asarray(prismatic, dtype=bool)[None, :], self.q, q)
         q = np.where(self.ok[:, None], q, np.nan)
         cols = {f"q{i + 1}": q[:, i] for i in range(q.shape[1])}
         cols.update(
@@ -140,8 +142,9 @@ class CompensationResult:
         return pd.concat([keep, df], axis=1)
 
 
-def write_compensation(result: CompensationResult, path, extra=None) -> None:
+def write_compensation(result: CompensationResult, path, extra=None, prismatic=None) -> None:
     """Write the compensated joints atomically (CSV or Parquet by extension): the table of
-    :meth:`CompensationResult.to_frame` (``extra`` columns first, ``q1…q6`` in degrees, empty
-    for refused rows, then status, reason, residuals, session and target)."""
-    write_table(result.to_frame(extra), path)
+    :meth:`CompensationResult.to_frame` (``extra`` columns first, ``q1…qN`` in degrees — mm for
+    the ``prismatic`` joints — empty for refused rows, then status, reason, residuals, session
+    and target)."""
+    write_table(result.to_frame(extra, prismatic), path)

@@ -75,7 +75,7 @@ def _configuration_column(df: pd.DataFrame) -> np.ndarray | None:
     return df[CONFIGURATION_COLUMN].fillna("").astype(str).str.strip().to_numpy(dtype=object)
 
 
-def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None) -> Targets:
+def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str | Path | Layout | None = None, robot=None) -> Targets:
     """Read desired poses (CSV or Parquet).
 
     Args:
@@ -86,6 +86,7 @@ def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str 
             ``qw, qx, qy, qz`` w first or ``r11 … r33``; optional start joints ``q1…q6``; optional
             ``session``, ``target`` and ``configuration`` columns), a built-in layout name or a
             layout TOML (its position and orientation columns required, joints optional).
+        robot: the arm (its ``prismatic`` flags): a prismatic joint's start value is read in mm.
     Returns:
         :class:`Targets` (positions mm, rotations, start joints rad).
     """
@@ -106,7 +107,8 @@ def read_target_file(path: str | Path, *, joint_units: str = "deg", layout: str 
         jcols = list(lay.joints) if all(c in df.columns for c in lay.joints) else []
     position = col.position_to_mm(col.numeric_columns(df, lay.position, path, decimal), lay.position_units, path)
     rotation = col.read_rotations(df, lay, form, ocols, path, decimal)
-    q = col.joints_to_rad(col.numeric_columns(df, jcols, path, decimal), units, path, lay) if jcols else None
+    prismatic = None if robot is None or not jcols or len(jcols) != robot.n_joints else robot.prismatic
+    q = col.joints_to_rad(col.numeric_columns(df, jcols, path, decimal), units, path, lay, prismatic) if jcols else None
     configuration = _configuration_column(df)
     used = list(lay.position) + list(ocols) + jcols + [c for c in (session, target) if c] + ([CONFIGURATION_COLUMN] if configuration is not None else [])
     return Targets(
