@@ -208,7 +208,7 @@ def test_few_row_predictions_in_numpy_match_torch(fitted):
 
     gp, _, _ = fitted
     q = _data(FEW_ROWS + 4, 13)[0]
-    mean, _, std, _ = gp.predict(q, return_std=True)  # more than FEW_ROWS: torch
+    mean, _, std, _ = gp.predict(q, return_std=True)  # more than FEW_ROWS: the blocked NumPy path
     for rows in (slice(0, 1), slice(0, FEW_ROWS)):
         m1, _, s1, _ = gp.predict(q[rows], return_std=True)
         np.testing.assert_allclose(m1, mean[rows], rtol=1e-10, atol=1e-12)
@@ -229,3 +229,42 @@ def test_norm_quantiles_of_a_few_rows_and_of_many_agree():
     few = np.concatenate([gaussian_norm_quantiles(v[i : i + 4]) for i in range(0, len(v), 4)])
     np.testing.assert_allclose(few, many, rtol=1e-12)
     np.testing.assert_allclose([gaussian_norm_cdf(r, lam) for r, lam in zip(many, v)], 0.95, atol=1e-12)
+
+
+@pytest.mark.parametrize("kernel", ["matern52", "rbf"])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_blocked_kernel_product_matches_scikit_learns_kernel(kernel, threads):
+    """kernel_times_numpy (one GEMM per block, the kernel in place, rows split among threads)
+    against scikit-learn's kernel matrix times the same weights, on a row count that is no
+    multiple of the block, and on a few rows."""
+    from sklearn.gaussian_process.kernels import RBF, Matern
+
+    from armcal.learning.gp import kernel_gemm_factors, kernel_times_numpy
+
+    rng = np.random.default_rng(4)
+    ls = np.exp(rng.uniform(-1.0, 1.0, 12))
+    X, Xs, alpha = rng.normal(size=(300, 12)), rng.normal(size=(1000, 12)), rng.normal(size=(300, 3))
+    sk = (Matern(length_scale=ls, nu=2.5) if kernel == "matern52" else RBF(length_scale=ls))(Xs, X) @ alpha
+    W = kernel_gemm_factors(X / ls, kernel)
+    got = kernel_times_numpy(Xs / ls, W, alpha, kernel, threads=threads, block=64)
+    np.testing.assert_allclose(got, sk, rtol=0, atol=1e-12 * np.abs(sk).max())
+    np.testing.assert_allclose(kernel_times_numpy(Xs[:3] / ls, W, alpha, kernel, threads=threads), sk[:3], rtol=0, atol=1e-12 * np.abs(sk).max())
+    np.testing.assert_allclose(kernel_times_numpy(Xs[:0] / ls, W, alpha, kernel, threads=threads), np.zeros((0, 3)))
+
+
+@pytest.mark.parametrize("kernels", ["shared", "independent"])
+def test_blocked_predictions_match_the_whole_cross_kernel_in_torch(kernels, monkeypatch):
+    """The batched prediction (blocks of rows on one or two threads, the kernel in place, LAPACK's
+    triangular solve) against its naive twin, the whole cross-kernel and solve in torch."""
+    import armcal.learning.gp as gp_module
+
+    q, dP = _data(120, 3)
+    gp = ResidualGP(seed=0, kernels=kernels, kernel="matern52", max_iter=5, cv_folds=0).fit(q, dP)
+    X = joint_features(_data(300, 14)[0])
+    m0, v0 = gp.position_._predict_torch(X, True)
+    monkeypatch.setattr(gp_module, "_PREDICT_BLOCK", 64)  # several blocks, the last one partial
+    for threads in (1, 2):
+        m, v = gp.position_._predict_blocks(X, True, threads)
+        np.testing.assert_allclose(m, m0, rtol=0, atol=1e-12 * np.abs(m0).max())
+        np.testing.assert_allclose(v, v0, rtol=1e-10)
+        assert gp.position_._predict_blocks(X, False, threads)[1] is None

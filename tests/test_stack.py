@@ -187,18 +187,42 @@ def test_few_pose_numpy_pass_is_the_torch_pass(stacked, split):
 
 
 def test_gp_mean_in_place_and_differentiable_paths_agree(stacked, split):
-    """Without autograd the GP means fill one kernel buffer in place; with it, the plain
-    differentiable expression: the same means to rounding."""
+    """Without autograd the GP means run in NumPy's blocks (in Python) or fill one kernel buffer
+    in place (a scripted module); with it, the plain differentiable expression: the same means
+    to rounding."""
     _, test = split
-    q = torch.as_tensor(test.q[:40])
+    q = torch.as_tensor(test.q[:300])
     x = torch.cat([torch.sin(q), torch.cos(q)], dim=-1)
     means = stacked.stack_.module()
     for part in (means.a_pos, means.b_pos, means.a_rot, means.b_rot):
+        scripted = torch.jit.script(part)
         with torch.no_grad():
-            fast = part(x)
+            fast, in_place = part(x), scripted(x)
         slow = part(x.clone().requires_grad_(True))
         assert slow.requires_grad
         np.testing.assert_allclose(fast.numpy(), slow.detach().numpy(), rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(in_place.numpy(), slow.detach().numpy(), rtol=1e-10, atol=1e-13)
+
+
+def test_batched_prediction_on_two_threads_is_the_one_thread_one(stacked, split, monkeypatch):
+    """With num_threads > 1 the chunks of a batch run in worker threads, each on one torch and
+    BLAS thread: the poses and radii of one thread, bit for bit."""
+    import armcal.fitting.forward as forward
+
+    _, test = split
+    monkeypatch.setattr(forward, "_GP_CHUNK", 32)  # several chunks per worker
+    q = test.q
+    stacked.num_threads = 1
+    one = stacked.predict_base(q), stacked.pose_uncertainty(q)
+    try:
+        stacked.num_threads = 2
+        two = stacked.predict_base(q), stacked.pose_uncertainty(q)
+    finally:
+        stacked.num_threads = 1
+    for a, b in zip(one[0], two[0]):
+        assert np.array_equal(a, b)
+    for k in ("pos_r95_mm", "rot_r95_deg"):
+        assert np.array_equal(one[1][k], two[1][k])
 
 
 def test_skeleton_only_stack_is_judged_by_the_chain_held_out():

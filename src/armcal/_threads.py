@@ -1,10 +1,12 @@
-"""One way to pin the CPU threads of torch (and of the BLAS under NumPy / SciPy) for a block."""
+"""One way to pin the CPU threads of torch (and of the BLAS under NumPy / SciPy) for a block, and
+the kept worker threads that split a batch among them."""
 
 from __future__ import annotations
 
+import functools
 from contextlib import contextmanager
 
-__all__ = ["limit_threads"]
+__all__ = ["limit_threads", "worker_pool"]
 
 
 @contextmanager
@@ -32,3 +34,14 @@ def limit_threads(n: int | None, *, blas: bool = False):
             yield
     finally:
         torch.set_num_threads(old)
+
+
+@functools.lru_cache(maxsize=8)
+def worker_pool(threads: int, name: str):
+    """A kept pool of ``threads`` worker threads, one per ``(threads, name)``: a batch split into
+    runs of rows, each run in one worker on a one-thread torch and BLAS (torch, NumPy and LAPACK
+    release the GIL). Distinct names for distinct levels, so that a worker never waits on a
+    task queued behind it in its own pool."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    return ThreadPoolExecutor(max_workers=int(threads), thread_name_prefix=f"armcal-{name}")

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from armcal._threads import limit_threads
+from armcal._threads import limit_threads, worker_pool
 from armcal.data.measurements import Measurements
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import make_pose, rotation_error, so3_exp
@@ -93,8 +93,8 @@ class StackForward(torch.nn.Module):
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
         P_t, R_t = self.hybrid.skeleton_pose(q, tool)
-        T_n = self.hybrid(q, tool, None)
-        P, R = self.means(q, P_t, R_t, T_n[..., :3, 3].to(P_t.dtype), T_n[..., :3, :3].to(R_t.dtype))
+        P_n, R_n = self.hybrid.corrected_pose(q, tool, (P_t, R_t))  # the chain once for both
+        P, R = self.means(q, P_t, R_t, P_n.to(P_t.dtype), R_n.to(R_t.dtype))
         T = make_pose(R, P)
         if base is None:
             return T
@@ -177,10 +177,20 @@ class Predictor:
         qt = torch.as_tensor(q)
         c = _GP_CHUNK if isinstance(model, (GPForward, StackForward)) else _CHUNK
         P, R = np.empty((n, 3)), np.empty((n, 3, 3))
-        with limit_threads(self.num_threads), torch.inference_mode():
-            for i in range(0, n, c):
+
+        def chunk(i: int) -> None:
+            with torch.inference_mode():  # thread-local: entered in each worker
                 T = model(qt[i : i + c], tools[i : i + c], None if bases is None else bases[i : i + c]).numpy()
-                P[i : i + c], R[i : i + c] = T[:, :3, 3], T[:, :3, :3]
+            P[i : i + c], R[i : i + c] = T[:, :3, 3], T[:, :3, :3]
+
+        threads = 1 if self.num_threads is None else min(int(self.num_threads), -(-n // c))
+        if threads > 1:  # the chunks split among worker threads, each on one torch and BLAS thread: the same numbers as one thread
+            with limit_threads(1, blas=True):
+                list(worker_pool(threads, "chunks").map(chunk, range(0, n, c)))
+            return P, R
+        with limit_threads(self.num_threads):
+            for i in range(0, n, c):
+                chunk(i)
         return P, R
 
     def skeleton_base(self, q: np.ndarray, target) -> tuple[np.ndarray, np.ndarray]:

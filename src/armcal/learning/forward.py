@@ -326,7 +326,17 @@ class HybridForward(nn.Module):
         return _fade_of(excess, self.fade_rad)
 
     def forward(self, q: torch.Tensor, tool: torch.Tensor, base: torch.Tensor | None = None) -> torch.Tensor:
-        P, R = self.skeleton_pose(q, tool)
+        P, R = self.corrected_pose(q, tool, self.skeleton_pose(q, tool))
+        T = make_pose(R, P)
+        if base is not None:
+            T = base @ T
+        return T
+
+    def corrected_pose(self, q: torch.Tensor, tool: torch.Tensor, skeleton: tuple[torch.Tensor, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(P (N, 3) mm, R (N, 3, 3))`` of :meth:`forward` without its base frame, from the
+        skeleton's pose ``(P_t, R_t)`` (:meth:`skeleton_pose`) at the same q and tool: a caller
+        that needs both (the residual stack) computes the chain once."""
+        P, R = skeleton
         nets = self.networks
         if nets is not None and (self.use_position or self.use_orientation):
             x = nets.standardise(q).to(self.net_dtype)
@@ -339,7 +349,4 @@ class HybridForward(nn.Module):
                 if w is not None:
                     dR = so3_exp(so3_log(dR) * w[:, None])
                 R = torch.bmm(dR, R)
-        T = make_pose(R, P)
-        if base is not None:
-            T = base @ T
-        return T
+        return P, R

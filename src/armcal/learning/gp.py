@@ -38,7 +38,7 @@ import warnings
 import numpy as np
 import torch
 
-from armcal._threads import limit_threads
+from armcal._threads import limit_threads, worker_pool
 from armcal.data.measurements import pose_folds
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.encoding import encode_joints
@@ -258,6 +258,84 @@ def scaled_kernel_numpy(a: np.ndarray, bT: np.ndarray, bb: np.ndarray, kernel: s
     return (1.0 + r + r * r / 3.0) * np.exp(-r)
 
 
+KERNEL_BLOCK = 128
+"""Query rows per block of :func:`kernel_times_numpy`: the (rows, n) kernel buffer and its
+temporary stay in cache through the in-place passes over them (docs/performance-notes.md)."""
+_KERNEL_EXPONENT = {"rbf": -0.5, "matern52": 5.0}  # the factor c of the GEMM's c·d²: −½d² for the RBF, r² = 5d² for the Matérn
+
+
+def kernel_gemm_factors(b: np.ndarray, kernel: str) -> np.ndarray:
+    """The right factor (F + 2, n) of :func:`kernel_times_numpy`'s one GEMM, for the training
+    inputs ``b`` (n, F) already divided by the length scales: ``[−2c·bᵀ; c·‖b‖²; 1]``, so that
+    ``[a, 1, c·‖a‖²] @ W = c·‖a − b‖²`` (c: −½ for the RBF, 5 for the Matérn-5/2). Kept by a
+    caller that predicts often."""
+    c = _KERNEL_EXPONENT[kernel]
+    b = np.asarray(b, dtype=np.float64)
+    return np.ascontiguousarray(np.concatenate([(-2.0 * c) * b.T, c * np.add.reduce(b * b, axis=-1)[None, :], np.ones((1, len(b)))], axis=0))
+
+
+def kernel_times_numpy(a: np.ndarray, W: np.ndarray, alpha: np.ndarray, kernel: str, *, threads: int = 1, block: int = KERNEL_BLOCK) -> np.ndarray:
+    """``k(a, b) @ alpha`` (N, p) of the unit-variance kernel, without holding the (N, n) kernel:
+    ``a`` (N, F) the query inputs divided by the length scales, ``W`` the training inputs' factor
+    (:func:`kernel_gemm_factors`), ``alpha`` (n, p); float64, the same numbers as
+    ``scaled_kernel_numpy(a, ...) @ alpha`` up to rounding (its naive twin, tested).
+
+    Per block of ``block`` query rows: the exponent ``c·d²`` by one GEMM, the kernel by a few
+    in-place passes over the buffer (Matérn: ``r = √(5d²)``, ``(1 + r + r²/3)·e^{−r}``; RBF:
+    ``e^{−½d²}``), then its product with ``alpha``. A batch is bound by these passes over memory;
+    ``threads`` > 1 splits the rows among that many threads (NumPy releases the GIL), each on a
+    one-thread BLAS."""
+    A = _gemm_left(np.asarray(a, dtype=np.float64), kernel)
+    n, p = W.shape[1], alpha.shape[1]
+    out = np.empty((len(A), p))
+
+    def rows(lo: int, hi: int) -> None:
+        buf, tmp = np.empty((block, n)), np.empty((block, n)) if kernel == "matern52" else None
+        for i in range(lo, hi, block):
+            m = min(block, hi - i)
+            np.matmul(_kernel_block(A[i : i + m], W, kernel, buf[:m], None if tmp is None else tmp[:m]), alpha, out=out[i : i + m])
+
+    _in_row_blocks(rows, len(A), threads, block)
+    return out
+
+
+def _kernel_block(A: np.ndarray, W: np.ndarray, kernel: str, k: np.ndarray, tmp: np.ndarray | None) -> np.ndarray:
+    """The unit-variance kernel of the rows ``A`` (m, F + 2) of :func:`kernel_times_numpy`,
+    written into ``k`` (m, n); ``tmp`` (m, n) a scratch buffer for the Matérn's r."""
+    np.matmul(A, W, out=k)
+    if kernel == "rbf":
+        return np.exp(np.minimum(k, 0.0, out=k), out=k)
+    r = np.sqrt(np.maximum(k, 0.0, out=k), out=tmp)
+    k *= 1.0 / 3.0
+    k += r
+    k += 1.0
+    k *= np.exp(np.negative(r, out=r), out=r)
+    return k
+
+
+def _gemm_left(a: np.ndarray, kernel: str) -> np.ndarray:
+    """The left factor ``[a, 1, c·‖a‖²]`` (N, F + 2) of :func:`kernel_times_numpy`'s GEMM."""
+    return np.concatenate([a, np.ones((len(a), 1)), _KERNEL_EXPONENT[kernel] * np.add.reduce(a * a, axis=-1)[:, None]], axis=1)
+
+
+def _in_row_blocks(rows, n_rows: int, threads: int, block: int) -> None:
+    """``rows(lo, hi)`` over ``[0, n_rows)``: at once for a few rows, else on one-thread BLAS
+    (the products are small: BLAS threads would only contend), the rows split into ``threads``
+    contiguous runs of whole blocks, one worker thread each (NumPy and LAPACK release the GIL)."""
+    threads = max(1, min(int(threads), -(-n_rows // block)))
+    if threads == 1 and n_rows <= FEW_ROWS:
+        rows(0, n_rows)
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):
+        if threads == 1:
+            rows(0, n_rows)
+        else:
+            step = -(-n_rows // (threads * block)) * block
+            list(worker_pool(threads, "kernel").map(lambda lo: rows(lo, min(lo + step, n_rows)), range(0, n_rows, step)))
+
+
 def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52") -> tuple[float, np.ndarray]:
     """Negative log marginal likelihood per target value, and its gradient, of p outputs that share
     one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them).
@@ -351,7 +429,8 @@ class _OutputGP:
 
     def _build(self):
         Yn = self._t((self.Y - self.y_mean) / self.y_std)
-        self.__dict__.pop("_numpy_factors", None)  # the few-row predictions' views of the old factors
+        self.__dict__.pop("_numpy_factors", None)  # the few-row and batched predictions' views of the old factors
+        self.__dict__.pop("_block_factors", None)
         self._L, self._alpha = [], []
         self.nll_ = 0.0  # negative log marginal likelihood of the standardised targets, all outputs
         for j in range(self.Y.shape[1]):
@@ -370,15 +449,50 @@ class _OutputGP:
         solve, O(N·n²), is most of the cost) of the measured target, noise included, both in
         target units (unit and unit²). Up to :data:`FEW_ROWS` rows in NumPy
         (:meth:`_predict_numpy`: the same formulas, without torch's per-operation cost)."""
+        Xs = np.asarray(Xs, dtype=np.float64)
         if len(Xs) <= FEW_ROWS:
-            return self._predict_numpy(np.asarray(Xs, dtype=np.float64), variance)
-        if len(Xs) > _PREDICT_BLOCK:  # bounded (block, n) cross-kernels, the rows' numbers as in one call
-            parts = [self._predict_torch(Xs[i : i + _PREDICT_BLOCK], variance) for i in range(0, len(Xs), _PREDICT_BLOCK)]
-            return np.concatenate([m for m, _ in parts]), np.concatenate([v for _, v in parts]) if variance else None
-        return self._predict_torch(Xs, variance)
+            return self._predict_numpy(Xs, variance)
+        return self._predict_blocks(Xs, variance, torch.get_num_threads())
+
+    def _predict_blocks(self, Xs: np.ndarray, variance: bool, threads: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`predict` of many rows in NumPy and LAPACK float64, :data:`_PREDICT_BLOCK` rows
+        at a time on ``threads`` threads (:func:`_in_row_blocks`): per distinct kernel one
+        in-place cross-kernel (:func:`_kernel_block`), its product with the weights and, for the
+        variance, one triangular solve. The same numbers as :meth:`_predict_torch` up to rounding."""
+        from scipy.linalg import solve_triangular
+
+        groups = self.__dict__.get("_block_factors")
+        if groups is None:
+            groups = []
+            for j in range(len(self._L)):
+                if j > 0 and self._same(j, j - 1):
+                    groups[-1][0].append(j)
+                    continue
+                inv_ls = np.exp(-self.log_ls[j])
+                groups.append(([j], inv_ls, kernel_gemm_factors(self.X * inv_ls, self.kernel), math.exp(self.log_sf2[j]), math.exp(self.log_sn2[j]), self._L[j].numpy()))
+            groups = self._block_factors = [(cols, inv_ls, W, sf2, sn2, L, np.ascontiguousarray(np.stack([self._alpha[c].numpy() for c in cols], 1))) for cols, inv_ls, W, sf2, sn2, L in groups]
+        n, block = len(self.X), _PREDICT_BLOCK
+        mean = np.empty((len(Xs), len(self._L)))
+        var = np.empty_like(mean) if variance else None
+        left = [_gemm_left(Xs * g[1], self.kernel) for g in groups]
+
+        def rows(lo: int, hi: int) -> None:
+            buf, tmp = np.empty((block, n)), np.empty((block, n)) if self.kernel == "matern52" else None
+            for i in range(lo, hi, block):
+                m = min(block, hi - i)
+                for (cols, _, W, sf2, sn2, L, alpha), A in zip(groups, left):
+                    k = _kernel_block(A[i : i + m], W, self.kernel, buf[:m], None if tmp is None else tmp[:m])
+                    mean[i : i + m, cols] = (k @ alpha) * sf2
+                    if variance:
+                        V = solve_triangular(L, k.T, lower=True, check_finite=False, overwrite_b=True)  # L⁻¹k, in k's buffer
+                        var[i : i + m, cols] = (np.maximum(sf2 - sf2 * sf2 * np.einsum("ij,ij->j", V, V), 0.0) + sn2)[:, None]
+
+        _in_row_blocks(rows, len(Xs), threads, block)
+        return mean * self.y_std + self.y_mean, var * self.y_std**2 if variance else None
 
     def _predict_torch(self, Xs, variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`predict` of one block of rows, in torch."""
+        """:meth:`predict` of rows in torch, with the whole cross-kernel: the naive twin of
+        :meth:`_predict_blocks` (tests)."""
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):

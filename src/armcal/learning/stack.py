@@ -55,7 +55,7 @@ import torch
 
 from armcal.errors import ArmcalError
 from armcal.geometry.rotations import rotation_error_numpy, so3_exp, so3_exp_numpy, so3_log
-from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, joint_features, scaled_kernel_numpy, tolerance_quantile
+from armcal.learning.gp import ResidualGP, gaussian_norm_quantiles, joint_features, kernel_gemm_factors, kernel_times_numpy, tolerance_quantile
 
 __all__ = ["ResidualStack", "STACK_GP", "WEIGHT_STEP"]
 
@@ -288,8 +288,10 @@ class _MeanGP(torch.nn.Module):
         self.block = _MEAN_BLOCK
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not (torch.is_grad_enabled() and x.requires_grad) and not torch.jit.is_scripting():  # no autograd, in Python: NumPy's fused blocks
+            return self._mean_numpy_torch(x)
         a = x * self.inv_ls
-        if not (torch.is_grad_enabled() and x.requires_grad):  # no autograd: the kernel in place, _MEAN_BLOCK rows at a time
+        if not (torch.is_grad_enabled() and x.requires_grad):  # no autograd (a scripted module): the kernel in place, _MEAN_BLOCK rows at a time
             block = self.block
             if a.shape[0] <= block:
                 return (self._kernel_in_place(a) @ self.alpha) * (self.sf2 * self.y_std) + self.y_mean
@@ -318,16 +320,21 @@ class _MeanGP(torch.nn.Module):
         e = torch.neg(r).exp_()
         return r.mul(r).div_(3.0).add_(r).add_(1.0).mul_(e)
 
-    def mean_numpy(self, x: np.ndarray) -> np.ndarray:
-        """:meth:`forward` in NumPy float64 for a few poses (the buffers read once, as views)."""
+    @torch.jit.unused
+    def _mean_numpy_torch(self, x: torch.Tensor) -> torch.Tensor:
+        """:meth:`mean_numpy` of a tensor, on as many threads as torch's pool has (the block's)."""
+        return torch.from_numpy(self.mean_numpy(x.detach().numpy(), threads=torch.get_num_threads()))
+
+    def mean_numpy(self, x: np.ndarray, threads: int = 1) -> np.ndarray:
+        """:meth:`forward` in NumPy float64 without autograd (:func:`~armcal.learning.gp.kernel_times_numpy`:
+        blocks of :data:`~armcal.learning.gp.KERNEL_BLOCK` rows on ``threads`` threads; the buffers read once)."""
         c = self.__dict__.get("_arrays")
+        kernel = "matern52" if self.matern else "rbf"
         if c is None:
             inv_ls = self.inv_ls.numpy()
-            b = self.X.numpy() * inv_ls
-            c = self._arrays = (inv_ls, b.T.copy(), np.add.reduce(b * b, axis=-1), self.alpha.numpy(), self.y_std.numpy(), self.y_mean.numpy())
-        inv_ls, bT, bb, alpha, y_std, y_mean = c
-        k = scaled_kernel_numpy(x * inv_ls, bT, bb, "matern52" if self.matern else "rbf")
-        return (k @ alpha) * (self.sf2 * y_std) + y_mean
+            c = self._arrays = (inv_ls, kernel_gemm_factors(self.X.numpy() * inv_ls, kernel), np.ascontiguousarray(self.alpha.numpy()), self.sf2 * self.y_std.numpy(), self.y_mean.numpy())
+        inv_ls, W, alpha, scale, y_mean = c
+        return kernel_times_numpy(x * inv_ls, W, alpha, kernel, threads=threads) * scale + y_mean
 
 
 class StackMeans(torch.nn.Module):
