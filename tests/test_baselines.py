@@ -329,19 +329,32 @@ def test_gp_baseline_fits_the_smooth_field_and_position_only(data):
 
 
 def test_gp_baseline_refined_search_fits_a_subset_and_refines_on_every_pose(data):
-    """GP_REFINED fits the hyper-parameters on a subset and refines them on every pose; the
-    default search (GP_METHOD) fits them on every pose (up to MAX_EXACT). Both condition on
-    every pose."""
+    """GP_METHOD (the default) fits the hyper-parameters on a subset and refines them on every
+    pose; GP_EXACT fits them on every pose (up to MAX_EXACT). Both condition on every pose."""
     from armcal.experiments.baselines import GPBaseline
-    from armcal.learning.gp import GP_METHOD, GP_REFINED
+    from armcal.learning.gp import GP_EXACT, GP_METHOD
 
     q, y, qt, yt = data
-    assert GP_REFINED["refine_iter"] > 0 and "refine_iter" not in GP_METHOD
+    assert GP_METHOD["refine_iter"] > 0 and GP_EXACT["refine_iter"] == 0
     small = {"max_exact": 60, "max_iter": 20, "cv_folds": 0}
-    sub = GPBaseline(seed=0, **(GP_REFINED | small)).fit(q, y[:, :3])
-    exact = GPBaseline(seed=0, **(GP_METHOD | {"max_iter": 20, "cv_folds": 0})).fit(q, y[:, :3])
+    sub = GPBaseline(seed=0, **(GP_METHOD | small)).fit(q, y[:, :3])
+    exact = GPBaseline(seed=0, **(GP_EXACT | {"max_iter": 20, "cv_folds": 0})).fit(q, y[:, :3])
     assert sub.best_params_["hyper_poses"] == 60 and exact.best_params_["hyper_poses"] == len(q)
     assert sub.gp_.position_.X.shape[0] == exact.gp_.position_.X.shape[0] == len(q)
     e_sub = np.linalg.norm(sub.predict(qt) - yt[:, :3], axis=1).mean()
     e_exact = np.linalg.norm(exact.predict(qt) - yt[:, :3], axis=1).mean()
     assert e_sub <= 1.2 * e_exact
+
+
+def test_refinement_reopens_the_length_scales_a_subset_switched_off():
+    """A length scale at its upper bound has a vanishing likelihood gradient: the refinement on
+    every pose starts it at the largest start instead; the others are kept."""
+    import math
+
+    from armcal.learning.gp import BOUNDS, _reopened
+
+    top = math.log(BOUNDS["length_scale"][1])
+    theta = np.array([0.1, top, -1.0, top - 1e-9, 0.5, -2.0])  # four length scales, log s², log σ²
+    out = _reopened(theta, 4, 3.0)
+    np.testing.assert_array_equal(out, [0.1, math.log(3.0), -1.0, math.log(3.0), 0.5, -2.0])
+    assert theta[1] == top  # not changed in place

@@ -215,21 +215,22 @@ def test_compare_command_end_to_end(campaign, tmp_path):
     assert doc["seconds"] >= sum(r["train_seconds"] for r in doc["rows"] if r["method"] not in ("svr", "bp", "elman", "gp"))
 
 
-def test_compare_gp_fast_asks_for_the_refined_gp_search(campaign, tmp_path):
-    """--gp-fast: the gp baseline's refined subset search (GP_REFINED); the default is the
-    search on every pose (no refinement)."""
+def test_compare_gp_exact_asks_for_the_exact_gp_search(campaign, tmp_path):
+    """The gp baseline's default search is GP_METHOD (a subset, refined on every pose); --gp-exact
+    asks for GP_EXACT (every pose, no refinement)."""
+    from armcal.experiments.compare import baseline_settings
+    from armcal.learning.gp import GP_EXACT, GP_METHOD
+
+    assert baseline_settings()["gp"] == GP_METHOD and GP_METHOD["refine_iter"] > 0 and GP_EXACT["refine_iter"] == 0
     write_measurements(campaign.subset(np.arange(200)), tmp_path / "train.csv")
-    docs = {}
-    for flag in ([], ["--gp-fast"]):
-        out = tmp_path / f"gp{len(flag)}"
-        rc, _ = _run(["compare", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--out", str(out), "--methods", "lm", "gp", "--fast", "--no-figures", *flag])
-        assert rc == 0
-        docs[bool(flag)] = json.loads((out / "results.json").read_text())
-    for fast, doc in docs.items():
-        gp = next(r for r in doc["rows"] if r["method"] == "gp")
-        assert gp["best_params"]["refine_iter"] == (30 if fast else 0)
-        assert gp["best_params"]["hyper_poses"] == doc["n_train"] + doc["n_val"]  # fewer than the subset: every pose either way
-        assert gp["position_mm"]["mean"] < next(r for r in doc["rows"] if r["method"] == "lm")["position_mm"]["mean"]
+    out = tmp_path / "exact"
+    rc, _ = _run(["compare", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--out", str(out), "--methods", "lm", "gp", "--fast", "--no-figures", "--gp-exact"])
+    assert rc == 0
+    doc = json.loads((out / "results.json").read_text())
+    gp = next(r for r in doc["rows"] if r["method"] == "gp")
+    assert gp["best_params"]["refine_iter"] == 0
+    assert gp["best_params"]["hyper_poses"] == doc["n_train"] + doc["n_val"]  # fewer than MAX_EXACT: every pose
+    assert gp["position_mm"]["mean"] < next(r for r in doc["rows"] if r["method"] == "lm")["position_mm"]["mean"]
 
 
 def test_compare_position_only_with_a_test_file(campaign, tmp_path):

@@ -37,9 +37,9 @@ def cmd_compare(args) -> int:
     data = read_data(args, args.data)
     check_joint_limits(data, robot)
     test = read_data(args, args.test) if args.test else None
-    from armcal.learning.gp import GP_REFINED
+    from armcal.learning.gp import GP_EXACT
 
-    baselines = {"gp": dict(GP_REFINED)} if args.gp_fast else None
+    baselines = {"gp": dict(GP_EXACT)} if args.gp_exact else None
     result = compare(data, robot, test=test, methods=args.methods, seed=args.seed, fast=args.fast, preset=args.preset, params=_params(args), baselines=baselines,
                      progress=show_progress(args))
     with output_dir(args.out, "compare") as tmp:
@@ -175,7 +175,7 @@ def register(sub) -> None:
     p.add_argument("--params", help="JSON file of training hyper-parameters (e.g. armcal tune's best.json)")
     p.add_argument("--max-epochs", type=positive_int, default=None, help="most epochs per training stage (overrides the preset)")
     p.add_argument("--fast", action="store_true", help="tiny training and one-point baseline grids (smoke tests)")
-    p.add_argument("--gp-fast", action="store_true", help="the gp baseline's hyper-parameters on a 1,000-pose subset, refined on every pose (minutes faster on thousands of poses; may miss the exact search's mode: docs/performance-notes.md)")
+    p.add_argument("--gp-exact", action="store_true", help="the gp baseline's hyper-parameters by the exact search on every pose (up to 3,000; O(n³) a step: 7-12 minutes on 3,094 poses here) instead of on a 1,000-pose subset refined on every pose (docs/performance-notes.md)")
     p.add_argument("--no-figures", action="store_true", help="write results.json and results.csv only")
     p.add_argument("--json", action="store_true", help="print results.json instead of the table")
     p.add_argument("--progress", action="store_true", help="show the progress bar even when stderr is not a terminal")

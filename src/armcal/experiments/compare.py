@@ -68,8 +68,9 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
     ten times the CPU of ``C = 10`` and fitted no better, ``γ = 1`` beat ``γ ≤ 0.3``), BP / Elman
     ``lr ∈ {1e-3, 3e-3}`` × ``weight decay ∈ {0, 1e-4}``, all 3-fold; GP: the library defaults
     (marginal likelihood, no grid) with the ``gp`` method's search (:data:`armcal.learning.gp.GP_METHOD`:
-    the analytic shared-kernel likelihood from three starting length scales, the issue's RBF
-    kernel; ``baselines={"gp": GP_REFINED}`` for the faster subset search refined on every pose).
+    the analytic shared-kernel likelihood from three starting length scales on a 1,000-pose
+    subset, refined on every pose, the issue's RBF kernel; ``baselines={"gp": GP_EXACT}`` for the
+    exact search on every pose).
     ``fast``: one grid point, 2 folds and a few epochs (tests); GP: 15 L-BFGS iterations, no
     radius CV.
     """

@@ -60,17 +60,21 @@ orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it t
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 FEW_ROWS = 16  # up to this many rows a prediction runs in NumPy: torch's per-operation cost would dominate
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
-GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
-"""The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
-of each part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
-(:func:`shared_nll`) from three starting length scales on up to :data:`MAX_EXACT` poses, the
-best likelihood kept. One start at ℓ = 1 found a smooth mode on some Series C splits; the three
-give the baseline its best chance. Each step is O(n³) in the n poses it sees."""
-GP_REFINED = GP_METHOD | {"max_exact": 1000, "refine_iter": 30}
-"""A faster search, asked for (``armcal compare --gp-fast``, ``Calibrator(method="gp",
-gp=GP_REFINED)``): :data:`GP_METHOD`'s three starts on a seeded subset of 1,000 poses, the best
-by the likelihood on every pose refined there by up to 30 L-BFGS steps; the posterior on every
-pose. Not the default: on one of five fits it missed the exact search's mode
+GP_EXACT = {"solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": MAX_EXACT, "refine_iter": 0}
+"""The exact search, asked for (``armcal compare --gp-exact``, ``Calibrator(method="gp",
+gp=GP_EXACT)``): the RBF kernel shared by the three outputs of each part (as scikit-learn fits a
+multi-output target), the analytic marginal likelihood (:func:`shared_nll`) from three starting
+length scales on up to :data:`MAX_EXACT` poses, the best likelihood kept. One start at ℓ = 1
+found a smooth mode on some Series C splits; the three give the baseline its best chance. Each
+step is O(n³) in the n poses it sees: 444–722 s on the 3,094 poses of ``armcal compare``'s
+simulated split."""
+GP_METHOD = GP_EXACT | {"max_exact": 1000, "refine_iter": 100}
+"""The ``gp`` method's and the ``gp`` baseline's search: :data:`GP_EXACT`'s three starts on a
+seeded subset of 1,000 poses, the best by the likelihood on every pose refined there until
+L-BFGS stops (:data:`REFINE_FTOL`, at most 100 steps), from its optimum with the length scales
+the subset switched off (at the upper bound) reopened (:func:`_reopened`); the posterior on
+every pose. Up to 1,000 poses it is the exact search. Within 0.2 % of the exact search's held-out
+error where measured, at a quarter to a third of its time on 2,000-3,000 poses
 (docs/performance-notes.md)."""
 BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
@@ -353,45 +357,75 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
     Xs = X / torch.as_tensor(ls)
     sq = (Xs * Xs).sum(-1)
-    d2 = (sq[:, None] + sq[None, :] - 2.0 * Xs @ Xs.T).clamp_min(0.0)
+    # the (N, N) matrices are written in place where they can be: an evaluation is bound by the
+    # factorisations and by passes over these buffers (docs/performance-notes.md)
+    d2 = torch.addmm(sq[None, :], Xs, Xs.T, beta=1.0, alpha=-2.0).add_(sq[:, None]).clamp_(min=0.0)
     if kernel == "rbf":
-        Kf = torch.exp(-0.5 * d2)
-        dKf = Kf  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
+        Kf, dKf, c = d2.mul_(-0.5).exp_(), None, 1.0  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
     else:
-        r = torch.sqrt(5.0 * d2)
-        e = torch.exp(-r)
-        Kf = (1.0 + r + r * r / 3.0) * e
-        dKf = (5.0 / 3.0) * (1.0 + r) * e  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
-    K = sf2 * Kf
+        r = d2.mul_(5.0).sqrt_()
+        e = torch.neg(r).exp_()
+        dKf, c = r.add(1.0).mul_(e), 5.0 / 3.0  # ∂Kf/∂log ℓ_d = (5/3)·(1 + r)·e ⊙ D_d
+        Kf = r.mul_(r).div_(3.0).mul_(e).add_(dKf)  # (1 + r + r²/3)·e
+        del e
+    K = Kf.mul(sf2)
     K.diagonal().add_(sn2 + JITTER)
     L, info = torch.linalg.cholesky_ex(K)
+    del K
     if int(info) != 0:
         return math.inf, np.zeros_like(theta)
     alpha = torch.cholesky_solve(Yn, L)
     value = 0.5 * float((Yn * alpha).sum()) + p * float(torch.log(torch.diagonal(L)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
-    W = p * torch.cholesky_inverse(L) - alpha @ alpha.T
+    W = torch.cholesky_inverse(L).addmm_(alpha, alpha.T, beta=float(p), alpha=-1.0)  # p·K⁻¹ − ααᵀ
+    del L
     grad = np.empty(F + 2)
-    G = W * (sf2 * dKf)
-    rows = G.sum(1)
-    grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
-    grad[F] = 0.5 * float((W * (sf2 * Kf)).sum())
     grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum())
+    if dKf is None:  # RBF: ∂K/∂log s² = s²·Kf is ∂K/∂log ℓ's factor, so Σ W ⊙ Kf is the sum of G's rows
+        G = Kf.mul_(W)
+        rows = G.sum(1)
+        wk = float(rows.sum())
+    else:
+        wk = float(torch.dot(W.reshape(-1), Kf.reshape(-1)))
+        G = dKf.mul_(W)
+        rows = G.sum(1)
+    grad[:F] = (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * (sf2 * c)  # Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)² = 2(Σᵢ xᵢd² rowᵢ − Σᵢ xᵢd (G X)ᵢd)
+    grad[F] = 0.5 * sf2 * wk
     return value / (N * p), grad / (N * p)
 
 
-def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None) -> np.ndarray:
+def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, ftol: float | None = None) -> np.ndarray:
     """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
     (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
     ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside), or at
-    ``theta0`` where given."""
+    ``theta0`` where given; ``ftol``: L-BFGS-B's relative decrease to stop at (None: SciPy's
+    default, 2.2e-9)."""
     from scipy.optimize import minimize
 
     Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
     F = Xt.shape[1]
     bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
     theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)] if theta0 is None else np.asarray(theta0, dtype=np.float64)
-    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
+    options = {"maxiter": int(max_iter)} | ({} if ftol is None else {"ftol": float(ftol)})
+    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel), jac=True, method="L-BFGS-B", bounds=bounds, options=options)
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
+
+
+REFINE_FTOL = 1e-7
+"""The refinement's stop (:func:`fit_shared`'s ``ftol``): on the 3,094 poses of ``armcal
+compare``'s simulated split its last dozen steps on every pose moved the likelihood by less
+than 1e-6 of itself, at O(n³) each (docs/performance-notes.md)."""
+
+
+def _reopened(theta: np.ndarray, F: int, scale: float) -> np.ndarray:
+    """``theta`` with the length scales at their upper bound set to ``scale``: there a feature is
+    switched off and the likelihood's gradient in it vanishes, so no step of a refinement on more
+    poses could switch it back on where those poses want it (on ``armcal compare``'s simulated
+    split the 1,000-pose subset set ℓ = 1000 for sin q4 and sin q6, every pose wants 3.7 and 27:
+    refined from the bound, the held-out error was 22 % worse than the exact search's)."""
+    th = np.array(theta, dtype=np.float64)
+    at_bound = th[:F] >= math.log(BOUNDS["length_scale"][1]) - 1e-6
+    th[:F][at_bound] = math.log(scale)
+    return th
 
 
 _PREDICT_BLOCK = 512  # query rows per cross-kernel and triangular solve of a batched prediction (docs/performance-notes.md)
@@ -690,10 +724,11 @@ class ResidualGP:
             (:func:`shared_nll`, the same likelihood with one factorisation per part; shared
             kernels only).
         refine_iter: with more than ``max_exact`` poses, the starts' subset optima are ranked by
-            their marginal likelihood on every pose and the best is refined by this many L-BFGS
-            iterations on every pose (0: none, the subset's likelihood ranks them; the analytic
-            solver only): the subset finds the modes, every pose chooses one and its optimum,
-            at a few O(n³) steps instead of a whole search.
+            their marginal likelihood on every pose and the best is refined by up to this many
+            L-BFGS iterations on every pose (stopping at :data:`REFINE_FTOL`), its length scales
+            at the upper bound reopened first (:func:`_reopened`) (0: none, the subset's
+            likelihood ranks them; the analytic solver only): the subset finds the modes, every
+            pose chooses one and its optimum, at a few O(n³) steps instead of a whole search.
         starts: initial length scales of the marginal-likelihood search, one run each; the run
             whose hyper-parameters give the best marginal likelihood (on the poses they were
             fitted on) is kept. The likelihood of these residuals is multi-modal:
@@ -801,7 +836,7 @@ class ResidualGP:
             if best is None or nll < best:
                 best, hyper = nll, h
         if refine:
-            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]])
+            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=_reopened(np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], X.shape[1], max(self.starts)), ftol=REFINE_FTOL)
             F = X.shape[1]
             hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
         return _OutputGP(X, Y, *hyper, self.kernel)
