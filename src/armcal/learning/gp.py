@@ -357,17 +357,20 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
     Xs = X / torch.as_tensor(ls)
     sq = (Xs * Xs).sum(-1)
-    # the (N, N) matrices are written in place where they can be: an evaluation is bound by the
-    # factorisations and by passes over these buffers (docs/performance-notes.md)
-    d2 = torch.addmm(sq[None, :], Xs, Xs.T, beta=1.0, alpha=-2.0).add_(sq[:, None]).clamp_(min=0.0)
+    # the (N, N) matrices are written in place where that gives the same numbers bit for bit (each
+    # operation and its order as written out: sq_i + sq_j − 2·XsXsᵀ, (1 + r + r²/3)·e, …), so
+    # a fit is the same model; an evaluation is bound by the factorisations and these passes
+    d2 = (sq[:, None] + sq[None, :]).sub_((Xs @ Xs.T).mul_(2.0)).clamp_(min=0.0)
     if kernel == "rbf":
-        Kf, dKf, c = d2.mul_(-0.5).exp_(), None, 1.0  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
+        Kf = d2.mul_(-0.5).exp_()
+        dKf = None  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
     else:
         r = d2.mul_(5.0).sqrt_()
         e = torch.neg(r).exp_()
-        dKf, c = r.add(1.0).mul_(e), 5.0 / 3.0  # ∂Kf/∂log ℓ_d = (5/3)·(1 + r)·e ⊙ D_d
-        Kf = r.mul_(r).div_(3.0).mul_(e).add_(dKf)  # (1 + r + r²/3)·e
-        del e
+        one_r = r.add(1.0)
+        dKf = one_r.mul(5.0 / 3.0).mul_(e)  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
+        Kf = one_r.add_(r.mul_(r).div_(3.0)).mul_(e)  # (1 + r + r²/3)·e
+        del r, e
     K = Kf.mul(sf2)
     K.diagonal().add_(sn2 + JITTER)
     L, info = torch.linalg.cholesky_ex(K)
@@ -376,20 +379,17 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
         return math.inf, np.zeros_like(theta)
     alpha = torch.cholesky_solve(Yn, L)
     value = 0.5 * float((Yn * alpha).sum()) + p * float(torch.log(torch.diagonal(L)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
-    W = torch.cholesky_inverse(L).addmm_(alpha, alpha.T, beta=float(p), alpha=-1.0)  # p·K⁻¹ − ααᵀ
+    W = torch.cholesky_inverse(L).mul_(p).sub_(alpha @ alpha.T)  # p·K⁻¹ − ααᵀ
     del L
     grad = np.empty(F + 2)
     grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum())
-    if dKf is None:  # RBF: ∂K/∂log s² = s²·Kf is ∂K/∂log ℓ's factor, so Σ W ⊙ Kf is the sum of G's rows
-        G = Kf.mul_(W)
-        rows = G.sum(1)
-        wk = float(rows.sum())
-    else:
-        wk = float(torch.dot(W.reshape(-1), Kf.reshape(-1)))
-        G = dKf.mul_(W)
-        rows = G.sum(1)
-    grad[:F] = (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * (sf2 * c)  # Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)² = 2(Σᵢ xᵢd² rowᵢ − Σᵢ xᵢd (G X)ᵢd)
-    grad[F] = 0.5 * sf2 * wk
+    if dKf is not None:
+        grad[F] = 0.5 * float((W * Kf.mul_(sf2)).sum())
+    G = W.mul_((Kf if dKf is None else dKf).mul_(sf2))  # W ⊙ s²·dKf in W's buffer (and layout: the same sums)
+    rows = G.sum(1)
+    grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
+    if dKf is None:  # RBF: ∂K/∂log s² = s²Kf = ∂K/∂log ℓ's factor
+        grad[F] = 0.5 * float(G.sum())
     return value / (N * p), grad / (N * p)
 
 
