@@ -48,7 +48,7 @@ import warnings
 import numpy as np
 import torch
 
-from armcal._threads import limit_threads
+from armcal._threads import limit_threads, worker_pool
 from armcal.data.measurements import pose_folds
 from armcal.errors import ArmcalError, DataError
 from armcal.learning.encoding import encode_joints
@@ -70,17 +70,21 @@ orientation coverage of 0.75 on held-out poses, the nested ones 0.97. Above it t
 MAX_ITER = 100  # L-BFGS iterations on the marginal likelihood (strong-Wolfe line search)
 FEW_ROWS = 16  # up to this many rows a prediction runs in NumPy: torch's per-operation cost would dominate
 JITTER = 1e-8  # added to the standardised kernel diagonal before a Cholesky factorisation
-GP_METHOD = {"solver": "analytic", "starts": (0.3, 1.0, 3.0)}
-"""The ``gp`` method's and the ``gp`` baseline's search: the RBF kernel shared by the three outputs
-of each part (as scikit-learn fits a multi-output target), the analytic marginal likelihood
-(:func:`shared_nll`) from three starting length scales on up to :data:`MAX_EXACT` poses, the
-best likelihood kept. One start at ℓ = 1 found a smooth mode on some Series C splits; the three
-give the baseline its best chance. Each step is O(n³) in the n poses it sees."""
-GP_REFINED = GP_METHOD | {"max_exact": 1000, "refine_iter": 30}
-"""A faster search, asked for (``armcal compare --gp-fast``, ``Calibrator(method="gp",
-gp=GP_REFINED)``): :data:`GP_METHOD`'s three starts on a seeded subset of 1,000 poses, the best
-by the likelihood on every pose refined there by up to 30 L-BFGS steps; the posterior on every
-pose. Not the default: on one of five fits it missed the exact search's mode
+GP_EXACT = {"solver": "analytic", "starts": (0.3, 1.0, 3.0), "max_exact": MAX_EXACT, "refine_iter": 0}
+"""The exact search, asked for (``armcal compare --gp-exact``, ``Calibrator(method="gp",
+gp=GP_EXACT)``): the RBF kernel shared by the three outputs of each part (as scikit-learn fits a
+multi-output target), the analytic marginal likelihood (:func:`shared_nll`) from three starting
+length scales on up to :data:`MAX_EXACT` poses, the best likelihood kept. One start at ℓ = 1
+found a smooth mode on some Series C splits; the three give the baseline its best chance. Each
+step is O(n³) in the n poses it sees: 444–722 s on the 3,094 poses of ``armcal compare``'s
+simulated split."""
+GP_METHOD = GP_EXACT | {"max_exact": 1000, "refine_iter": 100}
+"""The ``gp`` method's and the ``gp`` baseline's search: :data:`GP_EXACT`'s three starts on a
+seeded subset of 1,000 poses, the best by the likelihood on every pose refined there until
+L-BFGS stops (:data:`REFINE_FTOL`, at most 100 steps), from its optimum with the length scales
+the subset switched off (at the upper bound) reopened (:func:`_reopened`); the posterior on
+every pose. Up to 1,000 poses it is the exact search. Within 0.2 % of the exact search's held-out
+error where measured, at a quarter to a third of its time on 2,000-3,000 poses
 (docs/performance-notes.md)."""
 BOUNDS = {"length_scale": (1e-2, 1e3), "signal_var": (1e-3, 1e3), "noise_var": (1e-6, 1.0)}  # standardised units, scikit-learn's
 
@@ -268,6 +272,84 @@ def scaled_kernel_numpy(a: np.ndarray, bT: np.ndarray, bb: np.ndarray, kernel: s
     return (1.0 + r + r * r / 3.0) * np.exp(-r)
 
 
+KERNEL_BLOCK = 128
+"""Query rows per block of :func:`kernel_times_numpy`: the (rows, n) kernel buffer and its
+temporary stay in cache through the in-place passes over them (docs/performance-notes.md)."""
+_KERNEL_EXPONENT = {"rbf": -0.5, "matern52": 5.0}  # the factor c of the GEMM's c·d²: −½d² for the RBF, r² = 5d² for the Matérn
+
+
+def kernel_gemm_factors(b: np.ndarray, kernel: str) -> np.ndarray:
+    """The right factor (F + 2, n) of :func:`kernel_times_numpy`'s one GEMM, for the training
+    inputs ``b`` (n, F) already divided by the length scales: ``[−2c·bᵀ; c·‖b‖²; 1]``, so that
+    ``[a, 1, c·‖a‖²] @ W = c·‖a − b‖²`` (c: −½ for the RBF, 5 for the Matérn-5/2). Kept by a
+    caller that predicts often."""
+    c = _KERNEL_EXPONENT[kernel]
+    b = np.asarray(b, dtype=np.float64)
+    return np.ascontiguousarray(np.concatenate([(-2.0 * c) * b.T, c * np.add.reduce(b * b, axis=-1)[None, :], np.ones((1, len(b)))], axis=0))
+
+
+def kernel_times_numpy(a: np.ndarray, W: np.ndarray, alpha: np.ndarray, kernel: str, *, threads: int = 1, block: int = KERNEL_BLOCK) -> np.ndarray:
+    """``k(a, b) @ alpha`` (N, p) of the unit-variance kernel, without holding the (N, n) kernel:
+    ``a`` (N, F) the query inputs divided by the length scales, ``W`` the training inputs' factor
+    (:func:`kernel_gemm_factors`), ``alpha`` (n, p); float64, the same numbers as
+    ``scaled_kernel_numpy(a, ...) @ alpha`` up to rounding (its naive twin, tested).
+
+    Per block of ``block`` query rows: the exponent ``c·d²`` by one GEMM, the kernel by a few
+    in-place passes over the buffer (Matérn: ``r = √(5d²)``, ``(1 + r + r²/3)·e^{−r}``; RBF:
+    ``e^{−½d²}``), then its product with ``alpha``. A batch is bound by these passes over memory;
+    ``threads`` > 1 splits the rows among that many threads (NumPy releases the GIL), each on a
+    one-thread BLAS."""
+    A = _gemm_left(np.asarray(a, dtype=np.float64), kernel)
+    n, p = W.shape[1], alpha.shape[1]
+    out = np.empty((len(A), p))
+
+    def rows(lo: int, hi: int) -> None:
+        buf, tmp = np.empty((block, n)), np.empty((block, n)) if kernel == "matern52" else None
+        for i in range(lo, hi, block):
+            m = min(block, hi - i)
+            np.matmul(_kernel_block(A[i : i + m], W, kernel, buf[:m], None if tmp is None else tmp[:m]), alpha, out=out[i : i + m])
+
+    _in_row_blocks(rows, len(A), threads, block)
+    return out
+
+
+def _kernel_block(A: np.ndarray, W: np.ndarray, kernel: str, k: np.ndarray, tmp: np.ndarray | None) -> np.ndarray:
+    """The unit-variance kernel of the rows ``A`` (m, F + 2) of :func:`kernel_times_numpy`,
+    written into ``k`` (m, n); ``tmp`` (m, n) a scratch buffer for the Matérn's r."""
+    np.matmul(A, W, out=k)
+    if kernel == "rbf":
+        return np.exp(np.minimum(k, 0.0, out=k), out=k)
+    r = np.sqrt(np.maximum(k, 0.0, out=k), out=tmp)
+    k *= 1.0 / 3.0
+    k += r
+    k += 1.0
+    k *= np.exp(np.negative(r, out=r), out=r)
+    return k
+
+
+def _gemm_left(a: np.ndarray, kernel: str) -> np.ndarray:
+    """The left factor ``[a, 1, c·‖a‖²]`` (N, F + 2) of :func:`kernel_times_numpy`'s GEMM."""
+    return np.concatenate([a, np.ones((len(a), 1)), _KERNEL_EXPONENT[kernel] * np.add.reduce(a * a, axis=-1)[:, None]], axis=1)
+
+
+def _in_row_blocks(rows, n_rows: int, threads: int, block: int) -> None:
+    """``rows(lo, hi)`` over ``[0, n_rows)``: at once for a few rows, else on one-thread BLAS
+    (the products are small: BLAS threads would only contend), the rows split into ``threads``
+    contiguous runs of whole blocks, one worker thread each (NumPy and LAPACK release the GIL)."""
+    threads = max(1, min(int(threads), -(-n_rows // block)))
+    if threads == 1 and n_rows <= FEW_ROWS:
+        rows(0, n_rows)
+        return
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(1, user_api="blas"):
+        if threads == 1:
+            rows(0, n_rows)
+        else:
+            step = -(-n_rows // (threads * block)) * block
+            list(worker_pool(threads, "kernel").map(lambda lo: rows(lo, min(lo + step, n_rows)), range(0, n_rows, step)))
+
+
 def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52", noise_scale: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
     """Negative log marginal likelihood per target value, and its gradient, of p outputs that share
     one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them).
@@ -286,40 +368,52 @@ def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str
     ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
     Xs = X / torch.as_tensor(ls)
     sq = (Xs * Xs).sum(-1)
-    d2 = (sq[:, None] + sq[None, :] - 2.0 * Xs @ Xs.T).clamp_min(0.0)
+    # the (N, N) matrices are written in place where that gives the same numbers bit for bit (each
+    # operation and its order as written out: sq_i + sq_j − 2·XsXsᵀ, (1 + r + r²/3)·e, …), so
+    # a fit is the same model; an evaluation is bound by the factorisations and these passes
+    d2 = (sq[:, None] + sq[None, :]).sub_((Xs @ Xs.T).mul_(2.0)).clamp_(min=0.0)
     if kernel == "rbf":
-        Kf = torch.exp(-0.5 * d2)
-        dKf = Kf  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
+        Kf = d2.mul_(-0.5).exp_()
+        dKf = None  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
     else:
-        r = torch.sqrt(5.0 * d2)
-        e = torch.exp(-r)
-        Kf = (1.0 + r + r * r / 3.0) * e
-        dKf = (5.0 / 3.0) * (1.0 + r) * e  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
-    K = sf2 * Kf
+        r = d2.mul_(5.0).sqrt_()
+        e = torch.neg(r).exp_()
+        one_r = r.add(1.0)
+        dKf = one_r.mul(5.0 / 3.0).mul_(e)  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
+        Kf = one_r.add_(r.mul_(r).div_(3.0)).mul_(e)  # (1 + r + r²/3)·e
+        del r, e
+    K = Kf.mul(sf2)
     if noise_scale is None:
         K.diagonal().add_(sn2 + JITTER)
     else:
         K.diagonal().add_(sn2 * noise_scale + JITTER)
     L, info = torch.linalg.cholesky_ex(K)
+    del K
     if int(info) != 0:
         return math.inf, np.zeros_like(theta)
     alpha = torch.cholesky_solve(Yn, L)
     value = 0.5 * float((Yn * alpha).sum()) + p * float(torch.log(torch.diagonal(L)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
-    W = p * torch.cholesky_inverse(L) - alpha @ alpha.T
+    W = torch.cholesky_inverse(L).mul_(p).sub_(alpha @ alpha.T)  # p·K⁻¹ − ααᵀ
+    del L
     grad = np.empty(F + 2)
-    G = W * (sf2 * dKf)
+    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum() if noise_scale is None else (torch.diagonal(W) * noise_scale).sum())
+    if dKf is not None:
+        grad[F] = 0.5 * float((W * Kf.mul_(sf2)).sum())
+    G = W.mul_((Kf if dKf is None else dKf).mul_(sf2))  # W ⊙ s²·dKf in W's buffer (and layout: the same sums)
     rows = G.sum(1)
     grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
-    grad[F] = 0.5 * float((W * (sf2 * Kf)).sum())
-    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum() if noise_scale is None else (torch.diagonal(W) * noise_scale).sum())
+    if dKf is None:  # RBF: ∂K/∂log s² = s²Kf = ∂K/∂log ℓ's factor
+        grad[F] = 0.5 * float(G.sum())
     return value / (N * p), grad / (N * p)
 
 
-def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, noise_scale=None) -> np.ndarray:
+def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, ftol: float | None = None,
+               noise_scale=None) -> np.ndarray:
     """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
     (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
     ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside), or at
-    ``theta0`` where given; ``noise_scale``: the rows' relative noise variances (:func:`shared_nll`)."""
+    ``theta0`` where given; ``ftol``: L-BFGS-B's relative decrease to stop at (None: SciPy's
+    default, 2.2e-9); ``noise_scale``: the rows' relative noise variances (:func:`shared_nll`)."""
     from scipy.optimize import minimize
 
     Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
@@ -327,8 +421,27 @@ def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter:
     bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
     theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)] if theta0 is None else np.asarray(theta0, dtype=np.float64)
     rho = None if noise_scale is None else torch.as_tensor(np.asarray(noise_scale, dtype=np.float64))
-    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel, rho), jac=True, method="L-BFGS-B", bounds=bounds, options={"maxiter": int(max_iter)})
+    options = {"maxiter": int(max_iter)} | ({} if ftol is None else {"ftol": float(ftol)})
+    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel, rho), jac=True, method="L-BFGS-B", bounds=bounds, options=options)
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
+
+
+REFINE_FTOL = 1e-7
+"""The refinement's stop (:func:`fit_shared`'s ``ftol``): on the 3,094 poses of ``armcal
+compare``'s simulated split its last dozen steps on every pose moved the likelihood by less
+than 1e-6 of itself, at O(n³) each (docs/performance-notes.md)."""
+
+
+def _reopened(theta: np.ndarray, F: int, scale: float) -> np.ndarray:
+    """``theta`` with the length scales at their upper bound set to ``scale``: there a feature is
+    switched off and the likelihood's gradient in it vanishes, so no step of a refinement on more
+    poses could switch it back on where those poses want it (on ``armcal compare``'s simulated
+    split the 1,000-pose subset set ℓ = 1000 for sin q4 and sin q6, every pose wants 3.7 and 27:
+    refined from the bound, the held-out error was 22 % worse than the exact search's)."""
+    th = np.array(theta, dtype=np.float64)
+    at_bound = th[:F] >= math.log(BOUNDS["length_scale"][1]) - 1e-6
+    th[:F][at_bound] = math.log(scale)
+    return th
 
 
 _PREDICT_BLOCK = 512  # query rows per cross-kernel and triangular solve of a batched prediction (docs/performance-notes.md)
@@ -370,7 +483,8 @@ class _OutputGP:
 
     def _build(self):
         Yn = self._t((self.Y - self.y_mean) / self.y_std)
-        self.__dict__.pop("_numpy_factors", None)  # the few-row predictions' views of the old factors
+        self.__dict__.pop("_numpy_factors", None)  # the few-row and batched predictions' views of the old factors
+        self.__dict__.pop("_block_factors", None)
         self._L, self._alpha = [], []
         self.nll_ = 0.0  # negative log marginal likelihood of the standardised targets, all outputs
         for j in range(self.Y.shape[1]):
@@ -389,15 +503,50 @@ class _OutputGP:
         solve, O(N·n²), is most of the cost) of the measured target, noise included, both in
         target units (unit and unit²). Up to :data:`FEW_ROWS` rows in NumPy
         (:meth:`_predict_numpy`: the same formulas, without torch's per-operation cost)."""
+        Xs = np.asarray(Xs, dtype=np.float64)
         if len(Xs) <= FEW_ROWS:
-            return self._predict_numpy(np.asarray(Xs, dtype=np.float64), variance)
-        if len(Xs) > _PREDICT_BLOCK:  # bounded (block, n) cross-kernels, the rows' numbers as in one call
-            parts = [self._predict_torch(Xs[i : i + _PREDICT_BLOCK], variance) for i in range(0, len(Xs), _PREDICT_BLOCK)]
-            return np.concatenate([m for m, _ in parts]), np.concatenate([v for _, v in parts]) if variance else None
-        return self._predict_torch(Xs, variance)
+            return self._predict_numpy(Xs, variance)
+        return self._predict_blocks(Xs, variance, torch.get_num_threads())
+
+    def _predict_blocks(self, Xs: np.ndarray, variance: bool, threads: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
+        """:meth:`predict` of many rows in NumPy and LAPACK float64, :data:`_PREDICT_BLOCK` rows
+        at a time on ``threads`` threads (:func:`_in_row_blocks`): per distinct kernel one
+        in-place cross-kernel (:func:`_kernel_block`), its product with the weights and, for the
+        variance, one triangular solve. The same numbers as :meth:`_predict_torch` up to rounding."""
+        from scipy.linalg import solve_triangular
+
+        groups = self.__dict__.get("_block_factors")
+        if groups is None:
+            groups = []
+            for j in range(len(self._L)):
+                if j > 0 and self._same(j, j - 1):
+                    groups[-1][0].append(j)
+                    continue
+                inv_ls = np.exp(-self.log_ls[j])
+                groups.append(([j], inv_ls, kernel_gemm_factors(self.X * inv_ls, self.kernel), math.exp(self.log_sf2[j]), math.exp(self.log_sn2[j]), self._L[j].numpy()))
+            groups = self._block_factors = [(cols, inv_ls, W, sf2, sn2, L, np.ascontiguousarray(np.stack([self._alpha[c].numpy() for c in cols], 1))) for cols, inv_ls, W, sf2, sn2, L in groups]
+        n, block = len(self.X), _PREDICT_BLOCK
+        mean = np.empty((len(Xs), len(self._L)))
+        var = np.empty_like(mean) if variance else None
+        left = [_gemm_left(Xs * g[1], self.kernel) for g in groups]
+
+        def rows(lo: int, hi: int) -> None:
+            buf, tmp = np.empty((block, n)), np.empty((block, n)) if self.kernel == "matern52" else None
+            for i in range(lo, hi, block):
+                m = min(block, hi - i)
+                for (cols, _, W, sf2, sn2, L, alpha), A in zip(groups, left):
+                    k = _kernel_block(A[i : i + m], W, self.kernel, buf[:m], None if tmp is None else tmp[:m])
+                    mean[i : i + m, cols] = (k @ alpha) * sf2
+                    if variance:
+                        V = solve_triangular(L, k.T, lower=True, check_finite=False, overwrite_b=True)  # L⁻¹k, in k's buffer
+                        var[i : i + m, cols] = (np.maximum(sf2 - sf2 * sf2 * np.einsum("ij,ij->j", V, V), 0.0) + sn2)[:, None]
+
+        _in_row_blocks(rows, len(Xs), threads, block)
+        return mean * self.y_std + self.y_mean, var * self.y_std**2 if variance else None
 
     def _predict_torch(self, Xs, variance: bool) -> tuple[np.ndarray, np.ndarray | None]:
-        """:meth:`predict` of one block of rows, in torch."""
+        """:meth:`predict` of rows in torch, with the whole cross-kernel: the naive twin of
+        :meth:`_predict_blocks` (tests)."""
         Xs, X = self._t(Xs), self._t(self.X)
         mean, var = [], []
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
@@ -604,10 +753,11 @@ class ResidualGP:
             (:func:`shared_nll`, the same likelihood with one factorisation per part; shared
             kernels only).
         refine_iter: with more than ``max_exact`` poses, the starts' subset optima are ranked by
-            their marginal likelihood on every pose and the best is refined by this many L-BFGS
-            iterations on every pose (0: none, the subset's likelihood ranks them; the analytic
-            solver only): the subset finds the modes, every pose chooses one and its optimum,
-            at a few O(n³) steps instead of a whole search.
+            their marginal likelihood on every pose and the best is refined by up to this many
+            L-BFGS iterations on every pose (stopping at :data:`REFINE_FTOL`), its length scales
+            at the upper bound reopened first (:func:`_reopened`) (0: none, the subset's
+            likelihood ranks them; the analytic solver only): the subset finds the modes, every
+            pose chooses one and its optimum, at a few O(n³) steps instead of a whole search.
         starts: initial length scales of the marginal-likelihood search, one run each; the run
             whose hyper-parameters give the best marginal likelihood (on the poses they were
             fitted on) is kept. The likelihood of these residuals is multi-modal:
@@ -725,7 +875,8 @@ class ResidualGP:
             if best is None or nll < best:
                 best, hyper = nll, h
         if refine:
-            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], noise_scale=rho)
+            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=_reopened(np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], X.shape[1], max(self.starts)),
+                            ftol=REFINE_FTOL, noise_scale=rho)
             F = X.shape[1]
             hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
         return _OutputGP(X, Y, *hyper, self.kernel, rho)
