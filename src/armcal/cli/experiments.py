@@ -39,7 +39,7 @@ def cmd_compare(args) -> int:
     test = read_data(args, args.test) if args.test else None
     from armcal.learning.gp import GP_EXACT
 
-    baselines = {"gp": dict(GP_EXACT)} if args.gp_exact else None
+    baselines = {"gp": dict(GP_EXACT) | {"cv_folds": 0}} if args.gp_exact else None  # compare's table never reads the GP's radii
     result = compare(data, robot, test=test, methods=args.methods, seed=args.seed, fast=args.fast, preset=args.preset, params=_params(args), baselines=baselines,
                      progress=show_progress(args))
     with output_dir(args.out, "compare") as tmp:

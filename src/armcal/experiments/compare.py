@@ -70,7 +70,8 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
     (marginal likelihood, no grid) with the ``gp`` method's search (:data:`armcal.learning.gp.GP_METHOD`:
     the analytic shared-kernel likelihood from three starting length scales on a 1,000-pose
     subset, refined on every pose, the issue's RBF kernel; ``baselines={"gp": GP_EXACT}`` for the
-    exact search on every pose).
+    exact search on every pose). The GP's 95 % radii are not calibrated (``cv_folds = 0``): the
+    table scores predictions only, and the radius cross-validation refits every fold.
     ``fast``: one grid point, 2 folds and a few epochs (tests); GP: 15 L-BFGS iterations, no
     radius CV.
     """
@@ -82,7 +83,7 @@ def baseline_settings(fast: bool = False) -> dict[str, dict]:
         "svr": {"cv": 3, "grid": {"C": [1.0, 10.0], "gamma": [0.3, 1.0], "epsilon": [0.05]}},
         "bp": dict(net),
         "elman": dict(net),
-        "gp": dict(GP_METHOD),
+        "gp": dict(GP_METHOD) | {"cv_folds": 0},  # the table never reads the GP's radii
     }
 
 
