@@ -23,7 +23,7 @@ __all__ = ["main", "build_parser"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="armcal", description="Absolute-accuracy calibration of six-axis robot arms (lengths mm, angles deg at every interface).")
+    ap = argparse.ArgumentParser(prog="armcal", description="Absolute-accuracy calibration of serial robot arms: six-axis, seven-axis, on a linear track, from a DH robot file or a URDF (lengths mm, angles deg at every interface).")
     ap.add_argument("--version", action="version", version=f"armcal {__version__}")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
