@@ -51,7 +51,8 @@ def test_the_mixed_features_of_revolute_joints_are_the_revolute_ones_and_the_mod
     q = torch.as_tensor(np.random.default_rng(0).uniform(-2, 2, (5, 6)))
     g = torch.tensor([0.0, 0.3, -0.9], dtype=torch.float64)
     a = joint_error_features(q, dh, link_constants(dh, "standard"), "standard", harmonics=True, gravity=True, gravity_dir=g, orders=[1, 2], tool_lever_mm=100.0)
-    b = mixed_joint_error_features(q, dh, link_constants(dh, "standard"), "standard", True, True, g, [1, 2], 100.0, [False] * 6, torch.zeros(6, 2, dtype=torch.float64))
+    b = mixed_joint_error_features(q, dh, link_constants(dh, "standard"), "standard", harmonics=True, gravity=True, gravity_dir=g, orders=[1, 2], tool_lever_mm=100.0,
+                                   prismatic=[False] * 6, stroke=torch.zeros(6, 2, dtype=torch.float64))
     np.testing.assert_allclose(b.numpy(), a.numpy(), atol=1e-12)
     m = JointErrorModel.for_kind("all", track)
     m.coefficients = np.random.default_rng(1).normal(0, 1e-3, len(m.coefficients))

@@ -142,8 +142,9 @@ class JointErrorModel:
         dh = torch.as_tensor(self.reference_dh, dtype=q.dtype)
         g = torch.as_tensor(self.gravity, dtype=q.dtype)
         if self.prismatic is not None:
-            return mixed_joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, "harmonics" in self.kinds, "gravity" in self.kinds,
-                                              g, list(HARMONICS), TOOL_LEVER_MM, list(self.prismatic), torch.as_tensor(self.stroke, dtype=q.dtype))
+            return mixed_joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, harmonics="harmonics" in self.kinds, gravity="gravity" in self.kinds,
+                                              gravity_dir=g, orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM, prismatic=list(self.prismatic),
+                                              stroke=torch.as_tensor(self.stroke, dtype=q.dtype))
         return joint_error_features(q, dh, link_constants(dh, self.convention), self.convention, harmonics="harmonics" in self.kinds, gravity="gravity" in self.kinds,
                                     gravity_dir=g, orders=list(HARMONICS), tool_lever_mm=TOOL_LEVER_MM)
 
@@ -245,7 +246,7 @@ def joint_error_features(
     return torch.cat(blocks, dim=-1)
 
 
-def mixed_joint_error_features(q: torch.Tensor, reference_dh: torch.Tensor, reference_links: torch.Tensor, convention: str, harmonics: bool, gravity: bool,
+def mixed_joint_error_features(q: torch.Tensor, reference_dh: torch.Tensor, reference_links: torch.Tensor, convention: str, *, harmonics: bool, gravity: bool,
                                 gravity_dir: torch.Tensor, orders: List[int], tool_lever_mm: float, prismatic: List[bool], stroke: torch.Tensor) -> torch.Tensor:
     """:func:`joint_error_features` of a chain with prismatic joints (``prismatic``: n bools;
     ``stroke``: (n, 2) middle and half length of each prismatic joint's stroke, mm; q in mm there),
@@ -377,8 +378,8 @@ class JointErrorTerms(nn.Module):
 
     def forward(self, q: torch.Tensor) -> torch.Tensor:
         if self.linear:
-            phi = mixed_joint_error_features(q, self.reference_dh, self.reference_links, self.convention, self.harmonics, self.gravity,
-                                             self.gravity_dir, self.orders, self.tool_lever_mm, self.prismatic, self.stroke)
+            phi = mixed_joint_error_features(q, self.reference_dh, self.reference_links, self.convention, harmonics=self.harmonics, gravity=self.gravity,
+                                             gravity_dir=self.gravity_dir, orders=self.orders, tool_lever_mm=self.tool_lever_mm, prismatic=self.prismatic, stroke=self.stroke)
             return q + joint_error_delta(q, phi, self.coefficients, self.joint_index)
         phi = joint_error_features(q, self.reference_dh, self.reference_links, self.convention, harmonics=self.harmonics, gravity=self.gravity,
                                    gravity_dir=self.gravity_dir, orders=self.orders, tool_lever_mm=self.tool_lever_mm)
