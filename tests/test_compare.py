@@ -221,7 +221,7 @@ def test_compare_gp_exact_asks_for_the_exact_gp_search(campaign, tmp_path):
     from armcal.experiments.compare import baseline_settings
     from armcal.learning.gp import GP_EXACT, GP_METHOD
 
-    assert baseline_settings()["gp"] == GP_METHOD and GP_METHOD["refine_iter"] > 0 and GP_EXACT["refine_iter"] == 0
+    assert baseline_settings()["gp"] == GP_METHOD | {"cv_folds": 0} and GP_METHOD["refine_iter"] > 0 and GP_EXACT["refine_iter"] == 0  # the table never reads the radii
     write_measurements(campaign.subset(np.arange(200)), tmp_path / "train.csv")
     out = tmp_path / "exact"
     rc, _ = _run(["compare", str(tmp_path / "train.csv"), "--robot", "staubli_tx2_90l", "--out", str(out), "--methods", "lm", "gp", "--fast", "--no-figures", "--gp-exact"])
