@@ -108,3 +108,35 @@ theta = 0.0
 min = -350.0
 max = 350.0
 """
+
+
+# Elementary homogeneous transforms (rad, mm), written out by hand: the independent twins that
+# kinematics tests multiply to check armcal's own chains.
+
+
+def rx(t):
+    """(4, 4) rotation about x by t rad: the textbook matrix, for hand-worked products of a chain."""
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
+
+
+def ry(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])
+
+
+def rz(t):
+    c, s = math.cos(t), math.sin(t)
+    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+
+
+def tx(x):
+    T = np.eye(4)
+    T[0, 3] = x
+    return T
+
+
+def tz(z):
+    T = np.eye(4)
+    T[2, 3] = z
+    return T

@@ -11,37 +11,12 @@ import torch
 from armcal.geometry.kinematics import CONVENTIONS, DH_COLUMNS, dh_transform, forward_kinematics, forward_kinematics_naive
 from armcal.model.robot import load_robot
 
+from helpers import rx as _rx, ry as _ry, rz as _rz, tx as _tx, tz as _tz
+
 SHAPES = [(), (1,), (7,), (2, 3)]
 
 
 # ----------------------------------------------------------------- independent numpy references
-
-
-def _rx(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
-
-
-def _ry(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, 0, s, 0], [0, 1, 0, 0], [-s, 0, c, 0], [0, 0, 0, 1.0]])
-
-
-def _rz(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-
-
-def _tx(x):
-    T = np.eye(4)
-    T[0, 3] = x
-    return T
-
-
-def _tz(z):
-    T = np.eye(4)
-    T[2, 3] = z
-    return T
 
 
 def _chain(q, dh, convention):

@@ -18,30 +18,10 @@ from armcal.geometry.kinematics import forward_kinematics, forward_kinematics_na
 from armcal.learning.encoding import encode_joints, encode_joints_naive, encoded_size, stroke_scaling
 from armcal.model.robot import load_robot, parse_robot, robot_to_toml
 
+from helpers import rx as _rx, rz as _rz, tx as _tx, tz as _tz
+
 
 # ----------------------------------------------------------------- elementary transforms, by hand
-
-
-def _rx(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[1, 0, 0, 0], [0, c, -s, 0], [0, s, c, 0], [0, 0, 0, 1.0]])
-
-
-def _rz(t):
-    c, s = math.cos(t), math.sin(t)
-    return np.array([[c, -s, 0, 0], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-
-
-def _tx(x):
-    T = np.eye(4)
-    T[0, 3] = x
-    return T
-
-
-def _tz(z):
-    T = np.eye(4)
-    T[2, 3] = z
-    return T
 
 
 D = math.radians
