@@ -221,79 +221,120 @@ def _in_row_blocks(rows, n_rows: int, threads: int, block: int) -> None:
             list(worker_pool(threads, "kernel").map(lambda lo: rows(lo, min(lo + step, n_rows)), range(0, n_rows, step)))
 
 
-def shared_nll(theta: np.ndarray, X: torch.Tensor, Yn: torch.Tensor, kernel: str = "matern52", noise_scale: torch.Tensor | None = None) -> tuple[float, np.ndarray]:
-    """Negative log marginal likelihood per target value, and its gradient, of p outputs that share
-    one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them).
+class MarginalLikelihood:
+    """The negative log marginal likelihood per target value, and its gradient, of p outputs that
+    share one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them),
+    as a function of ``theta = [log ℓ (F), log s², log σ²]`` for fixed data: X (N, F) and Yn
+    (N, p) float64 arrays or CPU tensors (standardised targets); ``noise_scale`` (N,): the rows'
+    relative noise variances ρ (the noise is ``σ²·ρ_i``; None: σ² on every row). A failed
+    factorisation gives +inf.
 
-    ``theta = [log ℓ (F), log s², log σ²]``; X (N, F) and Yn (N, p) float64 tensors (standardised
-    targets). The gradient is analytic, ``∂/∂θ = ½ tr(W ∂K/∂θ)`` with ``W = p K⁻¹ − ααᵀ``,
-    ``α = K⁻¹Y`` (Rasmussen & Williams 2006, eq. 5.9); for the length scales
-    ``Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)²`` is reduced to two matrix products. Tested against GPyTorch's
-    ``ExactMarginalLogLikelihood`` and autograd: the same value and gradient, at a fraction of
-    the cost (one factorisation instead of p, no autograd graph). A failed factorisation
-    returns +inf. ``noise_scale`` (N,): the rows' relative noise variances ρ (the noise is
-    ``σ²·ρ_i``; None: σ² on every row).
+    The gradient is analytic, ``∂/∂θ = ½ tr(W ∂K/∂θ)`` with ``W = p K⁻¹ − ααᵀ``, ``α = K⁻¹Y``
+    (Rasmussen & Williams 2006, eq. 5.9): for the length scales ``Σᵢⱼ Gᵢⱼ (xᵢd − xⱼd)²``,
+    ``G = W ⊙ ∂K/∂log ℓ``'s factor, reduced to one symmetric product ``G·[X, 1]``; for the signal
+    variance ``tr(W·s²K_f) = tr(W K) − tr(W·noise) = pN − Σ α⊙Y − tr(W·noise)`` (``K_f`` the
+    unit kernel, ``Kα = Y``), no pass at all. Tested against GPyTorch's
+    ``ExactMarginalLogLikelihood`` and finite differences.
+
+    The (N, N) work of one evaluation: the kernel's exponent by one GEMM, the kernel by a few
+    in-place passes (the exponential in torch, whose vectorised ``exp`` is several times NumPy's
+    here), LAPACK's Cholesky factorisation, solve and inverse in one buffer (its lower triangle:
+    the Fortran-ordered transpose of a C-ordered buffer is the same symmetric matrix), ``W`` by
+    one rank-p update of that triangle, and the one product. The two or three (N, N) buffers are
+    kept between evaluations (a fresh 77 MB array costs more in page faults than a pass over
+    it), and the last evaluations are remembered: a refinement that starts where the choice
+    among starts evaluated (:meth:`ResidualGP._best_part`) does not factorise again. On 3,094
+    poses and one thread half the time of the torch path it replaced (docs/performance-notes.md).
     """
-    F = X.shape[1]
-    N, p = Yn.shape
-    ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
-    Xs = X / torch.as_tensor(ls)
-    sq = (Xs * Xs).sum(-1)
-    # the (N, N) matrices are written in place where that gives the same numbers bit for bit (each
-    # operation and its order as written out: sq_i + sq_j − 2·XsXsᵀ, (1 + r + r²/3)·e, …), so
-    # a fit is the same model; an evaluation is bound by the factorisations and these passes
-    d2 = (sq[:, None] + sq[None, :]).sub_((Xs @ Xs.T).mul_(2.0)).clamp_(min=0.0)
-    if kernel == "rbf":
-        Kf = d2.mul_(-0.5).exp_()
-        dKf = None  # ∂Kf/∂log ℓ_d = Kf ⊙ D_d
-    else:
-        r = d2.mul_(5.0).sqrt_()
-        e = torch.neg(r).exp_()
-        one_r = r.add(1.0)
-        dKf = one_r.mul(5.0 / 3.0).mul_(e)  # ∂Kf/∂log ℓ_d = dKf ⊙ D_d
-        Kf = one_r.add_(r.mul_(r).div_(3.0)).mul_(e)  # (1 + r + r²/3)·e
-        del r, e
-    K = Kf.mul(sf2)
-    if noise_scale is None:
-        K.diagonal().add_(sn2 + JITTER)
-    else:
-        K.diagonal().add_(sn2 * noise_scale + JITTER)
-    L, info = torch.linalg.cholesky_ex(K)
-    del K
-    if int(info) != 0:
-        return math.inf, np.zeros_like(theta)
-    alpha = torch.cholesky_solve(Yn, L)
-    value = 0.5 * float((Yn * alpha).sum()) + p * float(torch.log(torch.diagonal(L)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
-    W = torch.cholesky_inverse(L).mul_(p).sub_(alpha @ alpha.T)  # p·K⁻¹ − ααᵀ
-    del L
-    grad = np.empty(F + 2)
-    grad[F + 1] = 0.5 * sn2 * float(torch.diagonal(W).sum() if noise_scale is None else (torch.diagonal(W) * noise_scale).sum())
-    if dKf is not None:
-        grad[F] = 0.5 * float((W * Kf.mul_(sf2)).sum())
-    G = W.mul_((Kf if dKf is None else dKf).mul_(sf2))  # W ⊙ s²·dKf in W's buffer (and layout: the same sums)
-    rows = G.sum(1)
-    grad[:F] = 0.5 * (((Xs * Xs) * rows[:, None]).sum(0) - (Xs * (G @ Xs)).sum(0)).numpy() * 2.0
-    if dKf is None:  # RBF: ∂K/∂log s² = s²Kf = ∂K/∂log ℓ's factor
-        grad[F] = 0.5 * float(G.sum())
-    return value / (N * p), grad / (N * p)
+
+    def __init__(self, X, Yn, kernel: str = "matern52", noise_scale=None):
+        self.X = np.asarray(X, dtype=np.float64)
+        self.Yn = np.asarray(Yn, dtype=np.float64)
+        self.kernel = kernel
+        self.rho = None if noise_scale is None else np.asarray(noise_scale, dtype=np.float64)
+        n = len(self.X)
+        self._buffers = [np.empty((n, n)) for _ in range(2 if kernel == "rbf" else 3)]
+        self._seen: dict[bytes, tuple[float, np.ndarray]] = {}
+
+    def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        theta = np.asarray(theta, dtype=np.float64)
+        key = theta.tobytes()
+        if key not in self._seen:
+            value, grad = self._evaluate(theta)
+            self._seen[key] = (value, grad)
+        value, grad = self._seen[key]
+        return value, grad.copy()
+
+    def _unit_kernel(self, Xs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """``(K_f, ∂K_f's factor, a free buffer, the factor's constant)`` for the inputs divided
+        by the length scales: ``∂K_f/∂log ℓ_d = c·dK_f ⊙ D_d``, D_d the squared distances."""
+        buf = self._buffers
+        np.matmul(_gemm_left(Xs, self.kernel), kernel_gemm_factors(Xs, self.kernel), out=buf[0])  # c·‖xᵢ − xⱼ‖²
+        if self.kernel == "rbf":
+            torch.from_numpy(np.minimum(buf[0], 0.0, out=buf[0])).exp_()
+            return buf[0], buf[0], buf[1], 1.0
+        r, e, dKf = buf
+        np.sqrt(np.maximum(r, 0.0, out=r), out=r)  # √5 d
+        torch.neg(torch.from_numpy(r), out=torch.from_numpy(e)).exp_()
+        np.add(r, 1.0, out=dKf)
+        dKf *= e  # (1 + r)·e^{−r}
+        r *= r
+        r *= 1.0 / 3.0
+        r *= e
+        r += dKf  # (1 + r + r²/3)·e^{−r}
+        return r, dKf, e, 5.0 / 3.0
+
+    def _evaluate(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        from scipy.linalg import blas, lapack
+
+        X, Yn, rho = self.X, self.Yn, self.rho
+        F = X.shape[1]
+        N, p = Yn.shape
+        ls, sf2, sn2 = np.exp(theta[:F]), math.exp(theta[F]), math.exp(theta[F + 1])
+        Xs = X / ls
+        Kf, dKf, K, c = self._unit_kernel(Xs)
+        np.multiply(Kf, sf2, out=K)
+        noise = sn2 + JITTER if rho is None else sn2 * rho + JITTER
+        K.flat[:: N + 1] += noise
+        C, info = lapack.dpotrf(K.T, lower=1, overwrite_a=1, clean=0)
+        if info != 0:
+            return math.inf, np.zeros_like(theta)
+        alpha, _ = lapack.dpotrs(C, Yn, lower=1)
+        ya = float(np.vdot(Yn, alpha))
+        value = 0.5 * ya + p * float(np.log(np.diagonal(C)).sum()) + 0.5 * N * p * math.log(2 * math.pi)
+        C, info = lapack.dpotri(C, lower=1, overwrite_c=1)
+        if info != 0:
+            return math.inf, np.zeros_like(theta)
+        W = blas.dsyrk(-1.0, alpha, beta=float(p), c=C, lower=1, overwrite_c=1)  # p·K⁻¹ − ααᵀ (lower triangle)
+        diag_w = np.diagonal(W)
+        grad = np.empty(F + 2)
+        grad[F + 1] = 0.5 * sn2 * float(diag_w.sum() if rho is None else diag_w @ rho)
+        grad[F] = 0.5 * (N * p - ya - float(diag_w @ np.broadcast_to(noise, (N,))))
+        G = np.multiply(W, dKf.T, out=W)  # the lower triangle of W ⊙ dKf
+        GZ = blas.dsymm(c * sf2, G, np.asfortranarray(np.concatenate([Xs, np.ones((N, 1))], axis=1)), lower=1)  # [G·Xs, G·1]
+        grad[:F] = np.add.reduce((Xs * Xs) * GZ[:, F:], axis=0) - np.add.reduce(Xs * GZ[:, :F], axis=0)
+        return value / (N * p), grad / (N * p)
 
 
-def fit_shared(X, Yn, *, kernel: str = "matern52", start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, ftol: float | None = None,
-               noise_scale=None) -> np.ndarray:
-    """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the columns of Yn (N, p)
-    (standardised), maximising :func:`shared_nll` by L-BFGS-B within :data:`BOUNDS`, started at
-    ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's defaults, ℓ aside), or at
-    ``theta0`` where given; ``ftol``: L-BFGS-B's relative decrease to stop at (None: SciPy's
-    default, 2.2e-9); ``noise_scale``: the rows' relative noise variances (:func:`shared_nll`)."""
+def shared_nll(theta: np.ndarray, X, Yn, kernel: str = "matern52", noise_scale=None) -> tuple[float, np.ndarray]:
+    """:class:`MarginalLikelihood` of ``(X, Yn, kernel, noise_scale)`` at ``theta``, once: its
+    value per target value and its gradient."""
+    return MarginalLikelihood(X, Yn, kernel, noise_scale)(theta)
+
+
+def fit_shared(nll: MarginalLikelihood, *, start: float = 1.0, max_iter: int = MAX_ITER, theta0: np.ndarray | None = None, ftol: float | None = None) -> np.ndarray:
+    """``theta = [log ℓ (F), log s², log σ²]`` of one kernel shared by the outputs of ``nll``'s
+    data (:class:`MarginalLikelihood`), maximising the likelihood by L-BFGS-B within
+    :data:`BOUNDS`, started at ℓ = ``start`` for every feature, s² = 1, σ² = 0.1 (scikit-learn's
+    defaults, ℓ aside), or at ``theta0`` where given; ``ftol``: L-BFGS-B's relative decrease to
+    stop at (None: SciPy's default, 2.2e-9)."""
     from scipy.optimize import minimize
 
-    Xt, Yt = torch.as_tensor(np.asarray(X, dtype=np.float64)), torch.as_tensor(np.asarray(Yn, dtype=np.float64))
-    F = Xt.shape[1]
+    F = nll.X.shape[1]
     bounds = [tuple(math.log(b) for b in BOUNDS["length_scale"])] * F + [tuple(math.log(b) for b in BOUNDS[k]) for k in ("signal_var", "noise_var")]
     theta0 = np.r_[np.full(F, math.log(start)), 0.0, math.log(0.1)] if theta0 is None else np.asarray(theta0, dtype=np.float64)
-    rho = None if noise_scale is None else torch.as_tensor(np.asarray(noise_scale, dtype=np.float64))
     options = {"maxiter": int(max_iter)} | ({} if ftol is None else {"ftol": float(ftol)})
-    res = minimize(shared_nll, theta0, args=(Xt, Yt, kernel, rho), jac=True, method="L-BFGS-B", bounds=bounds, options=options)
+    res = minimize(nll, theta0, jac=True, method="L-BFGS-B", bounds=bounds, options=options)
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
 
@@ -723,7 +764,7 @@ class ResidualGP:
         """``(log ℓ (3, F), log s² (3,), log σ² (3,))`` of one part from one start (``rho_h``: the
         rows' relative noise variances, which only the analytic likelihood takes)."""
         if self.solver == "analytic" or rho_h is not None:
-            th = fit_shared(Xh, Yn, kernel=self.kernel, start=start, max_iter=int(self.max_iter), noise_scale=rho_h)
+            th = fit_shared(MarginalLikelihood(Xh, Yn, self.kernel, rho_h), start=start, max_iter=int(self.max_iter))
             F = Xh.shape[1]
             return np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1])
         return fit_hyperparameters(Xh, Yn, shared=self.kernels == "shared", max_iter=int(self.max_iter), kernel=self.kernel, start=start)
@@ -735,19 +776,19 @@ class ResidualGP:
         refine = bool(self.refine_iter) and len(Xh) < len(X)
         if refine:  # every pose's likelihood chooses among the subset's modes, then refines the best
             std = Y.std(axis=0)
-            Xt, Ya = torch.as_tensor(X), torch.as_tensor((Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0))
+            every_pose = MarginalLikelihood(X, (Y - Y.mean(axis=0)) / np.where(std > 0, std, 1.0), self.kernel, rho)
         best, hyper = None, None
         for start in self.starts:
             h = self._hyperparameters(Xh, Yn, start, rho_h)
             if refine:
-                nll = shared_nll(np.r_[h[0][0], h[1][0], h[2][0]], Xt, Ya, self.kernel, None if rho is None else torch.as_tensor(rho))[0]
+                nll = every_pose(np.r_[h[0][0], h[1][0], h[2][0]])[0]
             else:
                 nll = _OutputGP(Xh, Yn, *h, self.kernel, rho_h).nll_ if len(self.starts) > 1 else 0.0
             if best is None or nll < best:
                 best, hyper = nll, h
         if refine:
-            th = fit_shared(X, Ya.numpy(), kernel=self.kernel, max_iter=int(self.refine_iter), theta0=_reopened(np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], X.shape[1], max(self.starts)),
-                            ftol=REFINE_FTOL, noise_scale=rho)
+            th = fit_shared(every_pose, max_iter=int(self.refine_iter), theta0=_reopened(np.r_[hyper[0][0], hyper[1][0], hyper[2][0]], X.shape[1], max(self.starts)), ftol=REFINE_FTOL)
+            del every_pose
             F = X.shape[1]
             hyper = (np.tile(th[:F], (3, 1)), np.full(3, th[F]), np.full(3, th[F + 1]))
         return _OutputGP(X, Y, *hyper, self.kernel, rho)
