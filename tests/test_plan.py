@@ -197,6 +197,19 @@ def test_i_gain_is_the_rank_k_update_of_the_i_criterion(blocks):
     assert d.i_value(M, W) == pytest.approx(np.trace(np.linalg.inv(M) @ W), rel=1e-10)
 
 
+@pytest.mark.parametrize("criterion", ["i", "d"])
+def test_removal_gains_are_the_gains_of_the_design_less_one_pose(blocks, criterion):
+    rng = np.random.default_rng(7)
+    W = d.use_information(blocks)
+    chosen = rng.choice(len(blocks), 20, replace=False)
+    M = d._information(blocks, chosen) + d.RIDGE * np.eye(blocks.shape[-1])
+    removals = d._Removals(blocks, M, W if criterion == "i" else None)
+    for i in chosen[:3]:
+        M_out = M - blocks[i].T @ blocks[i]
+        direct = d._i_gains(blocks, M_out, W) if criterion == "i" else d._gains(blocks, M_out)
+        np.testing.assert_allclose(removals.gains(blocks[i]), direct, rtol=1e-8, atol=1e-12 * np.abs(direct).max())
+
+
 def test_use_information_is_the_mean_position_information(blocks):
     W = d.use_information(blocks)
     naive = sum(b[:3].T @ b[:3] for b in blocks) / len(blocks)

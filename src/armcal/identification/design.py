@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, field, fields, replace
 import numpy as np
 import torch
 
+from armcal._threads import limit_threads
 from armcal.data.checks import check_enough_poses
 from armcal.data.measurements import Measurements
 from armcal.errors import ArmcalError, DataError
@@ -315,10 +316,60 @@ def _i_gains(A: np.ndarray, M: np.ndarray, W: np.ndarray) -> np.ndarray:
     B = (A.reshape(N * k, P) @ Minv).reshape(N, k, P)
     C = (B.reshape(N * k, P) @ W).reshape(N, k, P) @ B.transpose(0, 2, 1)  # B W Bᵀ (N, k, k)
     S = B @ A.transpose(0, 2, 1) + np.eye(k)
-    try:
-        return np.einsum("nii->n", np.linalg.solve(S, C))
-    except np.linalg.LinAlgError:  # S is I + PSD: singular only through rounding
-        return np.full(N, -np.inf)
+    return _trace_solve(S, C)
+
+
+def _trace_solve(S: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """(N,) ``trace(S_j⁻¹ C_j)`` of (N, k, k) ``S`` (I + PSD) and ``C``; torch's batched solve
+    (on one thread a third of NumPy's time on 3,000 6 × 6 systems, the largest part of an
+    exchange try)."""
+    X, info = torch.linalg.solve_ex(torch.from_numpy(S), torch.from_numpy(C))
+    if bool(info.any()):  # S is I + PSD: singular only through rounding
+        return np.full(len(S), -np.inf)
+    return torch.einsum("nii->n", X).numpy()
+
+
+class _Removals:
+    """The gains of every candidate for a design ``M`` less one of its poses, from products of
+    ``M`` kept while it stands (the exchange tries each design pose's removal in turn, and few
+    of those tries end in a swap).
+
+    With the removed block ``a`` (k, P), ``H = M⁻¹aᵀ`` and ``R = (I − aH)⁻¹``,
+    ``M_out⁻¹ = M⁻¹ + H R Hᵀ`` (Woodbury), so for candidate j, with ``G_j = A_j M⁻¹`` and
+    ``D_j = G_j aᵀ``: ``A_j M_out⁻¹ A_jᵀ = A_j M⁻¹ A_jᵀ + D_j R D_jᵀ`` and ``A_j M_out⁻¹ W M_out⁻¹
+    A_jᵀ = G_j W G_jᵀ + F_j R D_jᵀ + D_j R F_jᵀ`` with ``F_j = G_j W H + ½ D_j R HᵀWH``. A try costs
+    two (N·k, P) × (P, k) products and a few (N, k, k) ones instead of the (N·k, P) × (P, P)
+    products of :func:`_i_gains` / :func:`_gains` (same gains up to rounding, tested): on the
+    TX2-90L's 3,000 candidates and 60 parameters the exchange of ``plan --n 60`` ran 2.2-2.8x
+    faster, the same poses chosen (``benchmarks/plan_speed.py``, docs/performance-notes.md).
+    """
+
+    def __init__(self, A: np.ndarray, M: np.ndarray, W: np.ndarray | None):
+        N, k, P = A.shape
+        self.W = W
+        self.Minv = np.linalg.inv(M)
+        self.G = A.reshape(N * k, P) @ self.Minv  # (N·k, P): A_j M⁻¹
+        self.S0 = self.G.reshape(N, k, P) @ A.transpose(0, 2, 1) + np.eye(k)  # I + A_j M⁻¹ A_jᵀ
+        if W is not None:
+            self.GW = self.G @ W
+            self.C0 = self.GW.reshape(N, k, P) @ self.G.reshape(N, k, P).transpose(0, 2, 1)  # G_j W G_jᵀ
+
+    def gains(self, a: np.ndarray) -> np.ndarray:
+        """(N,) the D gains (``log det S_j``) or, with ``W``, the I gains (:func:`_i_gains`) of
+        every candidate for ``M − aᵀa``."""
+        N, k = self.S0.shape[:2]
+        H = self.Minv @ a.T  # (P, k)
+        R = np.linalg.inv(np.eye(k) - a @ H)
+        R = 0.5 * (R + R.T)
+        D = (self.G @ a.T).reshape(N, k, k)
+        DR = (D.reshape(N * k, k) @ R).reshape(N, k, k)
+        S = self.S0 + DR @ D.transpose(0, 2, 1)
+        if self.W is None:
+            sign, val = np.linalg.slogdet(S)
+            return np.where(sign > 0, val, -np.inf)
+        Fj = (self.GW @ H).reshape(N, k, k) + 0.5 * (DR.reshape(N * k, k) @ (H.T @ self.W @ H)).reshape(N, k, k)
+        X = Fj @ DR.transpose(0, 2, 1)
+        return _trace_solve(S, self.C0 + X + X.transpose(0, 2, 1))
 
 
 class _Criterion:
@@ -346,6 +397,15 @@ class _Criterion:
             return _gains(A, M)
         t = i_value(M, self.W)
         g = _i_gains(A, M, self.W)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(g < t, np.log(t) - np.log(np.maximum(t - g, 1e-300)), np.inf)
+
+    def removal_gains(self, removals: _Removals, a: np.ndarray, M_out: np.ndarray) -> np.ndarray:
+        """:meth:`gains` for ``M_out = M − aᵀa`` from ``removals``, kept for ``M``."""
+        g = removals.gains(a)
+        if self.kind == "d":
+            return g
+        t = i_value(M_out, self.W)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(g < t, np.log(t) - np.log(np.maximum(t - g, 1e-300)), np.inf)
 
@@ -392,7 +452,7 @@ def greedy_d_optimal(A: np.ndarray, n: int, fixed: np.ndarray | None = None) -> 
     return greedy(A, n, fixed, "d")
 
 
-def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, max_passes: int = 10, criterion: str = "d", W: np.ndarray | None = None) -> tuple[list[int], list[float]]:
+def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, max_passes: int = 10, criterion: str = "d", W: np.ndarray | None = None, *, kept: bool = True) -> tuple[list[int], list[float]]:
     """Modified Fedorov exchange of the chosen candidates against the rest of the pool.
 
     Args:
@@ -401,6 +461,9 @@ def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, 
         fixed: (F, k, P) blocks of fixed poses, or None.
         max_passes: most passes over the design.
         criterion: ``"d"`` or ``"i"``; W: the use-region information for ``"i"``.
+        kept: each try's gains from the products kept for the current design (:class:`_Removals`);
+            False: from the design less the pose, afresh (the same choices up to rounding; the
+            reference of ``benchmarks/plan_speed.py``).
     Returns:
         ``(chosen, history)``: the improved indices and the criterion before and after each pass:
         ``log det M`` (D, non-decreasing) or ``trace(M⁻¹W)`` (I, non-increasing).
@@ -410,6 +473,8 @@ def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, 
     M = _start(A.shape[-1], fixed) + _information(A, chosen)
     current = crit.value(M)
     history = [crit.reported(current)]
+    keep = (lambda M: _Removals(A, M, crit.W if crit.kind == "i" else None)) if kept else (lambda M: None)
+    removals = keep(M)
     for _ in range(max_passes):
         swapped = False
         for pos in range(len(chosen)):
@@ -418,13 +483,14 @@ def exchange(A: np.ndarray, chosen: list[int], fixed: np.ndarray | None = None, 
             v_out = crit.value(M_out)
             if v_out == -math.inf:
                 continue
-            g = crit.gains(A, M_out)
+            g = crit.removal_gains(removals, A[i], M_out) if kept else crit.gains(A, M_out)
             g[chosen] = -np.inf
             j = int(np.argmax(g))
             if v_out + g[j] > current + _GAIN_TOL:
                 chosen[pos] = j
                 M = M_out + A[j].T @ A[j]
                 current = crit.value(M)
+                removals = keep(M)
                 swapped = True
         history.append(crit.reported(current))
         if not swapped:
@@ -570,8 +636,9 @@ def plan_poses(robot: Robot, n: int, settings: PlanSettings | dict | None = None
     blocks = blocks / scale
     A, F = blocks[: len(pool)], blocks[len(pool) :]
     W = use_information(A)  # the admissible pool is the sample of the use region
-    chosen = greedy(A, n, F, s.criterion, W)
-    chosen, history = exchange(A, chosen, F, s.max_passes, s.criterion, W)
+    with limit_threads(1, blas=True):  # many small products and batched 6 × 6 solves: a second thread only contends (docs/performance-notes.md)
+        chosen = greedy(A, n, F, s.criterion, W)
+        chosen, history = exchange(A, chosen, F, s.max_passes, s.criterion, W)
     rand = rng.choice(len(pool), size=n, replace=False)
     return Plan(
         q=pool[chosen],
