@@ -221,6 +221,26 @@ def _in_row_blocks(rows, n_rows: int, threads: int, block: int) -> None:
             list(worker_pool(threads, "kernel").map(lambda lo: rows(lo, min(lo + step, n_rows)), range(0, n_rows, step)))
 
 
+def _unit_gram(Xs: np.ndarray, kernel: str, out: np.ndarray, tmp: np.ndarray | None = None, dkf: np.ndarray | None = None) -> np.ndarray:
+    """The unit-variance kernel matrix (N, N) of the inputs ``Xs`` (N, F) already divided by the
+    length scales, written into ``out``: the exponent ``c·‖xᵢ − xⱼ‖²`` by one GEMM
+    (:func:`kernel_gemm_factors`), then in-place passes in torch (its vectorised ``exp`` is
+    several times NumPy's here). The Matérn needs ``tmp`` (N, N) for ``e^{−r}`` and writes its
+    derivative factor ``(1 + r)·e^{−r}`` into ``dkf`` where given (``∂K_f/∂log ℓ_d = (5/3)·dkf ⊙
+    D_d``; for the RBF ``K_f ⊙ D_d``). Float64, the same numbers as :func:`_kernel` up to rounding."""
+    np.matmul(_gemm_left(Xs, kernel), kernel_gemm_factors(Xs, kernel), out=out)
+    k = torch.from_numpy(out)
+    if kernel == "rbf":
+        k.clamp_(max=0.0).exp_()
+        return out
+    r = k.clamp_(min=0.0).sqrt_()  # √5 d
+    e = torch.neg(r, out=torch.from_numpy(tmp)).exp_()
+    if dkf is not None:
+        torch.add(r, 1.0, out=torch.from_numpy(dkf)).mul_(e)
+    r.addcmul_(r, r, value=1.0 / 3.0).mul_(e).add_(e)  # (1 + r + r²/3)·e^{−r}
+    return out
+
+
 class MarginalLikelihood:
     """The negative log marginal likelihood per target value, and its gradient, of p outputs that
     share one kernel (the sum of their likelihoods, one Cholesky factorisation for all of them),
@@ -269,20 +289,11 @@ class MarginalLikelihood:
         """``(K_f, ∂K_f's factor, a free buffer, the factor's constant)`` for the inputs divided
         by the length scales: ``∂K_f/∂log ℓ_d = c·dK_f ⊙ D_d``, D_d the squared distances."""
         buf = self._buffers
-        np.matmul(_gemm_left(Xs, self.kernel), kernel_gemm_factors(Xs, self.kernel), out=buf[0])  # c·‖xᵢ − xⱼ‖²
         if self.kernel == "rbf":
-            torch.from_numpy(np.minimum(buf[0], 0.0, out=buf[0])).exp_()
+            _unit_gram(Xs, "rbf", buf[0])
             return buf[0], buf[0], buf[1], 1.0
-        r, e, dKf = buf
-        np.sqrt(np.maximum(r, 0.0, out=r), out=r)  # √5 d
-        torch.neg(torch.from_numpy(r), out=torch.from_numpy(e)).exp_()
-        np.add(r, 1.0, out=dKf)
-        dKf *= e  # (1 + r)·e^{−r}
-        r *= r
-        r *= 1.0 / 3.0
-        r *= e
-        r += dKf  # (1 + r + r²/3)·e^{−r}
-        return r, dKf, e, 5.0 / 3.0
+        _unit_gram(Xs, self.kernel, buf[0], buf[1], buf[2])
+        return buf[0], buf[2], buf[1], 5.0 / 3.0
 
     def _evaluate(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         from scipy.linalg import blas, lapack
@@ -338,10 +349,12 @@ def fit_shared(nll: MarginalLikelihood, *, start: float = 1.0, max_iter: int = M
     return np.clip(res.x, [b[0] for b in bounds], [b[1] for b in bounds])
 
 
-REFINE_FTOL = 1e-7
-"""The refinement's stop (:func:`fit_shared`'s ``ftol``): on the 3,094 poses of ``armcal
-compare``'s simulated split its last dozen steps on every pose moved the likelihood by less
-than 1e-6 of itself, at O(n³) each (docs/performance-notes.md)."""
+REFINE_FTOL = 1e-6
+"""The refinement's stop (:func:`fit_shared`'s ``ftol``, on the likelihood per target value):
+a step that gains less than 1e-6 per value gains ~0.01 nats on all of ``armcal compare``'s
+3,094 simulated poses × 3 outputs, nothing a posterior can show, at O(n³) a step. There it
+saves 5 of 64 steps on every pose, the held-out position mean the same to 5 digits (0.04687 mm
+at 1e-7 and at 1e-6; docs/performance-notes.md)."""
 
 
 def _reopened(theta: np.ndarray, F: int, scale: float) -> np.ndarray:
@@ -354,6 +367,20 @@ def _reopened(theta: np.ndarray, F: int, scale: float) -> np.ndarray:
     at_bound = th[:F] >= math.log(BOUNDS["length_scale"][1]) - 1e-6
     th[:F][at_bound] = math.log(scale)
     return th
+
+
+def _spd_inverse(C: np.ndarray) -> np.ndarray:
+    """The inverse (full, symmetric) of the symmetric positive definite matrix whose lower
+    triangle ``C`` holds (the rest is ignored): LAPACK's Cholesky factorisation and inverse."""
+    from scipy.linalg import lapack
+
+    F, info = lapack.dpotrf(np.asfortranarray(C), lower=1, overwrite_a=1, clean=0)
+    if info == 0:
+        F, info = lapack.dpotri(F, lower=1, overwrite_c=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"a fold's block of the inverse kernel matrix is not positive definite (LAPACK info {info})")
+    lower = np.tril(F)
+    return lower + np.tril(F, -1).T
 
 
 _PREDICT_BLOCK = 512  # query rows per cross-kernel and triangular solve of a batched prediction (docs/performance-notes.md)
@@ -386,25 +413,35 @@ class _OutputGP:
     def _t(x):
         return torch.as_tensor(x, dtype=torch.float64)
 
-    def _gram(self, j: int) -> torch.Tensor:
-        X = self._t(self.X)
-        K = _kernel(X, X, self._t(self.log_ls[j]), self._t(self.log_sf2[j]), self.kernel)
-        if self.noise_scale is not None:
-            return K + torch.diag(math.exp(self.log_sn2[j]) * self._t(self.noise_scale) + JITTER)
-        return K + (math.exp(self.log_sn2[j]) + JITTER) * torch.eye(len(X), dtype=torch.float64)
+    def _factor(self, j: int) -> np.ndarray:
+        """The lower Cholesky factor (N, N), Fortran-ordered, of output j's noisy kernel matrix:
+        the kernel by :func:`_unit_gram`, LAPACK's factorisation in its buffer."""
+        from scipy.linalg import lapack
+
+        n = len(self.X)
+        K = _unit_gram(self.X * np.exp(-self.log_ls[j]), self.kernel, np.empty((n, n)), None if self.kernel == "rbf" else np.empty((n, n)))
+        K *= math.exp(self.log_sf2[j])
+        K.flat[:: n + 1] += math.exp(self.log_sn2[j]) * (1.0 if self.noise_scale is None else self.noise_scale) + JITTER
+        L, info = lapack.dpotrf(K.T, lower=1, overwrite_a=1, clean=1)  # the transpose of a symmetric C-ordered buffer: the same matrix
+        if info != 0:
+            raise np.linalg.LinAlgError(f"the GP's kernel matrix of output {j} is not positive definite (LAPACK dpotrf info {info})")
+        return L
 
     def _build(self):
-        Yn = self._t((self.Y - self.y_mean) / self.y_std)
+        from scipy.linalg import lapack
+
+        Yn = (self.Y - self.y_mean) / self.y_std
         self.__dict__.pop("_numpy_factors", None)  # the few-row and batched predictions' views of the old factors
         self.__dict__.pop("_block_factors", None)
         self._L, self._alpha = [], []
         self.nll_ = 0.0  # negative log marginal likelihood of the standardised targets, all outputs
         for j in range(self.Y.shape[1]):
             same = j > 0 and self._same(j, j - 1)  # a shared kernel: one factorisation for its outputs
-            L = self._L[-1] if same else torch.linalg.cholesky(self._gram(j))
+            L = self._L[-1] if same else torch.from_numpy(self._factor(j))
             self._L.append(L)
-            self._alpha.append(torch.cholesky_solve(Yn[:, j : j + 1], L)[:, 0])
-            self.nll_ += 0.5 * float(Yn[:, j] @ self._alpha[-1]) + float(torch.log(torch.diagonal(L)).sum()) + 0.5 * len(Yn) * math.log(2 * math.pi)
+            alpha = lapack.dpotrs(L.numpy(), Yn[:, j : j + 1], lower=1)[0][:, 0]
+            self._alpha.append(torch.from_numpy(alpha))
+            self.nll_ += 0.5 * float(Yn[:, j] @ alpha) + float(np.log(np.diagonal(L.numpy())).sum()) + 0.5 * len(Yn) * math.log(2 * math.pi)
 
     def _same(self, i: int, j: int) -> bool:
         """Outputs i and j have the same hyper-parameters (the same kernel matrix)."""
@@ -516,18 +553,23 @@ class _OutputGP:
         ``C = [K⁻¹]_II`` its block on fold I, the held-out residual is ``C⁻¹ [K⁻¹ y]_I`` and the
         predictive covariance ``C⁻¹`` (Rasmussen & Williams 2006, §5.4.2, for blocks).
         """
+        from scipy.linalg import lapack
+
         mean, var = np.empty_like(self.Y), np.empty_like(self.Y)
         Yn = (self.Y - self.y_mean) / self.y_std
+        idx = [np.flatnonzero(folds == f) for f in np.unique(folds)]
         blocks = None
         for j, (L, alpha) in enumerate(zip(self._L, self._alpha)):
             if blocks is None or not self._same(j, j - 1):  # a shared kernel: the same inverse blocks
-                Kinv = torch.cholesky_inverse(L)
-                blocks = [(torch.as_tensor(np.flatnonzero(folds == f)), None) for f in np.unique(folds)]
-                blocks = [(idx, torch.linalg.inv(Kinv[idx][:, idx])) for idx, _ in blocks]
+                Kinv, info = lapack.dpotri(np.array(L.numpy(), order="F"), lower=1, overwrite_c=1)  # the lower triangle of K⁻¹
+                if info != 0:
+                    raise np.linalg.LinAlgError(f"the GP's kernel matrix of output {j} could not be inverted (LAPACK dpotri info {info})")
+                blocks = [(i, _spd_inverse(Kinv[np.ix_(i, i)])) for i in idx]  # a sorted block of the lower triangle: the block's lower triangle
                 del Kinv
-            for idx, Ci in blocks:
-                mean[idx.numpy(), j] = Yn[idx.numpy(), j] - (Ci @ alpha[idx]).numpy()
-                var[idx.numpy(), j] = torch.diagonal(Ci).numpy()
+            a = alpha.numpy()
+            for i, Ci in blocks:
+                mean[i, j] = Yn[i, j] - Ci @ a[i]
+                var[i, j] = np.diagonal(Ci)
         return mean * self.y_std + self.y_mean, var * self.y_std**2
 
     def refit(self, X, Y, noise_scale=None) -> "_OutputGP":
