@@ -395,17 +395,16 @@ class _Criterion:
     def gains(self, A: np.ndarray, M: np.ndarray) -> np.ndarray:
         if self.kind == "d":
             return _gains(A, M)
-        t = i_value(M, self.W)
-        g = _i_gains(A, M, self.W)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            return np.where(g < t, np.log(t) - np.log(np.maximum(t - g, 1e-300)), np.inf)
+        return self._relative(_i_gains(A, M, self.W), M)
 
     def removal_gains(self, removals: _Removals, a: np.ndarray, M_out: np.ndarray) -> np.ndarray:
         """:meth:`gains` for ``M_out = M − aᵀa`` from ``removals``, kept for ``M``."""
         g = removals.gains(a)
-        if self.kind == "d":
-            return g
-        t = i_value(M_out, self.W)
+        return g if self.kind == "d" else self._relative(g, M_out)
+
+    def _relative(self, g: np.ndarray, M: np.ndarray) -> np.ndarray:
+        """The I-criterion's gains ``g`` (the drop of ``t = trace(M⁻¹W)``) as ``log t − log(t − g)``."""
+        t = i_value(M, self.W)
         with np.errstate(divide="ignore", invalid="ignore"):
             return np.where(g < t, np.log(t) - np.log(np.maximum(t - g, 1e-300)), np.inf)
 

@@ -221,23 +221,28 @@ def _in_row_blocks(rows, n_rows: int, threads: int, block: int) -> None:
             list(worker_pool(threads, "kernel").map(lambda lo: rows(lo, min(lo + step, n_rows)), range(0, n_rows, step)))
 
 
-def _unit_gram(Xs: np.ndarray, kernel: str, out: np.ndarray, tmp: np.ndarray | None = None, dkf: np.ndarray | None = None) -> np.ndarray:
+_GRAM_BLOCK = 256  # rows per in-place pass of the Matérn's (N, N) kernel: its e^{−r} in a (256, N) scratch, not a second (N, N) array
+
+
+def _unit_gram(Xs: np.ndarray, kernel: str, out: np.ndarray, dkf: np.ndarray | None = None) -> np.ndarray:
     """The unit-variance kernel matrix (N, N) of the inputs ``Xs`` (N, F) already divided by the
     length scales, written into ``out``: the exponent ``c·‖xᵢ − xⱼ‖²`` by one GEMM
     (:func:`kernel_gemm_factors`), then in-place passes in torch (its vectorised ``exp`` is
-    several times NumPy's here). The Matérn needs ``tmp`` (N, N) for ``e^{−r}`` and writes its
-    derivative factor ``(1 + r)·e^{−r}`` into ``dkf`` where given (``∂K_f/∂log ℓ_d = (5/3)·dkf ⊙
-    D_d``; for the RBF ``K_f ⊙ D_d``). Float64, the same numbers as :func:`_kernel` up to rounding."""
+    several times NumPy's here), the Matérn's in blocks of :data:`_GRAM_BLOCK` rows. The Matérn
+    writes its derivative factor ``(1 + r)·e^{−r}`` into ``dkf`` where given (``∂K_f/∂log ℓ_d =
+    (5/3)·dkf ⊙ D_d``; for the RBF ``K_f ⊙ D_d``). Float64, the same numbers as :func:`_kernel`
+    up to rounding."""
     np.matmul(_gemm_left(Xs, kernel), kernel_gemm_factors(Xs, kernel), out=out)
-    k = torch.from_numpy(out)
     if kernel == "rbf":
-        k.clamp_(max=0.0).exp_()
+        torch.from_numpy(out).clamp_(max=0.0).exp_()
         return out
-    r = k.clamp_(min=0.0).sqrt_()  # √5 d
-    e = torch.neg(r, out=torch.from_numpy(tmp)).exp_()
-    if dkf is not None:
-        torch.add(r, 1.0, out=torch.from_numpy(dkf)).mul_(e)
-    r.addcmul_(r, r, value=1.0 / 3.0).mul_(e).add_(e)  # (1 + r + r²/3)·e^{−r}
+    e = torch.empty((min(_GRAM_BLOCK, len(out)), out.shape[1]), dtype=torch.float64)
+    for lo in range(0, len(out), _GRAM_BLOCK):
+        r = torch.from_numpy(out[lo : lo + _GRAM_BLOCK]).clamp_(min=0.0).sqrt_()  # √5 d
+        eb = torch.neg(r, out=e[: len(r)]).exp_()
+        if dkf is not None:
+            torch.add(r, 1.0, out=torch.from_numpy(dkf[lo : lo + _GRAM_BLOCK])).mul_(eb)
+        r.addcmul_(r, r, value=1.0 / 3.0).mul_(eb).add_(eb)  # (1 + r + r²/3)·e^{−r}
     return out
 
 
@@ -262,8 +267,9 @@ class MarginalLikelihood:
     the Fortran-ordered transpose of a C-ordered buffer is the same symmetric matrix), ``W`` by
     one rank-p update of that triangle, and the one product. The two or three (N, N) buffers are
     kept between evaluations (a fresh 77 MB array costs more in page faults than a pass over
-    it), and the last evaluations are remembered: a refinement that starts where the choice
-    among starts evaluated (:meth:`ResidualGP._best_part`) does not factorise again. On 3,094
+    it), and every evaluation is remembered (a few hundred values and gradients): a refinement
+    that starts where the choice among starts evaluated (:meth:`ResidualGP._best_part`) does
+    not factorise again. On 3,094
     poses and one thread half the time of the torch path it replaced (docs/performance-notes.md).
     """
 
@@ -273,7 +279,7 @@ class MarginalLikelihood:
         self.kernel = kernel
         self.rho = None if noise_scale is None else np.asarray(noise_scale, dtype=np.float64)
         n = len(self.X)
-        self._buffers = [np.empty((n, n)) for _ in range(2 if kernel == "rbf" else 3)]
+        self._buffers = [np.empty((n, n)) for _ in range(2 if kernel == "rbf" else 3)]  # K_f, K and the Matérn's derivative factor
         self._seen: dict[bytes, tuple[float, np.ndarray]] = {}
 
     def __call__(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
@@ -292,7 +298,7 @@ class MarginalLikelihood:
         if self.kernel == "rbf":
             _unit_gram(Xs, "rbf", buf[0])
             return buf[0], buf[0], buf[1], 1.0
-        _unit_gram(Xs, self.kernel, buf[0], buf[1], buf[2])
+        _unit_gram(Xs, self.kernel, buf[0], buf[2])
         return buf[0], buf[2], buf[1], 5.0 / 3.0
 
     def _evaluate(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
@@ -419,7 +425,7 @@ class _OutputGP:
         from scipy.linalg import lapack
 
         n = len(self.X)
-        K = _unit_gram(self.X * np.exp(-self.log_ls[j]), self.kernel, np.empty((n, n)), None if self.kernel == "rbf" else np.empty((n, n)))
+        K = _unit_gram(self.X * np.exp(-self.log_ls[j]), self.kernel, np.empty((n, n)))
         K *= math.exp(self.log_sf2[j])
         K.flat[:: n + 1] += math.exp(self.log_sn2[j]) * (1.0 if self.noise_scale is None else self.noise_scale) + JITTER
         L, info = lapack.dpotrf(K.T, lower=1, overwrite_a=1, clean=1)  # the transpose of a symmetric C-ordered buffer: the same matrix
