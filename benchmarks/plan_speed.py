@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/plan_speed.py [--robot staubli_tx2_90l] [--n 60] [--rounds 3]
 
 Builds the candidate blocks of :func:`armcal.identification.design.plan_poses` for ``--n`` poses
-(the default settings: I-criterion, 3,000 candidates, the joint errors ``auto`` chooses), then
+(the default settings: I-criterion, 3,000 candidates, and the joint errors ``all``, which ``auto`` chooses for 60 poses), then
 times in this process, alternating, the greedy start and the Fedorov exchange with the gains of
 each try from the products kept for the current design (``exchange(kept=True)``, what ``plan``
 runs) and recomputed from the design less the pose (``kept=False``, the reference). Prints the
@@ -23,8 +23,8 @@ from armcal.identification import design as d
 from armcal.model.robot import load_robot
 
 
-def blocks(robot, n: int, settings: d.PlanSettings):
-    """The scaled candidate blocks, fixed blocks (none) and W of ``plan_poses`` (same steps)."""
+def blocks(robot, settings: d.PlanSettings):
+    """The scaled candidate blocks (N, k, P) and W of ``plan_poses`` for a new campaign (same steps)."""
     rng = np.random.default_rng([settings.seed, 1])
     pool, _ = d._pool(robot, settings, None, rng)
     A, names = d.design_blocks(robot, pool, settings)
@@ -41,7 +41,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     args = ap.parse_args()
     settings = d.PlanSettings(joint_errors="all")
-    A, W = blocks(load_robot(args.robot), args.n, settings)
+    A, W = blocks(load_robot(args.robot), settings)
     torch.set_num_threads(1)  # as plan_poses runs them
     threadpool_limits(1)
     print(f"{args.robot}: {A.shape[0]} candidates, {A.shape[1]} rows, {A.shape[2]} parameters; {args.n} poses, criterion {settings.criterion}")
